@@ -47,6 +47,9 @@ impl PropId {
 /// The most propositions one arena can hold.
 pub const MAX_PROPOSITIONS: usize = 64;
 
+/// The most clauses [`Arena::prog`] distributes a conjunction into.
+pub const MAX_DNF_CLAUSES: usize = 4096;
+
 /// A label: the set of propositions true at one step, as a bit set over
 /// [`PropId`]s.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, PartialOrd, Ord, Hash)]
@@ -405,6 +408,12 @@ impl Arena {
     /// Progression (Def. 1): the formula that a trace must satisfy after one
     /// step labelled `label`, so that `label·w ⊨ f` iff `w ⊨ prog(label, f)`.
     /// Uses the until rule `prog(φ U ψ) = prog(ψ) | (prog(φ) & φ U ψ)`.
+    ///
+    /// The result is in disjunctive normal form at the top (temporal
+    /// operands stay as written): a DNF over the finitely many temporal
+    /// subformulas of `f`, so that repeated progression reaches finitely
+    /// many formulas. Without it `F b U (a | F c)` grows forever as
+    /// `F c | F b & (F c | F b & (…))`.
     pub fn prog(&mut self, label: Label, f: FormulaId) -> FormulaId {
         if let Some(&g) = self.prog_memo.get(&(f, label)) {
             return g;
@@ -413,16 +422,16 @@ impl Arena {
             Node::True | Node::False => f,
             Node::Prop(p) => bool_formula(label.contains(p)),
             Node::NotProp(p) => bool_formula(!label.contains(p)),
-            Node::Next(a) => a,
+            Node::Next(a) => self.dnf(a),
             Node::Until(a, b) => {
                 let pb = self.prog(label, b);
                 let pa = self.prog(label, a);
-                let stay = self.and([pa, f]);
+                let stay = self.and_dnf(&[pa, f]);
                 self.or([pb, stay])
             }
             Node::And(cs) => {
                 let ps: Vec<_> = cs.iter().map(|&c| self.prog(label, c)).collect();
-                self.and(ps)
+                self.and_dnf(&ps)
             }
             Node::Or(cs) => {
                 let ps: Vec<_> = cs.iter().map(|&c| self.prog(label, c)).collect();
@@ -431,6 +440,52 @@ impl Arena {
         };
         self.prog_memo.insert((f, label), g);
         g
+    }
+
+    /// `f` with its top-level boolean structure in disjunctive normal form.
+    pub fn dnf(&mut self, f: FormulaId) -> FormulaId {
+        match self.node(f).clone() {
+            Node::Or(cs) => {
+                let ds: Vec<_> = cs.iter().map(|&c| self.dnf(c)).collect();
+                self.or(ds)
+            }
+            Node::And(cs) => {
+                let ds: Vec<_> = cs.iter().map(|&c| self.dnf(c)).collect();
+                self.and_dnf(&ds)
+            }
+            _ => f,
+        }
+    }
+
+    /// The conjunction of formulas already in DNF, distributed back into
+    /// DNF. Past [`MAX_DNF_CLAUSES`] clauses it gives up distributing (the
+    /// closure's formula limit then reports a task that is too large).
+    fn and_dnf(&mut self, fs: &[FormulaId]) -> FormulaId {
+        let disjuncts: Vec<Vec<FormulaId>> = fs
+            .iter()
+            .map(|&f| match self.node(f) {
+                Node::Or(cs) => cs.to_vec(),
+                _ => vec![f],
+            })
+            .collect();
+        let clauses: usize = disjuncts.iter().map(Vec::len).product();
+        if clauses > MAX_DNF_CLAUSES {
+            return self.and(fs.iter().copied());
+        }
+        let mut products = vec![FormulaId::TRUE];
+        for ds in disjuncts {
+            let mut next = Vec::with_capacity(products.len() * ds.len());
+            for &p in &products {
+                for &d in &ds {
+                    let c = self.and([p, d]);
+                    if c != FormulaId::FALSE {
+                        next.push(c);
+                    }
+                }
+            }
+            products = next;
+        }
+        self.or(products)
     }
 
     /// Rebuilds `f` bottom-up through the constructors (into `dst`, which

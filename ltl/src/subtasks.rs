@@ -50,8 +50,11 @@ pub struct Subtasks {
     reps: Vec<FormulaId>,
     /// Every formula reached, and its class.
     class_of: HashMap<FormulaId, SubtaskId>,
-    /// `table[s * labels + l]`: the class after label `l` from class `s`.
+    /// `table[(s << shift) | l]`: the class after label `l` from class `s`.
+    /// Rows are padded to a power of two so that a lookup's dependency
+    /// chain is a shift, an or and a load, without a multiply.
     table: Vec<SubtaskId>,
+    shift: u32,
     /// The class of each task given to `build`, in order.
     roots: Vec<SubtaskId>,
 }
@@ -124,10 +127,11 @@ impl Subtasks {
             }
             class_of_state.push(c);
         }
-        let mut table = Vec::with_capacity(reps.len() * n_labels);
+        let stride = n_labels.next_power_of_two();
+        let mut table = Vec::with_capacity(reps.len() * stride);
         for (c, &s) in first_state.iter().enumerate() {
-            for l in 0..n_labels {
-                table.push(if c < 2 {
+            for l in 0..stride {
+                table.push(if c < 2 || l >= n_labels {
                     SubtaskId(c as u32)
                 } else {
                     class_of_state[delta[s * n_labels + l]]
@@ -145,6 +149,7 @@ impl Subtasks {
             reps,
             class_of,
             table,
+            shift: stride.trailing_zeros(),
             roots,
         })
     }
@@ -152,7 +157,7 @@ impl Subtasks {
     /// The class reached from `s` on label `l`: one table lookup.
     #[inline]
     pub fn step(&self, s: SubtaskId, l: LabelId) -> SubtaskId {
-        self.table[s.index() * self.alphabet.len() + l.index()]
+        self.table[(s.index() << self.shift) | l.index()]
     }
 
     /// The alphabet the table is over.
@@ -200,11 +205,6 @@ impl Subtasks {
     /// The class of each task given to `build`, in order.
     pub fn roots(&self) -> &[SubtaskId] {
         &self.roots
-    }
-
-    /// The flat table, row-major by class then label.
-    pub fn table(&self) -> &[SubtaskId] {
-        &self.table
     }
 }
 
