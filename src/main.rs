@@ -1,1 +1,40 @@
-fn main() {}
+//! `mqmt`: one binary whose subcommands are both the user's CLI and the
+//! process roles. Bad input exits with code 2 and a message naming the file
+//! and position; other failures exit with 1.
+
+mod commands;
+
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+
+/// Temporal-logic guided meta Q-learning of multiple tasks.
+#[derive(Parser)]
+#[command(name = "mqmt", version, about, long_about = None)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Validate a task file (and, given a map, that every task can be done on it).
+    Check(commands::check::Args),
+    /// Print the extended sub-task set Φ̃ of a task file, with each v*.
+    Subtasks(commands::subtasks::Args),
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Check(args) => commands::check::run(&args),
+        Command::Subtasks(args) => commands::subtasks::run(&args),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("{e}");
+            ExitCode::from(e.exit_code())
+        }
+    }
+}

@@ -3,7 +3,7 @@
 //! - [`Arena`] interns formulas ([`FormulaId`]) in negation normal form, so
 //!   equal formulas are one id; [`Arena::prog`] is progression (Def. 1 of
 //!   the MQMT paper) with the correct until rule.
-//! - [`parse`] and [`print`] read and write the formula syntax;
+//! - [`parse`] and [`print`](fn@print) read and write the formula syntax;
 //!   [`TaskSet`] reads task files (`name: formula` per line) with errors
 //!   that name file, line and column.
 //! - [`Subtasks`] is the extended set Φ̃: the tasks closed under
@@ -37,5 +37,5 @@ pub use error::{Error, Pos, Result};
 pub use formula::{Arena, FormulaId, Label, Node, PropId};
 pub use shaping::Shaping;
 pub use subtasks::{DEFAULT_MAX_FORMULAS, SubtaskId, Subtasks};
-pub use syntax::{is_prop_name, parse, print};
+pub use syntax::{is_prop_name, parse, print, propositions};
 pub use tasks::{FileErrors, Task, TaskSet};

@@ -75,8 +75,8 @@ impl Subtasks {
             HashMap::from([(FormulaId::TRUE, 0), (FormulaId::FALSE, 1)]);
         let mut queue = VecDeque::new();
         for &t in tasks {
-            if !state_of.contains_key(&t) {
-                state_of.insert(t, states.len());
+            if let std::collections::hash_map::Entry::Vacant(slot) = state_of.entry(t) {
+                slot.insert(states.len());
                 states.push(t);
                 queue.push_back(t);
             }

@@ -301,6 +301,20 @@ impl Parser {
     }
 }
 
+/// The propositions a formula's text names, each with the position of its
+/// first use, in order of first use.
+pub fn propositions(text: &str) -> Result<Vec<(String, Pos)>> {
+    let mut out: Vec<(String, Pos)> = Vec::new();
+    for (tok, pos) in lex(text)? {
+        if let Tok::Ident(name) = tok
+            && !out.iter().any(|(n, _)| *n == name)
+        {
+            out.push((name, pos));
+        }
+    }
+    Ok(out)
+}
+
 /// Parses one formula into `arena`, in negation normal form. Errors carry
 /// line 1 (or the line within `text`) and the column.
 pub fn parse(arena: &mut Arena, text: &str) -> Result<FormulaId> {

@@ -24,6 +24,29 @@ pub struct Task {
     pub formula: FormulaId,
     /// The 1-based line it was read from (0 when built in code).
     pub line: usize,
+    /// The formula's text as written.
+    pub source: String,
+    /// How many characters of its line come before `source`.
+    pub offset: usize,
+}
+
+impl Task {
+    /// Where, in its file, the formula names each proposition first.
+    pub fn proposition_positions(&self) -> Vec<(String, Pos)> {
+        syntax::propositions(&self.source)
+            .unwrap_or_default()
+            .into_iter()
+            .map(|(name, pos)| {
+                (
+                    name,
+                    Pos {
+                        line: self.line + pos.line - 1,
+                        col: pos.col + if pos.line == 1 { self.offset } else { 0 },
+                    },
+                )
+            })
+            .collect()
+    }
 }
 
 /// An ordered set of named tasks over one arena.
@@ -145,6 +168,8 @@ impl TaskSet {
                         name,
                         formula,
                         line,
+                        source: formula_text.to_string(),
+                        offset,
                     });
                 }
                 Err(e) => errors.push(e.shifted(offset).in_file(file, line)),

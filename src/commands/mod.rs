@@ -1,0 +1,107 @@
+//! The subcommands, and what they share: reading inputs with errors that
+//! name file and position.
+
+pub mod check;
+pub mod subtasks;
+
+use std::fmt;
+
+use actor::GridMap;
+use ltl::{Alphabet, Arena, Label, TaskSet};
+
+/// A command's failure: bad input (exit 2) or anything else (exit 1).
+#[derive(Debug)]
+pub enum CliError {
+    /// The user's input is wrong; the message names file and position.
+    Input(String),
+    /// Something else went wrong.
+    Other(anyhow::Error),
+}
+
+impl CliError {
+    pub fn exit_code(&self) -> u8 {
+        match self {
+            CliError::Input(_) => 2,
+            CliError::Other(_) => 1,
+        }
+    }
+}
+
+impl fmt::Display for CliError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            CliError::Input(msg) => write!(f, "error: {msg}"),
+            CliError::Other(e) => write!(f, "error: {e:#}"),
+        }
+    }
+}
+
+impl From<anyhow::Error> for CliError {
+    fn from(e: anyhow::Error) -> Self {
+        CliError::Other(e)
+    }
+}
+
+pub type CliResult = Result<(), CliError>;
+
+fn read(path: &str) -> Result<Vec<u8>, CliError> {
+    std::fs::read(path).map_err(|e| CliError::Input(format!("{path}: cannot read: {e}")))
+}
+
+/// Reads a task file into `arena`; every error is listed.
+pub fn load_tasks(arena: &mut Arena, path: &str) -> Result<TaskSet, CliError> {
+    let bytes = read(path)?;
+    TaskSet::parse_bytes(arena, path, &bytes).map_err(|e| {
+        let lines: Vec<String> = e.errors.iter().map(|e| e.to_string()).collect();
+        CliError::Input(lines.join("\nerror: "))
+    })
+}
+
+/// Reads a map file.
+pub fn load_map(path: &str) -> Result<GridMap, CliError> {
+    let bytes = read(path)?;
+    GridMap::parse_bytes(path, &bytes).map_err(|e| CliError::Input(e.to_string()))
+}
+
+/// Which labels a step can carry when no map says.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, clap::ValueEnum)]
+pub enum AlphabetKind {
+    /// At most one proposition per step, as on a grid map (the default).
+    #[default]
+    Singletons,
+    /// Any set of propositions at once (2^Π labels).
+    Powerset,
+}
+
+/// The alphabet: the labels the map's cells carry, or one of the generic
+/// alphabets over every proposition the arena holds.
+pub fn alphabet(
+    arena: &mut Arena,
+    map: Option<(&str, &GridMap)>,
+    kind: AlphabetKind,
+) -> Result<Alphabet, CliError> {
+    let alphabet = match map {
+        Some((path, map)) => {
+            let mut labels = Vec::new();
+            for label in map.labels() {
+                labels.push(match label {
+                    None => Label::EMPTY,
+                    Some(p) => Label::single(
+                        arena
+                            .intern_prop(p)
+                            .map_err(|e| CliError::Input(format!("{path}: {e}")))?,
+                    ),
+                });
+            }
+            Alphabet::from_labels(labels)
+        }
+        None => {
+            let props: Vec<_> = arena.props().collect();
+            match kind {
+                AlphabetKind::Singletons => Ok(Alphabet::singletons(props)),
+                AlphabetKind::Powerset => Alphabet::powerset(props),
+            }
+        }
+    };
+    alphabet.map_err(|e| CliError::Input(e.to_string()))
+}

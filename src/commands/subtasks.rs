@@ -1,0 +1,129 @@
+//! `mqmt subtasks`: prints the extended set Φ̃ with each sub-task's v*.
+
+use ltl::{Arena, DEFAULT_MAX_FORMULAS, Shaping, SubtaskId, Subtasks, print};
+use serde::Serialize;
+
+use super::{AlphabetKind, CliError, CliResult, alphabet, load_map, load_tasks};
+
+#[derive(clap::Args)]
+pub struct Args {
+    /// The task file: one `name: formula` per line.
+    #[arg(long)]
+    tasks: String,
+    /// A map whose cells' labels make the alphabet (otherwise --alphabet).
+    #[arg(long)]
+    map: Option<String>,
+    /// The labels a step can carry, when no map is given.
+    #[arg(long, value_enum, default_value_t)]
+    alphabet: AlphabetKind,
+    /// The discount for Alg. 1's value iteration.
+    #[arg(long, default_value_t = 0.9)]
+    gamma: f64,
+    /// Print JSON instead of a table.
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Serialize)]
+struct Report {
+    count: usize,
+    gamma: f64,
+    labels: Vec<Vec<String>>,
+    tasks: Vec<TaskRow>,
+    subtasks: Vec<SubtaskRow>,
+}
+
+#[derive(Serialize)]
+struct TaskRow {
+    name: String,
+    formula: String,
+    /// The task's sub-task id, or "true"/"false".
+    subtask: serde_json::Value,
+}
+
+#[derive(Serialize)]
+struct SubtaskRow {
+    id: u32,
+    formula: String,
+    value: f64,
+}
+
+fn id_json(s: SubtaskId) -> serde_json::Value {
+    match s {
+        SubtaskId::TRUE => "true".into(),
+        SubtaskId::FALSE => "false".into(),
+        s => s.0.into(),
+    }
+}
+
+pub fn run(args: &Args) -> CliResult {
+    if !(args.gamma > 0.0 && args.gamma < 1.0) {
+        return Err(CliError::Input(format!(
+            "--gamma {}: the discount must lie strictly between 0 and 1",
+            args.gamma
+        )));
+    }
+    let mut arena = Arena::new();
+    let set = load_tasks(&mut arena, &args.tasks)?;
+    let map = args.map.as_deref().map(load_map).transpose()?;
+    let alphabet = alphabet(
+        &mut arena,
+        args.map.as_deref().zip(map.as_ref()),
+        args.alphabet,
+    )?;
+    let subtasks = Subtasks::build(&mut arena, &set.formulas(), &alphabet, DEFAULT_MAX_FORMULAS)
+        .map_err(|e| CliError::Input(format!("{}: {e}", args.tasks)))?;
+    let shaping = Shaping::new(&subtasks, args.gamma);
+    let report = Report {
+        count: subtasks.count(),
+        gamma: args.gamma,
+        labels: alphabet
+            .iter()
+            .map(|(_, l)| l.props().map(|p| arena.prop_name(p).to_string()).collect())
+            .collect(),
+        tasks: set
+            .tasks
+            .iter()
+            .zip(subtasks.roots())
+            .map(|(t, &root)| TaskRow {
+                name: t.name.clone(),
+                formula: print(&arena, t.formula),
+                subtask: id_json(root),
+            })
+            .collect(),
+        subtasks: subtasks
+            .ids()
+            .map(|s| SubtaskRow {
+                id: s.0,
+                formula: print(&arena, subtasks.formula(s)),
+                value: shaping.value(s),
+            })
+            .collect(),
+    };
+    if args.json {
+        let text = serde_json::to_string_pretty(&report).map_err(anyhow::Error::from)?;
+        println!("{text}");
+        return Ok(());
+    }
+    println!(
+        "{} sub-tasks over {} labels (γ = {}), not counting true and false",
+        report.count,
+        report.labels.len(),
+        report.gamma
+    );
+    println!("{:>5}  {:>9}  formula", "id", "v*");
+    for row in &report.subtasks {
+        println!("{:>5}  {:>9.6}  {}", row.id, row.value, row.formula);
+    }
+    println!("\ntasks:");
+    let width = report.tasks.iter().map(|t| t.name.len()).max().unwrap_or(0);
+    for t in &report.tasks {
+        println!(
+            "  {:<width$}  → {:<5}  {}",
+            t.name,
+            t.subtask.to_string().trim_matches('"'),
+            t.formula
+        );
+    }
+    Ok(())
+}

@@ -1,0 +1,204 @@
+//! The `mqmt` binary as a user runs it: real processes, real files.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+fn mqmt(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_mqmt"))
+        .args(args)
+        .output()
+        .expect("the mqmt binary runs")
+}
+
+fn data(rel: &str) -> String {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("data/lpopl-craft")
+        .join(rel)
+        .to_string_lossy()
+        .into_owned()
+}
+
+/// A scratch file unique to one test.
+fn scratch(name: &str, bytes: &[u8]) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("mqmt-cli-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join(name);
+    std::fs::write(&path, bytes).unwrap();
+    path
+}
+
+fn json(out: &Output) -> serde_json::Value {
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).expect("valid JSON")
+}
+
+#[test]
+fn subtasks_counts_the_lpopl_suites_as_lpopl_does() {
+    for (suite, want) in [("sequence.ltl", 27), ("interleaving.ltl", 34)] {
+        let report = json(&mqmt(&["subtasks", "--tasks", &data(suite), "--json"]));
+        assert_eq!(report["count"], want, "{suite}");
+        assert_eq!(report["subtasks"].as_array().unwrap().len(), want);
+        // On a map, only the labels its cells carry count; same sets.
+        let on_map = json(&mqmt(&[
+            "subtasks",
+            "--tasks",
+            &data(suite),
+            "--map",
+            &data("maps/map_0.txt"),
+            "--json",
+        ]));
+        assert_eq!(on_map["count"], want, "{suite} on map_0");
+    }
+}
+
+#[test]
+fn subtasks_reports_values_by_alg_1() {
+    let tasks = scratch("shaping.ltl", b"seq: F(a & F b)\n");
+    let report = json(&mqmt(&[
+        "subtasks",
+        "--tasks",
+        tasks.to_str().unwrap(),
+        "--json",
+        "--gamma",
+        "0.9",
+    ]));
+    let rows = report["subtasks"].as_array().unwrap();
+    let value = |f: &str| {
+        rows.iter().find(|r| r["formula"] == f).unwrap()["value"]
+            .as_f64()
+            .unwrap()
+    };
+    assert!((value("F b") - 1.0).abs() < 1e-12);
+    assert!((value("F(a & F b)") - 0.9).abs() < 1e-12);
+    assert_eq!(report["tasks"][0]["name"], "seq");
+}
+
+#[test]
+fn check_accepts_good_files() {
+    let out = mqmt(&[
+        "check",
+        "--tasks",
+        &data("interleaving.ltl"),
+        "--map",
+        &data("maps/map_5.txt"),
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(String::from_utf8_lossy(&out.stdout).starts_with("ok: 10 tasks"));
+}
+
+#[test]
+fn bad_task_files_exit_2_with_file_line_and_column() {
+    let deep = format!("t: {}a{}\n", "(".repeat(10_000), ")".repeat(10_000));
+    let cases: Vec<(&str, Vec<u8>, &str)> = vec![
+        (
+            "unbalanced.ltl",
+            b"ok: F a\nt: F(a & F b\n".to_vec(),
+            ":2:13: expected ')'",
+        ),
+        (
+            "token.ltl",
+            b"t: F a $ b\n".to_vec(),
+            ":1:8: unexpected character '$'",
+        ),
+        (
+            "always.ltl",
+            b"t: G a\n".to_vec(),
+            ":1:4: 'G' is not co-safe",
+        ),
+        (
+            "neg.ltl",
+            b"t: !F a\n".to_vec(),
+            ":1:4: negated 'F' is not co-safe",
+        ),
+        ("deep.ltl", deep.into_bytes(), "nests deeper than"),
+        ("empty.ltl", Vec::new(), ":1:1: no tasks"),
+        (
+            "garbage.ltl",
+            vec![0x7f, 0x45, 0x4c, 0x46, 0xff, 0x00, 0x13, 0x9c],
+            ":1:5: not UTF-8",
+        ),
+        ("nul.ltl", b"t: F a\0\x01\x02".to_vec(), "binary data"),
+    ];
+    for (name, bytes, want) in cases {
+        let path = scratch(name, &bytes);
+        for cmd in ["check", "subtasks"] {
+            let out = mqmt(&[cmd, "--tasks", path.to_str().unwrap()]);
+            let stderr = String::from_utf8_lossy(&out.stderr);
+            assert_eq!(out.status.code(), Some(2), "{cmd} {name}: {stderr}");
+            // Positions follow the file name directly: `FILE:LINE:COL: message`.
+            let want = if want.starts_with(':') {
+                format!("{}{want}", path.display())
+            } else {
+                want.to_string()
+            };
+            assert!(stderr.contains(&want), "{cmd} {name}: {stderr}");
+            assert!(
+                stderr.contains(path.to_str().unwrap()),
+                "{cmd} {name} names the file: {stderr}"
+            );
+            assert!(!stderr.contains("panicked"), "{cmd} {name}: {stderr}");
+        }
+    }
+}
+
+#[test]
+fn check_against_a_map_names_missing_propositions() {
+    let path = scratch("missing.ltl", b"fine: F(a & F b)\nlost: F(zebra & F a)\n");
+    let out = mqmt(&[
+        "check",
+        "--tasks",
+        path.to_str().unwrap(),
+        "--map",
+        &data("maps/map_0.txt"),
+    ]);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(
+        stderr.contains(":2:9: proposition 'zebra' does not appear on the map"),
+        "{stderr}"
+    );
+    assert!(
+        stderr.contains(":2:7: task 'lost' (F(zebra & F a)) can never be finished"),
+        "{stderr}"
+    );
+}
+
+#[test]
+fn bad_map_files_exit_2_with_file_line_and_column() {
+    let map = scratch("bad.map", b"XXXX\nXAQX\nXXXX\n");
+    let out = mqmt(&[
+        "subtasks",
+        "--tasks",
+        &data("sequence.ltl"),
+        "--map",
+        map.to_str().unwrap(),
+    ]);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(
+        stderr.contains("bad.map:2:3: 'Q' has no legend entry"),
+        "{stderr}"
+    );
+}
+
+#[test]
+fn every_subcommand_has_help() {
+    for cmd in [
+        &["--help"][..],
+        &["check", "--help"],
+        &["subtasks", "--help"],
+    ] {
+        let out = mqmt(cmd);
+        assert!(out.status.success());
+        assert!(String::from_utf8_lossy(&out.stdout).contains("Usage: mqmt"));
+    }
+    assert_eq!(mqmt(&["no-such-command"]).status.code(), Some(2));
+}
