@@ -202,3 +202,21 @@ fn every_subcommand_has_help() {
     }
     assert_eq!(mqmt(&["no-such-command"]).status.code(), Some(2));
 }
+
+#[test]
+fn a_closed_stdout_is_not_a_panic() {
+    use std::process::Stdio;
+    let wide = (0..12).map(|i| format!("F p{i}")).collect::<Vec<_>>().join(" & ");
+    let tasks = scratch("wide.ltl", format!("t: {wide}\n").as_bytes());
+    let mut child = Command::new(env!("CARGO_BIN_EXE_mqmt"))
+        .args(["subtasks", "--tasks", tasks.to_str().unwrap()])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    drop(child.stdout.take());
+    let out = child.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!stderr.contains("panicked"), "{stderr}");
+    assert_eq!(out.status.code(), Some(0), "{stderr}");
+}

@@ -2,7 +2,7 @@
 
 use ltl::{Arena, DEFAULT_MAX_FORMULAS, SubtaskId, Subtasks, print};
 
-use super::{AlphabetKind, CliError, CliResult, alphabet, load_map, load_tasks};
+use super::{AlphabetKind, CliError, CliResult, alphabet, emit, load_map, load_tasks};
 
 #[derive(clap::Args)]
 pub struct Args {
@@ -69,8 +69,8 @@ pub fn run(args: &Args) -> CliResult {
     if !problems.is_empty() {
         return Err(CliError::Input(problems.join("\nerror: ")));
     }
-    println!(
-        "ok: {} tasks, {} propositions, {} sub-tasks ({})",
+    emit(&format!(
+        "ok: {} tasks, {} propositions, {} sub-tasks ({})\n",
         set.len(),
         set.tasks
             .iter()
@@ -78,6 +78,5 @@ pub fn run(args: &Args) -> CliResult {
             .count_ones(),
         subtasks.count(),
         args.tasks
-    );
-    Ok(())
+    ))
 }

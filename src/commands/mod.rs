@@ -44,6 +44,19 @@ impl From<anyhow::Error> for CliError {
 
 pub type CliResult = Result<(), CliError>;
 
+/// Writes a command's output. A reader that went away (`| head`) is not an
+/// error and must not be a panic, as `println!` would make it.
+pub fn emit(text: &str) -> CliResult {
+    use std::io::Write;
+    let mut out = std::io::stdout().lock();
+    match out.write_all(text.as_bytes()).and_then(|()| out.flush()) {
+        Err(e) if e.kind() != std::io::ErrorKind::BrokenPipe => Err(CliError::Other(
+            anyhow::Error::new(e).context("writing to standard output"),
+        )),
+        _ => Ok(()),
+    }
+}
+
 fn read(path: &str) -> Result<Vec<u8>, CliError> {
     std::fs::read(path).map_err(|e| CliError::Input(format!("{path}: cannot read: {e}")))
 }

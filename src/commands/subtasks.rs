@@ -3,7 +3,7 @@
 use ltl::{Arena, DEFAULT_MAX_FORMULAS, Shaping, SubtaskId, Subtasks, print};
 use serde::Serialize;
 
-use super::{AlphabetKind, CliError, CliResult, alphabet, load_map, load_tasks};
+use super::{AlphabetKind, CliError, CliResult, alphabet, emit, load_map, load_tasks};
 
 #[derive(clap::Args)]
 pub struct Args {
@@ -102,28 +102,28 @@ pub fn run(args: &Args) -> CliResult {
     };
     if args.json {
         let text = serde_json::to_string_pretty(&report).map_err(anyhow::Error::from)?;
-        println!("{text}");
-        return Ok(());
+        return emit(&format!("{text}\n"));
     }
-    println!(
-        "{} sub-tasks over {} labels (γ = {}), not counting true and false",
+    let mut text = format!(
+        "{} sub-tasks over {} labels (γ = {}), not counting true and false\n",
         report.count,
         report.labels.len(),
         report.gamma
     );
-    println!("{:>5}  {:>9}  formula", "id", "v*");
+    text += &format!("{:>5}  {:>9}  formula\n", "id", "v*");
     for row in &report.subtasks {
-        println!("{:>5}  {:>9.6}  {}", row.id, row.value, row.formula);
+        text += &format!("{:>5}  {:>9.6}  {}\n", row.id, row.value, row.formula);
     }
-    println!("\ntasks:");
+    text += "\ntasks:\n";
     let width = report.tasks.iter().map(|t| t.name.len()).max().unwrap_or(0);
     for t in &report.tasks {
-        println!(
-            "  {:<width$}  → {:<5}  {}",
+        let id = t.subtask.to_string();
+        text += &format!(
+            "  {:<width$}  → {:<5}  {}\n",
             t.name,
-            t.subtask.to_string().trim_matches('"'),
+            id.trim_matches('"'),
             t.formula
         );
     }
-    Ok(())
+    emit(&text)
 }
