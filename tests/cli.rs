@@ -206,7 +206,10 @@ fn every_subcommand_has_help() {
 #[test]
 fn a_closed_stdout_is_not_a_panic() {
     use std::process::Stdio;
-    let wide = (0..12).map(|i| format!("F p{i}")).collect::<Vec<_>>().join(" & ");
+    let wide = (0..12)
+        .map(|i| format!("F p{i}"))
+        .collect::<Vec<_>>()
+        .join(" & ");
     let tasks = scratch("wide.ltl", format!("t: {wide}\n").as_bytes());
     let mut child = Command::new(env!("CARGO_BIN_EXE_mqmt"))
         .args(["subtasks", "--tasks", tasks.to_str().unwrap()])

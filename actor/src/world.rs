@@ -1,0 +1,453 @@
+//! A labelled grid world for a set of tasks: the map's dynamics, labels,
+//! the sub-task table and shaping, and per-cell observation features, all
+//! precomputed so that a step is a handful of table lookups.
+//!
+//! # Observation layout
+//!
+//! [`Features::Local`] (the default) has the same meaning on every map with
+//! the same proposition list, so a model trained on one map runs on another:
+//! - `(2r+1)² − 1` wall flags of the egocentric window of radius `r`
+//!   (row-major around the agent, the agent's own cell left out; outside
+//!   the grid is wall);
+//! - then, for each proposition in the world's proposition order, five
+//!   numbers: `1 / (1 + d)` where `d` is the path distance (fewest moves)
+//!   to the nearest cell carrying it (0 when there is none reachable), and
+//!   for each action (up, right, down, left) a flag that it shortens that
+//!   distance.
+//!
+//! [`Features::Lpopl`] is LPOPL's representation, for fidelity to that
+//! benchmark: the Manhattan distance from the agent to every labelled cell
+//! of the map, in row-major order (map-specific, as in LPOPL).
+
+use std::collections::VecDeque;
+
+use ltl::{Alphabet, Arena, FormulaId, Label, LabelId, Shaping, SubtaskId, Subtasks};
+
+use crate::map::{Cell, GridMap};
+
+/// The four moves, as (row, column) offsets: up, right, down, left.
+pub const MOVES: [(isize, isize); 4] = [(-1, 0), (0, 1), (1, 0), (0, -1)];
+/// The number of actions.
+pub const NUM_ACTIONS: usize = 4;
+
+/// Which observation features a world computes.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum Features {
+    /// Egocentric walls plus per-proposition path distance and direction
+    /// (map-independent meaning).
+    #[default]
+    Local,
+    /// LPOPL's Manhattan distance to every labelled cell (map-specific).
+    Lpopl,
+}
+
+/// How a world is built.
+#[derive(Clone, Debug, PartialEq)]
+pub struct WorldConfig {
+    /// The observation features.
+    pub features: Features,
+    /// The egocentric window's radius for [`Features::Local`].
+    pub window: usize,
+    /// The discount for shaping (Alg. 1).
+    pub gamma: f64,
+    /// The most formulas closing the tasks may reach.
+    pub max_formulas: usize,
+}
+
+impl Default for WorldConfig {
+    fn default() -> Self {
+        WorldConfig {
+            features: Features::Local,
+            window: 2,
+            gamma: 0.9,
+            max_formulas: ltl::DEFAULT_MAX_FORMULAS,
+        }
+    }
+}
+
+/// A world could not be built.
+#[derive(Clone, Debug, PartialEq, thiserror::Error)]
+pub enum WorldError {
+    /// The sub-task set could not be built.
+    #[error(transparent)]
+    Ltl(#[from] ltl::Error),
+    /// The feature proposition list does not cover the tasks.
+    #[error("the feature layout has no entry for proposition '{0}' used by the tasks")]
+    MissingProp(String),
+}
+
+/// The propositions of a map and of the tasks, sorted: the natural feature
+/// layout when a model is meant for this map's proposition set.
+pub fn feature_props(map: &GridMap, arena: &Arena, tasks: &[FormulaId]) -> Vec<String> {
+    let mut props: Vec<String> = map.props().to_vec();
+    for &t in tasks {
+        for p in arena.props_of(t).props() {
+            props.push(arena.prop_name(p).to_string());
+        }
+    }
+    props.sort();
+    props.dedup();
+    props
+}
+
+/// The precomputed world. Cells are numbered densely over free cells.
+#[derive(Clone, Debug)]
+pub struct World {
+    width: usize,
+    height: usize,
+    /// Grid position (row * width + col) of each free cell.
+    pos: Vec<u32>,
+    /// `moves[c][a]`: the free cell reached from `c` by action `a`.
+    moves: Vec<[u32; NUM_ACTIONS]>,
+    labels: Vec<LabelId>,
+    start: u32,
+    subtasks: Subtasks,
+    shaping: Shaping,
+    potential: Vec<f32>,
+    roots: Vec<SubtaskId>,
+    props: Vec<String>,
+    features: Vec<f32>,
+    dim: usize,
+}
+
+impl World {
+    /// Builds the world of `map` for `tasks` (formulas in `arena`).
+    /// `props` fixes the feature layout's proposition order; it must name
+    /// every proposition the tasks use (use the same list on every map a
+    /// model should run on).
+    pub fn new(
+        map: &GridMap,
+        arena: &mut Arena,
+        tasks: &[FormulaId],
+        props: &[String],
+        cfg: &WorldConfig,
+    ) -> Result<World, WorldError> {
+        for t in tasks {
+            for p in arena.props_of(*t).props() {
+                let name = arena.prop_name(p);
+                if !props.iter().any(|q| q == name) {
+                    return Err(WorldError::MissingProp(name.to_string()));
+                }
+            }
+        }
+        let (width, height) = (map.width(), map.height());
+        let mut dense = vec![u32::MAX; width * height];
+        let mut pos = Vec::new();
+        for r in 0..height {
+            for c in 0..width {
+                if map.cell(r as isize, c as isize) != Cell::Wall {
+                    dense[r * width + c] = pos.len() as u32;
+                    pos.push((r * width + c) as u32);
+                }
+            }
+        }
+        let moves: Vec<[u32; NUM_ACTIONS]> = pos
+            .iter()
+            .enumerate()
+            .map(|(i, &p)| {
+                let (r, c) = ((p as usize / width) as isize, (p as usize % width) as isize);
+                MOVES.map(|(dr, dc)| match map.cell(r + dr, c + dc) {
+                    Cell::Wall => i as u32,
+                    Cell::Free(_) => dense[(r + dr) as usize * width + (c + dc) as usize],
+                })
+            })
+            .collect();
+        // The alphabet is the labels the map's cells carry.
+        let mut cell_labels = Vec::with_capacity(pos.len());
+        for &p in &pos {
+            let (r, c) = (p as usize / width, p as usize % width);
+            cell_labels.push(match map.cell(r as isize, c as isize) {
+                Cell::Free(Some(k)) => Label::single(arena.intern_prop(&map.props()[k as usize])?),
+                _ => Label::EMPTY,
+            });
+        }
+        let alphabet = Alphabet::from_labels(cell_labels.iter().copied())?;
+        let labels = cell_labels
+            .iter()
+            .map(|&l| alphabet.id_of(l).expect("built from these labels"))
+            .collect();
+        let subtasks = Subtasks::build(arena, tasks, &alphabet, cfg.max_formulas)?;
+        let shaping = Shaping::new(&subtasks, cfg.gamma);
+        let potential = (0..subtasks.num_classes() as u32)
+            .map(|s| shaping.potential(SubtaskId(s)) as f32)
+            .collect();
+        let (sr, sc) = map.start();
+        let start = dense[sr * width + sc];
+        let roots = subtasks.roots().to_vec();
+        let mut world = World {
+            width,
+            height,
+            pos,
+            moves,
+            labels,
+            start,
+            subtasks,
+            shaping,
+            potential,
+            roots,
+            props: props.to_vec(),
+            features: Vec::new(),
+            dim: 0,
+        };
+        world.compute_features(map, cfg);
+        Ok(world)
+    }
+
+    fn compute_features(&mut self, map: &GridMap, cfg: &WorldConfig) {
+        let n = self.pos.len();
+        match cfg.features {
+            Features::Local => {
+                let r = cfg.window as isize;
+                let window = ((2 * r + 1) * (2 * r + 1) - 1) as usize;
+                self.dim = window + 5 * self.props.len();
+                self.features = vec![0.0; n * self.dim];
+                let dists: Vec<Vec<u32>> = self
+                    .props
+                    .iter()
+                    .map(|p| {
+                        let k = map.props().iter().position(|q| q == p);
+                        self.distances(|c| {
+                            let (row, col) = self.rc(c);
+                            k.is_some() && map.cell(row, col) == Cell::Free(k.map(|k| k as u8))
+                        })
+                    })
+                    .collect();
+                for c in 0..n {
+                    let (row, col) = self.rc(c as u32);
+                    let f = &mut self.features[c * self.dim..(c + 1) * self.dim];
+                    let mut w = 0;
+                    for dr in -r..=r {
+                        for dc in -r..=r {
+                            if (dr, dc) == (0, 0) {
+                                continue;
+                            }
+                            f[w] = (map.cell(row + dr, col + dc) == Cell::Wall) as u8 as f32;
+                            w += 1;
+                        }
+                    }
+                    for (k, d) in dists.iter().enumerate() {
+                        let base = window + 5 * k;
+                        if d[c] == u32::MAX {
+                            continue;
+                        }
+                        f[base] = 1.0 / (1.0 + d[c] as f32);
+                        for a in 0..NUM_ACTIONS {
+                            let next = self.moves[c][a] as usize;
+                            f[base + 1 + a] = (d[next] + 1 == d[c]) as u8 as f32;
+                        }
+                    }
+                }
+            }
+            Features::Lpopl => {
+                let objects: Vec<(isize, isize)> = self
+                    .pos
+                    .iter()
+                    .map(|&p| {
+                        (
+                            (p as usize / self.width) as isize,
+                            (p as usize % self.width) as isize,
+                        )
+                    })
+                    .filter(|&(row, col)| matches!(map.cell(row, col), Cell::Free(Some(_))))
+                    .collect();
+                self.dim = objects.len();
+                self.features = vec![0.0; n * self.dim];
+                for c in 0..n {
+                    let (row, col) = self.rc(c as u32);
+                    for (j, &(orow, ocol)) in objects.iter().enumerate() {
+                        self.features[c * self.dim + j] =
+                            ((row - orow).abs() + (col - ocol).abs()) as f32;
+                    }
+                }
+            }
+        }
+    }
+
+    /// Fewest moves from every free cell to the nearest cell satisfying
+    /// `target` (`u32::MAX` where none is reachable).
+    pub fn distances(&self, target: impl Fn(u32) -> bool) -> Vec<u32> {
+        let n = self.pos.len();
+        let mut d = vec![u32::MAX; n];
+        let mut queue = VecDeque::new();
+        for c in 0..n as u32 {
+            if target(c) {
+                d[c as usize] = 0;
+                queue.push_back(c);
+            }
+        }
+        // Moves are symmetric on a grid, so searching outwards from the
+        // targets gives the distance towards them.
+        while let Some(c) = queue.pop_front() {
+            for &next in &self.moves[c as usize] {
+                if d[next as usize] == u32::MAX {
+                    d[next as usize] = d[c as usize] + 1;
+                    queue.push_back(next);
+                }
+            }
+        }
+        d
+    }
+
+    fn rc(&self, c: u32) -> (isize, isize) {
+        let p = self.pos[c as usize] as usize;
+        ((p / self.width) as isize, (p % self.width) as isize)
+    }
+
+    /// (row, column) of a free cell.
+    pub fn row_col(&self, c: u32) -> (usize, usize) {
+        let (r, c) = self.rc(c);
+        (r as usize, c as usize)
+    }
+
+    /// The map's width and height.
+    pub fn size(&self) -> (usize, usize) {
+        (self.width, self.height)
+    }
+
+    /// How many free cells there are.
+    pub fn num_cells(&self) -> usize {
+        self.pos.len()
+    }
+
+    /// The start cell `A`.
+    pub fn start(&self) -> u32 {
+        self.start
+    }
+
+    /// The free cell reached from `c` by action `a` (walls: stay put).
+    #[inline]
+    pub fn next_cell(&self, c: u32, a: usize) -> u32 {
+        self.moves[c as usize][a]
+    }
+
+    /// The label of a free cell.
+    #[inline]
+    pub fn label(&self, c: u32) -> LabelId {
+        self.labels[c as usize]
+    }
+
+    /// The sub-task table over the map's labels.
+    pub fn subtasks(&self) -> &Subtasks {
+        &self.subtasks
+    }
+
+    /// Alg. 1's values and eq. 2's shaping.
+    pub fn shaping(&self) -> &Shaping {
+        &self.shaping
+    }
+
+    /// Ω per sub-task class, as `f32`.
+    #[inline]
+    pub fn potential(&self, s: SubtaskId) -> f32 {
+        self.potential[s.index()]
+    }
+
+    /// The class of each task, before the start cell's label.
+    pub fn roots(&self) -> &[SubtaskId] {
+        &self.roots
+    }
+
+    /// The sub-task an episode of task `task` starts in at cell `c`: the
+    /// task progressed with the start cell's label first, as LPOPL does.
+    #[inline]
+    pub fn initial_subtask(&self, task: usize, c: u32) -> SubtaskId {
+        self.subtasks
+            .step(self.roots[task], self.labels[c as usize])
+    }
+
+    /// The feature layout's propositions.
+    pub fn props(&self) -> &[String] {
+        &self.props
+    }
+
+    /// The observation length.
+    pub fn obs_dim(&self) -> usize {
+        self.dim
+    }
+
+    /// The observation features of a free cell.
+    #[inline]
+    pub fn obs(&self, c: u32) -> &[f32] {
+        let c = c as usize;
+        &self.features[c * self.dim..(c + 1) * self.dim]
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn world(text: &str, tasks: &[&str], cfg: &WorldConfig) -> (Arena, World) {
+        let map = GridMap::parse("m.map", text).unwrap();
+        let mut arena = Arena::new();
+        let fs: Vec<_> = tasks
+            .iter()
+            .map(|t| ltl::parse(&mut arena, t).unwrap())
+            .collect();
+        let props = map.props().to_vec();
+        let w = World::new(&map, &mut arena, &fs, &props, cfg).unwrap();
+        (arena, w)
+    }
+
+    #[test]
+    fn walls_stop_moves_and_labels_follow_cells() {
+        let (_, w) = world("XXXXX\nXA.bX\nXXXXX\n", &["F b"], &WorldConfig::default());
+        let s = w.start();
+        assert_eq!(w.next_cell(s, 0), s, "up into a wall stays put");
+        assert_eq!(w.next_cell(s, 3), s, "left into a wall stays put");
+        let right = w.next_cell(s, 1);
+        assert_eq!(w.row_col(right), (1, 2));
+        let b = w.next_cell(right, 1);
+        assert_ne!(w.label(b), w.label(s));
+        assert_eq!(
+            w.subtasks().step(w.initial_subtask(0, s), w.label(b)),
+            SubtaskId::TRUE
+        );
+    }
+
+    #[test]
+    fn local_features_give_distance_and_direction() {
+        // b is two moves right of A.
+        let (_, w) = world(
+            "A.b\n...\n",
+            &["F b"],
+            &WorldConfig {
+                window: 1,
+                ..Default::default()
+            },
+        );
+        assert_eq!(w.obs_dim(), 8 + 5);
+        let f = w.obs(w.start());
+        // Window (radius 1) around (0,0): the row above and the left column are outside.
+        assert_eq!(&f[..8], &[1.0, 1.0, 1.0, 1.0, 0.0, 1.0, 0.0, 0.0]);
+        assert_eq!(f[8], 1.0 / 3.0);
+        assert_eq!(&f[9..13], &[0.0, 1.0, 0.0, 0.0], "only 'right' gets closer");
+    }
+
+    #[test]
+    fn lpopl_features_are_manhattan_distances_to_each_object() {
+        let cfg = WorldConfig {
+            features: Features::Lpopl,
+            ..Default::default()
+        };
+        let (_, w) = world("A.b\nX.a\n", &["F b"], &cfg);
+        assert_eq!(w.obs_dim(), 2);
+        assert_eq!(w.obs(w.start()), &[2.0, 3.0]);
+    }
+
+    #[test]
+    fn the_feature_layout_must_cover_the_tasks() {
+        let map = GridMap::parse("m.map", "Ab\n").unwrap();
+        let mut arena = Arena::new();
+        let f = ltl::parse(&mut arena, "F(b & F z)").unwrap();
+        let err = World::new(
+            &map,
+            &mut arena,
+            &[f],
+            &["b".into()],
+            &WorldConfig::default(),
+        )
+        .unwrap_err();
+        assert_eq!(err, WorldError::MissingProp("z".into()));
+    }
+}
