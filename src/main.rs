@@ -22,6 +22,10 @@ enum Command {
     Check(commands::check::Args),
     /// Print the extended sub-task set Φ̃ of a task file, with each v*.
     Subtasks(commands::subtasks::Args),
+    /// The fewest actions from the start for each task on a map (exact, by search).
+    Optimal(commands::optimal::Args),
+    /// Draw a map (and the path that solves a task) as a PNG.
+    Render(commands::render::Args),
 }
 
 fn main() -> ExitCode {
@@ -29,6 +33,8 @@ fn main() -> ExitCode {
     let result = match cli.command {
         Command::Check(args) => commands::check::run(&args),
         Command::Subtasks(args) => commands::subtasks::run(&args),
+        Command::Optimal(args) => commands::optimal::run(&args),
+        Command::Render(args) => commands::render::run(&args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

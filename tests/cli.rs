@@ -223,3 +223,89 @@ fn a_closed_stdout_is_not_a_panic() {
     assert!(!stderr.contains("panicked"), "{stderr}");
     assert_eq!(out.status.code(), Some(0), "{stderr}");
 }
+
+#[test]
+fn render_draws_rooms_walls_and_the_optimal_path() {
+    use actor::{GridMap, World, WorldConfig, feature_props, optimum};
+    use mqmt::render::{PATH, WALL, cell_center, image_size, prop_color};
+    let root = env!("CARGO_MANIFEST_DIR");
+    let map_path = format!("{root}/maps/home-21.map");
+    let tasks_path = format!("{root}/tasks/home-sequential-train.ltl");
+    let out = scratch("water.png", b"");
+    let run = mqmt(&[
+        "render",
+        "--map",
+        &map_path,
+        "--tasks",
+        &tasks_path,
+        "--task",
+        "water",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(
+        run.status.success(),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    let img = image::open(&out).unwrap().to_rgb8();
+
+    let map = GridMap::parse(&map_path, &std::fs::read_to_string(&map_path).unwrap()).unwrap();
+    assert_eq!(img.dimensions(), image_size(&map));
+    let pixel = |(x, y): (i32, i32)| img.get_pixel(x as u32, y as u32).0;
+    let rgb = |c: plotters::style::RGBColor| [c.0, c.1, c.2];
+    // A corner wall, a room cell's corner (clear of its name), the path.
+    assert_eq!(pixel(cell_center(0, 0)), rgb(WALL));
+    let kitchen = map.props().iter().position(|p| p == "Kitchen").unwrap();
+    let (x, y) = cell_center(1, 1);
+    assert_eq!(pixel((x - 8, y - 8)), rgb(prop_color(kitchen)));
+    let mut arena = ltl::Arena::new();
+    let set = ltl::TaskSet::parse(
+        &mut arena,
+        "t",
+        &std::fs::read_to_string(&tasks_path).unwrap(),
+    )
+    .unwrap();
+    let tasks = set.formulas();
+    let props = feature_props(&map, &arena, &tasks);
+    let world = World::new(&map, &mut arena, &tasks, &props, &WorldConfig::default()).unwrap();
+    let water = set.tasks.iter().position(|t| t.name == "water").unwrap();
+    let best = optimum(&world, water, world.start()).unwrap();
+    for pair in best.path.windows(2) {
+        let (a, b) = (
+            cell_center(world.row_col(pair[0]).0, world.row_col(pair[0]).1),
+            cell_center(world.row_col(pair[1]).0, world.row_col(pair[1]).1),
+        );
+        assert_eq!(
+            pixel(((a.0 + b.0) / 2, (a.1 + b.1) / 2)),
+            rgb(PATH),
+            "between {a:?} and {b:?}"
+        );
+    }
+}
+
+#[test]
+fn optimal_reports_steps_and_returns() {
+    let report = json(&mqmt(&[
+        "optimal",
+        "--map",
+        &data("maps/map_0.txt"),
+        "--tasks",
+        &data("sequence.ltl"),
+        "--json",
+    ]));
+    let first = &report["tasks"][0];
+    assert_eq!(first["name"], "seq0");
+    assert_eq!(first["optimal_steps"], 7);
+    assert!((first["optimal_return"].as_f64().unwrap() - 0.9f64.powi(6)).abs() < 1e-12);
+    let impossible = scratch("impossible.ltl", b"never: F(zebra)\n");
+    let report = json(&mqmt(&[
+        "optimal",
+        "--map",
+        &data("maps/map_0.txt"),
+        "--tasks",
+        impossible.to_str().unwrap(),
+        "--json",
+    ]));
+    assert!(report["tasks"][0]["optimal_steps"].is_null());
+}

@@ -2,6 +2,8 @@
 //! name file and position.
 
 pub mod check;
+pub mod optimal;
+pub mod render;
 pub mod subtasks;
 
 use std::fmt;
@@ -59,6 +61,17 @@ pub fn emit(text: &str) -> CliResult {
 
 fn read(path: &str) -> Result<Vec<u8>, CliError> {
     std::fs::read(path).map_err(|e| CliError::Input(format!("{path}: cannot read: {e}")))
+}
+
+/// Refuses a discount outside (0, 1).
+pub fn check_gamma(gamma: f64) -> CliResult {
+    if gamma > 0.0 && gamma < 1.0 {
+        Ok(())
+    } else {
+        Err(CliError::Input(format!(
+            "--gamma {gamma}: the discount must lie strictly between 0 and 1"
+        )))
+    }
 }
 
 /// Reads a task file into `arena`; every error is listed.

@@ -3,7 +3,7 @@
 use ltl::{Arena, DEFAULT_MAX_FORMULAS, Shaping, SubtaskId, Subtasks, print};
 use serde::Serialize;
 
-use super::{AlphabetKind, CliError, CliResult, alphabet, emit, load_map, load_tasks};
+use super::{AlphabetKind, CliError, CliResult, alphabet, check_gamma, emit, load_map, load_tasks};
 
 #[derive(clap::Args)]
 pub struct Args {
@@ -57,12 +57,7 @@ fn id_json(s: SubtaskId) -> serde_json::Value {
 }
 
 pub fn run(args: &Args) -> CliResult {
-    if !(args.gamma > 0.0 && args.gamma < 1.0) {
-        return Err(CliError::Input(format!(
-            "--gamma {}: the discount must lie strictly between 0 and 1",
-            args.gamma
-        )));
-    }
+    check_gamma(args.gamma)?;
     let mut arena = Arena::new();
     let set = load_tasks(&mut arena, &args.tasks)?;
     let map = args.map.as_deref().map(load_map).transpose()?;

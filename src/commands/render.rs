@@ -1,0 +1,69 @@
+//! `mqmt render`: a picture of a map and, for a task, the path that solves
+//! it. Until trained policies exist the path is the optimal one.
+
+use std::path::Path;
+
+use actor::optimum;
+use mqmt::render::{Overlay, render};
+
+use super::optimal::world;
+use super::{CliError, CliResult, load_map};
+
+#[derive(clap::Args)]
+pub struct Args {
+    /// The map file.
+    #[arg(long)]
+    map: String,
+    /// A task file, to draw the path of one of its tasks.
+    #[arg(long, requires = "task")]
+    tasks: Option<String>,
+    /// The task (by name) whose path to draw.
+    #[arg(long, requires = "tasks")]
+    task: Option<String>,
+    /// The PNG to write.
+    #[arg(long)]
+    out: String,
+}
+
+pub fn run(args: &Args) -> CliResult {
+    if !args.out.to_ascii_lowercase().ends_with(".png") {
+        return Err(CliError::Input(format!(
+            "--out {}: the picture is a PNG; name it *.png",
+            args.out
+        )));
+    }
+    let map_name = Path::new(&args.map)
+        .file_name()
+        .map_or(args.map.clone(), |n| n.to_string_lossy().into_owned());
+    let (map, title, overlay) = match (&args.tasks, &args.task) {
+        (Some(tasks), Some(name)) => {
+            let (arena, set, map, world) = world(&args.map, tasks, 0.9)?;
+            let Some(index) = set.tasks.iter().position(|t| t.name == *name) else {
+                let names: Vec<_> = set.tasks.iter().map(|t| t.name.as_str()).collect();
+                return Err(CliError::Input(format!(
+                    "{tasks}: no task named '{name}' (the tasks are: {})",
+                    names.join(", ")
+                )));
+            };
+            let formula = ltl::print(&arena, set.tasks[index].formula);
+            let best = optimum(&world, index, world.start()).ok_or_else(|| {
+                CliError::Input(format!(
+                    "{tasks}:{}: task '{name}' ({formula}) cannot be finished on {}",
+                    set.tasks[index].line, args.map
+                ))
+            })?;
+            let overlay = Overlay {
+                caption: format!("{name}: {} steps (optimal)", best.steps),
+                cells: best.path.iter().map(|&c| world.row_col(c)).collect(),
+            };
+            (
+                map,
+                format!("{map_name} — {name}: {formula}"),
+                Some(overlay),
+            )
+        }
+        _ => (load_map(&args.map)?, map_name, None),
+    };
+    render(&map, &title, overlay.as_ref(), Path::new(&args.out))?;
+    Ok(())
+}

@@ -1,0 +1,4 @@
+//! The `mqmt` application library: what the binary's subcommands share
+//! beyond the domain crates ([`ltl`], [`actor`]), such as pictures.
+
+pub mod render;
