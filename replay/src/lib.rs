@@ -1,0 +1,295 @@
+//! mqmt experience storage: a fixed-capacity replay ring ([`Ring`]) held as
+//! struct-of-arrays, with uniform sampling and the links needed to rebuild
+//! a transition's recent history (the context of Sec. IV-A).
+//!
+//! A transition records what the simultaneous sub-task update needs to
+//! relabel it for every sub-task: the observation, the action, the next
+//! observation and the next cell's label (eq. 4 computes φ̃' and R̃ from
+//! the label for each φ̃), plus the acting task's reward and the episode
+//! links for the context.
+//!
+//! ```
+//! use replay::{Ring, Transition};
+//!
+//! let mut ring = Ring::new(4, 2);
+//! let t = Transition { obs: &[0.0, 1.0], action: 2, next_obs: &[1.0, 1.0], next_label: 3,
+//!     reward: 0.5, terminal: false, episode: 7, last: false };
+//! let seq = ring.push(&t);
+//! assert_eq!(ring.len(), 1);
+//! assert_eq!(ring.action(ring.slot_of(seq).unwrap()), 2);
+//! ```
+
+use std::collections::HashMap;
+
+use rand::RngExt;
+
+/// One transition, as an actor records it.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Transition<'a> {
+    /// Observation features of s.
+    pub obs: &'a [f32],
+    /// The action taken.
+    pub action: u8,
+    /// Observation features of s'.
+    pub next_obs: &'a [f32],
+    /// The label (alphabet index) of s': what progresses every sub-task.
+    pub next_label: u16,
+    /// The acting task's shaped reward (an input of the context).
+    pub reward: f32,
+    /// s' ends the episode whatever the sub-task (a dead end of the
+    /// environment; not a step cap, and not the sub-task reaching true/false).
+    pub terminal: bool,
+    /// The episode, unique per writer.
+    pub episode: u64,
+    /// The episode ends after this transition.
+    pub last: bool,
+}
+
+const NONE: u64 = u64::MAX;
+
+/// A fixed-capacity ring of transitions; the oldest is overwritten.
+#[derive(Clone, Debug)]
+pub struct Ring {
+    capacity: usize,
+    obs_dim: usize,
+    obs: Vec<f32>,
+    next_obs: Vec<f32>,
+    action: Vec<u8>,
+    next_label: Vec<u16>,
+    reward: Vec<f32>,
+    terminal: Vec<bool>,
+    /// The sequence number held by each slot.
+    seq: Vec<u64>,
+    /// The sequence number of the same episode's previous transition.
+    prev: Vec<u64>,
+    /// Episodes still being written: their last sequence number.
+    open: HashMap<u64, u64>,
+    next_seq: u64,
+}
+
+impl Ring {
+    /// An empty ring of `capacity` transitions with `obs_dim` features each.
+    pub fn new(capacity: usize, obs_dim: usize) -> Ring {
+        assert!(capacity > 0, "a ring needs room for one transition");
+        Ring {
+            capacity,
+            obs_dim,
+            obs: vec![0.0; capacity * obs_dim],
+            next_obs: vec![0.0; capacity * obs_dim],
+            action: vec![0; capacity],
+            next_label: vec![0; capacity],
+            reward: vec![0.0; capacity],
+            terminal: vec![false; capacity],
+            seq: vec![NONE; capacity],
+            prev: vec![NONE; capacity],
+            open: HashMap::new(),
+            next_seq: 0,
+        }
+    }
+
+    /// How many transitions it holds.
+    pub fn len(&self) -> usize {
+        (self.next_seq as usize).min(self.capacity)
+    }
+
+    /// Whether it holds none.
+    pub fn is_empty(&self) -> bool {
+        self.next_seq == 0
+    }
+
+    /// The most it holds.
+    pub fn capacity(&self) -> usize {
+        self.capacity
+    }
+
+    /// Features per observation.
+    pub fn obs_dim(&self) -> usize {
+        self.obs_dim
+    }
+
+    /// Transitions pushed since creation (the next sequence number).
+    pub fn pushed(&self) -> u64 {
+        self.next_seq
+    }
+
+    /// Stores a transition, overwriting the oldest when full; returns its
+    /// sequence number.
+    pub fn push(&mut self, t: &Transition<'_>) -> u64 {
+        assert_eq!(t.obs.len(), self.obs_dim, "observation length");
+        assert_eq!(t.next_obs.len(), self.obs_dim, "next observation length");
+        let seq = self.next_seq;
+        self.next_seq += 1;
+        let slot = (seq % self.capacity as u64) as usize;
+        let d = self.obs_dim;
+        self.obs[slot * d..(slot + 1) * d].copy_from_slice(t.obs);
+        self.next_obs[slot * d..(slot + 1) * d].copy_from_slice(t.next_obs);
+        self.action[slot] = t.action;
+        self.next_label[slot] = t.next_label;
+        self.reward[slot] = t.reward;
+        self.terminal[slot] = t.terminal;
+        self.seq[slot] = seq;
+        self.prev[slot] = if t.last {
+            self.open.remove(&t.episode).unwrap_or(NONE)
+        } else {
+            self.open.insert(t.episode, seq).unwrap_or(NONE)
+        };
+        seq
+    }
+
+    /// The slot holding sequence number `seq`, if it is still stored.
+    pub fn slot_of(&self, seq: u64) -> Option<usize> {
+        let slot = (seq % self.capacity as u64) as usize;
+        (seq != NONE && self.seq[slot] == seq).then_some(slot)
+    }
+
+    /// `n` slots drawn uniformly (with replacement) from what is stored.
+    pub fn sample(&self, rng: &mut impl rand::Rng, n: usize, out: &mut Vec<usize>) {
+        out.clear();
+        let len = self.len();
+        if len == 0 {
+            return;
+        }
+        out.extend((0..n).map(|_| rng.random_range(0..len)));
+    }
+
+    /// Up to `h` earlier slots of the same episode, most recent first,
+    /// stopping at the episode's start or at one already overwritten.
+    pub fn history(&self, slot: usize, h: usize) -> impl Iterator<Item = usize> + '_ {
+        let mut at = self.prev[slot];
+        (0..h).map_while(move |_| {
+            let s = self.slot_of(at)?;
+            at = self.prev[s];
+            Some(s)
+        })
+    }
+
+    /// The observation of s in a slot.
+    pub fn obs(&self, slot: usize) -> &[f32] {
+        &self.obs[slot * self.obs_dim..(slot + 1) * self.obs_dim]
+    }
+
+    /// The observation of s' in a slot.
+    pub fn next_obs(&self, slot: usize) -> &[f32] {
+        &self.next_obs[slot * self.obs_dim..(slot + 1) * self.obs_dim]
+    }
+
+    /// The action in a slot.
+    pub fn action(&self, slot: usize) -> u8 {
+        self.action[slot]
+    }
+
+    /// The label of s' in a slot.
+    pub fn next_label(&self, slot: usize) -> u16 {
+        self.next_label[slot]
+    }
+
+    /// The acting task's reward in a slot.
+    pub fn reward(&self, slot: usize) -> f32 {
+        self.reward[slot]
+    }
+
+    /// Whether s' in a slot is a dead end of the environment.
+    pub fn terminal(&self, slot: usize) -> bool {
+        self.terminal[slot]
+    }
+
+    /// The sequence number in a slot.
+    pub fn seq(&self, slot: usize) -> u64 {
+        self.seq[slot]
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::collections::VecDeque;
+
+    use proptest::prelude::*;
+    use rand::SeedableRng;
+
+    use super::*;
+
+    /// The plain reference: every transition ever pushed, the newest
+    /// `capacity` of them alive.
+    #[derive(Default)]
+    struct Model {
+        alive: VecDeque<(u64, u64, u8, f32)>,
+        all: Vec<(u64, bool)>,
+    }
+
+    proptest! {
+        #[test]
+        fn the_ring_matches_a_deque(
+            capacity in 1usize..12,
+            ops in prop::collection::vec((0u64..4, any::<bool>(), any::<u8>()), 0..80),
+            h in 0usize..6,
+        ) {
+            let mut ring = Ring::new(capacity, 1);
+            let mut model = Model::default();
+            for (i, &(episode, last, action)) in ops.iter().enumerate() {
+                let x = i as f32;
+                let seq = ring.push(&Transition { obs: &[x], action, next_obs: &[x + 0.5], next_label: action as u16,
+                    reward: -x, terminal: false, episode, last });
+                prop_assert_eq!(seq, i as u64);
+                model.alive.push_back((seq, episode, action, x));
+                model.all.push((episode, last));
+                if model.alive.len() > capacity {
+                    model.alive.pop_front();
+                }
+            }
+            prop_assert_eq!(ring.len(), model.alive.len());
+            for &(seq, episode, action, x) in &model.alive {
+                let slot = ring.slot_of(seq).expect("alive transitions are stored");
+                prop_assert_eq!(ring.action(slot), action);
+                prop_assert_eq!(ring.obs(slot), &[x][..]);
+                prop_assert_eq!(ring.next_obs(slot), &[x + 0.5][..]);
+                prop_assert_eq!(ring.reward(slot), -x);
+                // The history: earlier pushes of the same episode since it
+                // last ended, newest first, while still alive.
+                let mut want = Vec::new();
+                for j in (0..seq as usize).rev() {
+                    let (e, ended) = model.all[j];
+                    if e != episode {
+                        continue;
+                    }
+                    if ended || want.len() == h || model.alive.front().is_none_or(|f| (j as u64) < f.0) {
+                        break;
+                    }
+                    want.push(ring.slot_of(j as u64).unwrap());
+                }
+                let got: Vec<usize> = ring.history(slot, h).collect();
+                prop_assert_eq!(got, want);
+            }
+            for seq in 0..model.alive.front().map_or(0, |f| f.0) {
+                prop_assert!(ring.slot_of(seq).is_none());
+            }
+        }
+    }
+
+    #[test]
+    fn sampling_is_uniform_over_what_is_stored() {
+        let mut ring = Ring::new(8, 1);
+        for i in 0..5 {
+            ring.push(&Transition {
+                obs: &[0.0],
+                action: 0,
+                next_obs: &[0.0],
+                next_label: 0,
+                reward: 0.0,
+                terminal: false,
+                episode: i,
+                last: true,
+            });
+        }
+        let mut rng = rand::rngs::SmallRng::seed_from_u64(1);
+        let mut out = Vec::new();
+        ring.sample(&mut rng, 50_000, &mut out);
+        let mut counts = [0usize; 8];
+        for &s in &out {
+            counts[s] += 1;
+        }
+        assert!(counts[5..].iter().all(|&c| c == 0));
+        for &c in &counts[..5] {
+            assert!((c as f64 / 10_000.0 - 1.0).abs() < 0.05, "{counts:?}");
+        }
+    }
+}
