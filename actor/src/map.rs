@@ -50,6 +50,7 @@ pub struct GridMap {
 impl GridMap {
     /// Loads a map from its bytes; `file` names it in errors.
     pub fn parse_bytes(file: &str, bytes: &[u8]) -> Result<GridMap, MapError> {
+        let bytes = bytes.strip_prefix("\u{feff}".as_bytes()).unwrap_or(bytes);
         let text = std::str::from_utf8(bytes).map_err(|e| {
             let good = &bytes[..e.valid_up_to()];
             let line = 1 + good.iter().filter(|&&b| b == b'\n').count();

@@ -3,8 +3,9 @@
 use crate::error::{Error, Result};
 use crate::formula::{Label, PropId};
 
-/// The most propositions a power-set alphabet may range over.
-pub const MAX_POWERSET_PROPS: usize = 16;
+/// The most propositions a power-set alphabet may range over (2^15 labels
+/// still fit a [`LabelId`]).
+pub const MAX_POWERSET_PROPS: usize = 15;
 
 /// A label's index in an [`Alphabet`]; what an environment stores per cell.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash)]

@@ -54,6 +54,22 @@ pub enum Error {
         /// The limit that was hit.
         max: usize,
     },
+    /// Closing a task set needed more progressions than allowed.
+    #[error(
+        "closing the tasks under progression needs more than {max} progressions (formulas × labels); use fewer propositions or a smaller alphabet"
+    )]
+    TooManyProgressions {
+        /// The limit that was hit.
+        max: usize,
+    },
+    /// Normalising the progressed formulas took more work than allowed.
+    #[error(
+        "the tasks are too complex to close under progression (more than {max} implication checks); split large conjunctions into separate tasks"
+    )]
+    TooComplex {
+        /// The limit that was hit.
+        max: u64,
+    },
     /// An alphabet that cannot be built.
     #[error("bad alphabet: {0}")]
     Alphabet(String),
@@ -68,21 +84,6 @@ impl Error {
                 pos: Pos {
                     line: pos.line + line - 1,
                     col: pos.col,
-                },
-                msg,
-            },
-            other => other,
-        }
-    }
-
-    /// Shifts a syntax error's column, for a formula that starts mid-line.
-    pub(crate) fn shifted(self, cols: usize) -> Self {
-        match self {
-            Error::Syntax { file, pos, msg } => Error::Syntax {
-                file,
-                pos: Pos {
-                    line: pos.line,
-                    col: pos.col + cols,
                 },
                 msg,
             },

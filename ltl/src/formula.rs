@@ -48,7 +48,7 @@ impl PropId {
 pub const MAX_PROPOSITIONS: usize = 64;
 
 /// The most clauses [`Arena::prog`] distributes a conjunction into.
-pub const MAX_DNF_CLAUSES: usize = 4096;
+pub const MAX_DNF_CLAUSES: usize = 256;
 
 /// A label: the set of propositions true at one step, as a bit set over
 /// [`PropId`]s.
@@ -101,10 +101,17 @@ pub enum Node {
 pub struct Arena {
     nodes: Vec<Node>,
     sizes: Vec<u32>,
+    /// A hash of each formula's structure (proposition names, not ids),
+    /// the same in every arena: it orders operands where a choice between
+    /// equivalent ones must not depend on the order formulas were interned.
+    shapes: Vec<u64>,
     index: HashMap<Node, FormulaId>,
     props: Vec<String>,
     prop_index: HashMap<String, PropId>,
     implies_memo: HashMap<(FormulaId, FormulaId), bool>,
+    /// Implication checks made so far: the cost measure that bounds how
+    /// long closing a pathological task set may run.
+    work: u64,
     prog_memo: HashMap<(FormulaId, Label), FormulaId>,
 }
 
@@ -120,10 +127,12 @@ impl Arena {
         let mut arena = Arena {
             nodes: Vec::new(),
             sizes: Vec::new(),
+            shapes: Vec::new(),
             index: HashMap::new(),
             props: Vec::new(),
             prop_index: HashMap::new(),
             implies_memo: HashMap::new(),
+            work: 0,
             prog_memo: HashMap::new(),
         };
         let t = arena.intern(Node::True);
@@ -214,11 +223,31 @@ impl Arena {
             Node::Until(a, b) => self.sizes[a.index()] + self.sizes[b.index()],
             Node::And(cs) | Node::Or(cs) => cs.iter().map(|c| self.sizes[c.index()]).sum(),
         };
+        let shape = match &node {
+            Node::True => mix(1, 0),
+            Node::False => mix(2, 0),
+            Node::Prop(p) => mix(3, name_hash(&self.props[p.index()])),
+            Node::NotProp(p) => mix(4, name_hash(&self.props[p.index()])),
+            Node::Next(a) => mix(5, self.shapes[a.index()]),
+            Node::Until(a, b) => mix(mix(6, self.shapes[a.index()]), self.shapes[b.index()]),
+            Node::And(cs) | Node::Or(cs) => {
+                let mut hs: Vec<u64> = cs.iter().map(|c| self.shapes[c.index()]).collect();
+                hs.sort_unstable();
+                let tag = if matches!(node, Node::And(_)) { 7 } else { 8 };
+                hs.into_iter().fold(tag, mix)
+            }
+        };
         let id = FormulaId(u32::try_from(self.nodes.len()).expect("arena holds < 2^32 formulas"));
         self.nodes.push(node.clone());
         self.sizes.push(size);
+        self.shapes.push(shape);
         self.index.insert(node, id);
         id
+    }
+
+    /// Implication checks made so far (a measure of normalisation work).
+    pub fn work(&self) -> u64 {
+        self.work
     }
 
     /// The proposition `p`.
@@ -305,7 +334,7 @@ impl Arena {
         // Drop subsumed operands, smallest first so that of two equivalent
         // operands the smaller one stays; every dropped operand is implied
         // by (for `&`: implies... the reverse) one that remains.
-        flat.sort_by_key(|&f| (self.size(f), f));
+        flat.sort_by_key(|&f| (self.size(f), self.shapes[f.index()], f));
         let mut kept: Vec<FormulaId> = Vec::with_capacity(flat.len());
         for f in flat {
             let redundant = kept.iter().any(|&k| {
@@ -350,6 +379,7 @@ impl Arena {
     /// Used to drop subsumed operands; sound for infinite traces and for the
     /// finite-trace semantics the property tests use.
     pub fn implies(&mut self, a: FormulaId, b: FormulaId) -> bool {
+        self.work += 1;
         if a == b || a == FormulaId::FALSE || b == FormulaId::TRUE {
             return true;
         }
@@ -468,8 +498,10 @@ impl Arena {
                 _ => vec![f],
             })
             .collect();
-        let clauses: usize = disjuncts.iter().map(Vec::len).product();
-        if clauses > MAX_DNF_CLAUSES {
+        let clauses = disjuncts.iter().try_fold(1usize, |n, ds| {
+            n.checked_mul(ds.len()).filter(|&n| n <= MAX_DNF_CLAUSES)
+        });
+        if clauses.is_none() {
             return self.and(fs.iter().copied());
         }
         let mut products = vec![FormulaId::TRUE];
@@ -524,6 +556,19 @@ impl Arena {
     }
 }
 
+/// SplitMix64's finaliser over a running hash and one more word.
+fn mix(h: u64, x: u64) -> u64 {
+    let mut z = h.rotate_left(5) ^ x.wrapping_add(0x9E37_79B9_7F4A_7C15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+fn name_hash(name: &str) -> u64 {
+    name.bytes()
+        .fold(0xCBF2_9CE4_8422_2325, |h, b| mix(h, b as u64))
+}
+
 fn bool_formula(b: bool) -> FormulaId {
     if b { FormulaId::TRUE } else { FormulaId::FALSE }
 }
@@ -573,6 +618,18 @@ mod tests {
         assert_eq!(ar.prog(Label::single(PropId(1)), fb), FormulaId::TRUE);
         // With a and b at once, the whole sequence is done in one step.
         assert_eq!(ar.prog(Label(0b11), task), FormulaId::TRUE);
+    }
+
+    #[test]
+    fn the_survivor_of_equivalent_operands_does_not_depend_on_order() {
+        // Both operands mean F c and have the same size.
+        let show = |text: &str| {
+            let mut ar = Arena::new();
+            let f = crate::parse(&mut ar, text).unwrap();
+            crate::print(&ar, f)
+        };
+        assert_eq!(show("a U F c | F(a U c)"), show("F(a U c) | a U F c"));
+        assert_eq!(show("a U F c & F(a U c)"), show("F(a U c) & a U F c"));
     }
 
     #[test]

@@ -36,6 +36,6 @@ pub use alphabet::{Alphabet, LabelId};
 pub use error::{Error, Pos, Result};
 pub use formula::{Arena, FormulaId, Label, Node, PropId};
 pub use shaping::Shaping;
-pub use subtasks::{DEFAULT_MAX_FORMULAS, SubtaskId, Subtasks};
-pub use syntax::{is_prop_name, parse, print, propositions};
+pub use subtasks::{DEFAULT_MAX_FORMULAS, PROGRESSIONS_PER_FORMULA, SubtaskId, Subtasks};
+pub use syntax::{is_prop_name, parse, parse_at, print, propositions};
 pub use tasks::{FileErrors, Task, TaskSet};

@@ -16,7 +16,14 @@ use crate::error::{Error, Result};
 use crate::formula::{Arena, FormulaId};
 
 /// The default limit on formulas reached while closing a task set.
-pub const DEFAULT_MAX_FORMULAS: usize = 100_000;
+pub const DEFAULT_MAX_FORMULAS: usize = 20_000;
+/// Progressions allowed per formula of the limit: closing stops once
+/// formulas × labels passes `max_formulas` times this (a power-set
+/// alphabet makes each formula cost 2^n progressions).
+pub const PROGRESSIONS_PER_FORMULA: usize = 64;
+/// Implication checks allowed per formula of the limit, which bounds the
+/// time a pathological task set (hundreds of conjuncts) may take.
+pub const WORK_PER_FORMULA: u64 = 1_000;
 
 /// One class of equivalent formulas in a [`Subtasks`] set.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash)]
@@ -84,8 +91,17 @@ impl Subtasks {
         let mut delta: Vec<usize> = vec![0; 2 * n_labels];
         delta[n_labels..].fill(1);
         let mut done = 2;
+        let budget = max_formulas.saturating_mul(PROGRESSIONS_PER_FORMULA);
+        let work_budget = (max_formulas as u64).saturating_mul(WORK_PER_FORMULA);
+        let work_start = arena.work();
         while let Some(f) = queue.pop_front() {
             debug_assert_eq!(state_of[&f], done);
+            if (done - 1).saturating_mul(n_labels) > budget {
+                return Err(Error::TooManyProgressions { max: budget });
+            }
+            if arena.work() - work_start > work_budget {
+                return Err(Error::TooComplex { max: work_budget });
+            }
             for (_, label) in alphabet.iter() {
                 let g = arena.prog(label, f);
                 let next = match state_of.get(&g) {
@@ -340,6 +356,50 @@ mod tests {
         assert_eq!(print(&ar, st.formula(fb)), "F b");
         assert_eq!(st.step(t, LabelId(0)), t);
         assert_eq!(st.step(SubtaskId::TRUE, la), SubtaskId::TRUE);
+    }
+
+    #[test]
+    fn a_huge_alphabet_hits_the_progression_budget() {
+        let mut ar = Arena::new();
+        let names: Vec<String> = (0..15).map(|i| format!("p{i}")).collect();
+        let f = parse(&mut ar, &format!("F({})", names.join(" | "))).unwrap();
+        let alphabet = Alphabet::powerset(ar.props().collect::<Vec<_>>()).unwrap();
+        // 32,768 labels per formula is past a budget of 100 × 64.
+        let err = Subtasks::build(&mut ar, &[f], &alphabet, 100).unwrap_err();
+        assert_eq!(err, Error::TooManyProgressions { max: 6_400 });
+    }
+
+    #[test]
+    fn wide_distributions_neither_overflow_nor_run_away() {
+        // 66 conjuncts of two disjuncts: 2^66 clauses if distributed.
+        let props: Vec<String> = (0..12).map(|i| format!("p{i}")).collect();
+        let pairs: Vec<String> = (0..12)
+            .flat_map(|i| (i + 1..12).map(move |j| (i, j)))
+            .map(|(i, j)| format!("X({} | {})", props[i], props[j]))
+            .collect();
+        let mut ar = Arena::new();
+        let f = parse(&mut ar, &pairs.join(" & ")).unwrap();
+        let alphabet = Alphabet::singletons(ar.props().collect::<Vec<_>>());
+        let st = Subtasks::build(&mut ar, &[f], &alphabet, DEFAULT_MAX_FORMULAS).unwrap();
+        // No single proposition satisfies every pair.
+        assert_eq!(st.roots(), [SubtaskId::FALSE]);
+    }
+
+    #[test]
+    fn hundreds_of_conjuncts_are_refused_as_too_complex() {
+        let conjuncts: Vec<String> = (0..12)
+            .flat_map(|i| {
+                (0..12)
+                    .filter(move |&j| j != i)
+                    .map(move |j| format!("F(p{i} & F p{j})"))
+            })
+            .take(500)
+            .collect();
+        let mut ar = Arena::new();
+        let f = parse(&mut ar, &conjuncts.join(" & ")).unwrap();
+        let alphabet = Alphabet::singletons(ar.props().collect::<Vec<_>>());
+        let err = Subtasks::build(&mut ar, &[f], &alphabet, DEFAULT_MAX_FORMULAS).unwrap_err();
+        assert!(matches!(err, Error::TooComplex { .. }), "{err}");
     }
 
     #[test]

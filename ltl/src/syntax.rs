@@ -60,16 +60,19 @@ pub fn is_prop_name(s: &str) -> bool {
         && !matches!(s, "F" | "X" | "U" | "G" | "true" | "false")
 }
 
-fn lex(text: &str) -> Result<Vec<(Tok, Pos)>> {
+/// Tokens with their positions; `origin` is where `text` starts in its
+/// file, so positions (and columns quoted in messages) are the file's.
+fn lex(text: &str, origin: Pos) -> Result<Vec<(Tok, Pos)>> {
     let mut toks = Vec::new();
     let chars: Vec<char> = text.chars().collect();
-    let (mut i, mut line, mut line_start) = (0, 1, 0);
+    let (mut i, mut line, mut line_start) = (0, origin.line, 0);
+    let at = |i: usize, line: usize, line_start: usize| Pos {
+        line,
+        col: i - line_start + if line == origin.line { origin.col } else { 1 },
+    };
     while i < chars.len() {
         let c = chars[i];
-        let pos = Pos {
-            line,
-            col: i - line_start + 1,
-        };
+        let pos = at(i, line, line_start);
         if toks.len() >= MAX_TOKENS {
             return Err(Error::syntax(
                 pos,
@@ -144,11 +147,7 @@ fn lex(text: &str) -> Result<Vec<(Tok, Pos)>> {
             }
         }
     }
-    let end = Pos {
-        line,
-        col: chars.len() - line_start + 1,
-    };
-    toks.push((Tok::End, end));
+    toks.push((Tok::End, at(chars.len(), line, line_start)));
     Ok(toks)
 }
 
@@ -158,8 +157,10 @@ enum Ast {
     False,
     Prop(String, Pos),
     Not(Box<Ast>, Pos),
-    And(Box<Ast>, Box<Ast>),
-    Or(Box<Ast>, Box<Ast>),
+    /// Operands of a chain `a & b & …`, kept flat so that neither lowering
+    /// nor normalising recurses or repeats once per operand.
+    And(Vec<Ast>),
+    Or(Vec<Ast>),
     Next(Box<Ast>),
     Eventually(Box<Ast>),
     Until(Box<Ast>, Box<Ast>),
@@ -200,23 +201,29 @@ impl Parser {
     }
 
     fn or(&mut self) -> Result<Ast> {
-        let mut lhs = self.and()?;
+        let mut operands = vec![self.and()?];
         while *self.peek() == Tok::Or {
             self.bump();
-            let rhs = self.and()?;
-            lhs = Ast::Or(Box::new(lhs), Box::new(rhs));
+            operands.push(self.and()?);
         }
-        Ok(lhs)
+        Ok(if operands.len() == 1 {
+            operands.pop().expect("one operand")
+        } else {
+            Ast::Or(operands)
+        })
     }
 
     fn and(&mut self) -> Result<Ast> {
-        let mut lhs = self.until()?;
+        let mut operands = vec![self.until()?];
         while *self.peek() == Tok::And {
             self.bump();
-            let rhs = self.until()?;
-            lhs = Ast::And(Box::new(lhs), Box::new(rhs));
+            operands.push(self.until()?);
         }
-        Ok(lhs)
+        Ok(if operands.len() == 1 {
+            operands.pop().expect("one operand")
+        } else {
+            Ast::And(operands)
+        })
     }
 
     fn until(&mut self) -> Result<Ast> {
@@ -303,9 +310,9 @@ impl Parser {
 
 /// The propositions a formula's text names, each with the position of its
 /// first use, in order of first use.
-pub fn propositions(text: &str) -> Result<Vec<(String, Pos)>> {
+pub fn propositions(text: &str, origin: Pos) -> Result<Vec<(String, Pos)>> {
     let mut out: Vec<(String, Pos)> = Vec::new();
-    for (tok, pos) in lex(text)? {
+    for (tok, pos) in lex(text, origin)? {
         if let Tok::Ident(name) = tok
             && !out.iter().any(|(n, _)| *n == name)
         {
@@ -318,7 +325,12 @@ pub fn propositions(text: &str) -> Result<Vec<(String, Pos)>> {
 /// Parses one formula into `arena`, in negation normal form. Errors carry
 /// line 1 (or the line within `text`) and the column.
 pub fn parse(arena: &mut Arena, text: &str) -> Result<FormulaId> {
-    let toks = lex(text)?;
+    parse_at(arena, text, Pos { line: 1, col: 1 })
+}
+
+/// [`parse`] for a formula that starts at `origin` in its file.
+pub fn parse_at(arena: &mut Arena, text: &str, origin: Pos) -> Result<FormulaId> {
+    let toks = lex(text, origin)?;
     let mut p = Parser {
         toks,
         at: 0,
@@ -368,14 +380,16 @@ fn lower(arena: &mut Arena, ast: &Ast, neg: Option<Pos>) -> Result<FormulaId> {
             }
         }
         Ast::Not(inner, pos) => lower(arena, inner, if neg.is_some() { None } else { Some(*pos) })?,
-        Ast::And(l, r) | Ast::Or(l, r) => {
-            let l = lower(arena, l, neg)?;
-            let r = lower(arena, r, neg)?;
+        Ast::And(operands) | Ast::Or(operands) => {
+            let fs = operands
+                .iter()
+                .map(|o| lower(arena, o, neg))
+                .collect::<Result<Vec<_>>>()?;
             // De Morgan under a negation.
             if matches!(ast, Ast::And(..)) == neg.is_none() {
-                arena.and([l, r])
+                arena.and(fs)
             } else {
-                arena.or([l, r])
+                arena.or(fs)
             }
         }
         // X is self-dual on infinite traces: !X φ = X !φ.
@@ -559,7 +573,12 @@ mod tests {
         assert!(err(&chain).contains("nests deeper"));
         let nots = format!("{}a", "!".repeat(5_000));
         assert!(err(&nots).contains("nests deeper"));
-        // A long flat conjunction is fine.
+        // Long flat chains are fine, and not a recursion per operand.
+        let chain = vec!["a"; 30_000].join(" & ");
+        let mut ar = Arena::new();
+        assert!(parse(&mut ar, &chain).is_ok());
+        let chain = vec!["b"; 30_000].join(" | ");
+        assert!(parse(&mut ar, &chain).is_ok());
         let wide = (0..5_000)
             .map(|i| format!("F p{}", i % 50))
             .collect::<Vec<_>>()

@@ -33,19 +33,11 @@ pub struct Task {
 impl Task {
     /// Where, in its file, the formula names each proposition first.
     pub fn proposition_positions(&self) -> Vec<(String, Pos)> {
-        syntax::propositions(&self.source)
-            .unwrap_or_default()
-            .into_iter()
-            .map(|(name, pos)| {
-                (
-                    name,
-                    Pos {
-                        line: self.line + pos.line - 1,
-                        col: pos.col + if pos.line == 1 { self.offset } else { 0 },
-                    },
-                )
-            })
-            .collect()
+        let origin = Pos {
+            line: self.line,
+            col: self.offset + 1,
+        };
+        syntax::propositions(&self.source, origin).unwrap_or_default()
     }
 }
 
@@ -84,6 +76,8 @@ impl TaskSet {
         file: &str,
         bytes: &[u8],
     ) -> std::result::Result<TaskSet, FileErrors> {
+        // A byte-order mark is not part of the first task's name.
+        let bytes = bytes.strip_prefix("\u{feff}".as_bytes()).unwrap_or(bytes);
         let text = std::str::from_utf8(bytes).map_err(|e| {
             let good = &bytes[..e.valid_up_to()];
             let line = 1 + good.iter().filter(|&&b| b == b'\n').count();
@@ -91,10 +85,12 @@ impl TaskSet {
             let col = 1 + String::from_utf8_lossy(&good[line_start..]).chars().count();
             Error::syntax(Pos { line, col }, "not UTF-8 text").in_file(file, 1)
         })?;
-        if text.contains('\0') {
-            let line = 1 + text[..text.find('\0').unwrap_or(0)].matches('\n').count();
+        if let Some(at) = text.find('\0') {
+            let before = &text[..at];
+            let line = 1 + before.matches('\n').count();
+            let col = 1 + before.rsplit('\n').next().unwrap_or("").chars().count();
             return Err(Error::syntax(
-                Pos { line, col: 1 },
+                Pos { line, col },
                 "binary data (a NUL byte) in a task file",
             )
             .in_file(file, 1)
@@ -161,7 +157,11 @@ impl TaskSet {
                 );
                 continue;
             }
-            match syntax::parse(arena, formula_text) {
+            let origin = Pos {
+                line,
+                col: offset + 1,
+            };
+            match syntax::parse_at(arena, formula_text, origin) {
                 Ok(formula) => {
                     names.insert(name.clone(), line);
                     set.tasks.push(Task {
@@ -172,7 +172,7 @@ impl TaskSet {
                         offset,
                     });
                 }
-                Err(e) => errors.push(e.shifted(offset).in_file(file, line)),
+                Err(e) => errors.push(e.in_file(file, 1)),
             }
         }
         if errors.is_empty() && set.tasks.is_empty() {
@@ -255,9 +255,21 @@ mod tests {
             ["t.ltl:2:1: task 'x' is already defined on line 1"]
         );
         assert_eq!(
+            errs(b"water: F (a & F b"),
+            ["t.ltl:1:18: expected ')' to close the '(' at column 10, found end of formula"]
+        );
+        assert_eq!(
             errs(b"  9x: F a\n")[0],
             "t.ltl:1:3: bad task name '9x': use letters, digits, '_', '-' or '.', starting with a letter"
         );
+    }
+
+    #[test]
+    fn a_byte_order_mark_is_skipped() {
+        let mut ar = Arena::new();
+        let set =
+            TaskSet::parse_bytes(&mut ar, "t.ltl", "\u{feff}water: F a\n".as_bytes()).unwrap();
+        assert_eq!(set.tasks[0].name, "water");
     }
 
     #[test]
@@ -275,7 +287,11 @@ mod tests {
         assert_eq!(errs(b"F a\nF \xff\xfe"), ["t.ltl:2:3: not UTF-8 text"]);
         assert_eq!(
             errs(b"F a\0\x01"),
-            ["t.ltl:1:1: binary data (a NUL byte) in a task file"]
+            ["t.ltl:1:4: binary data (a NUL byte) in a task file"]
+        );
+        assert_eq!(
+            errs(b"F a\nb: F\0"),
+            ["t.ltl:2:5: binary data (a NUL byte) in a task file"]
         );
     }
 }

@@ -191,6 +191,21 @@ proptest! {
         prop_assert_eq!(print(&fresh, again), shown);
     }
 
+    /// The normal form does not depend on the order formulas were written or
+    /// interned in: `f | g` and `g | f` (and `&`) print the same in fresh
+    /// arenas, whichever was parsed first.
+    #[test]
+    fn the_normal_form_is_independent_of_operand_order(f in formula(), g in formula()) {
+        for op in ["|", "&"] {
+            let mut one = arena();
+            let mut two = arena();
+            let _ = parse(&mut two, &text(&g));
+            let a = parse(&mut one, &format!("({}) {op} ({})", text(&f), text(&g))).unwrap();
+            let b = parse(&mut two, &format!("({}) {op} ({})", text(&g), text(&f))).unwrap();
+            prop_assert_eq!(print(&one, a), print(&two, b));
+        }
+    }
+
     /// Canonicalising a canonical formula changes nothing.
     #[test]
     fn canonicalisation_is_idempotent(f in formula()) {
