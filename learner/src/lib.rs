@@ -1,1 +1,12 @@
-//! x
+//! mqmt's model and updates: the task-conditioned Q-network
+//! ([`QNet`], Q(s, a, z; θ) with one θ for every sub-task), the sub-task
+//! [`Encoding`] that lets it act on formulas never seen in training, and
+//! the simultaneous sub-task double-DQN update ([`Learner`]).
+
+pub mod encoding;
+pub mod model;
+pub mod update;
+
+pub use encoding::{Encoding, encoding_dim};
+pub use model::{Dims, ModelConfig, QNet};
+pub use update::{Batch, Learner, LearnerConfig, Tables, load_file, save_vars};

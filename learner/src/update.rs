@@ -1,0 +1,672 @@
+//! The simultaneous sub-task double-DQN update (eq. 2, eq. 4, Alg. 2
+//! lines 1–19).
+//!
+//! Every sampled transition (s, a, s', L(s')) updates every sub-task φ̃ (or
+//! a random subset) as if it were the one being solved: φ̃' =
+//! table[φ̃][L(s')], R̃ from eq. 2, and the target
+//! y = R̃ + γ Q_φ̃'(s', argmax_a' Q_φ̃'(s', a', z'; θ), z'; θ⁻), or y = R̃
+//! when φ̃' is true or false or s' is a dead end. All (transition,
+//! sub-task) pairs go through one batched forward.
+
+use std::collections::HashMap;
+use std::path::Path;
+
+use candle_core::{DType, Device, Result, Tensor};
+use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarBuilder, VarMap};
+use ltl::{Shaping, SubtaskId, Subtasks};
+use rand::{Rng, RngExt, SeedableRng};
+use replay::Ring;
+use serde::{Deserialize, Serialize};
+
+use crate::encoding::Encoding;
+use crate::model::{Dims, ModelConfig, QNet};
+
+/// The update's settings. Every field has a documented default.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct LearnerConfig {
+    /// The discount γ. Default 0.9 (LPOPL's and the paper's).
+    pub gamma: f64,
+    /// Adam's learning rate. Default 5e-4.
+    pub lr: f64,
+    /// Transitions per update. Default 32 (LPOPL's).
+    pub batch_size: usize,
+    /// Sub-tasks updated per transition: 0 means all of Φ̃, otherwise a
+    /// random subset of this size per batch. Default 0.
+    pub subtasks_per_batch: usize,
+    /// Updates between copies of θ into the target network θ⁻. Default 100.
+    pub target_sync: u64,
+    /// The Huber loss's threshold. Default 1.0.
+    pub huber: f32,
+    /// The network.
+    pub model: ModelConfig,
+}
+
+impl Default for LearnerConfig {
+    fn default() -> Self {
+        LearnerConfig {
+            gamma: 0.9,
+            lr: 5e-4,
+            batch_size: 32,
+            subtasks_per_batch: 0,
+            target_sync: 100,
+            huber: 1.0,
+            model: ModelConfig::default(),
+        }
+    }
+}
+
+/// What the update needs to know about the tasks: the progression table,
+/// the shaping, and the encoding of every class.
+#[derive(Clone, Copy, Debug)]
+pub struct Tables<'a> {
+    /// The sub-task table over the map's labels.
+    pub subtasks: &'a Subtasks,
+    /// Potentials for eq. 2.
+    pub shaping: &'a Shaping,
+    /// The network's view of each class.
+    pub encoding: &'a Encoding,
+}
+
+/// One batch of (transition, sub-task) rows, laid out for the network.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Batch {
+    /// Rows: the number of (transition, sub-task) pairs.
+    pub rows: usize,
+    /// Transitions in the batch.
+    pub transitions: usize,
+    /// [obs(s) ⊕ enc(φ̃)] per row.
+    pub x: Vec<f32>,
+    /// [obs(s') ⊕ enc(φ̃')] per row.
+    pub next_x: Vec<f32>,
+    /// The action per row.
+    pub action: Vec<u32>,
+    /// R̃ per row.
+    pub reward: Vec<f32>,
+    /// 0 where the target is R̃ alone, else 1.
+    pub bootstrap: Vec<f32>,
+    /// The transition each row belongs to.
+    pub transition: Vec<u32>,
+    /// Context sequences for s, per transition (context_len steps).
+    pub context: Vec<f32>,
+    /// Context sequences for s', per transition.
+    pub next_context: Vec<f32>,
+}
+
+/// Writes the context sequence that ends just before `slot` (or with it,
+/// when `inclusive`): `len` steps, oldest first, zeros before the episode.
+fn context_seq(
+    ring: &Ring,
+    slot: usize,
+    len: usize,
+    inclusive: bool,
+    actions: usize,
+    out: &mut Vec<f32>,
+) {
+    let d = ring.obs_dim();
+    let step = d + actions + 1;
+    let mut slots: Vec<usize> = Vec::with_capacity(len);
+    if inclusive && len > 0 {
+        slots.push(slot);
+        slots.extend(ring.history(slot, len - 1));
+    } else {
+        slots.extend(ring.history(slot, len));
+    }
+    let start = out.len();
+    out.resize(start + len * step, 0.0);
+    let pad = len - slots.len();
+    for (k, &s) in slots.iter().rev().enumerate() {
+        let row = &mut out[start + (pad + k) * step..start + (pad + k + 1) * step];
+        row[..d].copy_from_slice(ring.obs(s));
+        row[d + ring.action(s) as usize] = 1.0;
+        row[d + actions] = ring.reward(s);
+    }
+}
+
+impl Batch {
+    /// Lays out `slots` of `ring` against the sub-tasks `subtasks`.
+    pub fn build(
+        ring: &Ring,
+        slots: &[usize],
+        subtasks: &[SubtaskId],
+        tables: &Tables<'_>,
+        context_len: usize,
+        actions: usize,
+    ) -> Batch {
+        let gamma = tables.shaping.gamma() as f32;
+        let rows = slots.len() * subtasks.len();
+        let width = ring.obs_dim() + tables.encoding.dim();
+        let mut b = Batch {
+            rows,
+            transitions: slots.len(),
+            x: Vec::with_capacity(rows * width),
+            next_x: Vec::with_capacity(rows * width),
+            action: Vec::with_capacity(rows),
+            reward: Vec::with_capacity(rows),
+            bootstrap: Vec::with_capacity(rows),
+            transition: Vec::with_capacity(rows),
+            ..Batch::default()
+        };
+        for (i, &slot) in slots.iter().enumerate() {
+            let label = ltl::LabelId(ring.next_label(slot));
+            for &s in subtasks {
+                let s2 = tables.subtasks.step(s, label);
+                b.x.extend_from_slice(ring.obs(slot));
+                b.x.extend_from_slice(tables.encoding.row(s));
+                b.next_x.extend_from_slice(ring.next_obs(slot));
+                b.next_x.extend_from_slice(tables.encoding.row(s2));
+                b.action.push(ring.action(slot) as u32);
+                let base = Shaping::base_reward(s, s2) as f32;
+                let shaped = base + gamma * tables.shaping.potential(s2) as f32
+                    - tables.shaping.potential(s) as f32;
+                b.reward.push(shaped);
+                b.bootstrap
+                    .push(if s2.is_terminal() || ring.terminal(slot) {
+                        0.0
+                    } else {
+                        1.0
+                    });
+                b.transition.push(i as u32);
+            }
+            if context_len > 0 {
+                context_seq(ring, slot, context_len, false, actions, &mut b.context);
+                context_seq(ring, slot, context_len, true, actions, &mut b.next_context);
+            }
+        }
+        b
+    }
+}
+
+/// The learner: θ, θ⁻, the optimiser and the update.
+pub struct Learner {
+    cfg: LearnerConfig,
+    dims: Dims,
+    device: Device,
+    online_vars: VarMap,
+    online: QNet,
+    target_vars: VarMap,
+    target: QNet,
+    opt: AdamW,
+    rng: rand::rngs::SmallRng,
+    updates: u64,
+}
+
+/// Initialises every variable from a seeded generator (PyTorch's default
+/// uniform ±1/√fan_in), so the same seed gives the same network; candle's
+/// CPU initialiser cannot be seeded.
+fn seed_vars(vars: &VarMap, seed: u64) -> Result<()> {
+    let data = vars.data().lock().expect("var map lock");
+    let mut names: Vec<&String> = data.keys().collect();
+    names.sort();
+    let mut rng = rand::rngs::SmallRng::seed_from_u64(seed);
+    for name in names {
+        let var = &data[name];
+        let dims = var.dims().to_vec();
+        let fan_in = if name.starts_with("context") {
+            // GRU: ±1/√hidden for every weight and bias.
+            data.get("context.weight_hh")
+                .map_or(dims[dims.len() - 1], |w| w.dims()[1])
+        } else if dims.len() == 2 {
+            dims[1]
+        } else {
+            let weight = name.replace(".bias", ".weight");
+            data.get(&weight).map_or(dims[0], |w| w.dims()[1])
+        };
+        let bound = 1.0 / (fan_in.max(1) as f32).sqrt();
+        let n: usize = dims.iter().product();
+        let values: Vec<f32> = (0..n).map(|_| rng.random_range(-bound..bound)).collect();
+        var.set(&Tensor::from_vec(values, dims.as_slice(), var.device())?)?;
+    }
+    Ok(())
+}
+
+impl Learner {
+    /// A fresh learner; `seed` fixes the initial weights and the sampling.
+    pub fn new(dims: Dims, cfg: LearnerConfig, seed: u64) -> Result<Learner> {
+        let device = Device::Cpu;
+        let online_vars = VarMap::new();
+        let online = QNet::new(
+            dims,
+            &cfg.model,
+            VarBuilder::from_varmap(&online_vars, DType::F32, &device),
+        )?;
+        seed_vars(&online_vars, seed)?;
+        let target_vars = VarMap::new();
+        let target = QNet::new(
+            dims,
+            &cfg.model,
+            VarBuilder::from_varmap(&target_vars, DType::F32, &device),
+        )?;
+        let opt = AdamW::new(
+            online_vars.all_vars(),
+            ParamsAdamW {
+                lr: cfg.lr,
+                weight_decay: 0.0,
+                ..Default::default()
+            },
+        )?;
+        let mut learner = Learner {
+            cfg,
+            dims,
+            device,
+            online_vars,
+            online,
+            target_vars,
+            target,
+            opt,
+            rng: rand::rngs::SmallRng::seed_from_u64(seed ^ 0x5EED),
+            updates: 0,
+        };
+        learner.sync_target()?;
+        Ok(learner)
+    }
+
+    /// The settings.
+    pub fn config(&self) -> &LearnerConfig {
+        &self.cfg
+    }
+
+    /// The input sizes.
+    pub fn dims(&self) -> Dims {
+        self.dims
+    }
+
+    /// Updates done so far.
+    pub fn updates(&self) -> u64 {
+        self.updates
+    }
+
+    /// The online network's variables (for saving and broadcasting).
+    pub fn vars(&self) -> &VarMap {
+        &self.online_vars
+    }
+
+    /// Copies θ into θ⁻.
+    pub fn sync_target(&mut self) -> Result<()> {
+        let online = self.online_vars.data().lock().expect("var map lock");
+        let target = self.target_vars.data().lock().expect("var map lock");
+        for (name, var) in online.iter() {
+            target[name].set(var.as_tensor())?;
+        }
+        Ok(())
+    }
+
+    fn tensor(&self, data: &[f32], shape: (usize, usize)) -> Result<Tensor> {
+        Tensor::from_slice(data, shape, &self.device)
+    }
+
+    fn contexts(&self, net: &QNet, seq: &[f32], transitions: usize) -> Result<Option<Tensor>> {
+        if !self.cfg.model.has_context() {
+            return Ok(None);
+        }
+        let h = self.cfg.model.context_len;
+        let seq = Tensor::from_slice(
+            seq,
+            (transitions, h, self.dims.context_step()),
+            &self.device,
+        )?;
+        net.context(&seq)
+    }
+
+    /// The double-DQN targets y of a batch (no gradient).
+    pub fn targets(&self, b: &Batch) -> Result<Tensor> {
+        let width = self.dims.obs + self.dims.enc;
+        let next_x = self.tensor(&b.next_x, (b.rows, width))?;
+        let rows = Tensor::from_slice(&b.transition, b.rows, &self.device)?;
+        let expand = |z: Option<Tensor>| -> Result<Option<Tensor>> {
+            z.map(|z| z.index_select(&rows, 0)).transpose()
+        };
+        let z_online = expand(self.contexts(&self.online, &b.next_context, b.transitions)?)?;
+        let z_target = expand(self.contexts(&self.target, &b.next_context, b.transitions)?)?;
+        let best = self
+            .online
+            .q(&next_x, z_online.as_ref())?
+            .argmax_keepdim(1)?;
+        let q_next = self
+            .target
+            .q(&next_x, z_target.as_ref())?
+            .gather(&best, 1)?
+            .squeeze(1)?;
+        let reward = Tensor::from_slice(&b.reward, b.rows, &self.device)?;
+        let bootstrap = Tensor::from_slice(&b.bootstrap, b.rows, &self.device)?;
+        Ok((reward + (q_next * bootstrap)?.affine(self.cfg.gamma, 0.0)?)?.detach())
+    }
+
+    /// One gradient step on a batch; returns the loss.
+    pub fn step(&mut self, b: &Batch) -> Result<f32> {
+        let y = self.targets(b)?;
+        let width = self.dims.obs + self.dims.enc;
+        let x = self.tensor(&b.x, (b.rows, width))?;
+        let rows = Tensor::from_slice(&b.transition, b.rows, &self.device)?;
+        let z = self
+            .contexts(&self.online, &b.context, b.transitions)?
+            .map(|z| z.index_select(&rows, 0))
+            .transpose()?;
+        let action = Tensor::from_slice(&b.action, (b.rows, 1), &self.device)?;
+        let q = self
+            .online
+            .q(&x, z.as_ref())?
+            .gather(&action, 1)?
+            .squeeze(1)?;
+        let loss = huber(&(q - y)?, self.cfg.huber)?;
+        self.opt.backward_step(&loss)?;
+        self.updates += 1;
+        if self.updates % self.cfg.target_sync.max(1) == 0 {
+            self.sync_target()?;
+        }
+        loss.to_scalar::<f32>()
+    }
+
+    /// Samples a batch from `ring` (every sub-task, or a random subset) and
+    /// takes one gradient step. `None` while the ring is empty.
+    pub fn update(&mut self, ring: &Ring, tables: &Tables<'_>) -> Result<Option<f32>> {
+        if ring.is_empty() {
+            return Ok(None);
+        }
+        let mut slots = Vec::new();
+        ring.sample(&mut self.rng, self.cfg.batch_size, &mut slots);
+        let all: Vec<SubtaskId> = tables.subtasks.ids().collect();
+        let chosen = choose(&mut self.rng, all, self.cfg.subtasks_per_batch);
+        let batch = Batch::build(
+            ring,
+            &slots,
+            &chosen,
+            tables,
+            self.cfg.model.context_len,
+            self.dims.actions,
+        );
+        self.step(&batch).map(Some)
+    }
+
+    /// Q-values (rows × actions, row-major) of the online network for rows
+    /// of observation ⊕ encoding, with a context sequence per row when the
+    /// network has one.
+    pub fn q_values(&self, x: &[f32], rows: usize, context: &[f32]) -> Result<Vec<f32>> {
+        let width = self.dims.obs + self.dims.enc;
+        let x = self.tensor(x, (rows, width))?;
+        let z = self.contexts(&self.online, context, rows)?;
+        self.online
+            .q(&x, z.as_ref())?
+            .flatten_all()?
+            .to_vec1::<f32>()
+    }
+
+    /// Writes θ as safetensors with `metadata` (what a reader needs to
+    /// rebuild the model).
+    pub fn save(&self, path: &Path, metadata: HashMap<String, String>) -> Result<()> {
+        save_vars(&self.online_vars, path, metadata)
+    }
+
+    /// Loads θ (and θ⁻) from a file written by [`Learner::save`].
+    pub fn load_weights(&mut self, tensors: &HashMap<String, Tensor>) -> Result<()> {
+        {
+            let data = self.online_vars.data().lock().expect("var map lock");
+            for (name, var) in data.iter() {
+                let Some(t) = tensors.get(name) else {
+                    candle_core::bail!("the checkpoint has no tensor '{name}'");
+                };
+                var.set(t)?;
+            }
+        }
+        self.sync_target()
+    }
+}
+
+/// The mean Huber loss of `d` with threshold `delta`.
+fn huber(d: &Tensor, delta: f32) -> Result<Tensor> {
+    let a = d.abs()?;
+    let quadratic = a.minimum(delta as f64)?;
+    let linear = (&a - &quadratic)?;
+    ((quadratic.sqr()? * 0.5)? + (linear * delta as f64)?)?.mean_all()
+}
+
+/// `k` of `all` without replacement (all of them when `k` is 0 or too big).
+fn choose(rng: &mut impl Rng, mut all: Vec<SubtaskId>, k: usize) -> Vec<SubtaskId> {
+    if k == 0 || k >= all.len() {
+        return all;
+    }
+    for i in 0..k {
+        let j = rng.random_range(i..all.len());
+        all.swap(i, j);
+    }
+    all.truncate(k);
+    all
+}
+
+/// Writes a var map as safetensors with metadata.
+pub fn save_vars(vars: &VarMap, path: &Path, metadata: HashMap<String, String>) -> Result<()> {
+    let data = vars.data().lock().expect("var map lock");
+    let mut names: Vec<&String> = data.keys().collect();
+    names.sort();
+    let mut owned: Vec<(String, Vec<usize>, Vec<u8>)> = Vec::new();
+    for name in names {
+        let t = data[name].as_tensor();
+        let values = t.flatten_all()?.to_vec1::<f32>()?;
+        let bytes: Vec<u8> = values.iter().flat_map(|v| v.to_le_bytes()).collect();
+        owned.push((name.clone(), t.dims().to_vec(), bytes));
+    }
+    let views: Vec<(String, safetensors::tensor::TensorView<'_>)> = owned
+        .iter()
+        .map(|(name, shape, bytes)| {
+            safetensors::tensor::TensorView::new(safetensors::Dtype::F32, shape.clone(), bytes)
+                .map(|v| (name.clone(), v))
+                .map_err(candle_core::Error::wrap)
+        })
+        .collect::<Result<_>>()?;
+    safetensors::serialize_to_file(views, Some(metadata), path).map_err(candle_core::Error::wrap)
+}
+
+/// Reads a safetensors file: its f32 tensors and metadata.
+pub fn load_file(path: &Path) -> Result<(HashMap<String, Tensor>, HashMap<String, String>)> {
+    let bytes = std::fs::read(path)?;
+    let st = safetensors::SafeTensors::deserialize(&bytes).map_err(candle_core::Error::wrap)?;
+    let (_, meta) =
+        safetensors::SafeTensors::read_metadata(&bytes).map_err(candle_core::Error::wrap)?;
+    let mut tensors = HashMap::new();
+    for (name, view) in st.tensors() {
+        if view.dtype() != safetensors::Dtype::F32 {
+            candle_core::bail!("tensor '{name}' is {:?}, not F32", view.dtype());
+        }
+        let values: Vec<f32> = view
+            .data()
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect();
+        tensors.insert(name, Tensor::from_vec(values, view.shape(), &Device::Cpu)?);
+    }
+    Ok((tensors, meta.metadata().clone().unwrap_or_default()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use ltl::{Alphabet, Arena, Label};
+    use replay::Transition;
+
+    fn linear_learner(actions: usize) -> Learner {
+        let cfg = LearnerConfig {
+            model: ModelConfig {
+                hidden: vec![],
+                context_len: 0,
+                context_dim: 0,
+            },
+            ..LearnerConfig::default()
+        };
+        Learner::new(
+            Dims {
+                obs: 1,
+                enc: 1,
+                actions,
+            },
+            cfg,
+            1,
+        )
+        .unwrap()
+    }
+
+    fn set(l: &mut Learner, w: &[f32], b: &[f32]) {
+        let dev = Device::Cpu;
+        l.online_vars
+            .set_one("q_out.weight", Tensor::from_slice(w, (2, 2), &dev).unwrap())
+            .unwrap();
+        l.online_vars
+            .set_one("q_out.bias", Tensor::from_slice(b, 2, &dev).unwrap())
+            .unwrap();
+    }
+
+    #[test]
+    fn the_target_is_double_dqn_on_a_hand_computed_batch() {
+        let mut l = linear_learner(2);
+        // θ⁻: Q = [2x0, 0.5x1]; θ: Q = [x0, x1 + 0.5].
+        set(&mut l, &[2.0, 0.0, 0.0, 0.5], &[0.0, 0.0]);
+        l.sync_target().unwrap();
+        set(&mut l, &[1.0, 0.0, 0.0, 1.0], &[0.0, 0.5]);
+        let batch = Batch {
+            rows: 2,
+            transitions: 2,
+            x: vec![0.0; 4],
+            next_x: vec![1.0, 2.0, 3.0, 1.0],
+            action: vec![0, 0],
+            reward: vec![0.1, 2.0],
+            bootstrap: vec![1.0, 0.0],
+            transition: vec![0, 1],
+            ..Batch::default()
+        };
+        let y = l.targets(&batch).unwrap().to_vec1::<f32>().unwrap();
+        // Row 0: θ picks action 1 (2.5 > 1.0); θ⁻ values it at 1.0, not its
+        // own max 2.0: y = 0.1 + 0.9 * 1.0.
+        assert!((y[0] - 1.0).abs() < 1e-6, "{y:?}");
+        // Row 1: no bootstrap (φ̃' terminal): y = R̃.
+        assert!((y[1] - 2.0).abs() < 1e-6, "{y:?}");
+    }
+
+    #[test]
+    fn a_batch_relabels_one_transition_for_every_subtask() {
+        let mut ar = Arena::new();
+        let f = ltl::parse(&mut ar, "F(a & F b)").unwrap();
+        let (a, b) = (ar.find_prop("a").unwrap(), ar.find_prop("b").unwrap());
+        let alphabet = Alphabet::singletons([a, b]);
+        let st = Subtasks::build(&mut ar, &[f], &alphabet, 100).unwrap();
+        let sh = Shaping::new(&st, 0.9);
+        let labels = [
+            alphabet.id_of(Label::single(a)),
+            alphabet.id_of(Label::single(b)),
+        ];
+        let enc = Encoding::new(&st, &sh, &labels);
+        let tables = Tables {
+            subtasks: &st,
+            shaping: &sh,
+            encoding: &enc,
+        };
+        let mut ring = Ring::new(4, 1);
+        let lb = alphabet.id_of(Label::single(b)).unwrap().0;
+        ring.push(&Transition {
+            obs: &[0.5],
+            action: 3,
+            next_obs: &[0.25],
+            next_label: lb,
+            reward: 0.0,
+            terminal: false,
+            episode: 0,
+            last: false,
+        });
+        let root = st.roots()[0];
+        let fb = st.step(root, alphabet.id_of(Label::single(a)).unwrap());
+        let batch = Batch::build(&ring, &[0], &[root, fb], &tables, 0, 4);
+        assert_eq!(batch.rows, 2);
+        assert_eq!(batch.action, [3, 3]);
+        // Seeing b leaves F(a & F b) where it was: (γ − 1)Ω = 0.1 · 0.9.
+        assert!((batch.reward[0] - 0.09).abs() < 1e-6);
+        assert_eq!(batch.bootstrap[0], 1.0);
+        // … and finishes F b: 1 + γ·0 − (−1) = 2, no bootstrap.
+        assert!((batch.reward[1] - 2.0).abs() < 1e-6);
+        assert_eq!(batch.bootstrap[1], 0.0);
+        let width = 1 + enc.dim();
+        assert_eq!(&batch.x[..1], &[0.5]);
+        assert_eq!(&batch.x[1..width], enc.row(root));
+        assert_eq!(&batch.next_x[width + 1..], enc.row(SubtaskId::TRUE));
+    }
+
+    #[test]
+    fn context_sequences_are_zero_padded_history() {
+        let mut ring = Ring::new(8, 1);
+        for (i, last) in [(0, false), (1, false), (2, true)] {
+            ring.push(&Transition {
+                obs: &[i as f32],
+                action: i as u8,
+                next_obs: &[0.0],
+                next_label: 0,
+                reward: 10.0 + i as f32,
+                terminal: false,
+                episode: 5,
+                last,
+            });
+        }
+        let mut before = Vec::new();
+        context_seq(&ring, 1, 3, false, 4, &mut before);
+        // Three steps of [obs, one-hot(4), reward]: two zero pads, then transition 0.
+        assert_eq!(before[..12], [0.0; 12]);
+        assert_eq!(before[12..], [0.0, 1.0, 0.0, 0.0, 0.0, 10.0]);
+        let mut upto = Vec::new();
+        context_seq(&ring, 2, 2, true, 4, &mut upto);
+        assert_eq!(
+            upto,
+            [1.0, 0.0, 1.0, 0.0, 0.0, 11.0, 2.0, 0.0, 0.0, 1.0, 0.0, 12.0]
+        );
+    }
+
+    #[test]
+    fn save_then_load_gives_identical_q_values() {
+        let dims = Dims {
+            obs: 5,
+            enc: 3,
+            actions: 4,
+        };
+        let cfg = LearnerConfig::default();
+        let l = Learner::new(dims, cfg.clone(), 7).unwrap();
+        let rows = 3;
+        let x: Vec<f32> = (0..rows * 8).map(|i| (i as f32 * 0.37).sin()).collect();
+        let ctx: Vec<f32> = (0..rows * cfg.model.context_len * dims.context_step())
+            .map(|i| (i as f32 * 0.11).cos())
+            .collect();
+        let q = l.q_values(&x, rows, &ctx).unwrap();
+        let dir = std::env::temp_dir().join(format!("mqmt-learner-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("ck.safetensors");
+        l.save(
+            &path,
+            HashMap::from([("gamma".to_string(), "0.9".to_string())]),
+        )
+        .unwrap();
+        let (tensors, meta) = load_file(&path).unwrap();
+        assert_eq!(meta["gamma"], "0.9");
+        let mut other = Learner::new(dims, cfg, 8).unwrap();
+        assert_ne!(
+            other.q_values(&x, rows, &ctx).unwrap(),
+            q,
+            "a different seed is a different network"
+        );
+        other.load_weights(&tensors).unwrap();
+        assert_eq!(other.q_values(&x, rows, &ctx).unwrap(), q);
+    }
+
+    #[test]
+    fn the_same_seed_gives_the_same_network() {
+        let dims = Dims {
+            obs: 4,
+            enc: 2,
+            actions: 4,
+        };
+        let x = vec![0.3; 6];
+        let ctx = vec![0.1; 8 * dims.context_step()];
+        let a = Learner::new(dims, LearnerConfig::default(), 3)
+            .unwrap()
+            .q_values(&x, 1, &ctx)
+            .unwrap();
+        let b = Learner::new(dims, LearnerConfig::default(), 3)
+            .unwrap()
+            .q_values(&x, 1, &ctx)
+            .unwrap();
+        assert_eq!(a, b);
+    }
+}
