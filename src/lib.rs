@@ -2,3 +2,5 @@
 //! beyond the domain crates ([`ltl`], [`actor`]), such as pictures.
 
 pub mod render;
+pub mod report;
+pub mod train;

@@ -26,6 +26,10 @@ enum Command {
     Optimal(commands::optimal::Args),
     /// Draw a map (and the path that solves a task) as a PNG.
     Render(commands::render::Args),
+    /// Train a meta Q-model (default: the paper's home world, embedded).
+    Train(commands::train::Args),
+    /// Greedy rollouts of a checkpoint, normalised by the exact optimum.
+    Eval(commands::eval::Args),
 }
 
 fn main() -> ExitCode {
@@ -35,6 +39,8 @@ fn main() -> ExitCode {
         Command::Subtasks(args) => commands::subtasks::run(&args),
         Command::Optimal(args) => commands::optimal::run(&args),
         Command::Render(args) => commands::render::run(&args),
+        Command::Train(args) => commands::train::run(&args),
+        Command::Eval(args) => commands::eval::run(&args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

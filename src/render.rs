@@ -48,7 +48,8 @@ pub const PALETTE: [RGBColor; 12] = [
     RGBColor(255, 255, 179),
 ];
 
-fn fonts() {
+/// Registers the embedded fonts with plotters (once).
+pub fn fonts() {
     static ONCE: Once = Once::new();
     ONCE.call_once(|| {
         // The embedded DejaVu Sans is a valid font; failing here is a bug.

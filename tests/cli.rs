@@ -309,3 +309,123 @@ fn optimal_reports_steps_and_returns() {
     ]));
     assert!(report["tasks"][0]["optimal_steps"].is_null());
 }
+
+#[test]
+fn train_writes_a_checkpoint_that_eval_reads() {
+    let dir = std::env::temp_dir().join(format!("mqmt-train-{}", std::process::id()));
+    let map = scratch("room.map", b"XXXXXXX\nXa....X\nX..A..X\nX....bX\nXXXXXXX\n");
+    let tasks = scratch("room.ltl", b"ab: F(a & F b)\nb: F b\n");
+    let run = mqmt(&[
+        "train",
+        "--inprocess",
+        "--map",
+        map.to_str().unwrap(),
+        "--tasks",
+        tasks.to_str().unwrap(),
+        "--steps",
+        "1200",
+        "--seed",
+        "3",
+        "--out",
+        dir.to_str().unwrap(),
+    ]);
+    assert!(
+        run.status.success(),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    for f in [
+        "checkpoint.safetensors",
+        "metrics.csv",
+        "curve.png",
+        "report.md",
+    ] {
+        assert!(dir.join(f).exists(), "{f}");
+    }
+    let csv = std::fs::read_to_string(dir.join("metrics.csv")).unwrap();
+    let header = csv.lines().next().unwrap();
+    assert!(header.starts_with("step,epsilon,loss,updates,updates_per_sec,mean_normalized,success_rate,success_ab,normalized_ab"));
+    assert_eq!(
+        csv.lines().count(),
+        1 + 2,
+        "a greedy test every 1,000 steps and at the end"
+    );
+    let ck = dir.join("checkpoint.safetensors");
+    let report = json(&mqmt(&[
+        "eval",
+        "--checkpoint",
+        ck.to_str().unwrap(),
+        "--map",
+        map.to_str().unwrap(),
+        "--tasks",
+        tasks.to_str().unwrap(),
+        "--json",
+    ]));
+    let rows = report["tasks"].as_array().unwrap();
+    assert_eq!(rows.len(), 2);
+    assert_eq!(rows[1]["optimal_steps"], 3);
+    for key in [
+        "name",
+        "formula",
+        "success",
+        "steps",
+        "discounted_return",
+        "optimal_steps",
+        "normalized",
+    ] {
+        assert!(rows[0].get(key).is_some(), "{key}");
+    }
+    let mean = report["mean_normalized"].as_f64().unwrap();
+    assert!((0.0..=1.0).contains(&mean));
+    // A map with other propositions is refused.
+    let other = scratch("other.map", b"XXXXX\nXAczX\nXXXXX\n");
+    let out = mqmt(&[
+        "eval",
+        "--checkpoint",
+        ck.to_str().unwrap(),
+        "--map",
+        other.to_str().unwrap(),
+        "--tasks",
+        tasks.to_str().unwrap(),
+    ]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("are not the checkpoint's"));
+    // A damaged checkpoint is a clear error, not a panic.
+    let broken = scratch(
+        "broken.safetensors",
+        b"\x08\x00\x00\x00\x00\x00\x00\x00{}garbage",
+    );
+    let out = mqmt(&[
+        "eval",
+        "--checkpoint",
+        broken.to_str().unwrap(),
+        "--map",
+        map.to_str().unwrap(),
+        "--tasks",
+        tasks.to_str().unwrap(),
+    ]);
+    assert_eq!(
+        out.status.code(),
+        Some(2),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
+#[test]
+fn train_refuses_bad_settings() {
+    let cfg = scratch("bad.toml", b"steps = 10\nenvs = 0\n");
+    let out = mqmt(&[
+        "train",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--out",
+        "/nonexistent/never",
+    ]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("envs must be at least 1"));
+    let cfg = scratch("typo.toml", b"stepz = 10\n");
+    let out = mqmt(&["train", "--config", cfg.to_str().unwrap()]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("stepz"));
+}

@@ -10,8 +10,9 @@
 //!   (row-major around the agent, the agent's own cell left out; outside
 //!   the grid is wall);
 //! - then, for each proposition in the world's proposition order, five
-//!   numbers: `1 / (1 + d)` where `d` is the path distance (fewest moves)
-//!   to the nearest cell carrying it (0 when there is none reachable), and
+//!   numbers: `γ^d` where `d` is the path distance (fewest moves) to the
+//!   nearest cell carrying it (0 when there is none reachable) — the scale
+//!   the values live on — and
 //!   for each action (up, right, down, left) a flag that it shortens that
 //!   distance.
 //!
@@ -31,7 +32,8 @@ pub const MOVES: [(isize, isize); 4] = [(-1, 0), (0, 1), (1, 0), (0, -1)];
 pub const NUM_ACTIONS: usize = 4;
 
 /// Which observation features a world computes.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
 pub enum Features {
     /// Egocentric walls plus per-proposition path distance and direction
     /// (map-independent meaning).
@@ -198,6 +200,7 @@ impl World {
         match cfg.features {
             Features::Local => {
                 let r = cfg.window as isize;
+                let gamma = cfg.gamma as f32;
                 let window = ((2 * r + 1) * (2 * r + 1) - 1) as usize;
                 self.dim = window + 5 * self.props.len();
                 self.features = vec![0.0; n * self.dim];
@@ -230,7 +233,7 @@ impl World {
                         if d[c] == u32::MAX {
                             continue;
                         }
-                        f[base] = 1.0 / (1.0 + d[c] as f32);
+                        f[base] = gamma.powi(d[c] as i32);
                         for a in 0..NUM_ACTIONS {
                             let next = self.moves[c][a] as usize;
                             f[base + 1 + a] = (d[next] + 1 == d[c]) as u8 as f32;
@@ -420,7 +423,7 @@ mod tests {
         let f = w.obs(w.start());
         // Window (radius 1) around (0,0): the row above and the left column are outside.
         assert_eq!(&f[..8], &[1.0, 1.0, 1.0, 1.0, 0.0, 1.0, 0.0, 0.0]);
-        assert_eq!(f[8], 1.0 / 3.0);
+        assert!((f[8] - 0.81).abs() < 1e-6, "γ^2 with the default γ = 0.9");
         assert_eq!(&f[9..13], &[0.0, 1.0, 0.0, 0.0], "only 'right' gets closer");
     }
 

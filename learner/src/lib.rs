@@ -9,4 +9,4 @@ pub mod update;
 
 pub use encoding::{Encoding, encoding_dim};
 pub use model::{Dims, ModelConfig, QNet};
-pub use update::{Batch, Learner, LearnerConfig, Tables, load_file, save_vars};
+pub use update::{Batch, Learner, LearnerConfig, Tables, context_seq, load_file, save_vars};

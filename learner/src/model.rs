@@ -12,7 +12,7 @@ use serde::{Deserialize, Serialize};
 #[serde(default, deny_unknown_fields)]
 pub struct ModelConfig {
     /// Hidden layer widths of the Q-network's MLP (ReLU between layers).
-    /// Default `[256, 256]`.
+    /// Default `[128, 128]`.
     pub hidden: Vec<usize>,
     /// Transitions of history the context GRU reads (Sec. IV-A, as in
     /// Meta-Q-Learning; zero-padded at an episode's start). 0 turns the
@@ -25,7 +25,7 @@ pub struct ModelConfig {
 impl Default for ModelConfig {
     fn default() -> Self {
         ModelConfig {
-            hidden: vec![256, 256],
+            hidden: vec![128, 128],
             context_len: 8,
             context_dim: 32,
         }

@@ -95,7 +95,7 @@ pub struct Batch {
 
 /// Writes the context sequence that ends just before `slot` (or with it,
 /// when `inclusive`): `len` steps, oldest first, zeros before the episode.
-fn context_seq(
+pub fn context_seq(
     ring: &Ring,
     slot: usize,
     len: usize,

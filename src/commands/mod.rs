@@ -2,9 +2,11 @@
 //! name file and position.
 
 pub mod check;
+pub mod eval;
 pub mod optimal;
 pub mod render;
 pub mod subtasks;
+pub mod train;
 
 use std::fmt;
 

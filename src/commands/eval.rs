@@ -1,0 +1,120 @@
+//! `mqmt eval`: greedy rollouts of a checkpoint from `A`, normalised by the
+//! exact optimum.
+
+use std::path::Path;
+
+use ltl::Arena;
+use mqmt::train::{Setup, TaskResult, evaluate, load_checkpoint};
+use serde::Serialize;
+
+use super::{CliError, CliResult, emit, load_map, load_tasks};
+
+#[derive(clap::Args)]
+pub struct Args {
+    /// A checkpoint written by `mqmt train`.
+    #[arg(long)]
+    checkpoint: String,
+    /// The map to run on (its propositions must be the checkpoint's).
+    #[arg(long)]
+    map: String,
+    /// The tasks to run.
+    #[arg(long)]
+    tasks: String,
+    /// Episodes are capped at this many steps.
+    #[arg(long, default_value_t = 100)]
+    max_steps: u32,
+    /// Print JSON instead of a table.
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Serialize)]
+struct Report {
+    tasks: Vec<TaskResult>,
+    mean_normalized: f64,
+    success_rate: f64,
+}
+
+pub fn run(args: &Args) -> CliResult {
+    if args.max_steps == 0 {
+        return Err(CliError::Input("--max-steps must be at least 1".into()));
+    }
+    let ck = load_checkpoint(Path::new(&args.checkpoint))
+        .map_err(|e| CliError::Input(format!("{e:#}")))?;
+    let map = load_map(&args.map)?;
+    let mut arena = Arena::new();
+    let tasks = load_tasks(&mut arena, &args.tasks)?;
+    let mut on_map: Vec<String> = map.props().to_vec();
+    on_map.sort();
+    let mut layout = ck.props.clone();
+    layout.sort();
+    if on_map != layout {
+        return Err(CliError::Input(format!(
+            "{}: the map's propositions [{}] are not the checkpoint's [{}]",
+            args.map,
+            on_map.join(", "),
+            layout.join(", ")
+        )));
+    }
+    for task in &tasks.tasks {
+        for (name, pos) in task.proposition_positions() {
+            if !ck.props.contains(&name) {
+                return Err(CliError::Input(format!(
+                    "{}:{pos}: proposition '{name}' is not one the checkpoint {} was trained with",
+                    args.tasks, args.checkpoint
+                )));
+            }
+        }
+    }
+    let setup = Setup::new(arena, tasks, map, &ck.props, &ck.config)
+        .map_err(|e| CliError::Input(format!("{e:#}")))?;
+    if setup.dims() != ck.learner.dims() {
+        return Err(CliError::Input(format!(
+            "{}: this map gives {} observation features but the checkpoint expects {} (LPOPL features depend on the map)",
+            args.map,
+            setup.dims().obs,
+            ck.learner.dims().obs
+        )));
+    }
+    let results = evaluate(&setup, &ck.learner, args.max_steps)?;
+    let n = results.len().max(1) as f64;
+    let report = Report {
+        mean_normalized: results.iter().map(|r| r.normalized).sum::<f64>() / n,
+        success_rate: results.iter().filter(|r| r.success).count() as f64 / n,
+        tasks: results,
+    };
+    if args.json {
+        let text = serde_json::to_string_pretty(&report).map_err(anyhow::Error::from)?;
+        return emit(&format!("{text}\n"));
+    }
+    let width = report
+        .tasks
+        .iter()
+        .map(|t| t.name.len())
+        .max()
+        .unwrap_or(4)
+        .max(4);
+    let mut text = format!(
+        "{:<width$}  {:>7}  {:>5}  {:>7}  {:>10}  formula\n",
+        "task", "success", "steps", "optimal", "normalised"
+    );
+    for t in &report.tasks {
+        let show = |x: Option<usize>| x.map_or("-".to_string(), |k| k.to_string());
+        text += &format!(
+            "{:<width$}  {:>7}  {:>5}  {:>7}  {:>10.3}  {}\n",
+            t.name,
+            if t.success { "yes" } else { "no" },
+            show(t.steps),
+            show(t.optimal_steps),
+            t.normalized,
+            t.formula
+        );
+    }
+    text += &format!(
+        "mean normalised reward {:.3}, success {:.0}% (checkpoint trained {} steps)\n",
+        report.mean_normalized,
+        100.0 * report.success_rate,
+        ck.training_steps
+    );
+    emit(&text)
+}

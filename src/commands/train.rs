@@ -1,0 +1,154 @@
+//! `mqmt train`: trains a meta Q-model in process (actor, replay and
+//! learner on one schedule) and writes the checkpoint, metrics, a plot and
+//! a report. With no map or tasks it trains on the paper's home world.
+
+use std::path::{Path, PathBuf};
+
+use actor::GridMap;
+use indicatif::{ProgressBar, ProgressStyle};
+use ltl::{Arena, TaskSet};
+use mqmt::train::{
+    Setup, TrainConfig, checkpoint_metadata, layout, out_paths, train, write_metrics,
+};
+
+use super::{CliError, CliResult, load_map, load_tasks};
+
+/// The paper's 21×21 training home, embedded so `mqmt train` needs no files.
+pub const HOME_MAP: &str = include_str!("../../maps/home-21.map");
+/// The home world's sequential training tasks.
+pub const HOME_TASKS: &str = include_str!("../../tasks/home-sequential-train.ltl");
+
+#[derive(clap::Args)]
+pub struct Args {
+    /// Run actor, replay and learner in this process (the only mode until
+    /// the distributed service lands).
+    #[arg(long)]
+    inprocess: bool,
+    /// The training map (default: the embedded home-21 map).
+    #[arg(long, requires = "tasks")]
+    map: Option<String>,
+    /// The training tasks (default: the embedded home sequential suite).
+    #[arg(long, requires = "map")]
+    tasks: Option<String>,
+    /// A TOML file of settings (see the README); flags override it.
+    #[arg(long)]
+    config: Option<String>,
+    /// Environment steps to train for.
+    #[arg(long)]
+    steps: Option<u64>,
+    /// The seed of everything random.
+    #[arg(long)]
+    seed: Option<u64>,
+    /// Environments stepped together.
+    #[arg(long)]
+    envs: Option<usize>,
+    /// Where to write checkpoint.safetensors, metrics.csv, curve.png and report.md.
+    #[arg(long, default_value = "mqmt-run")]
+    out: String,
+}
+
+pub fn run(args: &Args) -> CliResult {
+    let _ = args.inprocess;
+    let mut cfg = match &args.config {
+        Some(path) => TrainConfig::from_toml(Path::new(path))
+            .map_err(|e| CliError::Input(format!("{e:#}")))?,
+        None => TrainConfig::default(),
+    };
+    if let Some(s) = args.steps {
+        cfg.steps = s;
+    }
+    if let Some(s) = args.seed {
+        cfg.seed = s;
+    }
+    if let Some(e) = args.envs {
+        cfg.envs = e;
+    }
+    cfg.validate()
+        .map_err(|e| CliError::Input(format!("settings: {e}")))?;
+    let mut arena = Arena::new();
+    let (map, tasks, source) = match (&args.map, &args.tasks) {
+        (Some(m), Some(t)) => (
+            load_map(m)?,
+            load_tasks(&mut arena, t)?,
+            format!("{m} with {t}"),
+        ),
+        _ => {
+            let map = GridMap::parse("home-21.map (embedded)", HOME_MAP)
+                .map_err(|e| CliError::Other(e.into()))?;
+            let tasks = TaskSet::parse(
+                &mut arena,
+                "home-sequential-train.ltl (embedded)",
+                HOME_TASKS,
+            )
+            .map_err(|e| CliError::Other(e.into()))?;
+            (
+                map,
+                tasks,
+                "the embedded home-21 map with home-sequential-train".to_string(),
+            )
+        }
+    };
+    let props = layout(&map, &arena, &tasks);
+    let setup = Setup::new(arena, tasks, map, &props, &cfg)
+        .map_err(|e| CliError::Input(format!("{e:#}")))?;
+    if let Some(i) = setup.optimal.iter().position(Option::is_none) {
+        return Err(CliError::Input(format!(
+            "task '{}' cannot be finished on this map",
+            setup.tasks.tasks[i].name
+        )));
+    }
+    let out = PathBuf::from(&args.out);
+    std::fs::create_dir_all(&out)
+        .map_err(|e| CliError::Input(format!("{}: cannot create: {e}", out.display())))?;
+    eprintln!(
+        "training on {source}: {} tasks, {} sub-tasks, {} steps, seed {}",
+        setup.tasks.len(),
+        setup.world.subtasks().count(),
+        cfg.steps,
+        cfg.seed
+    );
+    let bar = ProgressBar::new(cfg.steps);
+    bar.set_style(
+        ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} steps  {msg}")
+            .map_err(anyhow::Error::from)?
+            .progress_chars("=> "),
+    );
+    let trained = train(&setup, &cfg, |m| {
+        bar.set_position(m.step);
+        bar.set_message(format!(
+            "normalised {:.3}  success {:.0}%  loss {:.4}  {:.0} upd/s",
+            m.mean_normalized(),
+            100.0 * m.success_rate(),
+            m.loss,
+            m.updates_per_sec
+        ));
+    })?;
+    bar.finish();
+    let (ck, csv) = out_paths(&out);
+    let meta = checkpoint_metadata(&setup, &cfg, &props, cfg.steps)?;
+    trained
+        .learner
+        .save(&ck, meta)
+        .map_err(anyhow::Error::from)?;
+    let names: Vec<String> = setup.tasks.tasks.iter().map(|t| t.name.clone()).collect();
+    write_metrics(&csv, &names, &trained.metrics)?;
+    let curve = out.join("curve.png");
+    mqmt::report::learning_curve(
+        &trained.metrics,
+        &curve,
+        &format!("MQMT training on {source}"),
+    )?;
+    let report = out.join("report.md");
+    mqmt::report::write_report(&report, &source, &cfg, &setup, &trained.metrics)?;
+    let last = trained.metrics.last();
+    eprintln!(
+        "done: mean normalised reward {:.3}, success {:.0}%; wrote {}, {}, {} and {}",
+        last.map_or(0.0, |m| m.mean_normalized()),
+        100.0 * last.map_or(0.0, |m| m.success_rate()),
+        ck.display(),
+        csv.display(),
+        curve.display(),
+        report.display()
+    );
+    Ok(())
+}

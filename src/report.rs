@@ -1,0 +1,137 @@
+//! A run's plot and report.
+
+use std::io::Write;
+use std::path::Path;
+
+use anyhow::{Context, Result, anyhow};
+use plotters::prelude::*;
+
+use crate::train::{Metrics, Setup, TrainConfig};
+
+/// Plots the greedy tests' mean normalised reward and success rate against
+/// environment steps.
+pub fn learning_curve(rows: &[Metrics], out: &Path, title: &str) -> Result<()> {
+    crate::render::fonts();
+    let err = |e: &dyn std::fmt::Display| anyhow!("drawing {}: {e}", out.display());
+    let root = BitMapBackend::new(out, (900, 520)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| err(&e))?;
+    let max_step = rows.last().map_or(1, |m| m.step).max(1);
+    let mut chart = ChartBuilder::on(&root)
+        .caption(title, ("sans-serif", 20))
+        .margin(16)
+        .x_label_area_size(40)
+        .y_label_area_size(56)
+        .build_cartesian_2d(0u64..max_step, 0.0f64..1.05)
+        .map_err(|e| err(&e))?;
+    chart
+        .configure_mesh()
+        .x_desc("environment steps")
+        .y_desc("greedy test")
+        .label_style(("sans-serif", 14))
+        .draw()
+        .map_err(|e| err(&e))?;
+    let series = [
+        (
+            "mean normalised reward",
+            RGBColor(200, 40, 40),
+            rows.iter()
+                .map(|m| (m.step, m.mean_normalized()))
+                .collect::<Vec<_>>(),
+        ),
+        (
+            "success rate",
+            RGBColor(40, 90, 200),
+            rows.iter().map(|m| (m.step, m.success_rate())).collect(),
+        ),
+    ];
+    for (name, color, points) in series {
+        chart
+            .draw_series(LineSeries::new(points, color.stroke_width(2)))
+            .map_err(|e| err(&e))?
+            .label(name)
+            .legend(move |(x, y)| {
+                PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2))
+            });
+    }
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.9))
+        .border_style(BLACK)
+        .label_font(("sans-serif", 14))
+        .position(SeriesLabelPosition::LowerRight)
+        .draw()
+        .map_err(|e| err(&e))?;
+    root.present()
+        .with_context(|| format!("writing {}", out.display()))?;
+    Ok(())
+}
+
+/// The first test step at which the mean normalised reward reached `level`.
+pub fn first_reaching(rows: &[Metrics], level: f64) -> Option<u64> {
+    rows.iter()
+        .find(|m| m.mean_normalized() >= level)
+        .map(|m| m.step)
+}
+
+/// Writes `report.md`: the run, the final greedy test per task, and when
+/// the mean first passed 0.9 and 0.95.
+pub fn write_report(
+    path: &Path,
+    source: &str,
+    cfg: &TrainConfig,
+    setup: &Setup,
+    rows: &[Metrics],
+) -> Result<()> {
+    let mut f =
+        std::fs::File::create(path).with_context(|| format!("creating {}", path.display()))?;
+    writeln!(f, "# MQMT training run\n")?;
+    writeln!(f, "- world: {source}")?;
+    writeln!(
+        f,
+        "- {} tasks, {} sub-tasks; {} environment steps, seed {}, γ = {}",
+        setup.tasks.len(),
+        setup.world.subtasks().count(),
+        cfg.steps,
+        cfg.seed,
+        cfg.learner.gamma
+    )?;
+    let show = |s: Option<u64>| s.map_or("never".to_string(), |s| format!("{s} steps"));
+    writeln!(
+        f,
+        "- mean normalised reward first ≥ 0.9: {}",
+        show(first_reaching(rows, 0.9))
+    )?;
+    writeln!(
+        f,
+        "- mean normalised reward first ≥ 0.95: {}",
+        show(first_reaching(rows, 0.95))
+    )?;
+    if let Some(last) = rows.last() {
+        writeln!(
+            f,
+            "- final: mean normalised reward {:.3}, success {:.0}%, {:.0} updates/s\n",
+            last.mean_normalized(),
+            100.0 * last.success_rate(),
+            last.updates_per_sec
+        )?;
+        writeln!(
+            f,
+            "| task | formula | success | steps | optimal | normalised |"
+        )?;
+        writeln!(f, "| --- | --- | --- | --- | --- | --- |")?;
+        for r in &last.eval {
+            writeln!(
+                f,
+                "| {} | `{}` | {} | {} | {} | {:.3} |",
+                r.name,
+                r.formula,
+                if r.success { "yes" } else { "no" },
+                r.steps.map_or("-".into(), |s| s.to_string()),
+                r.optimal_steps.map_or("-".into(), |s| s.to_string()),
+                r.normalized
+            )?;
+        }
+    }
+    writeln!(f, "\n![learning curve](curve.png)")?;
+    Ok(())
+}

@@ -1,0 +1,110 @@
+//! The learner against closed-form optimal Q-values: on a corridor, with
+//! every transition in the replay, the simultaneous sub-task update must
+//! bring Q(s, a) for F b within 1e-2 of the shaped optimum.
+
+use actor::{GridMap, NUM_ACTIONS, World, WorldConfig, feature_props};
+use learner::{Dims, Encoding, Learner, LearnerConfig, ModelConfig, Tables};
+use ltl::{Arena, Label, SubtaskId};
+use replay::{Ring, Transition};
+
+#[test]
+fn q_values_on_a_corridor_match_the_closed_form() {
+    let gamma = 0.9f64;
+    // A corridor of five cells; b at the right end.
+    let map = GridMap::parse("corridor", "A...b\n").unwrap();
+    let mut arena = Arena::new();
+    let task = ltl::parse(&mut arena, "F b").unwrap();
+    let props = feature_props(&map, &arena, &[task]);
+    let world = World::new(
+        &map,
+        &mut arena,
+        &[task],
+        &props,
+        &WorldConfig {
+            gamma,
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    let subtasks = world.subtasks();
+    let root = world.roots()[0];
+    let labels: Vec<_> = props
+        .iter()
+        .map(|p| {
+            arena
+                .find_prop(p)
+                .and_then(|q| subtasks.alphabet().id_of(Label::single(q)))
+        })
+        .collect();
+    let encoding = Encoding::new(subtasks, world.shaping(), &labels);
+    let tables = Tables {
+        subtasks,
+        shaping: world.shaping(),
+        encoding: &encoding,
+    };
+
+    // Every (cell, action) transition, each its own one-step episode.
+    let mut ring = Ring::new(1024, world.obs_dim());
+    let mut episode = 0;
+    for _ in 0..8 {
+        for c in 0..world.num_cells() as u32 {
+            for a in 0..NUM_ACTIONS {
+                let next = world.next_cell(c, a);
+                ring.push(&Transition {
+                    obs: world.obs(c),
+                    action: a as u8,
+                    next_obs: world.obs(next),
+                    next_label: world.label(next).0,
+                    reward: 0.0,
+                    terminal: false,
+                    episode,
+                    last: true,
+                });
+                episode += 1;
+            }
+        }
+    }
+    let cfg = LearnerConfig {
+        gamma,
+        lr: 2e-3,
+        batch_size: 64,
+        target_sync: 50,
+        model: ModelConfig {
+            hidden: vec![64, 64],
+            context_len: 0,
+            context_dim: 0,
+        },
+        ..Default::default()
+    };
+    let dims = Dims {
+        obs: world.obs_dim(),
+        enc: encoding.dim(),
+        actions: NUM_ACTIONS,
+    };
+    let mut learner = Learner::new(dims, cfg, 11).unwrap();
+    for _ in 0..6000 {
+        learner.update(&ring, &tables).unwrap();
+    }
+
+    // Closed form: from a cell d moves from b, Q*(s, a) = γ^(k-1) where k is
+    // 1 + the distance after the move (1 when the move lands on b). With
+    // potentials Ω(F b) = -v*(F b) = -1 the shaped optimum is Q* - Ω = Q* + 1.
+    let b_col = 4i64;
+    let omega = world.shaping().potential(root);
+    assert!((omega + 1.0).abs() < 1e-12);
+    let mut worst = 0.0f64;
+    for c in 0..world.num_cells() as u32 {
+        let mut x = world.obs(c).to_vec();
+        x.extend_from_slice(encoding.row(root));
+        let q = learner.q_values(&x, 1, &[]).unwrap();
+        for (a, &qa) in q.iter().enumerate() {
+            let next = world.next_cell(c, a);
+            let d_next = (b_col - world.row_col(next).1 as i64).unsigned_abs() as i32;
+            let q_star = gamma.powi(d_next);
+            let want = q_star - omega;
+            worst = worst.max((qa as f64 - want).abs());
+        }
+    }
+    assert!(subtasks.step(root, world.label(4)) == SubtaskId::TRUE);
+    assert!(worst < 1e-2, "largest error {worst}");
+}
