@@ -265,6 +265,30 @@ impl Inputs {
     }
 }
 
+/// Stores environment `i`'s step from `out` in `ring`; returns its sequence
+/// number and whether it ended the episode.
+fn push_step(
+    ring: &mut Ring,
+    world: &World,
+    out: &Steps,
+    action: u8,
+    i: usize,
+    episode: u64,
+) -> (u64, bool) {
+    let end = out.done[i] || out.truncated[i];
+    let seq = ring.push(&Transition {
+        obs: world.obs(out.cell[i]),
+        action,
+        next_obs: world.obs(out.next_cell[i]),
+        next_label: out.label[i].0,
+        reward: out.shaped[i],
+        terminal: false,
+        episode,
+        last: end,
+    });
+    (seq, end)
+}
+
 fn argmax(q: &[f32]) -> usize {
     q.iter()
         .enumerate()
@@ -320,17 +344,7 @@ pub fn evaluate(setup: &Setup, learner: &Learner, max_steps: u32) -> Result<Vec<
             if finished[i].is_some() {
                 continue;
             }
-            let end = out.done[i] || out.truncated[i];
-            let seq = ring.push(&Transition {
-                obs: setup.world.obs(out.cell[i]),
-                action: actions[i],
-                next_obs: setup.world.obs(out.next_cell[i]),
-                next_label: out.label[i].0,
-                reward: out.shaped[i],
-                terminal: false,
-                episode: i as u64,
-                last: end,
-            });
+            let (seq, end) = push_step(&mut ring, &setup.world, &out, actions[i], i, i as u64);
             last[i] = Some(seq);
             if end {
                 finished[i] = Some((out.next_subtask[i] == SubtaskId::TRUE, t));
@@ -496,17 +510,7 @@ pub fn train(
             .collect();
         envs.step(&setup.world, &actions, &mut out);
         for i in 0..n {
-            let end = out.done[i] || out.truncated[i];
-            let seq = ring.push(&Transition {
-                obs: setup.world.obs(out.cell[i]),
-                action: actions[i],
-                next_obs: setup.world.obs(out.next_cell[i]),
-                next_label: out.label[i].0,
-                reward: out.shaped[i],
-                terminal: false,
-                episode: episode[i],
-                last: end,
-            });
+            let (seq, end) = push_step(&mut ring, &setup.world, &out, actions[i], i, episode[i]);
             last[i] = Some(seq);
             if end {
                 last[i] = None;

@@ -7,7 +7,7 @@ use ltl::Arena;
 use mqmt::train::{Setup, TaskResult, evaluate, load_checkpoint};
 use serde::Serialize;
 
-use super::{CliError, CliResult, emit, load_map, load_tasks};
+use super::{CliError, CliResult, emit, emit_json, load_map, load_tasks, name_width};
 
 #[derive(clap::Args)]
 pub struct Args {
@@ -84,16 +84,9 @@ pub fn run(args: &Args) -> CliResult {
         tasks: results,
     };
     if args.json {
-        let text = serde_json::to_string_pretty(&report).map_err(anyhow::Error::from)?;
-        return emit(&format!("{text}\n"));
+        return emit_json(&report);
     }
-    let width = report
-        .tasks
-        .iter()
-        .map(|t| t.name.len())
-        .max()
-        .unwrap_or(4)
-        .max(4);
+    let width = name_width(report.tasks.iter().map(|t| t.name.as_str()), 4);
     let mut text = format!(
         "{:<width$}  {:>7}  {:>5}  {:>7}  {:>10}  formula\n",
         "task", "success", "steps", "optimal", "normalised"

@@ -65,6 +65,17 @@ fn read(path: &str) -> Result<Vec<u8>, CliError> {
     std::fs::read(path).map_err(|e| CliError::Input(format!("{path}: cannot read: {e}")))
 }
 
+/// Writes a report as pretty JSON.
+pub fn emit_json(report: &impl serde::Serialize) -> CliResult {
+    let text = serde_json::to_string_pretty(report).map_err(anyhow::Error::from)?;
+    emit(&format!("{text}\n"))
+}
+
+/// The width of a name column: the longest name, at least `min`.
+pub fn name_width<'a>(names: impl Iterator<Item = &'a str>, min: usize) -> usize {
+    names.map(str::len).max().unwrap_or(0).max(min)
+}
+
 /// Refuses a discount outside (0, 1).
 pub fn check_gamma(gamma: f64) -> CliResult {
     if gamma > 0.0 && gamma < 1.0 {

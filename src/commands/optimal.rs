@@ -5,7 +5,7 @@ use actor::{World, WorldConfig, feature_props, optimum};
 use ltl::{Arena, print};
 use serde::Serialize;
 
-use super::{CliError, CliResult, check_gamma, emit, load_map, load_tasks};
+use super::{CliError, CliResult, check_gamma, emit, emit_json, load_map, load_tasks, name_width};
 
 #[derive(clap::Args)]
 pub struct Args {
@@ -78,16 +78,9 @@ pub fn run(args: &Args) -> CliResult {
             .collect(),
     };
     if args.json {
-        let text = serde_json::to_string_pretty(&report).map_err(anyhow::Error::from)?;
-        return emit(&format!("{text}\n"));
+        return emit_json(&report);
     }
-    let width = report
-        .tasks
-        .iter()
-        .map(|t| t.name.len())
-        .max()
-        .unwrap_or(4)
-        .max(4);
+    let width = name_width(report.tasks.iter().map(|t| t.name.as_str()), 4);
     let mut text = format!(
         "{:<width$}  {:>5}  {:>8}  formula\n",
         "task", "steps", "return"

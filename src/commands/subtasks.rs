@@ -3,7 +3,10 @@
 use ltl::{Arena, DEFAULT_MAX_FORMULAS, Shaping, SubtaskId, Subtasks, print};
 use serde::Serialize;
 
-use super::{AlphabetKind, CliError, CliResult, alphabet, check_gamma, emit, load_map, load_tasks};
+use super::{
+    AlphabetKind, CliError, CliResult, alphabet, check_gamma, emit, emit_json, load_map,
+    load_tasks, name_width,
+};
 
 #[derive(clap::Args)]
 pub struct Args {
@@ -96,8 +99,7 @@ pub fn run(args: &Args) -> CliResult {
             .collect(),
     };
     if args.json {
-        let text = serde_json::to_string_pretty(&report).map_err(anyhow::Error::from)?;
-        return emit(&format!("{text}\n"));
+        return emit_json(&report);
     }
     let mut text = format!(
         "{} sub-tasks over {} labels (γ = {}), not counting true and false\n",
@@ -110,7 +112,7 @@ pub fn run(args: &Args) -> CliResult {
         text += &format!("{:>5}  {:>9.6}  {}\n", row.id, row.value, row.formula);
     }
     text += "\ntasks:\n";
-    let width = report.tasks.iter().map(|t| t.name.len()).max().unwrap_or(0);
+    let width = name_width(report.tasks.iter().map(|t| t.name.as_str()), 0);
     for t in &report.tasks {
         let id = t.subtask.to_string();
         text += &format!(

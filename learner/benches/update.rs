@@ -1,0 +1,151 @@
+//! Learner speed: one simultaneous sub-task double-DQN update on a full
+//! ring, for the default network (2×128, context 8) on the home world's
+//! shapes (64 features, 21 sub-tasks) and LPOPL's (3×64, no context, 27
+//! sub-tasks), next to a plain f32 matrix multiply of the first hidden
+//! layer's shape. Achieved GFLOP/s is printed from the layer shapes
+//! (forward = 2·rows·in·out per layer; backward counted as twice forward).
+
+#![allow(missing_docs)]
+
+use std::hint::black_box;
+use std::time::Instant;
+
+use candle_core::{Device, Tensor};
+use criterion::{Criterion, criterion_group, criterion_main};
+use learner::{Dims, Encoding, Learner, LearnerConfig, ModelConfig, Tables, encoding_dim};
+use ltl::{Alphabet, Arena, Label, Shaping, Subtasks};
+use replay::{Ring, Transition};
+
+struct Case {
+    name: &'static str,
+    obs: usize,
+    tasks: &'static str,
+    model: ModelConfig,
+}
+
+fn flops_per_update(dims: Dims, model: &ModelConfig, rows: usize, transitions: usize) -> f64 {
+    let z = if model.has_context() {
+        model.context_dim
+    } else {
+        0
+    };
+    let mut width = dims.obs + dims.enc + z;
+    let mut mlp = 0.0;
+    for &h in model.hidden.iter().chain(std::iter::once(&dims.actions)) {
+        mlp += 2.0 * (width * h) as f64;
+        width = h;
+    }
+    // Online forward+backward on s (3×), online and target forwards on s'.
+    let mut total = mlp * rows as f64 * 5.0;
+    if model.has_context() {
+        let gru =
+            2.0 * 3.0 * ((dims.context_step() + model.context_dim) * model.context_dim) as f64;
+        // Context for s (forward+backward) and s' (online and target).
+        total += gru * (model.context_len * transitions) as f64 * 5.0;
+    }
+    total
+}
+
+fn bench(c: &mut Criterion) {
+    let cases = [
+        Case {
+            name: "default_home",
+            obs: 64,
+            tasks: include_str!("../../tasks/home-sequential-train.ltl"),
+            model: ModelConfig::default(),
+        },
+        Case {
+            name: "lpopl_3x64",
+            obs: 64,
+            tasks: include_str!("../../data/lpopl-craft/sequence.ltl"),
+            model: ModelConfig {
+                hidden: vec![64, 64, 64],
+                context_len: 0,
+                context_dim: 0,
+            },
+        },
+    ];
+    for case in cases {
+        let mut arena = Arena::new();
+        let set = ltl::TaskSet::parse(&mut arena, "t", case.tasks).unwrap();
+        let props: Vec<_> = arena.props().collect();
+        let alphabet = Alphabet::singletons(props.clone());
+        let st = Subtasks::build(&mut arena, &set.formulas(), &alphabet, 10_000).unwrap();
+        let sh = Shaping::new(&st, 0.9);
+        let labels: Vec<_> = props
+            .iter()
+            .map(|&p| alphabet.id_of(Label::single(p)))
+            .collect();
+        let enc = Encoding::new(&st, &sh, &labels);
+        assert_eq!(enc.dim(), encoding_dim(props.len()));
+        let tables = Tables {
+            subtasks: &st,
+            shaping: &sh,
+            encoding: &enc,
+        };
+        let mut ring = Ring::new(4096, case.obs);
+        for i in 0..4096u64 {
+            let obs: Vec<f32> = (0..case.obs)
+                .map(|k| ((i as usize * 31 + k) % 17) as f32 / 17.0)
+                .collect();
+            ring.push(&Transition {
+                obs: &obs,
+                action: (i % 4) as u8,
+                next_obs: &obs,
+                next_label: (i % alphabet.len() as u64) as u16,
+                reward: 0.0,
+                terminal: false,
+                episode: i / 50,
+                last: i % 50 == 49,
+            });
+        }
+        let dims = Dims {
+            obs: case.obs,
+            enc: enc.dim(),
+            actions: 4,
+        };
+        let cfg = LearnerConfig {
+            model: case.model.clone(),
+            ..Default::default()
+        };
+        let mut learner = Learner::new(dims, cfg, 1).unwrap();
+        let rows = 32 * st.count();
+        let flops = flops_per_update(dims, &case.model, rows, 32);
+        c.bench_function(&format!("update/{}", case.name), |b| {
+            b.iter(|| black_box(learner.update(&ring, &tables).unwrap()))
+        });
+        // A direct timing for the GFLOP/s line.
+        let n = 200;
+        let t = Instant::now();
+        for _ in 0..n {
+            learner.update(&ring, &tables).unwrap();
+        }
+        let per = t.elapsed().as_secs_f64() / n as f64;
+        // sgemm of the first layer's shape: rows × in → hidden.
+        let z = if case.model.has_context() {
+            case.model.context_dim
+        } else {
+            0
+        };
+        let (k, m) = (dims.obs + dims.enc + z, case.model.hidden[0]);
+        let a = Tensor::ones((rows, k), candle_core::DType::F32, &Device::Cpu).unwrap();
+        let w = Tensor::ones((k, m), candle_core::DType::F32, &Device::Cpu).unwrap();
+        let t = Instant::now();
+        for _ in 0..n {
+            black_box(a.matmul(&w).unwrap());
+        }
+        let gemm = t.elapsed().as_secs_f64() / n as f64;
+        println!(
+            "{}: {} rows, {:.2} ms/update = {:.0} updates/s, {:.2} GFLOP/s; sgemm {rows}×{k}×{m}: {:.2} GFLOP/s",
+            case.name,
+            rows,
+            per * 1e3,
+            1.0 / per,
+            flops / per / 1e9,
+            2.0 * (rows * k * m) as f64 / gemm / 1e9
+        );
+    }
+}
+
+criterion_group!(benches, bench);
+criterion_main!(benches);
