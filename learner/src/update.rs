@@ -3,7 +3,7 @@
 //!
 //! Every sampled transition (s, a, s', L(s')) updates every sub-task φ̃ (or
 //! a random subset) as if it were the one being solved: φ̃' =
-//! table[φ̃][L(s')], R̃ from eq. 2, and the target
+//! table\[φ̃\]\[L(s')\], R̃ from eq. 2, and the target
 //! y = R̃ + γ Q_φ̃'(s', argmax_a' Q_φ̃'(s', a', z'; θ), z'; θ⁻), or y = R̃
 //! when φ̃' is true or false or s' is a dead end. All (transition,
 //! sub-task) pairs go through one batched forward.
