@@ -384,6 +384,39 @@ pub fn evaluate(setup: &Setup, learner: &Learner, max_steps: u32) -> Result<Vec<
         .collect())
 }
 
+/// The cells the greedy policy visits on task `task` from `A`, up to
+/// `max_steps` moves, and whether it finished the task.
+pub fn greedy_path(
+    setup: &Setup,
+    learner: &Learner,
+    task: usize,
+    max_steps: u32,
+) -> Result<(Vec<u32>, bool)> {
+    let cfg = EnvConfig {
+        slip: 0.0,
+        max_steps,
+        random_start: false,
+    };
+    let mut envs = Envs::new(&setup.world, 1, task, 0, cfg);
+    let h = learner.config().model.context_len;
+    let mut ring = Ring::new(max_steps as usize + 1, setup.world.obs_dim());
+    let mut last = [None];
+    let (mut inputs, mut out) = (Inputs::default(), Steps::default());
+    let mut path = vec![envs.cells()[0]];
+    loop {
+        inputs.fill(setup, &envs, &last, &ring, h);
+        let q = learner.q_values(&inputs.x, 1, &inputs.ctx)?;
+        let action = argmax(&q) as u8;
+        envs.step(&setup.world, &[action], &mut out);
+        let (seq, end) = push_step(&mut ring, &setup.world, &out, action, 0, 0);
+        last[0] = Some(seq);
+        path.push(out.next_cell[0]);
+        if end {
+            return Ok((path, out.next_subtask[0] == SubtaskId::TRUE));
+        }
+    }
+}
+
 /// LPOPL's curriculum: round-robin over the tasks, leaving one once its
 /// training success rate passes p_succ after a minimum of steps, or after a
 /// maximum.

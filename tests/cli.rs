@@ -377,6 +377,27 @@ fn train_writes_a_checkpoint_that_eval_reads() {
     }
     let mean = report["mean_normalized"].as_f64().unwrap();
     assert!((0.0..=1.0).contains(&mean));
+    // The policy's path can be drawn.
+    let png = dir.join("policy.png");
+    let out = mqmt(&[
+        "render",
+        "--map",
+        map.to_str().unwrap(),
+        "--tasks",
+        tasks.to_str().unwrap(),
+        "--task",
+        "ab",
+        "--checkpoint",
+        ck.to_str().unwrap(),
+        "--out",
+        png.to_str().unwrap(),
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(image::open(&png).is_ok());
     // A map with other propositions is refused.
     let other = scratch("other.map", b"XXXXX\nXAczX\nXXXXX\n");
     let out = mqmt(&[

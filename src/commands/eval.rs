@@ -4,7 +4,7 @@
 use std::path::Path;
 
 use ltl::Arena;
-use mqmt::train::{Setup, TaskResult, evaluate, load_checkpoint};
+use mqmt::train::{Checkpoint, Setup, TaskResult, evaluate, load_checkpoint};
 use serde::Serialize;
 
 use super::{CliError, CliResult, emit, emit_json, load_map, load_tasks, name_width};
@@ -39,43 +39,7 @@ pub fn run(args: &Args) -> CliResult {
     if args.max_steps == 0 {
         return Err(CliError::Input("--max-steps must be at least 1".into()));
     }
-    let ck = load_checkpoint(Path::new(&args.checkpoint))
-        .map_err(|e| CliError::Input(format!("{e:#}")))?;
-    let map = load_map(&args.map)?;
-    let mut arena = Arena::new();
-    let tasks = load_tasks(&mut arena, &args.tasks)?;
-    let mut on_map: Vec<String> = map.props().to_vec();
-    on_map.sort();
-    let mut layout = ck.props.clone();
-    layout.sort();
-    if on_map != layout {
-        return Err(CliError::Input(format!(
-            "{}: the map's propositions [{}] are not the checkpoint's [{}]",
-            args.map,
-            on_map.join(", "),
-            layout.join(", ")
-        )));
-    }
-    for task in &tasks.tasks {
-        for (name, pos) in task.proposition_positions() {
-            if !ck.props.contains(&name) {
-                return Err(CliError::Input(format!(
-                    "{}:{pos}: proposition '{name}' is not one the checkpoint {} was trained with",
-                    args.tasks, args.checkpoint
-                )));
-            }
-        }
-    }
-    let setup = Setup::new(arena, tasks, map, &ck.props, &ck.config)
-        .map_err(|e| CliError::Input(format!("{e:#}")))?;
-    if setup.dims() != ck.learner.dims() {
-        return Err(CliError::Input(format!(
-            "{}: this map gives {} observation features but the checkpoint expects {} (LPOPL features depend on the map)",
-            args.map,
-            setup.dims().obs,
-            ck.learner.dims().obs
-        )));
-    }
+    let (setup, ck) = setup_for_checkpoint(&args.checkpoint, &args.map, &args.tasks)?;
     let results = evaluate(&setup, &ck.learner, args.max_steps)?;
     let n = results.len().max(1) as f64;
     let report = Report {
@@ -110,4 +74,52 @@ pub fn run(args: &Args) -> CliResult {
         ck.training_steps
     );
     emit(&text)
+}
+
+/// Loads a checkpoint and builds the world of `map_path` and `tasks_path`
+/// for it, refusing a map or tasks whose propositions are not the
+/// checkpoint's, or features of another size.
+pub fn setup_for_checkpoint(
+    checkpoint: &str,
+    map_path: &str,
+    tasks_path: &str,
+) -> Result<(Setup, Checkpoint), CliError> {
+    let ck =
+        load_checkpoint(Path::new(checkpoint)).map_err(|e| CliError::Input(format!("{e:#}")))?;
+    let map = load_map(map_path)?;
+    let mut arena = Arena::new();
+    let tasks = load_tasks(&mut arena, tasks_path)?;
+    let mut on_map: Vec<String> = map.props().to_vec();
+    on_map.sort();
+    let mut layout = ck.props.clone();
+    layout.sort();
+    if on_map != layout {
+        return Err(CliError::Input(format!(
+            "{}: the map's propositions [{}] are not the checkpoint's [{}]",
+            map_path,
+            on_map.join(", "),
+            layout.join(", ")
+        )));
+    }
+    for task in &tasks.tasks {
+        for (name, pos) in task.proposition_positions() {
+            if !ck.props.contains(&name) {
+                return Err(CliError::Input(format!(
+                    "{}:{pos}: proposition '{name}' is not one the checkpoint {} was trained with",
+                    tasks_path, checkpoint
+                )));
+            }
+        }
+    }
+    let setup = Setup::new(arena, tasks, map, &ck.props, &ck.config)
+        .map_err(|e| CliError::Input(format!("{e:#}")))?;
+    if setup.dims() != ck.learner.dims() {
+        return Err(CliError::Input(format!(
+            "{}: this map gives {} observation features but the checkpoint expects {} (LPOPL features depend on the map)",
+            map_path,
+            setup.dims().obs,
+            ck.learner.dims().obs
+        )));
+    }
+    Ok((setup, ck))
 }

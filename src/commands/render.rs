@@ -5,6 +5,7 @@ use std::path::Path;
 
 use actor::optimum;
 use mqmt::render::{Overlay, render};
+use mqmt::train::greedy_path;
 
 use super::optimal::world;
 use super::{CliError, CliResult, load_map};
@@ -20,6 +21,13 @@ pub struct Args {
     /// The task (by name) whose path to draw.
     #[arg(long, requires = "tasks")]
     task: Option<String>,
+    /// Draw the path this trained model takes (greedy, from A) instead of
+    /// the optimal one.
+    #[arg(long, requires = "task")]
+    checkpoint: Option<String>,
+    /// The most moves of a policy's path.
+    #[arg(long, default_value_t = 100)]
+    max_steps: u32,
     /// The PNG to write.
     #[arg(long)]
     out: String,
@@ -46,6 +54,22 @@ pub fn run(args: &Args) -> CliResult {
                 )));
             };
             let formula = ltl::print(&arena, set.tasks[index].formula);
+            if let Some(ck) = &args.checkpoint {
+                let (setup, ck) = super::eval::setup_for_checkpoint(ck, &args.map, tasks)?;
+                let (cells, success) =
+                    greedy_path(&setup, &ck.learner, index, args.max_steps.max(1))?;
+                let outcome = if success { "done" } else { "not done" };
+                let overlay = Overlay {
+                    caption: format!("{name}: {} steps, {outcome} (policy)", cells.len() - 1),
+                    cells: cells.iter().map(|&c| setup.world.row_col(c)).collect(),
+                };
+                return draw(
+                    &setup.map,
+                    &format!("{map_name} — {name}: {formula}"),
+                    Some(&overlay),
+                    &args.out,
+                );
+            }
             let best = optimum(&world, index, world.start()).ok_or_else(|| {
                 CliError::Input(format!(
                     "{tasks}:{}: task '{name}' ({formula}) cannot be finished on {}",
@@ -64,6 +88,10 @@ pub fn run(args: &Args) -> CliResult {
         }
         _ => (load_map(&args.map)?, map_name, None),
     };
-    render(&map, &title, overlay.as_ref(), Path::new(&args.out))?;
+    draw(&map, &title, overlay.as_ref(), &args.out)
+}
+
+fn draw(map: &actor::GridMap, title: &str, overlay: Option<&Overlay>, out: &str) -> CliResult {
+    render(map, title, overlay, Path::new(out))?;
     Ok(())
 }
