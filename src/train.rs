@@ -13,7 +13,7 @@ use actor::{
 };
 use anyhow::{Context, Result, anyhow};
 use learner::{Dims, Encoding, Learner, LearnerConfig, Tables, context_seq};
-use ltl::{Arena, Label, LabelId, SubtaskId, TaskSet};
+use ltl::{Arena, SubtaskId, TaskSet};
 use rand::{RngExt, SeedableRng};
 use replay::{Ring, Transition};
 use serde::{Deserialize, Serialize};
@@ -188,15 +188,7 @@ impl Setup {
             ..Default::default()
         };
         let world = World::new(&map, &mut arena, &formulas, props, &wcfg)?;
-        let labels: Vec<Option<LabelId>> = props
-            .iter()
-            .map(|p| {
-                arena
-                    .find_prop(p)
-                    .and_then(|q| world.subtasks().alphabet().id_of(Label::single(q)))
-            })
-            .collect();
-        let encoding = Encoding::new(world.subtasks(), world.shaping(), &labels);
+        let encoding = Encoding::for_props(world.subtasks(), world.shaping(), &arena, props);
         let optimal = (0..formulas.len())
             .map(|i| optimum(&world, i, world.start()).map(|o| o.steps))
             .collect();

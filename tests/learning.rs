@@ -4,7 +4,7 @@
 
 use actor::{GridMap, NUM_ACTIONS, World, WorldConfig, feature_props};
 use learner::{Dims, Encoding, Learner, LearnerConfig, ModelConfig, Tables};
-use ltl::{Arena, Label, SubtaskId};
+use ltl::{Arena, SubtaskId};
 use replay::{Ring, Transition};
 
 #[test]
@@ -28,15 +28,7 @@ fn q_values_on_a_corridor_match_the_closed_form() {
     .unwrap();
     let subtasks = world.subtasks();
     let root = world.roots()[0];
-    let labels: Vec<_> = props
-        .iter()
-        .map(|p| {
-            arena
-                .find_prop(p)
-                .and_then(|q| subtasks.alphabet().id_of(Label::single(q)))
-        })
-        .collect();
-    let encoding = Encoding::new(subtasks, world.shaping(), &labels);
+    let encoding = Encoding::for_props(subtasks, world.shaping(), &arena, &props);
     let tables = Tables {
         subtasks,
         shaping: world.shaping(),

@@ -13,7 +13,7 @@
 //! the next goal and the one after it. A proposition the map does not carry
 //! leaves φ where it is.
 
-use ltl::{LabelId, Shaping, SubtaskId, Subtasks};
+use ltl::{Arena, Label, LabelId, Shaping, SubtaskId, Subtasks};
 
 /// Encodings for every class of a sub-task set, as rows of a flat table.
 #[derive(Clone, Debug, PartialEq)]
@@ -63,6 +63,26 @@ impl Encoding {
         Encoding { dim, rows }
     }
 
+    /// Encodes every class for the feature layout's proposition `names`
+    /// (each found in `arena` and as a single-proposition label of the
+    /// table's alphabet, or absent from the map).
+    pub fn for_props(
+        subtasks: &Subtasks,
+        shaping: &Shaping,
+        arena: &Arena,
+        names: &[String],
+    ) -> Encoding {
+        let labels: Vec<Option<LabelId>> = names
+            .iter()
+            .map(|p| {
+                arena
+                    .find_prop(p)
+                    .and_then(|q| subtasks.alphabet().id_of(Label::single(q)))
+            })
+            .collect();
+        Encoding::new(subtasks, shaping, &labels)
+    }
+
     /// The encoding length.
     pub fn dim(&self) -> usize {
         self.dim
@@ -77,7 +97,7 @@ impl Encoding {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use ltl::{Alphabet, Arena, Label};
+    use ltl::Alphabet;
 
     #[test]
     fn a_sequence_points_at_its_next_two_goals() {

@@ -1,28 +1,25 @@
 //! `mqmt check`: validates a task file.
 
-use ltl::{Arena, DEFAULT_MAX_FORMULAS, SubtaskId, Subtasks, print};
+use ltl::{SubtaskId, print};
 
-use super::{AlphabetKind, CliError, CliResult, alphabet, emit, load_map, load_tasks};
+use super::{AlphabetKind, CliError, CliResult, Loaded, TaskArgs, emit};
 
 #[derive(clap::Args)]
 pub struct Args {
-    /// The task file: one `name: formula` per line.
-    #[arg(long)]
-    tasks: String,
-    /// A map: also check that every proposition appears on it and every
-    /// task can be finished there.
-    #[arg(long)]
-    map: Option<String>,
-    /// The labels a step can carry, when no map is given.
-    #[arg(long, value_enum, default_value_t)]
-    alphabet: AlphabetKind,
+    #[command(flatten)]
+    input: TaskArgs,
 }
 
 pub fn run(args: &Args) -> CliResult {
-    let mut arena = Arena::new();
-    let set = load_tasks(&mut arena, &args.tasks)?;
+    let args = &args.input;
+    let Loaded {
+        arena,
+        set,
+        map,
+        subtasks,
+        ..
+    } = args.load()?;
     let mut problems = Vec::new();
-    let map = args.map.as_deref().map(load_map).transpose()?;
     if let (Some(path), Some(map)) = (&args.map, &map) {
         for task in &set.tasks {
             for (name, pos) in task.proposition_positions() {
@@ -35,16 +32,11 @@ pub fn run(args: &Args) -> CliResult {
             }
         }
     }
-    let map_ref = args.map.as_deref().zip(map.as_ref());
-    let alphabet = alphabet(&mut arena, map_ref, args.alphabet)?;
-    let subtasks = Subtasks::build(&mut arena, &set.formulas(), &alphabet, DEFAULT_MAX_FORMULAS)
-        .map_err(|e| CliError::Input(format!("{}: {e}", args.tasks)))?;
-    let place = args
-        .map
-        .as_deref()
-        .map_or("when a step carries the labels chosen".to_string(), |m| {
-            format!("on the map {m}")
-        });
+    let place = match (&args.map, args.alphabet) {
+        (Some(m), _) => format!("on the map {m}"),
+        (None, AlphabetKind::Singletons) => "when each step carries at most one proposition, as on a grid map (--alphabet powerset allows several)".to_string(),
+        (None, AlphabetKind::Powerset) => "on any sequence of labels".to_string(),
+    };
     for (task, &root) in set.tasks.iter().zip(subtasks.roots()) {
         let formula = print(&arena, task.formula);
         let col = task.offset

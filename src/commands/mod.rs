@@ -102,6 +102,58 @@ pub fn load_map(path: &str) -> Result<GridMap, CliError> {
     GridMap::parse_bytes(path, &bytes).map_err(|e| CliError::Input(e.to_string()))
 }
 
+/// A task file, optionally on a map: what `check` and `subtasks` read.
+#[derive(clap::Args)]
+pub struct TaskArgs {
+    /// The task file: one `name: formula` per line.
+    #[arg(long)]
+    pub tasks: String,
+    /// A map: its cells' labels make the alphabet (and `check` also checks
+    /// that every proposition appears on it and every task can be finished).
+    #[arg(long)]
+    pub map: Option<String>,
+    /// The labels a step can carry, when no map is given.
+    #[arg(long, value_enum, default_value_t)]
+    pub alphabet: AlphabetKind,
+}
+
+/// A task file read with its map, alphabet and extended sub-task set.
+pub struct Loaded {
+    pub arena: Arena,
+    pub set: TaskSet,
+    pub map: Option<GridMap>,
+    pub alphabet: Alphabet,
+    pub subtasks: ltl::Subtasks,
+}
+
+impl TaskArgs {
+    /// Reads the files and builds the sub-task set, with errors for the user.
+    pub fn load(&self) -> Result<Loaded, CliError> {
+        let mut arena = Arena::new();
+        let set = load_tasks(&mut arena, &self.tasks)?;
+        let map = self.map.as_deref().map(load_map).transpose()?;
+        let alphabet = alphabet(
+            &mut arena,
+            self.map.as_deref().zip(map.as_ref()),
+            self.alphabet,
+        )?;
+        let subtasks = ltl::Subtasks::build(
+            &mut arena,
+            &set.formulas(),
+            &alphabet,
+            ltl::DEFAULT_MAX_FORMULAS,
+        )
+        .map_err(|e| CliError::Input(format!("{}: {e}", self.tasks)))?;
+        Ok(Loaded {
+            arena,
+            set,
+            map,
+            alphabet,
+            subtasks,
+        })
+    }
+}
+
 /// Which labels a step can carry when no map says.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, clap::ValueEnum)]
 pub enum AlphabetKind {

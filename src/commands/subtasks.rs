@@ -1,24 +1,14 @@
 //! `mqmt subtasks`: prints the extended set Φ̃ with each sub-task's v*.
 
-use ltl::{Arena, DEFAULT_MAX_FORMULAS, Shaping, SubtaskId, Subtasks, print};
+use ltl::{Shaping, SubtaskId, print};
 use serde::Serialize;
 
-use super::{
-    AlphabetKind, CliError, CliResult, alphabet, check_gamma, emit, emit_json, load_map,
-    load_tasks, name_width,
-};
+use super::{CliResult, Loaded, TaskArgs, check_gamma, emit, emit_json, name_width};
 
 #[derive(clap::Args)]
 pub struct Args {
-    /// The task file: one `name: formula` per line.
-    #[arg(long)]
-    tasks: String,
-    /// A map whose cells' labels make the alphabet (otherwise --alphabet).
-    #[arg(long)]
-    map: Option<String>,
-    /// The labels a step can carry, when no map is given.
-    #[arg(long, value_enum, default_value_t)]
-    alphabet: AlphabetKind,
+    #[command(flatten)]
+    input: TaskArgs,
     /// The discount for Alg. 1's value iteration.
     #[arg(long, default_value_t = 0.9)]
     gamma: f64,
@@ -61,16 +51,13 @@ fn id_json(s: SubtaskId) -> serde_json::Value {
 
 pub fn run(args: &Args) -> CliResult {
     check_gamma(args.gamma)?;
-    let mut arena = Arena::new();
-    let set = load_tasks(&mut arena, &args.tasks)?;
-    let map = args.map.as_deref().map(load_map).transpose()?;
-    let alphabet = alphabet(
-        &mut arena,
-        args.map.as_deref().zip(map.as_ref()),
-        args.alphabet,
-    )?;
-    let subtasks = Subtasks::build(&mut arena, &set.formulas(), &alphabet, DEFAULT_MAX_FORMULAS)
-        .map_err(|e| CliError::Input(format!("{}: {e}", args.tasks)))?;
+    let Loaded {
+        arena,
+        set,
+        alphabet,
+        subtasks,
+        ..
+    } = args.input.load()?;
     let shaping = Shaping::new(&subtasks, args.gamma);
     let report = Report {
         count: subtasks.count(),
