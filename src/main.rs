@@ -30,6 +30,8 @@ enum Command {
     Train(commands::train::Args),
     /// Greedy rollouts of a checkpoint, normalised by the exact optimum.
     Eval(commands::eval::Args),
+    /// LPOPL's benchmark protocol on its craft maps: percentile curves and a summary.
+    Lpopl(commands::lpopl::Args),
 }
 
 fn main() -> ExitCode {
@@ -41,6 +43,7 @@ fn main() -> ExitCode {
         Command::Render(args) => commands::render::run(&args),
         Command::Train(args) => commands::train::run(&args),
         Command::Eval(args) => commands::eval::run(&args),
+        Command::Lpopl(args) => commands::lpopl::run(&args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

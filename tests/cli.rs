@@ -450,3 +450,46 @@ fn train_refuses_bad_settings() {
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("stepz"));
 }
+
+#[test]
+fn the_lpopl_protocol_writes_percentile_curves() {
+    let dir = std::env::temp_dir().join(format!("mqmt-lpopl-{}", std::process::id()));
+    let out = mqmt(&[
+        "lpopl",
+        "--suite",
+        "sequence",
+        "--maps",
+        "0,5",
+        "--seeds",
+        "1",
+        "--steps",
+        "1100",
+        "--workers",
+        "2",
+        "--out",
+        dir.to_str().unwrap(),
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let csv = std::fs::read_to_string(dir.join("curve_sequence.csv")).unwrap();
+    let lines: Vec<&str> = csv.lines().collect();
+    assert_eq!(
+        lines[0],
+        "step,random_p25,random_p50,random_p75,adversarial_p25,adversarial_p50,adversarial_p75"
+    );
+    assert!(
+        lines[1].starts_with("1000,") && lines[2].starts_with("1100,"),
+        "{csv}"
+    );
+    assert!(image::open(dir.join("curve_sequence.png")).is_ok());
+    let summary = std::fs::read_to_string(dir.join("summary.md")).unwrap();
+    assert!(
+        summary.contains("| sequence | random maps 0–4 |")
+            && summary.contains("| sequence | adversarial maps 5–9 |")
+    );
+    let bad = mqmt(&["lpopl", "--maps", "3-12"]);
+    assert_eq!(bad.status.code(), Some(2));
+}

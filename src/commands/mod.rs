@@ -3,6 +3,7 @@
 
 pub mod check;
 pub mod eval;
+pub mod lpopl;
 pub mod optimal;
 pub mod render;
 pub mod subtasks;

@@ -1,0 +1,303 @@
+//! LPOPL's benchmark protocol on its craft maps: train on each map and seed,
+//! test greedily every `eval_every` steps, and report the 25th/50th/75th
+//! percentiles of the mean normalised reward over the runs on the random
+//! maps (0–4) and on the adversarial maps (5–9) separately.
+
+use std::io::Write;
+use std::path::Path;
+
+use actor::GridMap;
+use anyhow::{Context, Result, anyhow};
+use ltl::{Arena, TaskSet};
+use plotters::prelude::*;
+
+use crate::train::{Setup, TrainConfig, layout, train};
+
+/// The ten craft maps, embedded.
+pub const MAPS: [&str; 10] = [
+    include_str!("../data/lpopl-craft/maps/map_0.txt"),
+    include_str!("../data/lpopl-craft/maps/map_1.txt"),
+    include_str!("../data/lpopl-craft/maps/map_2.txt"),
+    include_str!("../data/lpopl-craft/maps/map_3.txt"),
+    include_str!("../data/lpopl-craft/maps/map_4.txt"),
+    include_str!("../data/lpopl-craft/maps/map_5.txt"),
+    include_str!("../data/lpopl-craft/maps/map_6.txt"),
+    include_str!("../data/lpopl-craft/maps/map_7.txt"),
+    include_str!("../data/lpopl-craft/maps/map_8.txt"),
+    include_str!("../data/lpopl-craft/maps/map_9.txt"),
+];
+
+/// The suite's task file, embedded.
+pub fn suite_text(suite: &str) -> Result<&'static str> {
+    match suite {
+        "sequence" => Ok(include_str!("../data/lpopl-craft/sequence.ltl")),
+        "interleaving" => Ok(include_str!("../data/lpopl-craft/interleaving.ltl")),
+        other => Err(anyhow!(
+            "unknown suite '{other}': use sequence or interleaving"
+        )),
+    }
+}
+
+/// One run's curve: (step, mean normalised reward) per greedy test.
+pub type Curve = Vec<(u64, f64)>;
+
+/// Trains every (map, seed) on `suite`, using up to `workers` threads.
+pub fn run_all(
+    suite: &str,
+    maps: &[usize],
+    seeds: u64,
+    cfg: &TrainConfig,
+    workers: usize,
+) -> Result<Vec<(usize, u64, Curve)>> {
+    let text = suite_text(suite)?;
+    let jobs: Vec<(usize, u64)> = maps
+        .iter()
+        .flat_map(|&m| (0..seeds).map(move |s| (m, s)))
+        .collect();
+    let next = std::sync::atomic::AtomicUsize::new(0);
+    let results = std::sync::Mutex::new(Vec::new());
+    std::thread::scope(|scope| -> Result<()> {
+        let handles: Vec<_> = (0..workers.max(1))
+            .map(|_| {
+                scope.spawn(|| -> Result<()> {
+                    loop {
+                        let i = next.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+                        let Some(&(m, seed)) = jobs.get(i) else {
+                            return Ok(());
+                        };
+                        let map = GridMap::parse(&format!("map_{m}.txt"), MAPS[m])
+                            .map_err(|e| anyhow!("{e}"))?;
+                        let mut arena = Arena::new();
+                        let tasks =
+                            TaskSet::parse(&mut arena, suite, text).map_err(|e| anyhow!("{e}"))?;
+                        let props = layout(&map, &arena, &tasks);
+                        let run_cfg = TrainConfig {
+                            seed,
+                            ..cfg.clone()
+                        };
+                        let setup = Setup::new(arena, tasks, map, &props, &run_cfg)?;
+                        let trained = train(&setup, &run_cfg, |_| {})?;
+                        let curve = trained
+                            .metrics
+                            .iter()
+                            .map(|r| (r.step, r.mean_normalized()))
+                            .collect();
+                        eprintln!("{suite}: map_{m} seed {seed} done");
+                        results.lock().expect("results lock").push((m, seed, curve));
+                    }
+                })
+            })
+            .collect();
+        for h in handles {
+            h.join()
+                .map_err(|_| anyhow!("a benchmark worker panicked"))??;
+        }
+        Ok(())
+    })?;
+    let mut out = results.into_inner().expect("results lock");
+    out.sort_by_key(|(m, s, _)| (*m, *s));
+    Ok(out)
+}
+
+/// The q-th percentile (0–100) by linear interpolation.
+pub fn percentile(values: &mut [f64], q: f64) -> f64 {
+    values.sort_by(f64::total_cmp);
+    if values.is_empty() {
+        return f64::NAN;
+    }
+    let pos = q / 100.0 * (values.len() - 1) as f64;
+    let (lo, hi) = (pos.floor() as usize, pos.ceil() as usize);
+    values[lo] + (values[hi] - values[lo]) * (pos - lo as f64)
+}
+
+/// Per test step, the 25/50/75th percentiles over the runs of each group.
+pub fn bands(runs: &[(usize, u64, Curve)], group: impl Fn(usize) -> bool) -> Vec<(u64, [f64; 3])> {
+    let chosen: Vec<&Curve> = runs
+        .iter()
+        .filter(|(m, _, _)| group(*m))
+        .map(|(_, _, c)| c)
+        .collect();
+    let Some(first) = chosen.first() else {
+        return Vec::new();
+    };
+    (0..first.len())
+        .map(|i| {
+            let mut vals: Vec<f64> = chosen
+                .iter()
+                .filter_map(|c| c.get(i).map(|p| p.1))
+                .collect();
+            let step = first[i].0;
+            (
+                step,
+                [
+                    percentile(&mut vals, 25.0),
+                    percentile(&mut vals, 50.0),
+                    percentile(&mut vals, 75.0),
+                ],
+            )
+        })
+        .collect()
+}
+
+/// Writes `curve_<suite>.csv`, `curve_<suite>.png` and appends the summary.
+pub fn write(out: &Path, suite: &str, runs: &[(usize, u64, Curve)]) -> Result<String> {
+    let random = bands(runs, |m| m < 5);
+    let adversarial = bands(runs, |m| m >= 5);
+    let csv = out.join(format!("curve_{suite}.csv"));
+    let mut f =
+        std::fs::File::create(&csv).with_context(|| format!("creating {}", csv.display()))?;
+    writeln!(
+        f,
+        "step,random_p25,random_p50,random_p75,adversarial_p25,adversarial_p50,adversarial_p75"
+    )?;
+    let steps: Vec<u64> = random
+        .iter()
+        .chain(&adversarial)
+        .map(|(s, _)| *s)
+        .collect::<std::collections::BTreeSet<_>>()
+        .into_iter()
+        .collect();
+    for s in &steps {
+        let cell = |b: &[(u64, [f64; 3])], k: usize| {
+            b.iter()
+                .find(|(t, _)| t == s)
+                .map_or(String::new(), |(_, v)| format!("{:.4}", v[k]))
+        };
+        writeln!(
+            f,
+            "{s},{},{},{},{},{},{}",
+            cell(&random, 0),
+            cell(&random, 1),
+            cell(&random, 2),
+            cell(&adversarial, 0),
+            cell(&adversarial, 1),
+            cell(&adversarial, 2)
+        )?;
+    }
+    plot(
+        &out.join(format!("curve_{suite}.png")),
+        suite,
+        &random,
+        &adversarial,
+    )?;
+    let mut summary = String::new();
+    for (name, b) in [
+        ("random maps 0–4", &random),
+        ("adversarial maps 5–9", &adversarial),
+    ] {
+        if b.is_empty() {
+            continue;
+        }
+        let first = |level: f64| {
+            b.iter()
+                .find(|(_, v)| v[1] >= level)
+                .map_or("never".to_string(), |(s, _)| format!("{s}"))
+        };
+        let last = b.last().map_or(f64::NAN, |(_, v)| v[1]);
+        summary += &format!(
+            "| {suite} | {name} | {last:.3} | {} | {} |\n",
+            first(0.9),
+            first(0.95)
+        );
+    }
+    Ok(summary)
+}
+
+fn plot(
+    path: &Path,
+    suite: &str,
+    random: &[(u64, [f64; 3])],
+    adversarial: &[(u64, [f64; 3])],
+) -> Result<()> {
+    crate::render::fonts();
+    let err = |e: &dyn std::fmt::Display| anyhow!("drawing {}: {e}", path.display());
+    let root = BitMapBackend::new(path, (900, 520)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| err(&e))?;
+    let max_step = random
+        .iter()
+        .chain(adversarial)
+        .map(|(s, _)| *s)
+        .max()
+        .unwrap_or(1)
+        .max(1);
+    let mut chart = ChartBuilder::on(&root)
+        .caption(
+            format!("LPOPL craft, {suite} suite: median and 25–75 % over runs"),
+            ("sans-serif", 20),
+        )
+        .margin(16)
+        .x_label_area_size(40)
+        .y_label_area_size(56)
+        .build_cartesian_2d(0u64..max_step, 0.0f64..1.05)
+        .map_err(|e| err(&e))?;
+    chart
+        .configure_mesh()
+        .x_desc("environment steps")
+        .y_desc("normalised reward")
+        .draw()
+        .map_err(|e| err(&e))?;
+    for (name, color, b) in [
+        ("random maps", RGBColor(200, 40, 40), random),
+        ("adversarial maps", RGBColor(40, 90, 200), adversarial),
+    ] {
+        if b.is_empty() {
+            continue;
+        }
+        let band: Vec<(u64, f64)> = b
+            .iter()
+            .map(|(s, v)| (*s, v[2]))
+            .chain(b.iter().rev().map(|(s, v)| (*s, v[0])))
+            .collect();
+        chart
+            .draw_series(std::iter::once(Polygon::new(band, color.mix(0.2).filled())))
+            .map_err(|e| err(&e))?;
+        chart
+            .draw_series(LineSeries::new(
+                b.iter().map(|(s, v)| (*s, v[1])),
+                color.stroke_width(2),
+            ))
+            .map_err(|e| err(&e))?
+            .label(name)
+            .legend(move |(x, y)| {
+                PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2))
+            });
+    }
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.9))
+        .border_style(BLACK)
+        .position(SeriesLabelPosition::LowerRight)
+        .draw()
+        .map_err(|e| err(&e))?;
+    root.present()
+        .with_context(|| format!("writing {}", path.display()))?;
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn percentiles_interpolate() {
+        let mut v = vec![4.0, 1.0, 3.0, 2.0, 5.0];
+        assert_eq!(percentile(&mut v, 50.0), 3.0);
+        assert_eq!(percentile(&mut v, 25.0), 2.0);
+        let mut w = vec![0.0, 1.0];
+        assert_eq!(percentile(&mut w, 75.0), 0.75);
+    }
+
+    #[test]
+    fn bands_split_random_from_adversarial_maps() {
+        let runs = vec![
+            (0, 0, vec![(1000, 0.2), (2000, 0.4)]),
+            (1, 0, vec![(1000, 0.6), (2000, 0.8)]),
+            (7, 0, vec![(1000, 0.0), (2000, 1.0)]),
+        ];
+        let r = bands(&runs, |m| m < 5);
+        assert_eq!(r.len(), 2);
+        assert!((r[1].1[1] - 0.6).abs() < 1e-12);
+        let a = bands(&runs, |m| m >= 5);
+        assert_eq!(a[1].1, [1.0, 1.0, 1.0]);
+    }
+}
