@@ -9,8 +9,9 @@ use std::path::Path;
 use actor::GridMap;
 use anyhow::{Context, Result, anyhow};
 use ltl::{Arena, TaskSet};
-use plotters::prelude::*;
+use plotters::style::RGBColor;
 
+use crate::report::{Series, step_chart};
 use crate::train::{Setup, TrainConfig, layout, train};
 
 /// The ten craft maps, embedded.
@@ -209,69 +210,25 @@ fn plot(
     random: &[(u64, [f64; 3])],
     adversarial: &[(u64, [f64; 3])],
 ) -> Result<()> {
-    crate::render::fonts();
-    let err = |e: &dyn std::fmt::Display| anyhow!("drawing {}: {e}", path.display());
-    let root = BitMapBackend::new(path, (900, 520)).into_drawing_area();
-    root.fill(&WHITE).map_err(|e| err(&e))?;
-    let max_step = random
-        .iter()
-        .chain(adversarial)
-        .map(|(s, _)| *s)
-        .max()
-        .unwrap_or(1)
-        .max(1);
-    let mut chart = ChartBuilder::on(&root)
-        .caption(
-            format!("LPOPL craft, {suite} suite: median and 25–75 % over runs"),
-            ("sans-serif", 20),
-        )
-        .margin(16)
-        .x_label_area_size(40)
-        .y_label_area_size(56)
-        .build_cartesian_2d(0u64..max_step, 0.0f64..1.05)
-        .map_err(|e| err(&e))?;
-    chart
-        .configure_mesh()
-        .x_desc("environment steps")
-        .y_desc("normalised reward")
-        .draw()
-        .map_err(|e| err(&e))?;
-    for (name, color, b) in [
-        ("random maps", RGBColor(200, 40, 40), random),
-        ("adversarial maps", RGBColor(40, 90, 200), adversarial),
-    ] {
-        if b.is_empty() {
-            continue;
-        }
-        let band: Vec<(u64, f64)> = b
-            .iter()
-            .map(|(s, v)| (*s, v[2]))
-            .chain(b.iter().rev().map(|(s, v)| (*s, v[0])))
-            .collect();
-        chart
-            .draw_series(std::iter::once(Polygon::new(band, color.mix(0.2).filled())))
-            .map_err(|e| err(&e))?;
-        chart
-            .draw_series(LineSeries::new(
-                b.iter().map(|(s, v)| (*s, v[1])),
-                color.stroke_width(2),
-            ))
-            .map_err(|e| err(&e))?
-            .label(name)
-            .legend(move |(x, y)| {
-                PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2))
-            });
-    }
-    chart
-        .configure_series_labels()
-        .background_style(WHITE.mix(0.9))
-        .border_style(BLACK)
-        .position(SeriesLabelPosition::LowerRight)
-        .draw()
-        .map_err(|e| err(&e))?;
-    root.present()
-        .with_context(|| format!("writing {}", path.display()))?;
-    Ok(())
+    let series = |name: &str, color, b: &[(u64, [f64; 3])]| Series {
+        name: name.to_string(),
+        color,
+        points: b.iter().map(|(s, v)| (*s, v[1])).collect(),
+        band: b.iter().map(|(s, v)| (*s, v[0], v[2])).collect(),
+    };
+    let lines: Vec<Series> = [
+        series("random maps", RGBColor(200, 40, 40), random),
+        series("adversarial maps", RGBColor(40, 90, 200), adversarial),
+    ]
+    .into_iter()
+    .filter(|s| !s.points.is_empty())
+    .collect();
+    step_chart(
+        path,
+        &format!("LPOPL craft, {suite} suite: median and 25–75 % over runs"),
+        "normalised reward",
+        &lines,
+    )
 }
 
 #[cfg(test)]

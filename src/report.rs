@@ -8,14 +8,30 @@ use plotters::prelude::*;
 
 use crate::train::{Metrics, Setup, TrainConfig};
 
-/// Plots the greedy tests' mean normalised reward and success rate against
-/// environment steps.
-pub fn learning_curve(rows: &[Metrics], out: &Path, title: &str) -> Result<()> {
+/// One line of a [`step_chart`], with an optional shaded band (low, high).
+pub struct Series {
+    /// The legend's name.
+    pub name: String,
+    /// The colour.
+    pub color: RGBColor,
+    /// (step, value) points.
+    pub points: Vec<(u64, f64)>,
+    /// (step, low, high) of a band drawn under the line.
+    pub band: Vec<(u64, f64, f64)>,
+}
+
+/// A chart of values in [0, 1] against environment steps.
+pub fn step_chart(out: &Path, title: &str, y_desc: &str, series: &[Series]) -> Result<()> {
     crate::render::fonts();
     let err = |e: &dyn std::fmt::Display| anyhow!("drawing {}: {e}", out.display());
     let root = BitMapBackend::new(out, (900, 520)).into_drawing_area();
     root.fill(&WHITE).map_err(|e| err(&e))?;
-    let max_step = rows.last().map_or(1, |m| m.step).max(1);
+    let max_step = series
+        .iter()
+        .flat_map(|s| s.points.iter().map(|p| p.0))
+        .max()
+        .unwrap_or(1)
+        .max(1);
     let mut chart = ChartBuilder::on(&root)
         .caption(title, ("sans-serif", 20))
         .margin(16)
@@ -26,29 +42,30 @@ pub fn learning_curve(rows: &[Metrics], out: &Path, title: &str) -> Result<()> {
     chart
         .configure_mesh()
         .x_desc("environment steps")
-        .y_desc("greedy test")
+        .y_desc(y_desc)
         .label_style(("sans-serif", 14))
         .draw()
         .map_err(|e| err(&e))?;
-    let series = [
-        (
-            "mean normalised reward",
-            RGBColor(200, 40, 40),
-            rows.iter()
-                .map(|m| (m.step, m.mean_normalized()))
-                .collect::<Vec<_>>(),
-        ),
-        (
-            "success rate",
-            RGBColor(40, 90, 200),
-            rows.iter().map(|m| (m.step, m.success_rate())).collect(),
-        ),
-    ];
-    for (name, color, points) in series {
+    for s in series {
+        let color = s.color;
+        if !s.band.is_empty() {
+            let outline: Vec<(u64, f64)> = s
+                .band
+                .iter()
+                .map(|&(x, _, hi)| (x, hi))
+                .chain(s.band.iter().rev().map(|&(x, lo, _)| (x, lo)))
+                .collect();
+            chart
+                .draw_series(std::iter::once(Polygon::new(
+                    outline,
+                    color.mix(0.2).filled(),
+                )))
+                .map_err(|e| err(&e))?;
+        }
         chart
-            .draw_series(LineSeries::new(points, color.stroke_width(2)))
+            .draw_series(LineSeries::new(s.points.clone(), color.stroke_width(2)))
             .map_err(|e| err(&e))?
-            .label(name)
+            .label(s.name.clone())
             .legend(move |(x, y)| {
                 PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2))
             });
@@ -64,6 +81,28 @@ pub fn learning_curve(rows: &[Metrics], out: &Path, title: &str) -> Result<()> {
     root.present()
         .with_context(|| format!("writing {}", out.display()))?;
     Ok(())
+}
+
+/// Plots the greedy tests' mean normalised reward and success rate against
+/// environment steps.
+pub fn learning_curve(rows: &[Metrics], out: &Path, title: &str) -> Result<()> {
+    let line = |name: &str, color, f: &dyn Fn(&Metrics) -> f64| Series {
+        name: name.to_string(),
+        color,
+        points: rows.iter().map(|m| (m.step, f(m))).collect(),
+        band: Vec::new(),
+    };
+    step_chart(
+        out,
+        title,
+        "greedy test",
+        &[
+            line("mean normalised reward", RGBColor(200, 40, 40), &|m| {
+                m.mean_normalized()
+            }),
+            line("success rate", RGBColor(40, 90, 200), &|m| m.success_rate()),
+        ],
+    )
 }
 
 /// The first test step at which the mean normalised reward reached `level`.
