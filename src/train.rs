@@ -18,6 +18,11 @@ use rand::{RngExt, SeedableRng};
 use replay::{Ring, Transition};
 use serde::{Deserialize, Serialize};
 
+/// The largest replay a run may ask for (transitions).
+pub const MAX_REPLAY: usize = 5_000_000;
+/// The longest greedy test episode (steps), which bounds its memory.
+pub const MAX_TEST_STEPS: u32 = 10_000;
+
 /// Every setting of a training run. Every field has a documented default;
 /// a TOML file may set any of them, and flags override the file.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -139,6 +144,37 @@ impl TrainConfig {
             (
                 self.learner.batch_size == 0,
                 "batch_size must be at least 1",
+            ),
+            (
+                self.replay_capacity > MAX_REPLAY,
+                "replay_capacity may be at most 5,000,000",
+            ),
+            (
+                self.eval_max_steps == 0 || self.eval_max_steps > MAX_TEST_STEPS,
+                "eval_max_steps must lie in 1..=10,000",
+            ),
+            (self.envs > 65_536, "envs may be at most 65,536"),
+            (
+                self.learner.model.hidden.len() > 8
+                    || self
+                        .learner
+                        .model
+                        .hidden
+                        .iter()
+                        .any(|&h| h == 0 || h > 4096),
+                "hidden may have at most 8 layers of 1..=4096 units",
+            ),
+            (
+                self.learner.model.context_len > 256,
+                "context_len may be at most 256",
+            ),
+            (
+                self.learner.model.context_dim > 1024,
+                "context_dim may be at most 1,024",
+            ),
+            (
+                self.learner.batch_size > 65_536,
+                "batch_size may be at most 65,536",
             ),
         ];
         match checks.iter().find(|(bad, _)| *bad) {

@@ -411,6 +411,19 @@ fn train_writes_a_checkpoint_that_eval_reads() {
     ]);
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("are not the checkpoint's"));
+    // An absurd step cap is refused rather than allocated.
+    let out = mqmt(&[
+        "eval",
+        "--checkpoint",
+        ck.to_str().unwrap(),
+        "--map",
+        map.to_str().unwrap(),
+        "--tasks",
+        tasks.to_str().unwrap(),
+        "--max-steps",
+        "4000000000",
+    ]);
+    assert_eq!(out.status.code(), Some(2));
     // A damaged checkpoint is a clear error, not a panic.
     let broken = scratch(
         "broken.safetensors",
@@ -445,6 +458,16 @@ fn train_refuses_bad_settings() {
     ]);
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("envs must be at least 1"));
+    let cfg = scratch("huge.toml", b"[learner.model]\nhidden = [100000, 100000]\n");
+    let out = mqmt(&[
+        "train",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--out",
+        "/nonexistent/never",
+    ]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("hidden may have"));
     let cfg = scratch("typo.toml", b"stepz = 10\n");
     let out = mqmt(&["train", "--config", cfg.to_str().unwrap()]);
     assert_eq!(out.status.code(), Some(2));

@@ -36,8 +36,12 @@ struct Report {
 }
 
 pub fn run(args: &Args) -> CliResult {
-    if args.max_steps == 0 {
-        return Err(CliError::Input("--max-steps must be at least 1".into()));
+    if args.max_steps == 0 || args.max_steps > mqmt::train::MAX_TEST_STEPS {
+        return Err(CliError::Input(format!(
+            "--max-steps {}: must lie in 1..={}",
+            args.max_steps,
+            mqmt::train::MAX_TEST_STEPS
+        )));
     }
     let (setup, ck) = setup_for_checkpoint(&args.checkpoint, &args.map, &args.tasks)?;
     let results = evaluate(&setup, &ck.learner, args.max_steps)?;

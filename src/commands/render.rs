@@ -34,6 +34,13 @@ pub struct Args {
 }
 
 pub fn run(args: &Args) -> CliResult {
+    if args.max_steps == 0 || args.max_steps > mqmt::train::MAX_TEST_STEPS {
+        return Err(CliError::Input(format!(
+            "--max-steps {}: must lie in 1..={}",
+            args.max_steps,
+            mqmt::train::MAX_TEST_STEPS
+        )));
+    }
     if !args.out.to_ascii_lowercase().ends_with(".png") {
         return Err(CliError::Input(format!(
             "--out {}: the picture is a PNG; name it *.png",
@@ -56,8 +63,7 @@ pub fn run(args: &Args) -> CliResult {
             let formula = ltl::print(&arena, set.tasks[index].formula);
             if let Some(ck) = &args.checkpoint {
                 let (setup, ck) = super::eval::setup_for_checkpoint(ck, &args.map, tasks)?;
-                let (cells, success) =
-                    greedy_path(&setup, &ck.learner, index, args.max_steps.max(1))?;
+                let (cells, success) = greedy_path(&setup, &ck.learner, index, args.max_steps)?;
                 let outcome = if success { "done" } else { "not done" };
                 let overlay = Overlay {
                     caption: format!("{name}: {} steps, {outcome} (policy)", cells.len() - 1),
