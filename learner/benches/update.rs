@@ -13,7 +13,7 @@ use std::time::Instant;
 use candle_core::{Device, Tensor};
 use criterion::{Criterion, criterion_group, criterion_main};
 use learner::{Dims, Encoding, Learner, LearnerConfig, ModelConfig, Tables, encoding_dim};
-use ltl::{Alphabet, Arena, Label, Shaping, Subtasks};
+use ltl::{Alphabet, Arena, Shaping, Subtasks};
 use replay::{Ring, Transition};
 
 struct Case {
@@ -72,11 +72,11 @@ fn bench(c: &mut Criterion) {
         let alphabet = Alphabet::singletons(props.clone());
         let st = Subtasks::build(&mut arena, &set.formulas(), &alphabet, 10_000).unwrap();
         let sh = Shaping::new(&st, 0.9);
-        let labels: Vec<_> = props
+        let names: Vec<String> = props
             .iter()
-            .map(|&p| alphabet.id_of(Label::single(p)))
+            .map(|&p| arena.prop_name(p).to_string())
             .collect();
-        let enc = Encoding::new(&st, &sh, &labels);
+        let enc = Encoding::for_props(&st, &sh, &arena, &names);
         assert_eq!(enc.dim(), encoding_dim(props.len()));
         let tables = Tables {
             subtasks: &st,

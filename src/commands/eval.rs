@@ -7,7 +7,9 @@ use ltl::Arena;
 use mqmt::train::{Checkpoint, Setup, TaskResult, evaluate, load_checkpoint};
 use serde::Serialize;
 
-use super::{CliError, CliResult, emit, emit_json, load_map, load_tasks, name_width};
+use super::{
+    CliError, CliResult, check_max_steps, emit, emit_json, load_map, load_tasks, name_width,
+};
 
 #[derive(clap::Args)]
 pub struct Args {
@@ -36,13 +38,7 @@ struct Report {
 }
 
 pub fn run(args: &Args) -> CliResult {
-    if args.max_steps == 0 || args.max_steps > mqmt::train::MAX_TEST_STEPS {
-        return Err(CliError::Input(format!(
-            "--max-steps {}: must lie in 1..={}",
-            args.max_steps,
-            mqmt::train::MAX_TEST_STEPS
-        )));
-    }
+    check_max_steps(args.max_steps)?;
     let (setup, ck) = setup_for_checkpoint(&args.checkpoint, &args.map, &args.tasks)?;
     let results = evaluate(&setup, &ck.learner, args.max_steps)?;
     let n = results.len().max(1) as f64;

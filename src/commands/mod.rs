@@ -77,6 +77,17 @@ pub fn name_width<'a>(names: impl Iterator<Item = &'a str>, min: usize) -> usize
     names.map(str::len).max().unwrap_or(0).max(min)
 }
 
+/// Refuses a test-episode cap of 0 or past [`mqmt::train::MAX_TEST_STEPS`].
+pub fn check_max_steps(max_steps: u32) -> CliResult {
+    if max_steps == 0 || max_steps > mqmt::train::MAX_TEST_STEPS {
+        return Err(CliError::Input(format!(
+            "--max-steps {max_steps}: must lie in 1..={}",
+            mqmt::train::MAX_TEST_STEPS
+        )));
+    }
+    Ok(())
+}
+
 /// Refuses a discount outside (0, 1).
 pub fn check_gamma(gamma: f64) -> CliResult {
     if gamma > 0.0 && gamma < 1.0 {

@@ -8,7 +8,7 @@ use mqmt::render::{Overlay, render};
 use mqmt::train::greedy_path;
 
 use super::optimal::world;
-use super::{CliError, CliResult, load_map};
+use super::{CliError, CliResult, check_max_steps, load_map};
 
 #[derive(clap::Args)]
 pub struct Args {
@@ -34,13 +34,7 @@ pub struct Args {
 }
 
 pub fn run(args: &Args) -> CliResult {
-    if args.max_steps == 0 || args.max_steps > mqmt::train::MAX_TEST_STEPS {
-        return Err(CliError::Input(format!(
-            "--max-steps {}: must lie in 1..={}",
-            args.max_steps,
-            mqmt::train::MAX_TEST_STEPS
-        )));
-    }
+    check_max_steps(args.max_steps)?;
     if !args.out.to_ascii_lowercase().ends_with(".png") {
         return Err(CliError::Input(format!(
             "--out {}: the picture is a PNG; name it *.png",
