@@ -12,11 +12,15 @@ use actor::{
     optimum,
 };
 use anyhow::{Context, Result, anyhow};
-use learner::{Dims, Encoding, Learner, LearnerConfig, Tables, context_seq};
+use learner::{Dims, Encoding, Learner, LearnerConfig, MoveValues, Tables, context_seq};
 use ltl::{Arena, SubtaskId, TaskSet};
 use rand::{RngExt, SeedableRng};
 use replay::{Ring, Transition};
 use serde::{Deserialize, Serialize};
+
+/// The checkpoint format this version writes and reads (2: observations
+/// carry per-move values and the network a gated head).
+pub const CHECKPOINT_FORMAT: &str = "mqmt-checkpoint-2";
 
 /// The largest replay a run may ask for (transitions).
 pub const MAX_REPLAY: usize = 5_000_000;
@@ -50,7 +54,8 @@ pub struct TrainConfig {
     pub max_episode_steps: u32,
     /// The chance a move slips to a random other one. Default 0.
     pub slip: f32,
-    /// Start training episodes at a random free cell (μ_i). Default false.
+    /// Start training episodes at a random free cell (the task's start
+    /// distribution μ_i); greedy tests always start at `A`. Default true.
     pub random_start: bool,
     /// The curriculum moves on once the current task's success rate passes
     /// this (the paper's p_succ). Default 0.9.
@@ -63,6 +68,9 @@ pub struct TrainConfig {
     pub eval_every: u64,
     /// Greedy test episodes are capped at this many steps. Default 100.
     pub eval_max_steps: u32,
+    /// Shape rewards with Alg. 1's potentials (eq. 2); `false` trains on
+    /// the base reward alone (the no-shaping ablation). Default true.
+    pub shaping: bool,
     /// Observation features. Default `local`.
     pub features: Features,
     /// The egocentric window's radius. Default 2.
@@ -85,12 +93,13 @@ impl Default for TrainConfig {
             epsilon_steps: 5_000,
             max_episode_steps: 100,
             slip: 0.0,
-            random_start: false,
+            random_start: true,
             p_succ: 0.9,
             curriculum_min_steps: 1_000,
             curriculum_max_steps: 50_000,
             eval_every: 1_000,
             eval_max_steps: 100,
+            shaping: true,
             features: Features::Local,
             window: 2,
             learner: LearnerConfig::default(),
@@ -221,6 +230,7 @@ impl Setup {
             features: cfg.features,
             window: cfg.window,
             gamma: cfg.learner.gamma,
+            shaping: cfg.shaping,
             ..Default::default()
         };
         let world = World::new(&map, &mut arena, &formulas, props, &wcfg)?;
@@ -253,8 +263,22 @@ impl Setup {
             obs: self.world.obs_dim(),
             enc: self.encoding.dim(),
             actions: NUM_ACTIONS,
+            moves: move_values(&self.world),
         }
     }
+}
+
+/// Where `world`'s observations hold the per-move values the gated head
+/// reads (`None` for features without them).
+pub fn move_values(world: &World) -> Option<MoveValues> {
+    world.move_values().map(|(offset, stride)| MoveValues {
+        offset,
+        props: world.props().len(),
+        stride,
+        lead: 1,
+        // The encoding follows the observation: [g(φ)] then the gains.
+        gains: world.obs_dim() + 1,
+    })
 }
 
 /// The network's input rows for a batch of environments: observation ⊕
@@ -679,7 +703,7 @@ pub fn checkpoint_metadata(
         .map(|t| (t.name.clone(), ltl::print(&setup.arena, t.formula)))
         .collect();
     Ok(HashMap::from([
-        ("format".to_string(), "mqmt-checkpoint-1".to_string()),
+        ("format".to_string(), CHECKPOINT_FORMAT.to_string()),
         (
             "mqmt_version".to_string(),
             env!("CARGO_PKG_VERSION").to_string(),
@@ -720,7 +744,7 @@ pub fn load_checkpoint(path: &Path) -> Result<Checkpoint> {
         meta.get(k)
             .ok_or_else(|| anyhow!("{}: the checkpoint has no '{k}' metadata", path.display()))
     };
-    if field("format")? != "mqmt-checkpoint-1" {
+    if field("format")? != CHECKPOINT_FORMAT {
         return Err(anyhow!(
             "{}: unknown checkpoint format '{}'",
             path.display(),

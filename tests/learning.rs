@@ -65,6 +65,7 @@ fn q_values_on_a_corridor_match_the_closed_form() {
             hidden: vec![64, 64],
             context_len: 0,
             context_dim: 0,
+            ..Default::default()
         },
         ..Default::default()
     };
@@ -72,6 +73,7 @@ fn q_values_on_a_corridor_match_the_closed_form() {
         obs: world.obs_dim(),
         enc: encoding.dim(),
         actions: NUM_ACTIONS,
+        moves: mqmt::train::move_values(&world),
     };
     let mut learner = Learner::new(dims, cfg, 11).unwrap();
     for _ in 0..6000 {

@@ -21,5 +21,5 @@ pub mod world;
 
 pub use env::{EnvConfig, Envs, Steps};
 pub use map::{Cell, GridMap, MapError};
-pub use optimal::{Optimum, optimum};
+pub use optimal::{Optimum, optimum, q_star};
 pub use world::{Features, NUM_ACTIONS, World, WorldConfig, WorldError, feature_props};

@@ -95,6 +95,46 @@ pub fn optimum(world: &World, task: usize, start: u32) -> Option<Optimum> {
     })
 }
 
+/// The exact shaped action values Q̃*(c, a, φ̃) of every free cell, sub-task
+/// class and action under the real dynamics without slip, by value
+/// iteration over (cell, sub-task): the fixed point of
+/// Q̃(c, a, φ) = R̃(φ, φ') + γ max_a' Q̃(c', a', φ') with c' the cell `a`
+/// leads to and φ' = table\[φ\]\[L(c')\], the bootstrap dropped where φ' is
+/// true or false. Laid out `[(c · classes + φ) · NUM_ACTIONS + a]`; the rows
+/// of true and false are 0. What a learner's Q-values are checked against.
+pub fn q_star(world: &World, tolerance: f64) -> Vec<f64> {
+    let classes = world.subtasks().num_classes();
+    let shaping = world.shaping();
+    let gamma = shaping.gamma();
+    let cells = world.num_cells();
+    let mut v = vec![0.0f64; cells * classes];
+    let mut q = vec![0.0f64; cells * classes * NUM_ACTIONS];
+    loop {
+        let mut change = 0.0f64;
+        for c in 0..cells as u32 {
+            for s in world.subtasks().ids() {
+                let mut best = f64::NEG_INFINITY;
+                for a in 0..NUM_ACTIONS {
+                    let next = world.next_cell(c, a);
+                    let s2 = world.subtasks().step(s, world.label(next));
+                    let mut value = shaping.reward(s, s2);
+                    if !s2.is_terminal() {
+                        value += gamma * v[next as usize * classes + s2.index()];
+                    }
+                    q[(c as usize * classes + s.index()) * NUM_ACTIONS + a] = value;
+                    best = best.max(value);
+                }
+                let slot = &mut v[c as usize * classes + s.index()];
+                change = change.max((best - *slot).abs());
+                *slot = best;
+            }
+        }
+        if change <= tolerance {
+            return q;
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -130,6 +170,32 @@ mod tests {
         assert_eq!(solve("A.b\n", "F(b & X b & X X b)").unwrap().steps, 4);
         // Standing on b requires bumping into a wall to stay.
         assert_eq!(solve("Ab\n", "F(b & X b)").unwrap().steps, 2);
+    }
+
+    #[test]
+    fn q_star_on_a_corridor_is_the_closed_form() {
+        // A...b: from a cell, a move that lands d cells from b is worth
+        // γ^d unshaped; Ω(F b) = −1 adds 1.
+        let map = GridMap::parse("m.map", "A...b\n").unwrap();
+        let mut arena = Arena::new();
+        let f = ltl::parse(&mut arena, "F b").unwrap();
+        let props = crate::world::feature_props(&map, &arena, &[f]);
+        let w = World::new(&map, &mut arena, &[f], &props, &WorldConfig::default()).unwrap();
+        let q = q_star(&w, 1e-12);
+        let classes = w.subtasks().num_classes();
+        let s = w.roots()[0];
+        for c in 0..4u32 {
+            for a in 0..NUM_ACTIONS {
+                let next = w.next_cell(c, a);
+                let d = 4 - w.row_col(next).1 as i32;
+                let want = 0.9f64.powi(d) + 1.0;
+                let got = q[(c as usize * classes + s.index()) * NUM_ACTIONS + a];
+                assert!(
+                    (got - want).abs() < 1e-9,
+                    "cell {c} action {a}: {got} vs {want}"
+                );
+            }
+        }
     }
 
     #[test]

@@ -12,9 +12,9 @@
 //! - then, for each proposition in the world's proposition order, five
 //!   numbers: `γ^d` where `d` is the path distance (fewest moves) to the
 //!   nearest cell carrying it (0 when there is none reachable) — the scale
-//!   the values live on — and
-//!   for each action (up, right, down, left) a flag that it shortens that
-//!   distance.
+//!   the values live on — and, for each action (up, right, down, left),
+//!   `γ^d'` of the cell that action leads to (a wall bump stays put), so a
+//!   move's worth for reaching the proposition can be read off directly.
 //!
 //! [`Features::Lpopl`] is LPOPL's representation, for fidelity to that
 //! benchmark: the Manhattan distance from the agent to every labelled cell
@@ -35,8 +35,8 @@ pub const NUM_ACTIONS: usize = 4;
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Features {
-    /// Egocentric walls plus per-proposition path distance and direction
-    /// (map-independent meaning).
+    /// Egocentric walls plus per-proposition path distance, from here and
+    /// after each move (map-independent meaning).
     #[default]
     Local,
     /// LPOPL's Manhattan distance to every labelled cell (map-specific).
@@ -52,6 +52,8 @@ pub struct WorldConfig {
     pub window: usize,
     /// The discount for shaping (Alg. 1).
     pub gamma: f64,
+    /// Whether rewards are shaped (eq. 2); off, R̃ is the base reward.
+    pub shaping: bool,
     /// The most formulas closing the tasks may reach.
     pub max_formulas: usize,
 }
@@ -62,6 +64,7 @@ impl Default for WorldConfig {
             features: Features::Local,
             window: 2,
             gamma: 0.9,
+            shaping: true,
             max_formulas: ltl::DEFAULT_MAX_FORMULAS,
         }
     }
@@ -110,6 +113,8 @@ pub struct World {
     props: Vec<String>,
     features: Vec<f32>,
     dim: usize,
+    /// Where the per-move values start, for [`Features::Local`].
+    move_offset: Option<usize>,
 }
 
 impl World {
@@ -169,7 +174,7 @@ impl World {
             .map(|&l| alphabet.id_of(l).expect("built from these labels"))
             .collect();
         let subtasks = Subtasks::build(arena, tasks, &alphabet, cfg.max_formulas)?;
-        let shaping = Shaping::new(&subtasks, cfg.gamma);
+        let shaping = Shaping::new(&subtasks, cfg.gamma).with_potentials(cfg.shaping);
         let potential = (0..subtasks.num_classes() as u32)
             .map(|s| shaping.potential(SubtaskId(s)) as f32)
             .collect();
@@ -190,6 +195,7 @@ impl World {
             props: props.to_vec(),
             features: Vec::new(),
             dim: 0,
+            move_offset: None,
         };
         world.compute_features(map, cfg);
         Ok(world)
@@ -203,6 +209,7 @@ impl World {
                 let gamma = cfg.gamma as f32;
                 let window = ((2 * r + 1) * (2 * r + 1) - 1) as usize;
                 self.dim = window + 5 * self.props.len();
+                self.move_offset = Some(window);
                 self.features = vec![0.0; n * self.dim];
                 let dists: Vec<Vec<u32>> = self
                     .props
@@ -236,7 +243,9 @@ impl World {
                         f[base] = gamma.powi(d[c] as i32);
                         for a in 0..NUM_ACTIONS {
                             let next = self.moves[c][a] as usize;
-                            f[base + 1 + a] = (d[next] + 1 == d[c]) as u8 as f32;
+                            if d[next] != u32::MAX {
+                                f[base + 1 + a] = gamma.powi(d[next] as i32);
+                            }
                         }
                     }
                 }
@@ -363,6 +372,14 @@ impl World {
         &self.props
     }
 
+    /// Where [`Features::Local`] observations hold, per proposition, the
+    /// value `γ^d` of the cell each action leads to: `(offset, stride)`,
+    /// proposition p's action a at `offset + p · stride + 1 + a`. `None`
+    /// for other features.
+    pub fn move_values(&self) -> Option<(usize, usize)> {
+        self.move_offset.map(|o| (o, 5))
+    }
+
     /// The observation length.
     pub fn obs_dim(&self) -> usize {
         self.dim
@@ -409,7 +426,7 @@ mod tests {
     }
 
     #[test]
-    fn local_features_give_distance_and_direction() {
+    fn local_features_give_distance_here_and_after_each_move() {
         // b is two moves right of A.
         let (_, w) = world(
             "A.b\n...\n",
@@ -424,7 +441,12 @@ mod tests {
         // Window (radius 1) around (0,0): the row above and the left column are outside.
         assert_eq!(&f[..8], &[1.0, 1.0, 1.0, 1.0, 0.0, 1.0, 0.0, 0.0]);
         assert!((f[8] - 0.81).abs() < 1e-6, "γ^2 with the default γ = 0.9");
-        assert_eq!(&f[9..13], &[0.0, 1.0, 0.0, 0.0], "only 'right' gets closer");
+        // Up and left bump into the edge and stay two moves away; right
+        // leads one move away, down three.
+        let g = |d: i32| 0.9f32.powi(d);
+        for (got, want) in f[9..13].iter().zip([g(2), g(1), g(3), g(2)]) {
+            assert!((got - want).abs() < 1e-6, "{:?}", &f[9..13]);
+        }
     }
 
     #[test]

@@ -12,13 +12,16 @@ use std::time::Instant;
 
 use candle_core::{Device, Tensor};
 use criterion::{Criterion, criterion_group, criterion_main};
-use learner::{Dims, Encoding, Learner, LearnerConfig, ModelConfig, Tables, encoding_dim};
+use learner::{
+    Dims, Encoding, Head, Learner, LearnerConfig, ModelConfig, MoveValues, Tables, encoding_dim,
+};
 use ltl::{Alphabet, Arena, Shaping, Subtasks};
 use replay::{Ring, Transition};
 
 struct Case {
     name: &'static str,
     obs: usize,
+    moves: Option<MoveValues>,
     tasks: &'static str,
     model: ModelConfig,
 }
@@ -31,7 +34,9 @@ fn flops_per_update(dims: Dims, model: &ModelConfig, rows: usize, transitions: u
     };
     let mut width = dims.obs + dims.enc + z;
     let mut mlp = 0.0;
-    for &h in model.hidden.iter().chain(std::iter::once(&dims.actions)) {
+    let gated = dims.moves.filter(|_| model.head == Head::Gated);
+    let outputs = dims.actions + gated.map_or(0, |m| m.props);
+    for &h in model.hidden.iter().chain(std::iter::once(&outputs)) {
         mlp += 2.0 * (width * h) as f64;
         width = h;
     }
@@ -51,17 +56,28 @@ fn bench(c: &mut Criterion) {
         Case {
             name: "default_home",
             obs: 64,
+            // The home world's layout: 24 window flags, then 8 blocks of 5.
+            moves: Some(MoveValues {
+                offset: 24,
+                props: 8,
+                stride: 5,
+                lead: 1,
+                gains: 65,
+            }),
             tasks: include_str!("../../tasks/home-sequential-train.ltl"),
             model: ModelConfig::default(),
         },
         Case {
             name: "lpopl_3x64",
+            moves: None,
             obs: 64,
             tasks: include_str!("../../data/lpopl-craft/sequence.ltl"),
             model: ModelConfig {
                 hidden: vec![64, 64, 64],
                 context_len: 0,
                 context_dim: 0,
+                head: Head::Plain,
+                residual: false,
             },
         },
     ];
@@ -103,6 +119,7 @@ fn bench(c: &mut Criterion) {
             obs: case.obs,
             enc: enc.dim(),
             actions: 4,
+            moves: case.moves,
         };
         let cfg = LearnerConfig {
             model: case.model.clone(),

@@ -5,13 +5,18 @@
 //! no per-formula embedding: for a sub-task φ and the propositions p, q of
 //! the feature layout,
 //!
-//! `enc(φ) = [g(φ)] ++ [g(prog(p, φ)) for p] ++ [g(prog(q, prog(p, φ))) for p, q]`
+//! `enc(φ) = [g(φ)] ++ [gain(φ, p) for p] ++ [gain(prog(p, φ), q) for p, q]`
 //!
 //! where g(true) = 1, g(false) = 0 and g(φ) = γ·v*(φ) = γ^d for a live φ
-//! that needs d more progression steps. It says which propositions move
+//! that needs d more progression steps (Alg. 1), and gain(φ, p) is how many
+//! of those steps seeing p saves, d(φ) − d(prog(p, φ)), clamped to
+//! [−1, 4], with −1 for a step to false. It says which propositions move
 //! the task forward, by how much, and what each leads to one step later:
-//! the next goal and the one after it. A proposition the map does not carry
-//! leaves φ where it is.
+//! the next goal and the one after it. Gains are small integers: the
+//! sub-tasks differ by whole units in the entries that matter, which a
+//! network separates quickly (values γ^d differ by about 1 − γ, and
+//! learn ten times slower). A proposition the map does not carry leaves φ
+//! where it is.
 
 use ltl::{Arena, Label, LabelId, Shaping, SubtaskId, Subtasks};
 
@@ -21,6 +26,9 @@ pub struct Encoding {
     dim: usize,
     rows: Vec<f32>,
 }
+
+/// The largest gain an entry reports (steps a proposition saves).
+const MAX_GAIN: f64 = 4.0;
 
 /// The length of an encoding over `props` propositions.
 pub fn encoding_dim(props: usize) -> usize {
@@ -44,6 +52,21 @@ impl Encoding {
                 s => (gamma * shaping.value(s)) as f32,
             }
         };
+        // Progression steps left: 0 for true, d where v* = γ^(d−1).
+        let left = |s: SubtaskId| -> Option<f64> {
+            match s {
+                SubtaskId::TRUE => Some(0.0),
+                SubtaskId::FALSE => None,
+                s => Some((shaping.value(s).ln() / gamma.ln()).round() + 1.0),
+            }
+        };
+        let gain = |from: SubtaskId, to: SubtaskId| -> f32 {
+            match (left(from), left(to)) {
+                (Some(a), Some(b)) => (a - b).clamp(-1.0, MAX_GAIN) as f32,
+                (Some(_), None) => -1.0,
+                (None, _) => 0.0,
+            }
+        };
         let step = |s: SubtaskId, k: usize| prop_labels[k].map_or(s, |l| subtasks.step(s, l));
         let p = prop_labels.len();
         let dim = encoding_dim(p);
@@ -51,12 +74,12 @@ impl Encoding {
         for s in (0..subtasks.num_classes() as u32).map(SubtaskId) {
             rows.push(g(s));
             for a in 0..p {
-                rows.push(g(step(s, a)));
+                rows.push(gain(s, step(s, a)));
             }
             for a in 0..p {
                 let after = step(s, a);
                 for b in 0..p {
-                    rows.push(g(step(after, b)));
+                    rows.push(gain(after, step(after, b)));
                 }
             }
         }
@@ -114,13 +137,33 @@ mod tests {
         let enc = Encoding::new(&st, &sh, &labels);
         assert_eq!(enc.dim(), 1 + 3 + 9);
         let row = enc.row(st.roots()[0]);
-        // g(φ) = γ^3; after a: γ^2; after b or c: unchanged.
+        // g(φ) = γ^3; a saves one step, b and c none.
         let close = |x: f32, y: f64| (x as f64 - y).abs() < 1e-6;
         assert!(close(row[0], 0.729));
-        assert!(close(row[1], 0.81) && close(row[2], 0.729) && close(row[3], 0.729));
-        // After a then b: γ; after a then a: still γ^2.
-        assert!(close(row[4 + 1], 0.9) && close(row[4], 0.81));
+        assert_eq!(&row[1..4], &[1.0, 0.0, 0.0]);
+        // After a, b saves a step and a or c none.
+        assert_eq!(&row[4..7], &[0.0, 1.0, 0.0]);
         assert_eq!(enc.row(SubtaskId::TRUE)[0], 1.0);
         assert_eq!(enc.row(SubtaskId::FALSE)[0], 0.0);
+    }
+
+    #[test]
+    fn a_step_to_false_is_minus_one() {
+        let mut ar = Arena::new();
+        let f = ltl::parse(&mut ar, "!a U b").unwrap();
+        let props: Vec<_> = ar.props().collect();
+        let alphabet = Alphabet::singletons(props.clone());
+        let st = Subtasks::build(&mut ar, &[f], &alphabet, 100).unwrap();
+        let sh = Shaping::new(&st, 0.9);
+        let labels: Vec<_> = props
+            .iter()
+            .map(|&p| alphabet.id_of(Label::single(p)))
+            .collect();
+        let enc = Encoding::new(&st, &sh, &labels);
+        let row = enc.row(st.roots()[0]);
+        let (a, b) = (ar.find_prop("a").unwrap(), ar.find_prop("b").unwrap());
+        let at = |p| 1 + props.iter().position(|&q| q == p).unwrap();
+        assert_eq!(row[at(a)], -1.0, "a fails the task");
+        assert_eq!(row[at(b)], 1.0, "b finishes it");
     }
 }

@@ -8,5 +8,5 @@ pub mod model;
 pub mod update;
 
 pub use encoding::{Encoding, encoding_dim};
-pub use model::{Dims, ModelConfig, QNet};
+pub use model::{Dims, Head, ModelConfig, MoveValues, QNet};
 pub use update::{Batch, Learner, LearnerConfig, Tables, context_seq, load_file, save_vars};

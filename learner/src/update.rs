@@ -19,7 +19,7 @@ use replay::Ring;
 use serde::{Deserialize, Serialize};
 
 use crate::encoding::Encoding;
-use crate::model::{Dims, ModelConfig, QNet};
+use crate::model::{Dims, ModelConfig, QNet, RESIDUAL};
 
 /// The update's settings. Every field has a documented default.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -27,7 +27,8 @@ use crate::model::{Dims, ModelConfig, QNet};
 pub struct LearnerConfig {
     /// The discount γ. Default 0.9 (LPOPL's and the paper's).
     pub gamma: f64,
-    /// Adam's learning rate. Default 5e-4.
+    /// Adam's learning rate. Default 1e-4 (LPOPL's; 5e-4 learns as fast
+    /// but drifts once the tasks are solved).
     pub lr: f64,
     /// Transitions per update. Default 32 (LPOPL's).
     pub batch_size: usize,
@@ -46,7 +47,7 @@ impl Default for LearnerConfig {
     fn default() -> Self {
         LearnerConfig {
             gamma: 0.9,
-            lr: 5e-4,
+            lr: 1e-4,
             batch_size: 32,
             subtasks_per_batch: 0,
             target_sync: 100,
@@ -212,9 +213,22 @@ fn seed_vars(vars: &VarMap, seed: u64) -> Result<()> {
             let weight = name.replace(".bias", ".weight");
             data.get(&weight).map_or(dims[0], |w| w.dims()[1])
         };
-        let bound = 1.0 / (fan_in.max(1) as f32).sqrt();
+        // The gated head's residual starts at zero.
+        let bound = if name.starts_with(RESIDUAL) {
+            0.0
+        } else {
+            1.0 / (fan_in.max(1) as f32).sqrt()
+        };
         let n: usize = dims.iter().product();
-        let values: Vec<f32> = (0..n).map(|_| rng.random_range(-bound..bound)).collect();
+        let values: Vec<f32> = (0..n)
+            .map(|_| {
+                if bound > 0.0 {
+                    rng.random_range(-bound..bound)
+                } else {
+                    0.0
+                }
+            })
+            .collect();
         var.set(&Tensor::from_vec(values, dims.as_slice(), var.device())?)?;
     }
     Ok(())
@@ -480,6 +494,7 @@ pub fn load_file(path: &Path) -> Result<(HashMap<String, Tensor>, HashMap<String
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::model::Head;
     use ltl::{Alphabet, Arena, Label};
     use replay::Transition;
 
@@ -489,6 +504,8 @@ mod tests {
                 hidden: vec![],
                 context_len: 0,
                 context_dim: 0,
+                head: Head::Plain,
+                residual: false,
             },
             ..LearnerConfig::default()
         };
@@ -497,6 +514,7 @@ mod tests {
                 obs: 1,
                 enc: 1,
                 actions,
+                moves: None,
             },
             cfg,
             1,
@@ -621,6 +639,7 @@ mod tests {
             obs: 5,
             enc: 3,
             actions: 4,
+            moves: None,
         };
         let cfg = LearnerConfig::default();
         let l = Learner::new(dims, cfg.clone(), 7).unwrap();
@@ -656,6 +675,7 @@ mod tests {
             obs: 4,
             enc: 2,
             actions: 4,
+            moves: None,
         };
         let x = vec![0.3; 6];
         let ctx = vec![0.1; 8 * dims.context_step()];

@@ -14,6 +14,7 @@ use crate::subtasks::{SubtaskId, Subtasks};
 pub struct Shaping {
     gamma: f64,
     values: Vec<f64>,
+    shaped: bool,
 }
 
 impl Shaping {
@@ -41,7 +42,24 @@ impl Shaping {
                 break;
             }
         }
-        Shaping { gamma, values }
+        Shaping {
+            gamma,
+            values,
+            shaped: true,
+        }
+    }
+
+    /// The same values with the potentials switched off (`false`): Ω = 0,
+    /// so R̃ is the base reward r (the no-shaping ablation). v* stays
+    /// available to whatever else reads it.
+    pub fn with_potentials(mut self, on: bool) -> Self {
+        self.shaped = on;
+        self
+    }
+
+    /// Whether the potentials are on.
+    pub fn is_shaped(&self) -> bool {
+        self.shaped
     }
 
     /// The discount the values were computed with.
@@ -54,9 +72,14 @@ impl Shaping {
         self.values[s.index()]
     }
 
-    /// Ω(s) = −v*(s), and Ω(true) = 0.
+    /// Ω(s) = −v*(s), and Ω(true) = 0 (0 everywhere with the potentials
+    /// off).
     pub fn potential(&self, s: SubtaskId) -> f64 {
-        -self.values[s.index()]
+        if self.shaped {
+            -self.values[s.index()]
+        } else {
+            0.0
+        }
     }
 
     /// The base reward: 1 on reaching `true`.
