@@ -151,6 +151,10 @@ impl TrainConfig {
                 "lr must be positive",
             ),
             (
+                self.learner.adam_eps.is_nan() || self.learner.adam_eps <= 0.0,
+                "adam_eps must be positive",
+            ),
+            (
                 self.learner.batch_size == 0,
                 "batch_size must be at least 1",
             ),

@@ -30,6 +30,11 @@ pub struct LearnerConfig {
     /// Adam's learning rate. Default 1e-4 (LPOPL's; 5e-4 learns as fast
     /// but drifts once the tasks are solved).
     pub lr: f64,
+    /// Adam's ε. Default 1.5e-4 (Rainbow's): with the default 1e-8, once
+    /// the loss is small Adam keeps taking full-size steps along gradient
+    /// noise, and the values drift and diverge after a few tens of
+    /// thousands of updates.
+    pub adam_eps: f64,
     /// Transitions per update. Default 32 (LPOPL's).
     pub batch_size: usize,
     /// Sub-tasks updated per transition: 0 means all of Φ̃, otherwise a
@@ -48,6 +53,7 @@ impl Default for LearnerConfig {
         LearnerConfig {
             gamma: 0.9,
             lr: 1e-4,
+            adam_eps: 1.5e-4,
             batch_size: 32,
             subtasks_per_batch: 0,
             target_sync: 100,
@@ -255,6 +261,7 @@ impl Learner {
             online_vars.all_vars(),
             ParamsAdamW {
                 lr: cfg.lr,
+                eps: cfg.adam_eps,
                 weight_decay: 0.0,
                 ..Default::default()
             },
