@@ -31,6 +31,10 @@ pub const MOVES: [(isize, isize); 4] = [(-1, 0), (0, 1), (1, 0), (0, -1)];
 /// The number of actions.
 pub const NUM_ACTIONS: usize = 4;
 
+/// A proposition's block in [`Features::Local`]: γ^d, then one per-move
+/// value per action.
+const PROP_BLOCK: usize = 1 + NUM_ACTIONS;
+
 /// Which observation features a world computes.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -208,7 +212,7 @@ impl World {
                 let r = cfg.window as isize;
                 let gamma = cfg.gamma as f32;
                 let window = ((2 * r + 1) * (2 * r + 1) - 1) as usize;
-                self.dim = window + 5 * self.props.len();
+                self.dim = window + PROP_BLOCK * self.props.len();
                 self.move_offset = Some(window);
                 self.features = vec![0.0; n * self.dim];
                 let dists: Vec<Vec<u32>> = self
@@ -236,7 +240,7 @@ impl World {
                         }
                     }
                     for (k, d) in dists.iter().enumerate() {
-                        let base = window + 5 * k;
+                        let base = window + PROP_BLOCK * k;
                         if d[c] == u32::MAX {
                             continue;
                         }
@@ -377,7 +381,7 @@ impl World {
     /// proposition p's action a at `offset + p · stride + 1 + a`. `None`
     /// for other features.
     pub fn move_values(&self) -> Option<(usize, usize)> {
-        self.move_offset.map(|o| (o, 5))
+        self.move_offset.map(|o| (o, PROP_BLOCK))
     }
 
     /// The observation length.
