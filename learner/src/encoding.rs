@@ -120,12 +120,13 @@ impl Encoding {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use ltl::Alphabet;
+    use ltl::{Alphabet, PropId};
 
-    #[test]
-    fn a_sequence_points_at_its_next_two_goals() {
+    /// The encoding of one task over one proposition per step, with the
+    /// task's root class and the propositions in layout order.
+    fn encode(task: &str) -> (Arena, Encoding, SubtaskId, Vec<PropId>) {
         let mut ar = Arena::new();
-        let f = ltl::parse(&mut ar, "F(a & F(b & F c))").unwrap();
+        let f = ltl::parse(&mut ar, task).unwrap();
         let props: Vec<_> = ar.props().collect();
         let alphabet = Alphabet::singletons(props.clone());
         let st = Subtasks::build(&mut ar, &[f], &alphabet, 100).unwrap();
@@ -134,12 +135,17 @@ mod tests {
             .iter()
             .map(|&p| alphabet.id_of(Label::single(p)))
             .collect();
-        let enc = Encoding::new(&st, &sh, &labels);
+        let root = st.roots()[0];
+        (ar, Encoding::new(&st, &sh, &labels), root, props)
+    }
+
+    #[test]
+    fn a_sequence_points_at_its_next_two_goals() {
+        let (_, enc, root, _) = encode("F(a & F(b & F c))");
         assert_eq!(enc.dim(), 1 + 3 + 9);
-        let row = enc.row(st.roots()[0]);
+        let row = enc.row(root);
         // g(φ) = γ^3; a saves one step, b and c none.
-        let close = |x: f32, y: f64| (x as f64 - y).abs() < 1e-6;
-        assert!(close(row[0], 0.729));
+        assert!((row[0] as f64 - 0.729).abs() < 1e-6);
         assert_eq!(&row[1..4], &[1.0, 0.0, 0.0]);
         // After a, b saves a step and a or c none.
         assert_eq!(&row[4..7], &[0.0, 1.0, 0.0]);
@@ -149,21 +155,15 @@ mod tests {
 
     #[test]
     fn a_step_to_false_is_minus_one() {
-        let mut ar = Arena::new();
-        let f = ltl::parse(&mut ar, "!a U b").unwrap();
-        let props: Vec<_> = ar.props().collect();
-        let alphabet = Alphabet::singletons(props.clone());
-        let st = Subtasks::build(&mut ar, &[f], &alphabet, 100).unwrap();
-        let sh = Shaping::new(&st, 0.9);
-        let labels: Vec<_> = props
-            .iter()
-            .map(|&p| alphabet.id_of(Label::single(p)))
-            .collect();
-        let enc = Encoding::new(&st, &sh, &labels);
-        let row = enc.row(st.roots()[0]);
-        let (a, b) = (ar.find_prop("a").unwrap(), ar.find_prop("b").unwrap());
-        let at = |p| 1 + props.iter().position(|&q| q == p).unwrap();
-        assert_eq!(row[at(a)], -1.0, "a fails the task");
-        assert_eq!(row[at(b)], 1.0, "b finishes it");
+        let (ar, enc, root, props) = encode("!a U b");
+        let row = enc.row(root);
+        let at = |name| {
+            1 + props
+                .iter()
+                .position(|&q| Some(q) == ar.find_prop(name))
+                .unwrap()
+        };
+        assert_eq!(row[at("a")], -1.0, "a fails the task");
+        assert_eq!(row[at("b")], 1.0, "b finishes it");
     }
 }
