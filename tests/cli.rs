@@ -448,30 +448,34 @@ fn train_writes_a_checkpoint_that_eval_reads() {
 
 #[test]
 fn train_refuses_bad_settings() {
-    let cfg = scratch("bad.toml", b"steps = 10\nenvs = 0\n");
-    let out = mqmt(&[
-        "train",
-        "--config",
-        cfg.to_str().unwrap(),
-        "--out",
-        "/nonexistent/never",
-    ]);
-    assert_eq!(out.status.code(), Some(2));
-    assert!(String::from_utf8_lossy(&out.stderr).contains("envs must be at least 1"));
-    let cfg = scratch("huge.toml", b"[learner.model]\nhidden = [100000, 100000]\n");
-    let out = mqmt(&[
-        "train",
-        "--config",
-        cfg.to_str().unwrap(),
-        "--out",
-        "/nonexistent/never",
-    ]);
-    assert_eq!(out.status.code(), Some(2));
-    assert!(String::from_utf8_lossy(&out.stderr).contains("hidden may have"));
-    let cfg = scratch("typo.toml", b"stepz = 10\n");
-    let out = mqmt(&["train", "--config", cfg.to_str().unwrap()]);
-    assert_eq!(out.status.code(), Some(2));
-    assert!(String::from_utf8_lossy(&out.stderr).contains("stepz"));
+    for (file, text, reason) in [
+        (
+            "bad.toml",
+            &b"steps = 10\nenvs = 0\n"[..],
+            "envs must be at least 1",
+        ),
+        (
+            "huge.toml",
+            b"[learner.model]\nhidden = [100000, 100000]\n",
+            "hidden may have",
+        ),
+        ("typo.toml", b"stepz = 10\n", "stepz"),
+    ] {
+        let cfg = scratch(file, text);
+        let out = mqmt(&[
+            "train",
+            "--config",
+            cfg.to_str().unwrap(),
+            "--out",
+            "/nonexistent/never",
+        ]);
+        assert_eq!(out.status.code(), Some(2), "{file}");
+        assert!(
+            String::from_utf8_lossy(&out.stderr).contains(reason),
+            "{file}: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+    }
 }
 
 #[test]
