@@ -28,8 +28,12 @@ enum Command {
     Render(commands::render::Args),
     /// Train a meta Q-model (default: the paper's home world, embedded).
     Train(commands::train::Args),
+    /// Adapt a checkpoint to new tasks (and a new map) with little new data.
+    Adapt(commands::adapt::Args),
     /// Greedy rollouts of a checkpoint, normalised by the exact optimum.
     Eval(commands::eval::Args),
+    /// Every algorithm on a suite with the same budgets and seeds: the paper's figures.
+    Experiment(commands::experiment::Args),
     /// LPOPL's benchmark protocol on its craft maps: percentile curves and a summary.
     Lpopl(commands::lpopl::Args),
 }
@@ -42,7 +46,9 @@ fn main() -> ExitCode {
         Command::Optimal(args) => commands::optimal::run(&args),
         Command::Render(args) => commands::render::run(&args),
         Command::Train(args) => commands::train::run(&args),
+        Command::Adapt(args) => commands::adapt::run(&args),
         Command::Eval(args) => commands::eval::run(&args),
+        Command::Experiment(args) => commands::experiment::run(&args),
         Command::Lpopl(args) => commands::lpopl::run(&args),
     };
     match result {

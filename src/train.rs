@@ -15,15 +15,18 @@ use anyhow::{Context, Result, anyhow};
 use learner::{Dims, Encoding, Learner, LearnerConfig, MoveValues, Tables, context_seq};
 use ltl::{Arena, SubtaskId, TaskSet};
 use rand::{RngExt, SeedableRng};
-use replay::{Ring, Transition};
+use replay::{Ring, Snapshot, Transition};
 use serde::{Deserialize, Serialize};
 
-/// The checkpoint format this version writes and reads (2: observations
-/// carry per-move values and the network a gated head).
-pub const CHECKPOINT_FORMAT: &str = "mqmt-checkpoint-2";
+/// The checkpoint format this version writes and reads (3: observations
+/// carry per-move and two-goal route values, the network a gated head, and
+/// the file a sample of the training replay).
+pub const CHECKPOINT_FORMAT: &str = "mqmt-checkpoint-3";
 
 /// The largest replay a run may ask for (transitions).
 pub const MAX_REPLAY: usize = 5_000_000;
+/// The most transitions a checkpoint may keep.
+pub const MAX_CHECKPOINT_REPLAY: usize = 100_000;
 /// The longest greedy test episode (steps), which bounds its memory.
 pub const MAX_TEST_STEPS: u32 = 10_000;
 
@@ -71,10 +74,21 @@ pub struct TrainConfig {
     /// Shape rewards with Alg. 1's potentials (eq. 2); `false` trains on
     /// the base reward alone (the no-shaping ablation). Default true.
     pub shaping: bool,
+    /// Give `local` observations the two-goal route values (the move's
+    /// worth for reaching q through p, for every pair); `false` is the
+    /// nearest-goal ablation. Default true.
+    pub routes: bool,
+    /// How the network is told the sub-task: `gains` (the structured
+    /// encoding, for formulas never seen too) or `onehot` (the class, for
+    /// the DQN baseline; no gated head). Default `gains`.
+    pub encoding: EncodingKind,
     /// Observation features. Default `local`.
     pub features: Features,
     /// The egocentric window's radius. Default 2.
     pub window: usize,
+    /// Transitions of the replay a checkpoint keeps (the newest), the
+    /// D_meta sample that adaptation reweighs. Default 2,000.
+    pub checkpoint_replay: usize,
     /// The update and the network.
     pub learner: LearnerConfig,
 }
@@ -100,8 +114,11 @@ impl Default for TrainConfig {
             eval_every: 1_000,
             eval_max_steps: 100,
             shaping: true,
+            routes: true,
+            encoding: EncodingKind::Gains,
             features: Features::Local,
             window: 2,
+            checkpoint_replay: 2_000,
             learner: LearnerConfig::default(),
         }
     }
@@ -168,6 +185,10 @@ impl TrainConfig {
             ),
             (self.envs > 65_536, "envs may be at most 65,536"),
             (
+                self.checkpoint_replay > MAX_CHECKPOINT_REPLAY,
+                "checkpoint_replay may be at most 100,000",
+            ),
+            (
                 self.learner.model.hidden.len() > 8
                     || self
                         .learner
@@ -215,6 +236,8 @@ pub struct Setup {
     pub world: World,
     /// The encoding of every sub-task class.
     pub encoding: Encoding,
+    /// Which encoding it is.
+    pub kind: EncodingKind,
     /// The fewest steps for each task from `A` (`None`: impossible).
     pub optimal: Vec<Option<usize>>,
 }
@@ -235,10 +258,16 @@ impl Setup {
             window: cfg.window,
             gamma: cfg.learner.gamma,
             shaping: cfg.shaping,
+            routes: cfg.routes,
             ..Default::default()
         };
         let world = World::new(&map, &mut arena, &formulas, props, &wcfg)?;
-        let encoding = Encoding::for_props(world.subtasks(), world.shaping(), &arena, props);
+        let encoding = match cfg.encoding {
+            EncodingKind::Gains => {
+                Encoding::for_props(world.subtasks(), world.shaping(), &arena, props)
+            }
+            EncodingKind::OneHot => Encoding::one_hot(world.subtasks()),
+        };
         let optimal = (0..formulas.len())
             .map(|i| optimum(&world, i, world.start()).map(|o| o.steps))
             .collect();
@@ -248,6 +277,7 @@ impl Setup {
             map,
             world,
             encoding,
+            kind: cfg.encoding,
             optimal,
         })
     }
@@ -267,9 +297,21 @@ impl Setup {
             obs: self.world.obs_dim(),
             enc: self.encoding.dim(),
             actions: NUM_ACTIONS,
-            moves: move_values(&self.world),
+            // The gated head reads the gains' columns.
+            moves: move_values(&self.world).filter(|_| self.kind == EncodingKind::Gains),
         }
     }
+}
+
+/// How the network is told the sub-task.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum EncodingKind {
+    /// The structured [`Encoding`] of progression gains.
+    #[default]
+    Gains,
+    /// One entry per sub-task class.
+    OneHot,
 }
 
 /// Where `world`'s observations hold the per-move values the gated head
@@ -282,6 +324,7 @@ pub fn move_values(world: &World) -> Option<MoveValues> {
         lead: 1,
         // The encoding follows the observation: [g(φ)] then the gains.
         gains: world.obs_dim() + 1,
+        routes: world.route_values(),
     })
 }
 
@@ -305,16 +348,16 @@ impl Inputs {
     ) {
         self.x.clear();
         self.ctx.clear();
-        let step = setup.dims().context_step();
+        let shape = setup.dims().context_shape(context_len);
         for ((&c, &s), last) in envs.cells().iter().zip(envs.subtasks()).zip(last) {
             self.x.extend_from_slice(setup.world.obs(c));
             self.x.extend_from_slice(setup.encoding.row(s));
             if context_len > 0 {
                 match last.and_then(|seq| ring.slot_of(seq)) {
-                    Some(slot) => {
-                        context_seq(ring, slot, context_len, true, NUM_ACTIONS, &mut self.ctx)
-                    }
-                    None => self.ctx.resize(self.ctx.len() + context_len * step, 0.0),
+                    Some(slot) => context_seq(ring, slot, shape, true, &mut self.ctx),
+                    None => self
+                        .ctx
+                        .resize(self.ctx.len() + context_len * shape.step(), 0.0),
                 }
             }
         }
@@ -329,6 +372,7 @@ fn push_step(
     out: &Steps,
     action: u8,
     i: usize,
+    task: usize,
     episode: u64,
 ) -> (u64, bool) {
     let end = out.done[i] || out.truncated[i];
@@ -338,6 +382,8 @@ fn push_step(
         next_obs: world.obs(out.next_cell[i]),
         next_label: out.label[i].0,
         reward: out.shaped[i],
+        subtask: out.subtask[i].0,
+        root: world.roots()[task].0,
         terminal: false,
         episode,
         last: end,
@@ -400,7 +446,7 @@ pub fn evaluate(setup: &Setup, learner: &Learner, max_steps: u32) -> Result<Vec<
             if finished[i].is_some() {
                 continue;
             }
-            let (seq, end) = push_step(&mut ring, &setup.world, &out, actions[i], i, i as u64);
+            let (seq, end) = push_step(&mut ring, &setup.world, &out, actions[i], i, i, i as u64);
             last[i] = Some(seq);
             if end {
                 finished[i] = Some((out.next_subtask[i] == SubtaskId::TRUE, t));
@@ -464,7 +510,7 @@ pub fn greedy_path(
         let q = learner.q_values(&inputs.x, 1, &inputs.ctx)?;
         let action = argmax(&q) as u8;
         envs.step(&setup.world, &[action], &mut out);
-        let (seq, end) = push_step(&mut ring, &setup.world, &out, action, 0, 0);
+        let (seq, end) = push_step(&mut ring, &setup.world, &out, action, 0, task, 0);
         last[0] = Some(seq);
         path.push(out.next_cell[0]);
         if end {
@@ -528,6 +574,18 @@ pub struct Metrics {
 }
 
 impl Metrics {
+    /// The row of a greedy test before any step: zero-shot.
+    pub fn before_any_step(setup: &Setup, learner: &Learner, cfg: &TrainConfig) -> Result<Metrics> {
+        Ok(Metrics {
+            step: 0,
+            epsilon: cfg.epsilon_start,
+            loss: f64::NAN,
+            updates: 0,
+            updates_per_sec: 0.0,
+            eval: evaluate(setup, learner, cfg.eval_max_steps)?,
+        })
+    }
+
     /// The mean normalised discounted reward of the test.
     pub fn mean_normalized(&self) -> f64 {
         self.eval.iter().map(|r| r.normalized).sum::<f64>() / self.eval.len().max(1) as f64
@@ -545,17 +603,38 @@ pub struct Trained {
     pub learner: Learner,
     /// A row per greedy test.
     pub metrics: Vec<Metrics>,
+    /// The newest `checkpoint_replay` transitions of the run's replay.
+    pub replay: Snapshot,
 }
 
-/// Trains on `setup` with `cfg`; `progress` is told after every test.
-pub fn train(
+/// How a run turns its replay into a gradient step.
+pub type UpdateFn<'a> = dyn FnMut(&mut Learner, &Ring, &Tables<'_>) -> Result<Option<f32>> + 'a;
+
+/// Trains on `setup` with `cfg` from a fresh network; `progress` is told
+/// after every test.
+pub fn train(setup: &Setup, cfg: &TrainConfig, progress: impl FnMut(&Metrics)) -> Result<Trained> {
+    let learner = Learner::new(setup.dims(), cfg.learner.clone(), cfg.seed)?;
+    run(
+        setup,
+        cfg,
+        learner,
+        &mut |l: &mut Learner, ring: &Ring, tables: &Tables<'_>| Ok(l.update(ring, tables)?),
+        progress,
+    )
+}
+
+/// The in-process loop: acts ε-greedily with `learner` under the
+/// curriculum, stores every step in the replay, calls `update` on the
+/// training schedule and tests greedily every `eval_every` steps.
+pub fn run(
     setup: &Setup,
     cfg: &TrainConfig,
+    mut learner: Learner,
+    update: &mut UpdateFn<'_>,
     mut progress: impl FnMut(&Metrics),
 ) -> Result<Trained> {
     cfg.validate().map_err(|e| anyhow!(e))?;
     let tables = setup.tables();
-    let mut learner = Learner::new(setup.dims(), cfg.learner.clone(), cfg.seed)?;
     let mut ring = Ring::new(cfg.replay_capacity, setup.world.obs_dim());
     let n = cfg.envs;
     let env_cfg = EnvConfig {
@@ -599,7 +678,15 @@ pub fn train(
             .collect();
         envs.step(&setup.world, &actions, &mut out);
         for i in 0..n {
-            let (seq, end) = push_step(&mut ring, &setup.world, &out, actions[i], i, episode[i]);
+            let (seq, end) = push_step(
+                &mut ring,
+                &setup.world,
+                &out,
+                actions[i],
+                i,
+                envs.tasks()[i] as usize,
+                episode[i],
+            );
             last[i] = Some(seq);
             if end {
                 last[i] = None;
@@ -620,7 +707,7 @@ pub fn train(
             owed += n as u64;
             while owed >= cfg.train_every {
                 owed -= cfg.train_every;
-                if let Some(l) = learner.update(&ring, &tables)? {
+                if let Some(l) = update(&mut learner, &ring, &tables)? {
                     loss_sum += l as f64;
                     loss_n += 1;
                 }
@@ -648,7 +735,12 @@ pub fn train(
             updates_at_clock = learner.updates();
         }
     }
-    Ok(Trained { learner, metrics })
+    let replay = ring.snapshot(cfg.checkpoint_replay);
+    Ok(Trained {
+        learner,
+        metrics,
+        replay,
+    })
 }
 
 /// Writes `metrics.csv`: step, ε, loss, updates, updates/s, the mean
@@ -728,6 +820,99 @@ pub fn checkpoint_metadata(
     ]))
 }
 
+/// The tensors a checkpoint stores its replay sample under.
+const REPLAY_TENSORS: [&str; 9] = [
+    "replay.obs",
+    "replay.next_obs",
+    "replay.action",
+    "replay.next_label",
+    "replay.reward",
+    "replay.terminal",
+    "replay.prev",
+    "replay.subtask",
+    "replay.root",
+];
+
+/// Writes a run's checkpoint: θ, the replay sample, and the metadata.
+pub fn save_checkpoint(
+    path: &Path,
+    setup: &Setup,
+    cfg: &TrainConfig,
+    props: &[String],
+    steps: u64,
+    trained: &Trained,
+) -> Result<()> {
+    let mut meta = checkpoint_metadata(setup, cfg, props, steps)?;
+    // Labels are alphabet indices of this map: keep their propositions, so
+    // another map's alphabet can read them.
+    let alphabet = setup.world.subtasks().alphabet();
+    let labels: Vec<Vec<String>> = alphabet
+        .iter()
+        .map(|(_, l)| {
+            l.props()
+                .map(|p| setup.arena.prop_name(p).to_string())
+                .collect()
+        })
+        .collect();
+    meta.insert("replay_labels".to_string(), serde_json::to_string(&labels)?);
+    let r = &trained.replay;
+    let (n, d) = (r.len(), r.obs_dim);
+    let floats = |v: &mut dyn Iterator<Item = f32>| v.collect::<Vec<f32>>();
+    let extra = vec![
+        (REPLAY_TENSORS[0].to_string(), vec![n, d], r.obs.clone()),
+        (
+            REPLAY_TENSORS[1].to_string(),
+            vec![n, d],
+            r.next_obs.clone(),
+        ),
+        (
+            REPLAY_TENSORS[2].to_string(),
+            vec![n],
+            floats(&mut r.action.iter().map(|&a| a as f32)),
+        ),
+        (
+            REPLAY_TENSORS[3].to_string(),
+            vec![n],
+            floats(&mut r.next_label.iter().map(|&l| l as f32)),
+        ),
+        (REPLAY_TENSORS[4].to_string(), vec![n], r.reward.clone()),
+        (
+            REPLAY_TENSORS[5].to_string(),
+            vec![n],
+            floats(&mut r.terminal.iter().map(|&t| t as u8 as f32)),
+        ),
+        (
+            REPLAY_TENSORS[6].to_string(),
+            vec![n],
+            floats(&mut r.prev.iter().map(|&p| p as f32)),
+        ),
+        (
+            REPLAY_TENSORS[7].to_string(),
+            vec![n],
+            floats(&mut r.subtask.iter().map(|&c| c as f32)),
+        ),
+        (
+            REPLAY_TENSORS[8].to_string(),
+            vec![n],
+            floats(&mut r.root.iter().map(|&c| c as f32)),
+        ),
+    ];
+    trained
+        .learner
+        .save(path, &extra, meta)
+        .with_context(|| format!("writing {}", path.display()))
+}
+
+/// The replay sample a checkpoint carries: transitions whose labels are
+/// named by their propositions.
+#[derive(Clone, Debug, Default)]
+pub struct ReplaySample {
+    /// The transitions; `next_label` indexes `labels`.
+    pub snapshot: Snapshot,
+    /// Each label's propositions.
+    pub labels: Vec<Vec<String>>,
+}
+
 /// A loaded checkpoint: the learner and what it was trained with.
 pub struct Checkpoint {
     /// The network, ready to act.
@@ -738,6 +923,59 @@ pub struct Checkpoint {
     pub config: TrainConfig,
     /// Environment steps it was trained for.
     pub training_steps: u64,
+    /// The training replay's sample (empty when it kept none).
+    pub replay: ReplaySample,
+    /// The training sub-tasks' formulas, class 2 first (0 and 1 are
+    /// `true` and `false`), as the replay sample's class ids count them.
+    pub subtask_formulas: Vec<String>,
+    /// The training tasks: (name, formula).
+    pub task_formulas: Vec<(String, String)>,
+}
+
+/// Reads the replay sample back from a checkpoint's tensors.
+fn read_replay(
+    tensors: &HashMap<String, candle_core::Tensor>,
+    meta: &HashMap<String, String>,
+    obs_dim: usize,
+) -> Result<ReplaySample> {
+    let labels: Vec<Vec<String>> = match meta.get("replay_labels") {
+        Some(text) => serde_json::from_str(text)?,
+        None => return Ok(ReplaySample::default()),
+    };
+    let mut columns = Vec::new();
+    for name in REPLAY_TENSORS {
+        let t = tensors
+            .get(name)
+            .ok_or_else(|| anyhow!("the checkpoint has no tensor '{name}'"))?;
+        columns.push(t.flatten_all()?.to_vec1::<f32>()?);
+    }
+    let n = columns[2].len();
+    let whole = |v: f32, below: f32| v.fract() == 0.0 && v >= 0.0 && v < below;
+    if columns[0].len() != n * obs_dim
+        || columns[1].len() != n * obs_dim
+        || !columns[2].iter().all(|&a| whole(a, NUM_ACTIONS as f32))
+        || !columns[3].iter().all(|&l| whole(l, labels.len() as f32))
+        || !columns[6].iter().all(|&p| p == -1.0 || whole(p, n as f32))
+        || !columns[7..]
+            .iter()
+            .flatten()
+            .all(|&c| whole(c, u32::MAX as f32))
+    {
+        return Err(anyhow!("the checkpoint's replay sample is malformed"));
+    }
+    let snapshot = Snapshot {
+        obs_dim,
+        obs: std::mem::take(&mut columns[0]),
+        next_obs: std::mem::take(&mut columns[1]),
+        action: columns[2].iter().map(|&a| a as u8).collect(),
+        next_label: columns[3].iter().map(|&l| l as u16).collect(),
+        reward: std::mem::take(&mut columns[4]),
+        terminal: columns[5].iter().map(|&t| t != 0.0).collect(),
+        prev: columns[6].iter().map(|&p| p as i64).collect(),
+        subtask: columns[7].iter().map(|&c| c as u32).collect(),
+        root: columns[8].iter().map(|&c| c as u32).collect(),
+    };
+    Ok(ReplaySample { snapshot, labels })
 }
 
 /// Reads a checkpoint written by `mqmt train`.
@@ -763,11 +1001,18 @@ pub fn load_checkpoint(path: &Path) -> Result<Checkpoint> {
     learner
         .load_weights(&tensors)
         .map_err(|e| anyhow!("{}: {e}", path.display()))?;
+    let replay =
+        read_replay(&tensors, &meta, dims.obs).map_err(|e| anyhow!("{}: {e}", path.display()))?;
+    let subtask_formulas = serde_json::from_str(field("subtasks")?)?;
+    let task_formulas = serde_json::from_str(field("tasks")?)?;
     Ok(Checkpoint {
         learner,
         props,
         config,
         training_steps,
+        replay,
+        subtask_formulas,
+        task_formulas,
     })
 }
 

@@ -311,7 +311,7 @@ fn optimal_reports_steps_and_returns() {
 }
 
 #[test]
-fn train_writes_a_checkpoint_that_eval_reads() {
+fn train_writes_a_checkpoint_that_eval_and_adapt_read() {
     let dir = std::env::temp_dir().join(format!("mqmt-train-{}", std::process::id()));
     let map = scratch("room.map", b"XXXXXXX\nXa....X\nX..A..X\nX....bX\nXXXXXXX\n");
     let tasks = scratch("room.ltl", b"ab: F(a & F b)\nb: F b\n");
@@ -444,6 +444,74 @@ fn train_writes_a_checkpoint_that_eval_reads() {
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
+    // Adaptation to new tasks on a larger map with the same propositions.
+    let wide = scratch(
+        "wide.map",
+        b"XXXXXXXXX\nXb......X\nX...A...X\nX......aX\nXXXXXXXXX\n",
+    );
+    let unseen = scratch("unseen.ltl", b"ba: F(b & F a)\na: F a\n");
+    let adapted = dir.join("adapted");
+    let out = mqmt(&[
+        "adapt",
+        "--checkpoint",
+        ck.to_str().unwrap(),
+        "--map",
+        wide.to_str().unwrap(),
+        "--tasks",
+        unseen.to_str().unwrap(),
+        "--steps",
+        "300",
+        "--out",
+        adapted.to_str().unwrap(),
+    ]);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    assert!(stderr.contains("zero-shot"), "{stderr}");
+    assert!(stderr.contains("(1200 D_meta transitions"), "{stderr}");
+    let csv = std::fs::read_to_string(adapted.join("metrics.csv")).unwrap();
+    let steps: Vec<&str> = csv
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').next().unwrap())
+        .collect();
+    assert_eq!(
+        steps,
+        ["0", "100", "200", "300"],
+        "zero-shot, then every 100"
+    );
+    let report = json(&mqmt(&[
+        "eval",
+        "--checkpoint",
+        adapted.join("checkpoint.safetensors").to_str().unwrap(),
+        "--map",
+        wide.to_str().unwrap(),
+        "--tasks",
+        unseen.to_str().unwrap(),
+        "--json",
+    ]));
+    assert_eq!(report["tasks"].as_array().unwrap().len(), 2);
+    // Bad adaptation settings are refused before any work.
+    for (file, text, reason) in [
+        ("typo-adapt.toml", &b"stepz = 1\n"[..], "stepz"),
+        ("refit.toml", b"refit_every = 0\n", "refit_every"),
+        ("clip.toml", b"[propensity]\nclip = -1.0\n", "clip"),
+    ] {
+        let cfg = scratch(file, text);
+        let out = mqmt(&[
+            "adapt",
+            "--checkpoint",
+            ck.to_str().unwrap(),
+            "--map",
+            wide.to_str().unwrap(),
+            "--tasks",
+            unseen.to_str().unwrap(),
+            "--config",
+            cfg.to_str().unwrap(),
+        ]);
+        assert_eq!(out.status.code(), Some(2), "{file}");
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(stderr.contains(reason), "{file}: {stderr}");
+    }
 }
 
 #[test]

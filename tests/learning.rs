@@ -7,6 +7,10 @@ use learner::{Dims, Encoding, Learner, LearnerConfig, ModelConfig, Tables};
 use ltl::{Arena, SubtaskId};
 use replay::{Ring, Transition};
 
+/// Updates to run: the error is about 1.6e-2 after 6,000 and 1e-3 after
+/// 10,000 (seed 11).
+const UPDATES: usize = 10_000;
+
 #[test]
 fn q_values_on_a_corridor_match_the_closed_form() {
     let gamma = 0.9f64;
@@ -48,6 +52,8 @@ fn q_values_on_a_corridor_match_the_closed_form() {
                     next_obs: world.obs(next),
                     next_label: world.label(next).0,
                     reward: 0.0,
+                    subtask: 0,
+                    root: 0,
                     terminal: false,
                     episode,
                     last: true,
@@ -76,7 +82,7 @@ fn q_values_on_a_corridor_match_the_closed_form() {
         moves: mqmt::train::move_values(&world),
     };
     let mut learner = Learner::new(dims, cfg, 11).unwrap();
-    for _ in 0..6000 {
+    for _ in 0..UPDATES {
         learner.update(&ring, &tables).unwrap();
     }
 

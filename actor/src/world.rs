@@ -14,13 +14,20 @@
 //!   nearest cell carrying it (0 when there is none reachable) — the scale
 //!   the values live on — and, for each action (up, right, down, left),
 //!   `γ^d'` of the cell that action leads to (a wall bump stays put), so a
-//!   move's worth for reaching the proposition can be read off directly.
+//!   move's worth for reaching the proposition can be read off directly;
+//! - then, with [`WorldConfig::routes`] (the default), for each ordered
+//!   pair of propositions (p, q), row-major, and each action, `γ^r'` where
+//!   `r'` is the shortest route from the cell the action leads to through
+//!   some cell carrying p on to the nearest cell carrying q from there:
+//!   the move's worth for a two-goal sequence, which the nearest p alone
+//!   gets wrong whenever a farther p lies on the better way to q.
 //!
 //! [`Features::Lpopl`] is LPOPL's representation, for fidelity to that
 //! benchmark: the Manhattan distance from the agent to every labelled cell
 //! of the map, in row-major order (map-specific, as in LPOPL).
 
-use std::collections::VecDeque;
+use std::cmp::Reverse;
+use std::collections::{BinaryHeap, VecDeque};
 
 use ltl::{Alphabet, Arena, FormulaId, Label, LabelId, Shaping, SubtaskId, Subtasks};
 
@@ -34,6 +41,16 @@ pub const NUM_ACTIONS: usize = 4;
 /// A proposition's block in [`Features::Local`]: γ^d, then one per-move
 /// value per action.
 const PROP_BLOCK: usize = 1 + NUM_ACTIONS;
+
+/// Writes `γ^d` of the cell each action leads to, `moves[a]`, into `out`
+/// (left alone where `d` is unreachable).
+fn write_moves(moves: &[u32; NUM_ACTIONS], d: &[u32], gamma: f32, out: &mut [f32]) {
+    for (o, &next) in out.iter_mut().zip(moves) {
+        if d[next as usize] != u32::MAX {
+            *o = gamma.powi(d[next as usize] as i32);
+        }
+    }
+}
 
 /// Which observation features a world computes.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
@@ -58,6 +75,8 @@ pub struct WorldConfig {
     pub gamma: f64,
     /// Whether rewards are shaped (eq. 2); off, R̃ is the base reward.
     pub shaping: bool,
+    /// Whether [`Features::Local`] carries the two-goal route values.
+    pub routes: bool,
     /// The most formulas closing the tasks may reach.
     pub max_formulas: usize,
 }
@@ -69,6 +88,7 @@ impl Default for WorldConfig {
             window: 2,
             gamma: 0.9,
             shaping: true,
+            routes: true,
             max_formulas: ltl::DEFAULT_MAX_FORMULAS,
         }
     }
@@ -119,6 +139,8 @@ pub struct World {
     dim: usize,
     /// Where the per-move values start, for [`Features::Local`].
     move_offset: Option<usize>,
+    /// Where the two-goal route values start, when they are on.
+    route_offset: Option<usize>,
 }
 
 impl World {
@@ -200,6 +222,7 @@ impl World {
             features: Vec::new(),
             dim: 0,
             move_offset: None,
+            route_offset: None,
         };
         world.compute_features(map, cfg);
         Ok(world)
@@ -212,19 +235,29 @@ impl World {
                 let r = cfg.window as isize;
                 let gamma = cfg.gamma as f32;
                 let window = ((2 * r + 1) * (2 * r + 1) - 1) as usize;
-                self.dim = window + PROP_BLOCK * self.props.len();
+                let p = self.props.len();
+                let routes = window + PROP_BLOCK * p;
+                self.dim = routes + if cfg.routes { p * p * NUM_ACTIONS } else { 0 };
                 self.move_offset = Some(window);
+                self.route_offset = cfg.routes.then_some(routes);
                 self.features = vec![0.0; n * self.dim];
-                let dists: Vec<Vec<u32>> = self
+                // The cells carrying each feature proposition.
+                let carriers: Vec<Vec<u32>> = self
                     .props
                     .iter()
                     .map(|p| {
                         let k = map.props().iter().position(|q| q == p);
-                        self.distances(|c| {
-                            let (row, col) = self.rc(c);
-                            k.is_some() && map.cell(row, col) == Cell::Free(k.map(|k| k as u8))
-                        })
+                        (0..n as u32)
+                            .filter(|&c| {
+                                let (row, col) = self.rc(c);
+                                k.is_some() && map.cell(row, col) == Cell::Free(k.map(|k| k as u8))
+                            })
+                            .collect()
                     })
+                    .collect();
+                let dists: Vec<Vec<u32>> = carriers
+                    .iter()
+                    .map(|cells| self.distances(|c| cells.binary_search(&c).is_ok()))
                     .collect();
                 for c in 0..n {
                     let (row, col) = self.rc(c as u32);
@@ -245,10 +278,22 @@ impl World {
                             continue;
                         }
                         f[base] = gamma.powi(d[c] as i32);
-                        for a in 0..NUM_ACTIONS {
-                            let next = self.moves[c][a] as usize;
-                            if d[next] != u32::MAX {
-                                f[base + 1 + a] = gamma.powi(d[next] as i32);
+                        write_moves(
+                            &self.moves[c],
+                            d,
+                            gamma,
+                            &mut f[base + 1..base + PROP_BLOCK],
+                        );
+                    }
+                }
+                if cfg.routes {
+                    for (k, via) in carriers.iter().enumerate() {
+                        for (j, to) in dists.iter().enumerate() {
+                            let r = self.route_distances(via, to);
+                            let base = routes + (k * p + j) * NUM_ACTIONS;
+                            for c in 0..n {
+                                let out = &mut self.features[c * self.dim + base..][..NUM_ACTIONS];
+                                write_moves(&self.moves[c], &r, gamma, out);
                             }
                         }
                     }
@@ -298,6 +343,33 @@ impl World {
                 if d[next as usize] == u32::MAX {
                     d[next as usize] = d[c as usize] + 1;
                     queue.push_back(next);
+                }
+            }
+        }
+        d
+    }
+
+    /// Fewest moves from every free cell through one of `via` and on for
+    /// that cell's `then` distance: min over v of d(c, v) + then[v]
+    /// (`u32::MAX` where no route exists).
+    pub fn route_distances(&self, via: &[u32], then: &[u32]) -> Vec<u32> {
+        let mut d = vec![u32::MAX; self.pos.len()];
+        let mut heap = BinaryHeap::new();
+        for &v in via {
+            if then[v as usize] < d[v as usize] {
+                d[v as usize] = then[v as usize];
+                heap.push(Reverse((then[v as usize], v)));
+            }
+        }
+        // Dijkstra with unit moves, symmetric as in `distances`.
+        while let Some(Reverse((dc, c))) = heap.pop() {
+            if dc > d[c as usize] {
+                continue;
+            }
+            for &next in &self.moves[c as usize] {
+                if dc + 1 < d[next as usize] {
+                    d[next as usize] = dc + 1;
+                    heap.push(Reverse((dc + 1, next)));
                 }
             }
         }
@@ -384,6 +456,13 @@ impl World {
         self.move_offset.map(|o| (o, PROP_BLOCK))
     }
 
+    /// Where [`Features::Local`] observations hold the two-goal route
+    /// values, when [`WorldConfig::routes`] is on: pair (p, q)'s action a at
+    /// `offset + (p · props + q) · NUM_ACTIONS + a`.
+    pub fn route_values(&self) -> Option<usize> {
+        self.route_offset
+    }
+
     /// The observation length.
     pub fn obs_dim(&self) -> usize {
         self.dim
@@ -440,7 +519,8 @@ mod tests {
                 ..Default::default()
             },
         );
-        assert_eq!(w.obs_dim(), 8 + 5);
+        // Window, b's block, and the route b → b.
+        assert_eq!(w.obs_dim(), 8 + 5 + 4);
         let f = w.obs(w.start());
         // Window (radius 1) around (0,0): the row above and the left column are outside.
         assert_eq!(&f[..8], &[1.0, 1.0, 1.0, 1.0, 0.0, 1.0, 0.0, 0.0]);
@@ -451,6 +531,35 @@ mod tests {
         for (got, want) in f[9..13].iter().zip([g(2), g(1), g(3), g(2)]) {
             assert!((got - want).abs() < 1e-6, "{:?}", &f[9..13]);
         }
+    }
+
+    #[test]
+    fn route_values_take_the_farther_first_goal_when_it_lies_on_the_way() {
+        // a..A: the nearer a is on the left, but the way to c is right.
+        let (_, w) = world("a.A..a.c\n", &["F(a & F c)"], &WorldConfig::default());
+        let props = w.props();
+        let (ka, kc) = (
+            props.iter().position(|p| p == "a").unwrap(),
+            props.iter().position(|p| p == "c").unwrap(),
+        );
+        let (offset, stride) = w.move_values().unwrap();
+        let routes = w.route_values().unwrap();
+        assert_eq!(routes, offset + stride * props.len());
+        let f = w.obs(w.start());
+        let g = |d: i32| 0.9f32.powi(d);
+        let close =
+            |got: &[f32], want: [f32; 4]| got.iter().zip(want).all(|(x, y)| (x - y).abs() < 1e-6);
+        // Nearest a after each move: up and down stay put (2), right
+        // leaves the right a 2 away, left leaves the left one 1 away.
+        let m_a = &f[offset + ka * stride + 1..][..4];
+        assert!(close(m_a, [g(2), g(2), g(2), g(1)]), "{m_a:?}");
+        // Through an a on to c: right leads 2 + 2 = 4, left 1 + 7 or 4 + 2 = 6,
+        // staying put 3 + 2 = 5.
+        let r_ac = &f[routes + (ka * props.len() + kc) * 4..][..4];
+        assert!(close(r_ac, [g(5), g(4), g(5), g(6)]), "{r_ac:?}");
+        // Through c on to the nearest a from c (the right one, 2 away).
+        let r_ca = &f[routes + (kc * props.len() + ka) * 4..][..4];
+        assert!(close(r_ca, [g(7), g(6), g(7), g(8)]), "{r_ca:?}");
     }
 
     #[test]

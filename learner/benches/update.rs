@@ -35,7 +35,7 @@ fn flops_per_update(dims: Dims, model: &ModelConfig, rows: usize, transitions: u
     let mut width = dims.obs + dims.enc + z;
     let mut mlp = 0.0;
     let gated = dims.moves.filter(|_| model.head == Head::Gated);
-    let outputs = dims.actions + gated.map_or(0, |m| m.props);
+    let outputs = gated.map_or(dims.actions, |m| 1 + m.weights());
     for &h in model.hidden.iter().chain(std::iter::once(&outputs)) {
         mlp += 2.0 * (width * h) as f64;
         width = h;
@@ -55,14 +55,16 @@ fn bench(c: &mut Criterion) {
     let cases = [
         Case {
             name: "default_home",
-            obs: 64,
-            // The home world's layout: 24 window flags, then 8 blocks of 5.
+            obs: 320,
+            // The home world's layout: 24 window flags, 8 blocks of 5, then
+            // 8 × 8 route blocks of 4.
             moves: Some(MoveValues {
                 offset: 24,
                 props: 8,
                 stride: 5,
                 lead: 1,
-                gains: 65,
+                gains: 321,
+                routes: Some(64),
             }),
             tasks: include_str!("../../tasks/home-sequential-train.ltl"),
             model: ModelConfig::default(),
@@ -110,6 +112,8 @@ fn bench(c: &mut Criterion) {
                 next_obs: &obs,
                 next_label: (i % alphabet.len() as u64) as u16,
                 reward: 0.0,
+                subtask: 0,
+                root: 0,
                 terminal: false,
                 episode: i / 50,
                 last: i % 50 == 49,

@@ -106,6 +106,18 @@ impl Encoding {
         Encoding::new(subtasks, shaping, &labels)
     }
 
+    /// One-hot rows, one entry per class: the automaton state as a plain
+    /// DQN over the product sees it (for baselines; it cannot describe a
+    /// formula outside the set).
+    pub fn one_hot(subtasks: &Subtasks) -> Encoding {
+        let dim = subtasks.num_classes();
+        let mut rows = vec![0.0; dim * dim];
+        for c in 0..dim {
+            rows[c * dim + c] = 1.0;
+        }
+        Encoding { dim, rows }
+    }
+
     /// The encoding length.
     pub fn dim(&self) -> usize {
         self.dim

@@ -5,8 +5,12 @@
 
 pub mod encoding;
 pub mod model;
+pub mod propensity;
 pub mod update;
 
 pub use encoding::{Encoding, encoding_dim};
-pub use model::{Dims, Head, ModelConfig, MoveValues, QNet};
-pub use update::{Batch, Learner, LearnerConfig, Tables, context_seq, load_file, save_vars};
+pub use model::{ContextShape, Dims, Head, ModelConfig, MoveValues, QNet};
+pub use propensity::{Propensity, PropensityConfig, ess};
+pub use update::{
+    Batch, Extra, Learner, LearnerConfig, Relabel, Tables, context_seq, load_file, save_vars,
+};

@@ -25,7 +25,7 @@ pub struct ModelConfig {
     pub context_dim: usize,
     /// How the last layer becomes Q-values. Default `gated`.
     pub head: Head,
-    /// Whether the gated head has its per-action residual r_a. Default
+    /// Whether the gated head has its per-action residual u_a. Default
     /// false: on the home world it adds enough noise to the moves' order
     /// to cost a sixth of the tasks (83% against 100% success at 20,000
     /// steps); turn it on for dynamics distances cannot capture.
@@ -38,12 +38,16 @@ pub struct ModelConfig {
 pub enum Head {
     /// One output per action.
     Plain,
-    /// A baseline b, a weight w_p per proposition and a residual r_a per
-    /// action: Q(s, a) = b + Σ_p w_p · m_p(s, a) + r_a, where m_p(s, a) is the
-    /// observation's value of the cell action a leads to for reaching p
-    /// ([`MoveValues`]). Reaching p alone is then Q = m_p exactly, and a
-    /// sub-task's Q is the next goal's m_p scaled by what follows it, so
-    /// one weight learnt anywhere orders the moves everywhere on the map.
+    /// A baseline b, a weight w_p per proposition, a weight w_pq per pair
+    /// when the observation has route values, and a residual u_a per
+    /// action: Q(s, a) = b + Σ_p w_p · m_p(s, a) + Σ_pq w_pq · r_pq(s, a) +
+    /// u_a, where m_p(s, a) is the observation's value of the cell action a
+    /// leads to for reaching p, and r_pq(s, a) for reaching q through p
+    /// ([`MoveValues`]). Reaching p alone is then Q = m_p exactly, a
+    /// sub-task's Q is the next goals' values scaled by what follows them,
+    /// and one weight learnt anywhere orders the moves everywhere on the
+    /// map. A weight is masked to 0 unless its goals move the sub-task (a
+    /// nonzero gain in the encoding).
     /// The residual (for what distances alone miss: detours around what a
     /// task forbids, slips) starts at zero, so it adds no noise to that
     /// order until the data asks for it.
@@ -102,13 +106,63 @@ pub struct MoveValues {
     /// The input column (observation ⊕ encoding) of the first
     /// proposition's one-step gain in the [encoding](crate::encoding), in
     /// the same proposition order: a proposition whose gain is 0 leaves
-    /// the sub-task where it is, so its weight is masked to 0.
+    /// the sub-task where it is, so its weight is masked to 0. The
+    /// encoding's two-step gains follow, pair (p, q) at `gains + props +
+    /// p · props + q`.
     pub gains: usize,
+    /// Where the observation holds the two-goal route values r_pq(s, a)
+    /// (through p, then on to q), pair (p, q)'s action a at `routes + (p ·
+    /// props + q) · actions + a`; `None` without them.
+    #[serde(default)]
+    pub routes: Option<usize>,
+}
+
+impl MoveValues {
+    /// The gated head's weights: one per proposition, and one per pair
+    /// when the observation has route values.
+    pub fn weights(&self) -> usize {
+        self.props + self.routes.map_or(0, |_| self.props * self.props)
+    }
 }
 
 impl Dims {
-    /// One context step: observation, one-hot action, reward.
+    /// The observation's features before its route values (all of them
+    /// without): what the MLP and the context read. The route values, the
+    /// bulk of a local observation, only feed the gated head's sum.
+    pub fn core_obs(&self) -> usize {
+        self.moves.and_then(|m| m.routes).unwrap_or(self.obs)
+    }
+
+    /// One context step: core observation, one-hot action, reward.
     pub fn context_step(&self) -> usize {
+        self.core_obs() + self.actions + 1
+    }
+
+    /// How a context sequence of `len` steps is laid out.
+    pub fn context_shape(&self, len: usize) -> ContextShape {
+        ContextShape {
+            len,
+            obs: self.core_obs(),
+            actions: self.actions,
+        }
+    }
+}
+
+/// The layout of a context sequence: `len` steps of [the first `obs`
+/// observation features, one-hot action (`actions`), reward].
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct ContextShape {
+    /// Steps (0: no context).
+    pub len: usize,
+    /// Observation features per step.
+    pub obs: usize,
+    /// Actions.
+    pub actions: usize,
+}
+
+impl ContextShape {
+    /// One step's length.
+    pub fn step(&self) -> usize {
         self.obs + self.actions + 1
     }
 }
@@ -134,7 +188,13 @@ impl QNet {
         } else {
             0
         };
-        let mut width = dims.obs + dims.enc + z;
+        if let Some(m) = dims.moves
+            && let Some(r) = m.routes
+            && r + m.props * m.props * dims.actions != dims.obs
+        {
+            candle_core::bail!("the route values must end the observation");
+        }
+        let mut width = dims.core_obs() + dims.enc + z;
         let mut layers = Vec::new();
         for (i, &h) in cfg.hidden.iter().enumerate() {
             layers.push(candle_nn::linear(width, h, vb.pp(format!("q{i}")))?);
@@ -147,7 +207,7 @@ impl QNet {
             // A baseline and one weight per proposition; the per-action
             // residual is its own layer, zero at the start.
             Some(m) => (
-                1 + m.props,
+                1 + m.weights(),
                 cfg.residual
                     .then(|| candle_nn::linear(width, dims.actions, vb.pp(RESIDUAL)))
                     .transpose()?,
@@ -203,9 +263,20 @@ impl QNet {
     /// Q-values (rows × actions) for rows of [observation ⊕ encoding] and,
     /// with a context, the z of each row.
     pub fn q(&self, x: &Tensor, z: Option<&Tensor>) -> Result<Tensor> {
-        let mut h = match z {
-            Some(z) => Tensor::cat(&[x, z], D::Minus1)?,
-            None => x.clone(),
+        let core = self.dims.core_obs();
+        let mut parts = if core < self.dims.obs {
+            vec![
+                x.narrow(1, 0, core)?,
+                x.narrow(1, self.dims.obs, self.dims.enc)?,
+            ]
+        } else {
+            vec![x.clone()]
+        };
+        parts.extend(z.cloned());
+        let mut h = if parts.len() == 1 {
+            parts.pop().expect("one part")
+        } else {
+            Tensor::cat(&parts, D::Minus1)?
         };
         let last = self.layers.len() - 1;
         let mut features = None;
@@ -234,8 +305,26 @@ impl QNet {
             .narrow(1, m.gains, m.props)?
             .ne(0f32)?
             .to_dtype(x.dtype())?;
-        let weights = (h.narrow(1, 1, m.props)? * mask)?.unsqueeze(2)?;
-        let gated = values.broadcast_mul(&weights)?.sum(1)?;
+        let weights = (h.narrow(1, 1, m.props)? * &mask)?.unsqueeze(2)?;
+        let mut gated = values.broadcast_mul(&weights)?.sum(1)?;
+        if let Some(routes) = m.routes {
+            let pairs = m.props * m.props;
+            let values = x
+                .narrow(1, routes, pairs * actions)?
+                .reshape((rows, pairs, actions))?;
+            // Pair (p, q) matters when p moves the sub-task and q moves
+            // what p leaves.
+            let second = x
+                .narrow(1, m.gains + m.props, pairs)?
+                .ne(0f32)?
+                .to_dtype(x.dtype())?
+                .reshape((rows, m.props, m.props))?;
+            let mask = second
+                .broadcast_mul(&mask.unsqueeze(2)?)?
+                .reshape((rows, pairs))?;
+            let weights = (h.narrow(1, 1 + m.props, pairs)? * mask)?.unsqueeze(2)?;
+            gated = (gated + values.broadcast_mul(&weights)?.sum(1)?)?;
+        }
         let q = gated.broadcast_add(&h.narrow(1, 0, 1)?)?;
         match residual {
             Some(r) => q + r.forward(&features)?,
@@ -264,6 +353,7 @@ mod tests {
                 stride: 5,
                 lead: 1,
                 gains: 11,
+                routes: None,
             }),
         };
         let cfg = ModelConfig {
@@ -310,5 +400,75 @@ mod tests {
         // Both move it (a failing step counts too): Q = 0.5 + m0 + m1.
         let want: Vec<f32> = m0.iter().zip(m1).map(|(a, b)| 0.5 + a + b).collect();
         assert!(close(&row([1.0, -1.0]), &want));
+    }
+
+    #[test]
+    fn route_weights_count_only_pairs_whose_both_goals_move_the_sub_task() {
+        // Observation: two propositions' blocks of 5, then the four pairs'
+        // route values; encoding: [g, gain(p0), gain(p1), gain(p, q) × 4].
+        let dims = Dims {
+            obs: 26,
+            enc: 7,
+            actions: 4,
+            moves: Some(MoveValues {
+                offset: 0,
+                props: 2,
+                stride: 5,
+                lead: 1,
+                gains: 27,
+                routes: Some(10),
+            }),
+        };
+        let cfg = ModelConfig {
+            hidden: vec![],
+            context_len: 0,
+            context_dim: 0,
+            head: Head::Gated,
+            residual: false,
+        };
+        let mut vars = VarMap::new();
+        let dev = Device::Cpu;
+        let net = QNet::new(dims, &cfg, VarBuilder::from_varmap(&vars, DType::F32, &dev)).unwrap();
+        // Baseline 0.5, the single weights 0, every pair weight 1.
+        vars.set_one(
+            "q_out.weight",
+            Tensor::zeros((7, 17), DType::F32, &dev).unwrap(),
+        )
+        .unwrap();
+        vars.set_one(
+            "q_out.bias",
+            Tensor::new(&[0.5f32, 0.0, 0.0, 1.0, 1.0, 1.0, 1.0], &dev).unwrap(),
+        )
+        .unwrap();
+        let route = |pair: usize| [0.1f32, 0.2, 0.3, 0.4].map(|v| v + pair as f32);
+        let q = |first: [f32; 2], second: [f32; 4]| {
+            let mut x = vec![0.0; 10];
+            for pair in 0..4 {
+                x.extend(route(pair));
+            }
+            x.push(0.9);
+            x.extend(first);
+            x.extend(second);
+            let x = Tensor::from_vec(x, (1, 33), &dev).unwrap();
+            net.q(&x, None)
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap()
+        };
+        let close = |a: &[f32], b: [f32; 4]| a.iter().zip(b).all(|(x, y)| (x - y).abs() < 1e-5);
+        // p0 then p1: only pair (0, 1) counts, though (1, 0) has a gain.
+        assert!(close(
+            &q([1.0, 0.0], [0.0, 2.0, 1.0, 0.0]),
+            route(1).map(|v| v + 0.5)
+        ));
+        // p1 then p0.
+        assert!(close(
+            &q([0.0, 1.0], [0.0, 2.0, 1.0, 0.0]),
+            route(2).map(|v| v + 0.5)
+        ));
+        // Nothing moves it: the baseline alone.
+        assert!(close(&q([0.0, 0.0], [1.0, 1.0, 1.0, 1.0]), [0.5; 4]));
     }
 }

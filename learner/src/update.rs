@@ -19,7 +19,7 @@ use replay::Ring;
 use serde::{Deserialize, Serialize};
 
 use crate::encoding::Encoding;
-use crate::model::{Dims, ModelConfig, QNet, RESIDUAL};
+use crate::model::{ContextShape, Dims, ModelConfig, QNet, RESIDUAL};
 
 /// The update's settings. Every field has a documented default.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -44,6 +44,9 @@ pub struct LearnerConfig {
     pub target_sync: u64,
     /// The Huber loss's threshold. Default 1.0.
     pub huber: f32,
+    /// Which sub-tasks a transition updates. Default `all` (eq. 4); the
+    /// others are the baselines'.
+    pub relabel: Relabel,
     /// The network.
     pub model: ModelConfig,
 }
@@ -58,6 +61,7 @@ impl Default for LearnerConfig {
             subtasks_per_batch: 0,
             target_sync: 100,
             huber: 1.0,
+            relabel: Relabel::All,
             model: ModelConfig::default(),
         }
     }
@@ -101,17 +105,17 @@ pub struct Batch {
 }
 
 /// Writes the context sequence that ends just before `slot` (or with it,
-/// when `inclusive`): `len` steps, oldest first, zeros before the episode.
+/// when `inclusive`): `shape.len` steps, oldest first, zeros before the
+/// episode.
 pub fn context_seq(
     ring: &Ring,
     slot: usize,
-    len: usize,
+    shape: ContextShape,
     inclusive: bool,
-    actions: usize,
     out: &mut Vec<f32>,
 ) {
-    let d = ring.obs_dim();
-    let step = d + actions + 1;
+    let (len, d, actions) = (shape.len, shape.obs, shape.actions);
+    let step = shape.step();
     let mut slots: Vec<usize> = Vec::with_capacity(len);
     if inclusive && len > 0 {
         slots.push(slot);
@@ -124,7 +128,7 @@ pub fn context_seq(
     let pad = len - slots.len();
     for (k, &s) in slots.iter().rev().enumerate() {
         let row = &mut out[start + (pad + k) * step..start + (pad + k + 1) * step];
-        row[..d].copy_from_slice(ring.obs(s));
+        row[..d].copy_from_slice(&ring.obs(s)[..d]);
         row[d + ring.action(s) as usize] = 1.0;
         row[d + actions] = ring.reward(s);
     }
@@ -137,11 +141,27 @@ impl Batch {
         slots: &[usize],
         subtasks: &[SubtaskId],
         tables: &Tables<'_>,
-        context_len: usize,
-        actions: usize,
+        context: ContextShape,
+    ) -> Batch {
+        Batch::laid_out(ring, slots, Relabel::All, subtasks, tables, context)
+    }
+
+    /// Lays out `slots` of `ring` as `relabel` says: against `subtasks`
+    /// ([`Relabel::All`]) or each against its own acting sub-task.
+    pub fn laid_out(
+        ring: &Ring,
+        slots: &[usize],
+        relabel: Relabel,
+        subtasks: &[SubtaskId],
+        tables: &Tables<'_>,
+        context: ContextShape,
     ) -> Batch {
         let gamma = tables.shaping.gamma() as f32;
-        let rows = slots.len() * subtasks.len();
+        let per_slot = match relabel {
+            Relabel::All => subtasks.len(),
+            Relabel::Acting | Relabel::Whole => 1,
+        };
+        let rows = slots.len() * per_slot;
         let width = ring.obs_dim() + tables.encoding.dim();
         let mut b = Batch {
             rows,
@@ -154,14 +174,26 @@ impl Batch {
             transition: Vec::with_capacity(rows),
             ..Batch::default()
         };
+        let classes = tables.subtasks.num_classes() as u32;
+        let stored = |c: u32| SubtaskId(if c < classes { c } else { 0 });
         for (i, &slot) in slots.iter().enumerate() {
             let label = ltl::LabelId(ring.next_label(slot));
-            for &s in subtasks {
+            let acting = [stored(ring.subtask(slot))];
+            let chosen = match relabel {
+                Relabel::All => subtasks,
+                Relabel::Acting | Relabel::Whole => &acting[..],
+            };
+            for &s in chosen {
                 let s2 = tables.subtasks.step(s, label);
+                // The whole formula stands in for the progressed one.
+                let (shown, shown2) = match relabel {
+                    Relabel::Whole => (stored(ring.root(slot)), stored(ring.root(slot))),
+                    _ => (s, s2),
+                };
                 b.x.extend_from_slice(ring.obs(slot));
-                b.x.extend_from_slice(tables.encoding.row(s));
+                b.x.extend_from_slice(tables.encoding.row(shown));
                 b.next_x.extend_from_slice(ring.next_obs(slot));
-                b.next_x.extend_from_slice(tables.encoding.row(s2));
+                b.next_x.extend_from_slice(tables.encoding.row(shown2));
                 b.action.push(ring.action(slot) as u32);
                 let base = Shaping::base_reward(s, s2) as f32;
                 let shaped = base + gamma * tables.shaping.potential(s2) as f32
@@ -175,13 +207,30 @@ impl Batch {
                     });
                 b.transition.push(i as u32);
             }
-            if context_len > 0 {
-                context_seq(ring, slot, context_len, false, actions, &mut b.context);
-                context_seq(ring, slot, context_len, true, actions, &mut b.next_context);
+            if context.len > 0 {
+                context_seq(ring, slot, context, false, &mut b.context);
+                context_seq(ring, slot, context, true, &mut b.next_context);
             }
         }
         b
     }
+}
+
+/// Which sub-tasks a sampled transition teaches.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Relabel {
+    /// Every sub-task of Φ̃ (or a random subset), the simultaneous update
+    /// of eq. 4.
+    #[default]
+    All,
+    /// Only the sub-task the actor was solving (no sharing between
+    /// sub-tasks: plain DQN over the product with the task's automaton).
+    Acting,
+    /// Only the acting sub-task, with the network shown the task's whole
+    /// formula rather than its progression (no LTL decomposition, as in
+    /// Meta-Q-Learning: the context has to tell how far the task got).
+    Whole,
 }
 
 /// The learner: θ, θ⁻, the optimiser and the update.
@@ -297,6 +346,11 @@ impl Learner {
         self.updates
     }
 
+    /// How this network's context sequences are laid out.
+    pub fn context_shape(&self) -> ContextShape {
+        self.dims.context_shape(self.cfg.model.context_len)
+    }
+
     /// The online network's variables (for saving and broadcasting).
     pub fn vars(&self) -> &VarMap {
         &self.online_vars
@@ -353,8 +407,8 @@ impl Learner {
         Ok((reward + (q_next * bootstrap)?.affine(self.cfg.gamma, 0.0)?)?.detach())
     }
 
-    /// One gradient step on a batch; returns the loss.
-    pub fn step(&mut self, b: &Batch) -> Result<f32> {
+    /// The Huber TD loss of every row of a batch (with gradient).
+    fn row_losses(&self, b: &Batch) -> Result<Tensor> {
         let y = self.targets(b)?;
         let width = self.dims.obs + self.dims.enc;
         let x = self.tensor(&b.x, (b.rows, width))?;
@@ -369,8 +423,12 @@ impl Learner {
             .q(&x, z.as_ref())?
             .gather(&action, 1)?
             .squeeze(1)?;
-        let loss = huber(&(q - y)?, self.cfg.huber)?;
-        self.opt.backward_step(&loss)?;
+        huber(&(q - y)?, self.cfg.huber)
+    }
+
+    /// One gradient step on `loss`, then the target sync when it is due.
+    fn descend(&mut self, loss: &Tensor) -> Result<f32> {
+        self.opt.backward_step(loss)?;
         self.updates += 1;
         if self.updates % self.cfg.target_sync.max(1) == 0 {
             self.sync_target()?;
@@ -378,25 +436,86 @@ impl Learner {
         loss.to_scalar::<f32>()
     }
 
-    /// Samples a batch from `ring` (every sub-task, or a random subset) and
-    /// takes one gradient step. `None` while the ring is empty.
-    pub fn update(&mut self, ring: &Ring, tables: &Tables<'_>) -> Result<Option<f32>> {
+    /// One gradient step on a batch; returns the loss.
+    pub fn step(&mut self, b: &Batch) -> Result<f32> {
+        let loss = self.row_losses(b)?.mean_all()?;
+        self.descend(&loss)
+    }
+
+    /// One adaptation step (eq. 6): the TD loss on the new data, plus the
+    /// β-weighted TD loss on old data (`betas`, one per transition of
+    /// `meta`), plus η ‖θ − θ_meta‖² towards `anchor`. Returns the loss.
+    pub fn adapt_step(
+        &mut self,
+        new: &Batch,
+        meta: Option<(&Batch, &[f32])>,
+        anchor: Option<(&HashMap<String, Tensor>, f64)>,
+    ) -> Result<f32> {
+        let mut loss = self.row_losses(new)?.mean_all()?;
+        if let Some((b, betas)) = meta {
+            let per_row: Vec<f32> = b.transition.iter().map(|&t| betas[t as usize]).collect();
+            let w = Tensor::from_vec(per_row, b.rows, &self.device)?;
+            loss = (loss + (self.row_losses(b)? * w)?.mean_all()?)?;
+        }
+        if let Some((theta, eta)) = anchor.filter(|(_, eta)| *eta > 0.0) {
+            let mut prox = Tensor::zeros((), DType::F32, &self.device)?;
+            for (name, var) in self.online_vars.data().lock().expect("var map lock").iter() {
+                let Some(t) = theta.get(name) else {
+                    candle_core::bail!("the anchor has no tensor '{name}'");
+                };
+                prox = (prox + (var.as_tensor() - t)?.sqr()?.sum_all()?)?;
+            }
+            loss = (loss + prox.affine(eta, 0.0)?)?;
+        }
+        self.descend(&loss)
+    }
+
+    /// A copy of θ, detached: the anchor of the proximal term.
+    pub fn weights(&self) -> Result<HashMap<String, Tensor>> {
+        self.online_vars
+            .data()
+            .lock()
+            .expect("var map lock")
+            .iter()
+            .map(|(name, var)| Ok((name.clone(), var.as_tensor().detach().copy()?)))
+            .collect()
+    }
+
+    /// The context z of each of `n` sequences laid out as [`context_seq`]
+    /// writes them (n × context_dim, row-major); `None` without a context.
+    pub fn context_features(&self, seq: &[f32], n: usize) -> Result<Option<Vec<f32>>> {
+        self.contexts(&self.online, seq, n)?
+            .map(|z| z.flatten_all()?.to_vec1::<f32>())
+            .transpose()
+    }
+
+    /// Samples a batch from `ring` against every sub-task, or a random
+    /// subset; `None` while the ring is empty.
+    pub fn sample_batch(&mut self, ring: &Ring, tables: &Tables<'_>) -> Option<Batch> {
         if ring.is_empty() {
-            return Ok(None);
+            return None;
         }
         let mut slots = Vec::new();
         ring.sample(&mut self.rng, self.cfg.batch_size, &mut slots);
         let all: Vec<SubtaskId> = tables.subtasks.ids().collect();
         let chosen = choose(&mut self.rng, all, self.cfg.subtasks_per_batch);
-        let batch = Batch::build(
+        Some(Batch::laid_out(
             ring,
             &slots,
+            self.cfg.relabel,
             &chosen,
             tables,
-            self.cfg.model.context_len,
-            self.dims.actions,
-        );
-        self.step(&batch).map(Some)
+            self.context_shape(),
+        ))
+    }
+
+    /// Samples a batch from `ring` and takes one gradient step. `None`
+    /// while the ring is empty.
+    pub fn update(&mut self, ring: &Ring, tables: &Tables<'_>) -> Result<Option<f32>> {
+        match self.sample_batch(ring, tables) {
+            Some(batch) => self.step(&batch).map(Some),
+            None => Ok(None),
+        }
     }
 
     /// Q-values (rows × actions, row-major) of the online network for rows
@@ -412,10 +531,15 @@ impl Learner {
             .to_vec1::<f32>()
     }
 
-    /// Writes θ as safetensors with `metadata` (what a reader needs to
-    /// rebuild the model).
-    pub fn save(&self, path: &Path, metadata: HashMap<String, String>) -> Result<()> {
-        save_vars(&self.online_vars, path, metadata)
+    /// Writes θ, and `extra` tensors, as safetensors with `metadata` (what
+    /// a reader needs to rebuild the model).
+    pub fn save(
+        &self,
+        path: &Path,
+        extra: &[Extra],
+        metadata: HashMap<String, String>,
+    ) -> Result<()> {
+        save_vars(&self.online_vars, extra, path, metadata)
     }
 
     /// Loads θ (and θ⁻) from a file written by [`Learner::save`].
@@ -433,12 +557,12 @@ impl Learner {
     }
 }
 
-/// The mean Huber loss of `d` with threshold `delta`.
+/// The Huber loss of each entry of `d` with threshold `delta`.
 fn huber(d: &Tensor, delta: f32) -> Result<Tensor> {
     let a = d.abs()?;
     let quadratic = a.minimum(delta as f64)?;
     let linear = (&a - &quadratic)?;
-    ((quadratic.sqr()? * 0.5)? + (linear * delta as f64)?)?.mean_all()
+    (quadratic.sqr()? * 0.5)? + (linear * delta as f64)?
 }
 
 /// `k` of `all` without replacement (all of them when `k` is 0 or too big).
@@ -454,17 +578,32 @@ fn choose(rng: &mut impl Rng, mut all: Vec<SubtaskId>, k: usize) -> Vec<SubtaskI
     all
 }
 
-/// Writes a var map as safetensors with metadata.
-pub fn save_vars(vars: &VarMap, path: &Path, metadata: HashMap<String, String>) -> Result<()> {
+/// An extra tensor to store next to the weights: name, shape, values.
+pub type Extra = (String, Vec<usize>, Vec<f32>);
+
+/// Writes a var map, and `extra` tensors, as safetensors with metadata.
+pub fn save_vars(
+    vars: &VarMap,
+    extra: &[Extra],
+    path: &Path,
+    metadata: HashMap<String, String>,
+) -> Result<()> {
     let data = vars.data().lock().expect("var map lock");
     let mut names: Vec<&String> = data.keys().collect();
     names.sort();
+    let bytes =
+        |values: &[f32]| -> Vec<u8> { values.iter().flat_map(|v| v.to_le_bytes()).collect() };
     let mut owned: Vec<(String, Vec<usize>, Vec<u8>)> = Vec::new();
     for name in names {
         let t = data[name].as_tensor();
         let values = t.flatten_all()?.to_vec1::<f32>()?;
-        let bytes: Vec<u8> = values.iter().flat_map(|v| v.to_le_bytes()).collect();
-        owned.push((name.clone(), t.dims().to_vec(), bytes));
+        owned.push((name.clone(), t.dims().to_vec(), bytes(&values)));
+    }
+    for (name, shape, values) in extra {
+        if data.contains_key(name) || shape.iter().product::<usize>() != values.len() {
+            candle_core::bail!("extra tensor '{name}' clashes with a weight or its shape");
+        }
+        owned.push((name.clone(), shape.clone(), bytes(values)));
     }
     let views: Vec<(String, safetensors::tensor::TensorView<'_>)> = owned
         .iter()
@@ -565,6 +704,95 @@ mod tests {
         assert!((y[1] - 2.0).abs() < 1e-6, "{y:?}");
     }
 
+    /// A linear learner with learning rate `lr` and a one-row regression
+    /// batch per x in `xs` (target 2x + 1 for action 0, no bootstrap).
+    fn regression(lr: f64, xs: &[f32]) -> (Learner, Batch) {
+        let mut l = linear_learner(2);
+        l.opt.set_learning_rate(lr);
+        let batch = Batch {
+            rows: xs.len(),
+            transitions: xs.len(),
+            x: xs.iter().flat_map(|&x| [x, 0.0]).collect(),
+            next_x: vec![0.0; 2 * xs.len()],
+            action: vec![0; xs.len()],
+            reward: xs.iter().map(|&x| 2.0 * x + 1.0).collect(),
+            bootstrap: vec![0.0; xs.len()],
+            transition: (0..xs.len() as u32).collect(),
+            ..Batch::default()
+        };
+        (l, batch)
+    }
+
+    fn distance(a: &HashMap<String, Tensor>, b: &HashMap<String, Tensor>) -> f32 {
+        a.iter()
+            .map(|(k, t)| {
+                (t - &b[k])
+                    .unwrap()
+                    .sqr()
+                    .unwrap()
+                    .sum_all()
+                    .unwrap()
+                    .to_scalar::<f32>()
+                    .unwrap()
+            })
+            .sum::<f32>()
+            .sqrt()
+    }
+
+    #[test]
+    fn the_proximal_term_pulls_the_weights_back_to_the_anchor() {
+        // x = 0 rows: the TD loss only sees the bias, so the input weight
+        // moves only under the proximal term.
+        let (mut l, batch) = regression(1e-2, &[0.0, 0.0]);
+        let anchor = l.weights().unwrap();
+        set(&mut l, &[0.5, 0.5, 0.5, 0.5], &[1.0, 0.0]);
+        let w = |l: &Learner| l.weights().unwrap()["q_out.weight"].clone();
+        let w0 = w(&l);
+        for _ in 0..100 {
+            l.adapt_step(&batch, None, Some((&anchor, 0.0))).unwrap();
+        }
+        let unmoved = (w(&l) - &w0).unwrap().abs().unwrap().max_all().unwrap();
+        assert!(
+            unmoved.to_scalar::<f32>().unwrap() < 1e-6,
+            "η = 0 leaves it"
+        );
+        let before = distance(&l.weights().unwrap(), &anchor);
+        for _ in 0..300 {
+            l.adapt_step(&batch, None, Some((&anchor, 1.0))).unwrap();
+        }
+        let after = distance(&l.weights().unwrap(), &anchor);
+        assert!(after < 0.3 * before, "{before} → {after}");
+    }
+
+    #[test]
+    fn adapting_on_the_training_data_leaves_the_model_nearly_unchanged() {
+        let xs = [-1.0, -0.5, 0.0, 0.5, 1.0];
+        let (mut l, batch) = regression(1e-2, &xs);
+        for _ in 0..3_000 {
+            l.step(&batch).unwrap();
+        }
+        let trained = l.weights().unwrap();
+        // Old data equal to the new: β = 1 everywhere, ESS = 1, η = 0.
+        let betas = vec![1.0; xs.len()];
+        let eta = 1.0 - crate::propensity::ess(&betas);
+        let mut loss = 0.0;
+        for _ in 0..200 {
+            loss = l
+                .adapt_step(&batch, Some((&batch, &betas)), Some((&trained, eta)))
+                .unwrap();
+        }
+        assert!(loss < 1e-6, "the trained model fits: loss {loss}");
+        let moved = distance(&l.weights().unwrap(), &trained);
+        assert!(moved < 1e-3, "moved {moved}");
+        // The same steps on other targets do move it.
+        let (_, mut other) = regression(1e-2, &[3.0, 4.0]);
+        other.reward = vec![0.0, 0.0];
+        for _ in 0..200 {
+            l.adapt_step(&other, None, None).unwrap();
+        }
+        assert!(distance(&l.weights().unwrap(), &trained) > 0.1);
+    }
+
     #[test]
     fn a_batch_relabels_one_transition_for_every_subtask() {
         let mut ar = Arena::new();
@@ -591,13 +819,20 @@ mod tests {
             next_obs: &[0.25],
             next_label: lb,
             reward: 0.0,
+            subtask: 0,
+            root: 0,
             terminal: false,
             episode: 0,
             last: false,
         });
         let root = st.roots()[0];
         let fb = st.step(root, alphabet.id_of(Label::single(a)).unwrap());
-        let batch = Batch::build(&ring, &[0], &[root, fb], &tables, 0, 4);
+        let ctx0 = ContextShape {
+            len: 0,
+            obs: 1,
+            actions: 4,
+        };
+        let batch = Batch::build(&ring, &[0], &[root, fb], &tables, ctx0);
         assert_eq!(batch.rows, 2);
         assert_eq!(batch.action, [3, 3]);
         // Seeing b leaves F(a & F b) where it was: (γ − 1)Ω = 0.1 · 0.9.
@@ -613,6 +848,60 @@ mod tests {
     }
 
     #[test]
+    fn acting_and_whole_relabelling_teach_only_the_acted_sub_task() {
+        let mut ar = Arena::new();
+        let f = ltl::parse(&mut ar, "F(a & F b)").unwrap();
+        let (a, b) = (ar.find_prop("a").unwrap(), ar.find_prop("b").unwrap());
+        let alphabet = Alphabet::singletons([a, b]);
+        let st = Subtasks::build(&mut ar, &[f], &alphabet, 100).unwrap();
+        let sh = Shaping::new(&st, 0.9).with_potentials(false);
+        let labels = [
+            alphabet.id_of(Label::single(a)),
+            alphabet.id_of(Label::single(b)),
+        ];
+        let enc = Encoding::new(&st, &sh, &labels);
+        let tables = Tables {
+            subtasks: &st,
+            shaping: &sh,
+            encoding: &enc,
+        };
+        let root = st.roots()[0];
+        let fb = st.step(root, alphabet.id_of(Label::single(a)).unwrap());
+        // The actor was on F b (task F(a & F b)) and saw b.
+        let mut ring = Ring::new(4, 1);
+        ring.push(&Transition {
+            obs: &[0.5],
+            action: 1,
+            next_obs: &[0.25],
+            next_label: alphabet.id_of(Label::single(b)).unwrap().0,
+            reward: 1.0,
+            subtask: fb.0,
+            root: root.0,
+            terminal: false,
+            episode: 0,
+            last: true,
+        });
+        let width = 1 + enc.dim();
+        let ctx0 = ContextShape {
+            len: 0,
+            obs: 1,
+            actions: 4,
+        };
+        for (relabel, shown) in [(Relabel::Acting, fb), (Relabel::Whole, root)] {
+            let batch = Batch::laid_out(&ring, &[0], relabel, &[root, fb], &tables, ctx0);
+            assert_eq!(batch.rows, 1, "{relabel:?}");
+            // Base reward only: F b is done.
+            assert_eq!((batch.reward[0], batch.bootstrap[0]), (1.0, 0.0));
+            assert_eq!(&batch.x[1..width], enc.row(shown), "{relabel:?}");
+        }
+        // The whole formula is shown after the step too.
+        let batch = Batch::laid_out(&ring, &[0], Relabel::Whole, &[], &tables, ctx0);
+        assert_eq!(&batch.next_x[1..width], enc.row(root));
+        let batch = Batch::laid_out(&ring, &[0], Relabel::Acting, &[], &tables, ctx0);
+        assert_eq!(&batch.next_x[1..width], enc.row(SubtaskId::TRUE));
+    }
+
+    #[test]
     fn context_sequences_are_zero_padded_history() {
         let mut ring = Ring::new(8, 1);
         for (i, last) in [(0, false), (1, false), (2, true)] {
@@ -622,18 +911,25 @@ mod tests {
                 next_obs: &[0.0],
                 next_label: 0,
                 reward: 10.0 + i as f32,
+                subtask: 0,
+                root: 0,
                 terminal: false,
                 episode: 5,
                 last,
             });
         }
         let mut before = Vec::new();
-        context_seq(&ring, 1, 3, false, 4, &mut before);
+        let shape = |len| ContextShape {
+            len,
+            obs: 1,
+            actions: 4,
+        };
+        context_seq(&ring, 1, shape(3), false, &mut before);
         // Three steps of [obs, one-hot(4), reward]: two zero pads, then transition 0.
         assert_eq!(before[..12], [0.0; 12]);
         assert_eq!(before[12..], [0.0, 1.0, 0.0, 0.0, 0.0, 10.0]);
         let mut upto = Vec::new();
-        context_seq(&ring, 2, 2, true, 4, &mut upto);
+        context_seq(&ring, 2, shape(2), true, &mut upto);
         assert_eq!(
             upto,
             [1.0, 0.0, 1.0, 0.0, 0.0, 11.0, 2.0, 0.0, 0.0, 1.0, 0.0, 12.0]
@@ -659,13 +955,19 @@ mod tests {
         let dir = std::env::temp_dir().join(format!("mqmt-learner-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         let path = dir.join("ck.safetensors");
+        let extra = [("replay.reward".to_string(), vec![3], vec![0.5, -1.0, 2.0])];
         l.save(
             &path,
+            &extra,
             HashMap::from([("gamma".to_string(), "0.9".to_string())]),
         )
         .unwrap();
         let (tensors, meta) = load_file(&path).unwrap();
         assert_eq!(meta["gamma"], "0.9");
+        assert_eq!(
+            tensors["replay.reward"].to_vec1::<f32>().unwrap(),
+            [0.5, -1.0, 2.0]
+        );
         let mut other = Learner::new(dims, cfg, 8).unwrap();
         assert_ne!(
             other.q_values(&x, rows, &ctx).unwrap(),

@@ -13,7 +13,7 @@
 //!
 //! let mut ring = Ring::new(4, 2);
 //! let t = Transition { obs: &[0.0, 1.0], action: 2, next_obs: &[1.0, 1.0], next_label: 3,
-//!     reward: 0.5, terminal: false, episode: 7, last: false };
+//!     reward: 0.5, subtask: 0, root: 0, terminal: false, episode: 7, last: false };
 //! let seq = ring.push(&t);
 //! assert_eq!(ring.len(), 1);
 //! assert_eq!(ring.action(ring.slot_of(seq).unwrap()), 2);
@@ -36,6 +36,11 @@ pub struct Transition<'a> {
     pub next_label: u16,
     /// The acting task's shaped reward (an input of the context).
     pub reward: f32,
+    /// The sub-task class the actor was solving at s (for updates that
+    /// learn only from what was acted on).
+    pub subtask: u32,
+    /// The class of the acting task's whole formula.
+    pub root: u32,
     /// s' ends the episode whatever the sub-task (a dead end of the
     /// environment; not a step cap, and not the sub-task reaching true/false).
     pub terminal: bool,
@@ -57,6 +62,8 @@ pub struct Ring {
     action: Vec<u8>,
     next_label: Vec<u16>,
     reward: Vec<f32>,
+    subtask: Vec<u32>,
+    root: Vec<u32>,
     terminal: Vec<bool>,
     /// The sequence number held by each slot.
     seq: Vec<u64>,
@@ -79,6 +86,8 @@ impl Ring {
             action: vec![0; capacity],
             next_label: vec![0; capacity],
             reward: vec![0.0; capacity],
+            subtask: vec![0; capacity],
+            root: vec![0; capacity],
             terminal: vec![false; capacity],
             seq: vec![NONE; capacity],
             prev: vec![NONE; capacity],
@@ -126,6 +135,8 @@ impl Ring {
         self.action[slot] = t.action;
         self.next_label[slot] = t.next_label;
         self.reward[slot] = t.reward;
+        self.subtask[slot] = t.subtask;
+        self.root[slot] = t.root;
         self.terminal[slot] = t.terminal;
         self.seq[slot] = seq;
         self.prev[slot] = if t.last {
@@ -193,9 +204,148 @@ impl Ring {
         self.terminal[slot]
     }
 
+    /// The sub-task class acted on in a slot.
+    pub fn subtask(&self, slot: usize) -> u32 {
+        self.subtask[slot]
+    }
+
+    /// The acting task's class in a slot.
+    pub fn root(&self, slot: usize) -> u32 {
+        self.root[slot]
+    }
+
     /// The sequence number in a slot.
     pub fn seq(&self, slot: usize) -> u64 {
         self.seq[slot]
+    }
+
+    /// The newest `n` transitions (or all it holds), oldest first, with
+    /// their episode links: what a checkpoint keeps of the training replay.
+    pub fn snapshot(&self, n: usize) -> Snapshot {
+        let n = n.min(self.len());
+        let first = self.next_seq - n as u64;
+        let d = self.obs_dim;
+        let mut out = Snapshot {
+            obs_dim: d,
+            ..Snapshot::default()
+        };
+        for seq in first..self.next_seq {
+            let slot = self
+                .slot_of(seq)
+                .expect("the newest transitions are stored");
+            out.obs.extend_from_slice(self.obs(slot));
+            out.next_obs.extend_from_slice(self.next_obs(slot));
+            out.action.push(self.action[slot]);
+            out.next_label.push(self.next_label[slot]);
+            out.reward.push(self.reward[slot]);
+            out.subtask.push(self.subtask[slot]);
+            out.root.push(self.root[slot]);
+            out.terminal.push(self.terminal[slot]);
+            let prev = self.prev[slot];
+            out.prev.push(if prev != NONE && prev >= first {
+                (prev - first) as i64
+            } else {
+                -1
+            });
+        }
+        out
+    }
+
+    /// A ring holding a snapshot's transitions, with the same histories;
+    /// `keep` picks which to hold (by index), and a history stops at one
+    /// left out. Fails on a snapshot whose arrays disagree.
+    pub fn from_snapshot(snap: &Snapshot, keep: impl Fn(usize) -> bool) -> Result<Ring, String> {
+        let n = snap.action.len();
+        let d = snap.obs_dim;
+        if [
+            snap.next_label.len(),
+            snap.reward.len(),
+            snap.terminal.len(),
+            snap.prev.len(),
+        ]
+        .iter()
+        .any(|&len| len != n)
+            || snap.obs.len() != n * d
+            || snap.next_obs.len() != n * d
+            || snap.prev.iter().enumerate().any(|(i, &p)| p >= i as i64)
+        {
+            return Err("the replay snapshot's arrays do not agree".to_string());
+        }
+        // An episode per chain of links: a transition continues the episode
+        // of its predecessor, and one whose successor is missing ends it.
+        let mut has_next = vec![false; n];
+        for &p in &snap.prev {
+            if p >= 0 {
+                has_next[p as usize] = true;
+            }
+        }
+        let mut episode = vec![0u64; n];
+        let mut ring = Ring::new(n.max(1), d);
+        let mut next_episode = 0;
+        for i in 0..n {
+            let p = snap.prev[i];
+            episode[i] = if p >= 0 && keep(p as usize) {
+                episode[p as usize]
+            } else {
+                next_episode += 1;
+                next_episode
+            };
+            if !keep(i) {
+                continue;
+            }
+            ring.push(&Transition {
+                obs: &snap.obs[i * d..(i + 1) * d],
+                action: snap.action[i],
+                next_obs: &snap.next_obs[i * d..(i + 1) * d],
+                next_label: snap.next_label[i],
+                reward: snap.reward[i],
+                subtask: snap.subtask[i],
+                root: snap.root[i],
+                terminal: snap.terminal[i],
+                episode: episode[i],
+                last: !has_next[i],
+            });
+        }
+        Ok(ring)
+    }
+}
+
+/// Transitions taken out of a ring in order, with each one's predecessor
+/// in the same episode (an index into these, or −1): flat arrays, ready to
+/// store.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Snapshot {
+    /// Features per observation.
+    pub obs_dim: usize,
+    /// Observations, `obs_dim` each.
+    pub obs: Vec<f32>,
+    /// Next observations.
+    pub next_obs: Vec<f32>,
+    /// Actions.
+    pub action: Vec<u8>,
+    /// Next labels.
+    pub next_label: Vec<u16>,
+    /// Acting rewards.
+    pub reward: Vec<f32>,
+    /// Acting sub-task classes.
+    pub subtask: Vec<u32>,
+    /// Acting task classes.
+    pub root: Vec<u32>,
+    /// Environment dead ends.
+    pub terminal: Vec<bool>,
+    /// The previous transition of the same episode, or −1.
+    pub prev: Vec<i64>,
+}
+
+impl Snapshot {
+    /// How many transitions it holds.
+    pub fn len(&self) -> usize {
+        self.action.len()
+    }
+
+    /// Whether it holds none.
+    pub fn is_empty(&self) -> bool {
+        self.action.is_empty()
     }
 }
 
@@ -228,7 +378,7 @@ mod tests {
             for (i, &(episode, last, action)) in ops.iter().enumerate() {
                 let x = i as f32;
                 let seq = ring.push(&Transition { obs: &[x], action, next_obs: &[x + 0.5], next_label: action as u16,
-                    reward: -x, terminal: false, episode, last });
+                    reward: -x, subtask: 0, root: 0, terminal: false, episode, last });
                 prop_assert_eq!(seq, i as u64);
                 model.alive.push_back((seq, episode, action, x));
                 model.all.push((episode, last));
@@ -266,6 +416,51 @@ mod tests {
     }
 
     #[test]
+    fn a_snapshot_keeps_the_newest_transitions_and_their_histories() {
+        let mut ring = Ring::new(10, 1);
+        // Episodes of 3 interleaved with a second writer's episode 100.
+        for i in 0..14u64 {
+            let episode = if i % 2 == 0 { i / 6 } else { 100 };
+            ring.push(&Transition {
+                obs: &[i as f32],
+                action: (i % 4) as u8,
+                next_obs: &[i as f32 + 0.5],
+                next_label: i as u16,
+                reward: i as f32,
+                subtask: 0,
+                root: 0,
+                terminal: false,
+                episode,
+                last: i % 6 == 4,
+            });
+        }
+        let snap = ring.snapshot(6);
+        assert_eq!(snap.len(), 6);
+        assert_eq!(snap.obs, [8.0, 9.0, 10.0, 11.0, 12.0, 13.0]);
+        let back = Ring::from_snapshot(&snap, |_| true).unwrap();
+        let history = |r: &Ring, obs: f32| -> Vec<f32> {
+            let slot = (0..r.len()).find(|&s| r.obs(s) == [obs]).unwrap();
+            r.history(slot, 5).map(|s| r.obs(s)[0]).collect()
+        };
+        for obs in [10.0, 12.0, 13.0] {
+            // Within the snapshot, histories are the original ring's, cut
+            // where the snapshot starts.
+            let want: Vec<f32> = history(&ring, obs)
+                .into_iter()
+                .filter(|&x| x >= 8.0)
+                .collect();
+            assert_eq!(history(&back, obs), want, "history of {obs}");
+        }
+        // Leaving one out cuts the histories through it.
+        let cut = Ring::from_snapshot(&snap, |i| i != 3).unwrap();
+        assert_eq!(cut.len(), 5);
+        assert_eq!(history(&cut, 13.0), Vec::<f32>::new());
+        let mut bad = snap.clone();
+        bad.prev[0] = 2;
+        assert!(Ring::from_snapshot(&bad, |_| true).is_err());
+    }
+
+    #[test]
     fn sampling_is_uniform_over_what_is_stored() {
         let mut ring = Ring::new(8, 1);
         for i in 0..5 {
@@ -275,6 +470,8 @@ mod tests {
                 next_obs: &[0.0],
                 next_label: 0,
                 reward: 0.0,
+                subtask: 0,
+                root: 0,
                 terminal: false,
                 episode: i,
                 last: true,

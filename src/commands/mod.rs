@@ -1,8 +1,10 @@
 //! The subcommands, and what they share: reading inputs with errors that
 //! name file and position.
 
+pub mod adapt;
 pub mod check;
 pub mod eval;
+pub mod experiment;
 pub mod lpopl;
 pub mod optimal;
 pub mod render;

@@ -7,9 +7,7 @@ use std::path::{Path, PathBuf};
 use actor::GridMap;
 use indicatif::{ProgressBar, ProgressStyle};
 use ltl::{Arena, TaskSet};
-use mqmt::train::{
-    Setup, TrainConfig, checkpoint_metadata, layout, out_paths, train, write_metrics,
-};
+use mqmt::train::{Setup, TrainConfig, layout, out_paths, save_checkpoint, train, write_metrics};
 
 use super::{CliError, CliResult, load_map, load_tasks};
 
@@ -125,11 +123,7 @@ pub fn run(args: &Args) -> CliResult {
     })?;
     bar.finish();
     let (ck, csv) = out_paths(&out);
-    let meta = checkpoint_metadata(&setup, &cfg, &props, cfg.steps)?;
-    trained
-        .learner
-        .save(&ck, meta)
-        .map_err(anyhow::Error::from)?;
+    save_checkpoint(&ck, &setup, &cfg, &props, cfg.steps, &trained)?;
     let names: Vec<String> = setup.tasks.tasks.iter().map(|t| t.name.clone()).collect();
     write_metrics(&csv, &names, &trained.metrics)?;
     let curve = out.join("curve.png");

@@ -1,0 +1,535 @@
+//! The adaptation phase (Sec. IV-C, eq. 6–8, Alg. 2 lines 20–32): from
+//! θ_meta, gather D_new on the new tasks with the current θ̂ under the
+//! curriculum, and minimise
+//!
+//! TD(D_new) + E_{D_meta}[β · TD] + η ‖θ_meta − θ̂‖²,  η = scale · (1 − ESS)
+//!
+//! where D_meta is the replay sample the checkpoint carries, β the
+//! [propensity](learner::propensity) weight of each old transition under
+//! the new data, and ESS their normalised effective sample size (eq. 7).
+//! Old transitions are relabelled against the new sub-tasks Φ̃_new, as any
+//! transition is in the simultaneous sub-task update: what they teach
+//! about moving between labels holds for any formula over those labels.
+
+use std::collections::HashMap;
+
+use anyhow::{Result, anyhow};
+use candle_core::Tensor;
+use learner::{Encoding, Learner, Propensity, PropensityConfig, Relabel, Tables, context_seq, ess};
+use ltl::{Label, Shaping, SubtaskId, Subtasks};
+use rand::SeedableRng;
+use replay::Ring;
+use serde::{Deserialize, Serialize};
+
+use crate::train::{Checkpoint, Metrics, ReplaySample, Setup, TrainConfig, Trained, run};
+
+/// The adaptation's settings. Every field has a documented default; the
+/// network and the update's other settings are the checkpoint's.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct AdaptConfig {
+    /// Environment steps on the new tasks. Default 2,000.
+    pub steps: u64,
+    /// The seed of everything random. Default 0.
+    pub seed: u64,
+    /// ε at the start: θ_meta already acts well, so explore little.
+    /// Default 0.1.
+    pub epsilon_start: f64,
+    /// ε at the end of the schedule. Default 0.02.
+    pub epsilon_end: f64,
+    /// Steps over which ε falls. Default 1,000.
+    pub epsilon_steps: u64,
+    /// Steps of D_new gathered before the first update. Default 32.
+    pub learning_starts: u64,
+    /// The curriculum's success threshold (the paper's 0.95 in
+    /// adaptation).
+    pub p_succ: f64,
+    /// Steps between greedy tests. Default 100 (the paper's learning
+    /// period).
+    pub eval_every: u64,
+    /// Transitions of D_meta per update; 0 drops the β-weighted term
+    /// (plain fine-tuning on D_new). Default 32.
+    pub meta_batch: usize,
+    /// The proximal term's η = scale · (1 − ESS): 1 as eq. 6 prints it,
+    /// 0.5 as the text after it writes; 0 drops the term. Default 1.
+    pub eta_scale: f64,
+    /// Updates between refits of the propensity model. Default 100.
+    pub refit_every: u64,
+    /// Transitions drawn from each side to fit it. Default 512.
+    pub propensity_samples: usize,
+    /// Fit on the observation as well as the context z (always on without
+    /// a context). Default false.
+    pub propensity_obs: bool,
+    /// The logistic regression and β's clip and floor.
+    pub propensity: PropensityConfig,
+}
+
+impl Default for AdaptConfig {
+    fn default() -> Self {
+        AdaptConfig {
+            steps: 2_000,
+            seed: 0,
+            epsilon_start: 0.1,
+            epsilon_end: 0.02,
+            epsilon_steps: 1_000,
+            learning_starts: 32,
+            p_succ: 0.95,
+            eval_every: 100,
+            meta_batch: 32,
+            eta_scale: 1.0,
+            refit_every: 100,
+            propensity_samples: 512,
+            propensity_obs: false,
+            propensity: PropensityConfig::default(),
+        }
+    }
+}
+
+impl AdaptConfig {
+    /// Refuses settings that cannot run.
+    pub fn validate(&self) -> std::result::Result<(), String> {
+        let checks = [
+            (self.eval_every == 0, "eval_every must be at least 1"),
+            (self.refit_every == 0, "refit_every must be at least 1"),
+            (
+                self.propensity_samples == 0 || self.propensity_samples > 100_000,
+                "propensity_samples must lie in 1..=100,000",
+            ),
+            (self.meta_batch > 65_536, "meta_batch may be at most 65,536"),
+            (
+                !(self.eta_scale >= 0.0 && self.eta_scale.is_finite()),
+                "eta_scale must be a finite number ≥ 0",
+            ),
+            (
+                !(self.propensity.l2 >= 0.0 && self.propensity.l2.is_finite()),
+                "propensity.l2 must be a finite number ≥ 0",
+            ),
+            (
+                !(self.propensity.clip >= 0.0 && self.propensity.clip <= 20.0),
+                "propensity.clip must lie in [0, 20]",
+            ),
+            (
+                !(self.propensity.floor >= 0.0 && self.propensity.floor.is_finite()),
+                "propensity.floor must be a finite number ≥ 0",
+            ),
+        ];
+        match checks.iter().find(|(bad, _)| *bad) {
+            Some((_, why)) => Err(why.to_string()),
+            None => Ok(()),
+        }
+    }
+
+    /// The run's settings: the checkpoint's, with the adaptation's
+    /// schedule.
+    pub fn run_config(&self, trained: &TrainConfig) -> TrainConfig {
+        TrainConfig {
+            steps: self.steps,
+            seed: self.seed,
+            epsilon_start: self.epsilon_start,
+            epsilon_end: self.epsilon_end,
+            epsilon_steps: self.epsilon_steps,
+            learning_starts: self.learning_starts,
+            p_succ: self.p_succ,
+            eval_every: self.eval_every,
+            ..trained.clone()
+        }
+    }
+}
+
+/// Sub-task tables that own their parts.
+pub struct OwnedTables {
+    /// The progression table.
+    pub subtasks: Subtasks,
+    /// Alg. 1's values and the shaping.
+    pub shaping: Shaping,
+    /// The encoding of every class.
+    pub encoding: Encoding,
+}
+
+impl OwnedTables {
+    /// The tables the update reads.
+    pub fn tables(&self) -> Tables<'_> {
+        Tables {
+            subtasks: &self.subtasks,
+            shaping: &self.shaping,
+            encoding: &self.encoding,
+        }
+    }
+}
+
+/// The training tasks' tables over the new map's alphabet, and the new
+/// class of each old class id (`None` where the old class is not reached
+/// there): what updates that learn only from the acted-on sub-task need
+/// to read D_meta.
+pub fn old_tables(
+    ck: &Checkpoint,
+    setup: &Setup,
+    cfg: &TrainConfig,
+) -> Result<(OwnedTables, Vec<Option<u32>>)> {
+    let mut arena = setup.arena.clone();
+    let mut roots = Vec::new();
+    for (name, text) in &ck.task_formulas {
+        roots.push(
+            ltl::parse(&mut arena, text)
+                .map_err(|e| anyhow!("the checkpoint's task '{name}': {e}"))?,
+        );
+    }
+    let alphabet = setup.world.subtasks().alphabet().clone();
+    let subtasks = Subtasks::build(&mut arena, &roots, &alphabet, ltl::DEFAULT_MAX_FORMULAS)?;
+    let shaping = Shaping::new(&subtasks, cfg.learner.gamma).with_potentials(cfg.shaping);
+    let encoding = Encoding::for_props(&subtasks, &shaping, &arena, &ck.props);
+    let mut classes = vec![Some(SubtaskId::TRUE.0), Some(SubtaskId::FALSE.0)];
+    for text in &ck.subtask_formulas {
+        let class = ltl::parse(&mut arena, text)
+            .ok()
+            .and_then(|f| subtasks.class_of(f))
+            .map(|c| c.0);
+        classes.push(class);
+    }
+    Ok((
+        OwnedTables {
+            subtasks,
+            shaping,
+            encoding,
+        },
+        classes,
+    ))
+}
+
+/// D_meta on the new map: the checkpoint's sample with its labels read
+/// in the new world's alphabet, and, given `classes`, its sub-task ids
+/// read through them; transitions whose label the new map does not carry
+/// (or whose class is lost) are left out. `None` when nothing is left.
+pub fn meta_ring(
+    sample: &ReplaySample,
+    setup: &Setup,
+    classes: Option<&[Option<u32>]>,
+) -> Option<Ring> {
+    let alphabet = setup.world.subtasks().alphabet();
+    let translated: Vec<Option<u16>> = sample
+        .labels
+        .iter()
+        .map(|names| {
+            let mut label = Label::EMPTY;
+            for name in names {
+                label = Label(label.0 | Label::single(setup.arena.find_prop(name)?).0);
+            }
+            alphabet.id_of(label).map(|id| id.0)
+        })
+        .collect();
+    let mut snap = sample.snapshot.clone();
+    let mut keep = vec![false; snap.len()];
+    for (l, k) in snap.next_label.iter_mut().zip(&mut keep) {
+        if let Some(&Some(id)) = translated.get(*l as usize) {
+            *l = id;
+            *k = true;
+        }
+    }
+    if let Some(classes) = classes {
+        let read = |c: &mut u32, k: &mut bool| match classes.get(*c as usize) {
+            Some(&Some(new)) => *c = new,
+            _ => *k = false,
+        };
+        for ((sub, root), k) in snap.subtask.iter_mut().zip(&mut snap.root).zip(&mut keep) {
+            read(sub, k);
+            read(root, k);
+        }
+    }
+    let ring = Ring::from_snapshot(&snap, |i| keep[i]).ok()?;
+    (!snap.is_empty() && keep.iter().any(|&k| k)).then_some(ring)
+}
+
+/// What the adaptation tells about its weights at a refit.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Reweighing {
+    /// The normalised effective sample size of β over the fitting sample.
+    pub ess: f64,
+    /// The proximal weight η it gives.
+    pub eta: f64,
+    /// The mean β.
+    pub mean_beta: f64,
+}
+
+/// The eq. 6 update: holds θ_meta, D_meta and the propensity model.
+pub struct Adapter {
+    cfg: AdaptConfig,
+    meta: Option<Ring>,
+    /// The old tasks' tables, for updates that learn only from the
+    /// acted-on sub-task; `None`: D_meta is relabelled against Φ̃_new.
+    meta_tables: Option<OwnedTables>,
+    anchor: HashMap<String, Tensor>,
+    propensity: Option<Propensity>,
+    state: Reweighing,
+    updates: u64,
+    rng: rand::rngs::SmallRng,
+    /// Every refit's result, in order.
+    pub history: Vec<Reweighing>,
+}
+
+impl Adapter {
+    /// Starts from `learner`'s weights as θ_meta, with D_meta `meta` (read
+    /// through `meta_tables` when given).
+    pub fn new(
+        learner: &Learner,
+        meta: Option<Ring>,
+        meta_tables: Option<OwnedTables>,
+        cfg: &AdaptConfig,
+    ) -> Result<Adapter> {
+        Ok(Adapter {
+            cfg: cfg.clone(),
+            meta,
+            meta_tables,
+            anchor: learner.weights()?,
+            propensity: None,
+            // Until the first fit, nothing is known about the shift: no
+            // old data, full pull towards θ_meta.
+            state: Reweighing {
+                ess: 0.0,
+                eta: cfg.eta_scale,
+                mean_beta: 0.0,
+            },
+            updates: 0,
+            rng: rand::rngs::SmallRng::seed_from_u64(cfg.seed ^ 0xADA7),
+            history: Vec::new(),
+        })
+    }
+
+    /// The latest refit's weights.
+    pub fn reweighing(&self) -> Reweighing {
+        self.state
+    }
+
+    /// The propensity features of `slots` of `ring`: z from the context
+    /// before each transition (⊕ the observation), or the observation
+    /// alone without a context.
+    fn features(&self, learner: &Learner, ring: &Ring, slots: &[usize]) -> Result<Vec<f32>> {
+        let shape = learner.context_shape();
+        let core = learner.dims().core_obs();
+        let z = if shape.len > 0 {
+            let mut seq = Vec::new();
+            for &s in slots {
+                context_seq(ring, s, shape, false, &mut seq);
+            }
+            learner.context_features(&seq, slots.len())?
+        } else {
+            None
+        };
+        let Some(z) = z else {
+            return Ok(slots
+                .iter()
+                .flat_map(|&s| ring.obs(s)[..core].to_vec())
+                .collect());
+        };
+        if !self.cfg.propensity_obs {
+            return Ok(z);
+        }
+        let k = z.len() / slots.len().max(1);
+        Ok(slots
+            .iter()
+            .enumerate()
+            .flat_map(|(i, &s)| {
+                z[i * k..(i + 1) * k]
+                    .iter()
+                    .chain(&ring.obs(s)[..core])
+                    .copied()
+                    .collect::<Vec<_>>()
+            })
+            .collect())
+    }
+
+    fn feature_dim(&self, learner: &Learner) -> usize {
+        let m = &learner.config().model;
+        let obs = learner.dims().core_obs();
+        match (m.has_context(), self.cfg.propensity_obs) {
+            (false, _) => obs,
+            (true, false) => m.context_dim,
+            (true, true) => m.context_dim + obs,
+        }
+    }
+
+    fn refit(&mut self, learner: &Learner, new: &Ring, meta: &Ring) -> Result<()> {
+        let n = self.cfg.propensity_samples;
+        let (mut a, mut b) = (Vec::new(), Vec::new());
+        meta.sample(&mut self.rng, n, &mut a);
+        new.sample(&mut self.rng, n, &mut b);
+        let xm = self.features(learner, meta, &a)?;
+        let xn = self.features(learner, new, &b)?;
+        let dim = self.feature_dim(learner);
+        self.propensity = Propensity::fit(&xm, &xn, dim, self.cfg.propensity.l2);
+        let betas = match &self.propensity {
+            Some(p) => p.betas(&xm, &self.cfg.propensity),
+            None => vec![0.0; a.len()],
+        };
+        let e = ess(&betas);
+        self.state = Reweighing {
+            ess: e,
+            eta: self.cfg.eta_scale * (1.0 - e),
+            mean_beta: betas.iter().map(|&b| b as f64).sum::<f64>() / betas.len().max(1) as f64,
+        };
+        self.history.push(self.state);
+        Ok(())
+    }
+
+    /// One eq. 6 step on D_new `ring`; `None` while it is empty.
+    pub fn update(
+        &mut self,
+        learner: &mut Learner,
+        ring: &Ring,
+        tables: &Tables<'_>,
+    ) -> Result<Option<f32>> {
+        let Some(new) = learner.sample_batch(ring, tables) else {
+            return Ok(None);
+        };
+        let meta = self.meta.take();
+        let result = (|| -> Result<f32> {
+            let mut old = None;
+            if let Some(meta) = meta.as_ref().filter(|_| self.cfg.meta_batch > 0) {
+                if self.updates % self.cfg.refit_every == 0 {
+                    self.refit(learner, ring, meta)?;
+                }
+                if let Some(p) = self.propensity.clone() {
+                    let mut slots = Vec::new();
+                    meta.sample(&mut self.rng, self.cfg.meta_batch, &mut slots);
+                    let x = self.features(learner, meta, &slots)?;
+                    let betas = p.betas(&x, &self.cfg.propensity);
+                    let (relabel, source) = match &self.meta_tables {
+                        Some(t) => (learner.config().relabel, t.tables()),
+                        None => (Relabel::All, *tables),
+                    };
+                    let all: Vec<SubtaskId> = source.subtasks.ids().collect();
+                    let batch = learner::Batch::laid_out(
+                        meta,
+                        &slots,
+                        relabel,
+                        &all,
+                        &source,
+                        learner.context_shape(),
+                    );
+                    old = Some((batch, betas));
+                }
+            } else {
+                // No old data: η from the configured scale alone.
+                self.state.eta = self.cfg.eta_scale;
+            }
+            let old = old.as_ref().map(|(b, w)| (b, w.as_slice()));
+            Ok(learner.adapt_step(&new, old, Some((&self.anchor, self.state.eta)))?)
+        })();
+        self.meta = meta;
+        self.updates += 1;
+        Ok(Some(result?))
+    }
+}
+
+/// The result of an adaptation run.
+pub struct Adapted {
+    /// The run: the adapted learner, the tests and D_new's sample.
+    pub run: Trained,
+    /// Every refit of the propensity model.
+    pub reweighing: Vec<Reweighing>,
+    /// How many D_meta transitions the new map could read.
+    pub meta_transitions: usize,
+}
+
+/// Adapts `ck` to `setup`'s tasks (built for the checkpoint).
+pub fn adapt(
+    setup: &Setup,
+    ck: Checkpoint,
+    cfg: &AdaptConfig,
+    mut progress: impl FnMut(&Metrics),
+) -> Result<Adapted> {
+    cfg.validate().map_err(|e| anyhow!(e))?;
+    let run_cfg = cfg.run_config(&ck.config);
+    let (meta, meta_tables) = if ck.config.learner.relabel == Relabel::All {
+        (meta_ring(&ck.replay, setup, None), None)
+    } else {
+        let (tables, classes) = old_tables(&ck, setup, &ck.config)?;
+        (meta_ring(&ck.replay, setup, Some(&classes)), Some(tables))
+    };
+    let meta_transitions = meta.as_ref().map_or(0, Ring::len);
+    let mut adapter = Adapter::new(&ck.learner, meta, meta_tables, cfg)?;
+    // The zero-shot test: θ_meta on the new tasks before any new data.
+    let zero = Metrics::before_any_step(setup, &ck.learner, &run_cfg)?;
+    progress(&zero);
+    let mut trained = run(
+        setup,
+        &run_cfg,
+        ck.learner,
+        &mut |l: &mut Learner, ring: &Ring, tables: &Tables<'_>| adapter.update(l, ring, tables),
+        &mut progress,
+    )?;
+    trained.metrics.insert(0, zero);
+    Ok(Adapted {
+        run: trained,
+        reweighing: adapter.history,
+        meta_transitions,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use actor::GridMap;
+    use ltl::{Arena, LabelId, TaskSet};
+    use replay::Snapshot;
+
+    #[test]
+    fn old_labels_are_read_in_the_new_alphabet_and_unknown_ones_dropped() {
+        let mut arena = Arena::new();
+        let tasks = TaskSet::parse(&mut arena, "t.ltl", "ab: F(a & F b)\n").unwrap();
+        let map = GridMap::parse("m.map", "A.b\n..a\n").unwrap();
+        let props = crate::train::layout(&map, &arena, &tasks);
+        let cfg = TrainConfig {
+            learner: learner::LearnerConfig {
+                model: learner::ModelConfig {
+                    context_len: 0,
+                    ..Default::default()
+                },
+                ..Default::default()
+            },
+            ..Default::default()
+        };
+        let setup = Setup::new(arena, tasks, map, &props, &cfg).unwrap();
+        let d = setup.world.obs_dim();
+        let n = 4;
+        let sample = ReplaySample {
+            snapshot: Snapshot {
+                obs_dim: d,
+                obs: (0..n * d).map(|i| (i / d) as f32).collect(),
+                next_obs: vec![0.0; n * d],
+                action: vec![0, 1, 2, 3],
+                next_label: vec![0, 1, 2, 3],
+                reward: vec![0.0; n],
+                subtask: vec![0; n],
+                root: vec![0; n],
+                terminal: vec![false; n],
+                prev: vec![-1, 0, 1, 2],
+            },
+            // The old map's alphabet: b, nothing, z (not on this map), a.
+            labels: vec![vec!["b".into()], vec![], vec!["z".into()], vec!["a".into()]],
+        };
+        let ring = meta_ring(&sample, &setup, None).unwrap();
+        assert_eq!(ring.len(), 3, "the z transition is left out");
+        let alphabet = setup.world.subtasks().alphabet();
+        let name = |l: u16| -> Vec<String> {
+            alphabet
+                .label(LabelId(l))
+                .props()
+                .map(|p| setup.arena.prop_name(p).to_string())
+                .collect()
+        };
+        let kept: Vec<(f32, Vec<String>)> = (0..3)
+            .map(|s| (ring.obs(s)[0], name(ring.next_label(s))))
+            .collect();
+        assert_eq!(
+            kept,
+            [
+                (0.0, vec!["b".to_string()]),
+                (1.0, vec![]),
+                (3.0, vec!["a".to_string()])
+            ]
+        );
+        // The history stops at the transition left out.
+        assert_eq!(ring.history(2, 3).count(), 0);
+        assert_eq!(ring.history(1, 3).count(), 1);
+    }
+}
