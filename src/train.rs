@@ -12,7 +12,7 @@ use actor::{
     optimum,
 };
 use anyhow::{Context, Result, anyhow};
-use learner::{Dims, Encoding, Learner, LearnerConfig, MoveValues, Tables, context_seq};
+use learner::{Dims, Encoding, Learner, LearnerConfig, MoveValues, Relabel, Tables, context_seq};
 use ltl::{Arena, SubtaskId, TaskSet};
 use rand::{RngExt, SeedableRng};
 use replay::{Ring, Snapshot, Transition};
@@ -344,14 +344,23 @@ impl Inputs {
         envs: &Envs,
         last: &[Option<u64>],
         ring: &Ring,
-        context_len: usize,
+        learner: &Learner,
     ) {
         self.x.clear();
         self.ctx.clear();
+        let context_len = learner.config().model.context_len;
+        // Without decomposition the network sees the task's whole formula.
+        let whole = learner.config().relabel == Relabel::Whole;
         let shape = setup.dims().context_shape(context_len);
-        for ((&c, &s), last) in envs.cells().iter().zip(envs.subtasks()).zip(last) {
+        let rows = envs.cells().iter().zip(envs.subtasks()).zip(envs.tasks());
+        for (((&c, &s), &task), last) in rows.zip(last) {
+            let shown = if whole {
+                setup.world.roots()[task as usize]
+            } else {
+                s
+            };
             self.x.extend_from_slice(setup.world.obs(c));
-            self.x.extend_from_slice(setup.encoding.row(s));
+            self.x.extend_from_slice(setup.encoding.row(shown));
             if context_len > 0 {
                 match last.and_then(|seq| ring.slot_of(seq)) {
                     Some(slot) => context_seq(ring, slot, shape, true, &mut self.ctx),
@@ -428,14 +437,13 @@ pub fn evaluate(setup: &Setup, learner: &Learner, max_steps: u32) -> Result<Vec<
     for i in 0..n {
         envs.set_task(&setup.world, i, i);
     }
-    let h = learner.config().model.context_len;
     let mut ring = Ring::new(n * max_steps as usize + 1, setup.world.obs_dim());
     let mut last: Vec<Option<u64>> = vec![None; n];
     let mut finished: Vec<Option<(bool, usize)>> = vec![None; n];
     let (mut inputs, mut out) = (Inputs::default(), Steps::default());
     let gamma = learner.config().gamma;
     for t in 1..=max_steps as usize {
-        inputs.fill(setup, &envs, &last, &ring, h);
+        inputs.fill(setup, &envs, &last, &ring, learner);
         let q = learner.q_values(&inputs.x, n, &inputs.ctx)?;
         let actions: Vec<u8> = q
             .chunks_exact(NUM_ACTIONS)
@@ -500,13 +508,12 @@ pub fn greedy_path(
         random_start: false,
     };
     let mut envs = Envs::new(&setup.world, 1, task, 0, cfg);
-    let h = learner.config().model.context_len;
     let mut ring = Ring::new(max_steps as usize + 1, setup.world.obs_dim());
     let mut last = [None];
     let (mut inputs, mut out) = (Inputs::default(), Steps::default());
     let mut path = vec![envs.cells()[0]];
     loop {
-        inputs.fill(setup, &envs, &last, &ring, h);
+        inputs.fill(setup, &envs, &last, &ring, learner);
         let q = learner.q_values(&inputs.x, 1, &inputs.ctx)?;
         let action = argmax(&q) as u8;
         envs.step(&setup.world, &[action], &mut out);
@@ -651,7 +658,6 @@ pub fn run(
         episodes: 0,
         hits: 0,
     };
-    let h = cfg.learner.model.context_len;
     let mut last: Vec<Option<u64>> = vec![None; n];
     let mut episode: Vec<u64> = (0..n as u64).collect();
     let mut next_episode = n as u64;
@@ -664,7 +670,7 @@ pub fn run(
     let mut step = 0u64;
     while step < cfg.steps {
         let eps = cfg.epsilon(step);
-        inputs.fill(setup, &envs, &last, &ring, h);
+        inputs.fill(setup, &envs, &last, &ring, &learner);
         let q = learner.q_values(&inputs.x, n, &inputs.ctx)?;
         let actions: Vec<u8> = q
             .chunks_exact(NUM_ACTIONS)

@@ -588,3 +588,67 @@ fn the_lpopl_protocol_writes_percentile_curves() {
     let bad = mqmt(&["lpopl", "--maps", "3-12"]);
     assert_eq!(bad.status.code(), Some(2));
 }
+
+#[test]
+fn an_experiment_writes_its_report_and_a_rerun_skips_finished_cells() {
+    let dir = std::env::temp_dir().join(format!("mqmt-experiment-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let args = [
+        "experiment",
+        "--suite",
+        "home-sequential",
+        "--seeds",
+        "1",
+        "--algorithms",
+        "lpopl-rs,dqn",
+        "--train-steps",
+        "240",
+        "--adapt-steps",
+        "100",
+        "--workers",
+        "2",
+        "--out",
+        dir.to_str().unwrap(),
+    ];
+    let first = mqmt(&args);
+    let log = String::from_utf8_lossy(&first.stderr);
+    assert!(first.status.success(), "{log}");
+    assert!(!log.contains("skipped"), "{log}");
+    for f in [
+        "report.md",
+        "adaptation.csv",
+        "adaptation.png",
+        "training.csv",
+        "training.png",
+    ] {
+        assert!(dir.join(f).exists(), "{f}");
+    }
+    let report = std::fs::read_to_string(dir.join("report.md")).unwrap();
+    for needle in ["| lpopl-rs | 1 |", "| dqn | 1 |", "Fig. 5", "zero-shot"] {
+        assert!(report.contains(needle), "{needle}:\n{report}");
+    }
+    let csv = std::fs::read_to_string(dir.join("adaptation.csv")).unwrap();
+    assert!(
+        csv.starts_with("step,lpopl-rs_mean,lpopl-rs_sd,dqn_mean,dqn_sd"),
+        "{csv}"
+    );
+    let second = mqmt(&args);
+    let log = String::from_utf8_lossy(&second.stderr);
+    assert!(second.status.success(), "{log}");
+    assert_eq!(log.matches("done before, skipped").count(), 2, "{log}");
+    assert_eq!(
+        std::fs::read_to_string(dir.join("adaptation.csv")).unwrap(),
+        csv,
+        "the same cells give the same figures"
+    );
+    // Unknown names are refused with the list of known ones.
+    let out = mqmt(&[
+        "experiment",
+        "--suite",
+        "home-sequential",
+        "--algorithms",
+        "ppo",
+    ]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("mqmt-no-shaping"));
+}

@@ -32,7 +32,7 @@ fn flops_per_update(dims: Dims, model: &ModelConfig, rows: usize, transitions: u
     } else {
         0
     };
-    let mut width = dims.obs + dims.enc + z;
+    let mut width = dims.core_obs() + dims.enc + z;
     let mut mlp = 0.0;
     let gated = dims.moves.filter(|_| model.head == Head::Gated);
     let outputs = gated.map_or(dims.actions, |m| 1 + m.weights());
@@ -148,7 +148,7 @@ fn bench(c: &mut Criterion) {
         } else {
             0
         };
-        let (k, m) = (dims.obs + dims.enc + z, case.model.hidden[0]);
+        let (k, m) = (dims.core_obs() + dims.enc + z, case.model.hidden[0]);
         let a = Tensor::ones((rows, k), candle_core::DType::F32, &Device::Cpu).unwrap();
         let w = Tensor::ones((k, m), candle_core::DType::F32, &Device::Cpu).unwrap();
         let t = Instant::now();

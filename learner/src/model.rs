@@ -308,22 +308,51 @@ impl QNet {
         let weights = (h.narrow(1, 1, m.props)? * &mask)?.unsqueeze(2)?;
         let mut gated = values.broadcast_mul(&weights)?.sum(1)?;
         if let Some(routes) = m.routes {
-            let pairs = m.props * m.props;
-            let values = x
-                .narrow(1, routes, pairs * actions)?
-                .reshape((rows, pairs, actions))?;
             // Pair (p, q) matters when p moves the sub-task and q moves
-            // what p leaves.
-            let second = x
-                .narrow(1, m.gains + m.props, pairs)?
-                .ne(0f32)?
-                .to_dtype(x.dtype())?
-                .reshape((rows, m.props, m.props))?;
-            let mask = second
-                .broadcast_mul(&mask.unsqueeze(2)?)?
-                .reshape((rows, pairs))?;
-            let weights = (h.narrow(1, 1 + m.props, pairs)? * mask)?.unsqueeze(2)?;
-            gated = (gated + values.broadcast_mul(&weights)?.sum(1)?)?;
+            // what p leaves: a handful of the P² pairs per row. Gather
+            // those (their route values and weights) rather than weighing
+            // every pair, which would cost P² · actions per row.
+            let pairs = m.props * m.props;
+            let gains = x.narrow(1, m.gains, m.props + pairs)?.to_vec2::<f32>()?;
+            let active: Vec<Vec<u32>> = gains
+                .iter()
+                .map(|g| {
+                    (0..pairs as u32)
+                        .filter(|&k| {
+                            let p = k as usize / m.props;
+                            g[p] != 0.0 && g[m.props + k as usize] != 0.0
+                        })
+                        .collect()
+                })
+                .collect();
+            let k = active.iter().map(Vec::len).max().unwrap_or(0);
+            if k > 0 {
+                let mut pair_idx = Vec::with_capacity(rows * k);
+                let mut cols = Vec::with_capacity(rows * k * actions);
+                let mut valid = Vec::with_capacity(rows * k);
+                for a in &active {
+                    for slot in 0..k {
+                        let pair = a.get(slot).copied();
+                        valid.push(pair.is_some() as u8 as f32);
+                        let pair = pair.unwrap_or(0);
+                        pair_idx.push(pair);
+                        let base = (routes + pair as usize * actions) as u32;
+                        cols.extend((0..actions as u32).map(|j| base + j));
+                    }
+                }
+                let dev = x.device();
+                let cols = Tensor::from_vec(cols, (rows, k * actions), dev)?;
+                let pair_idx = Tensor::from_vec(pair_idx, (rows, k), dev)?;
+                let valid = Tensor::from_vec(valid, (rows, k), dev)?.to_dtype(x.dtype())?;
+                let values = x.gather(&cols, 1)?.reshape((rows, k, actions))?;
+                let weights = (h
+                    .narrow(1, 1 + m.props, pairs)?
+                    .contiguous()?
+                    .gather(&pair_idx, 1)?
+                    * valid)?
+                    .unsqueeze(2)?;
+                gated = (gated + values.broadcast_mul(&weights)?.sum(1)?)?;
+            }
         }
         let q = gated.broadcast_add(&h.narrow(1, 0, 1)?)?;
         match residual {
