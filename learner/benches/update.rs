@@ -80,6 +80,7 @@ fn bench(c: &mut Criterion) {
                 context_dim: 0,
                 head: Head::Plain,
                 residual: false,
+                gate_inputs: Default::default(),
             },
         },
     ];

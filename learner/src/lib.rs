@@ -9,7 +9,7 @@ pub mod propensity;
 pub mod update;
 
 pub use encoding::{Encoding, encoding_dim};
-pub use model::{ContextShape, Dims, Head, ModelConfig, MoveValues, QNet};
+pub use model::{ContextShape, Dims, GateInputs, Head, ModelConfig, MoveValues, QNet};
 pub use propensity::{Propensity, PropensityConfig, ess};
 pub use update::{
     Batch, Extra, Learner, LearnerConfig, Relabel, Tables, context_seq, load_file, save_vars,

@@ -30,6 +30,22 @@ pub struct ModelConfig {
     /// to cost a sixth of the tasks (83% against 100% success at 20,000
     /// steps); turn it on for dynamics distances cannot capture.
     pub residual: bool,
+    /// What the gated head's weights are computed from. Default `task`.
+    pub gate_inputs: GateInputs,
+}
+
+/// What the MLP under the gated head reads.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum GateInputs {
+    /// The sub-task's encoding and the context: the weights say how a
+    /// sub-task values its goals, the same on every map, and the cell
+    /// enters only through the distances they weigh. What a model trained
+    /// on one map needs to act on another.
+    #[default]
+    Task,
+    /// The observation (without route values) as well.
+    Full,
 }
 
 /// The Q-network's output head.
@@ -65,6 +81,7 @@ impl Default for ModelConfig {
             context_dim: 32,
             head: Head::Gated,
             residual: false,
+            gate_inputs: GateInputs::Task,
         }
     }
 }
@@ -194,15 +211,17 @@ impl QNet {
         {
             candle_core::bail!("the route values must end the observation");
         }
-        let mut width = dims.core_obs() + dims.enc + z;
+        let moves = dims
+            .moves
+            .filter(|m| cfg.head == Head::Gated && m.props > 0);
+        let task_only = moves.is_some() && cfg.gate_inputs == GateInputs::Task;
+        let seen_obs = if task_only { 0 } else { dims.core_obs() };
+        let mut width = seen_obs + dims.enc + z;
         let mut layers = Vec::new();
         for (i, &h) in cfg.hidden.iter().enumerate() {
             layers.push(candle_nn::linear(width, h, vb.pp(format!("q{i}")))?);
             width = h;
         }
-        let moves = dims
-            .moves
-            .filter(|m| cfg.head == Head::Gated && m.props > 0);
         let (outputs, residual) = match moves {
             // A baseline and one weight per proposition; the per-action
             // residual is its own layer, zero at the start.
@@ -264,7 +283,10 @@ impl QNet {
     /// with a context, the z of each row.
     pub fn q(&self, x: &Tensor, z: Option<&Tensor>) -> Result<Tensor> {
         let core = self.dims.core_obs();
-        let mut parts = if core < self.dims.obs {
+        let task_only = self.moves.is_some() && self.cfg.gate_inputs == GateInputs::Task;
+        let mut parts = if task_only {
+            vec![x.narrow(1, self.dims.obs, self.dims.enc)?]
+        } else if core < self.dims.obs {
             vec![
                 x.narrow(1, 0, core)?,
                 x.narrow(1, self.dims.obs, self.dims.enc)?,
@@ -301,6 +323,9 @@ impl QNet {
             .narrow(2, m.lead, actions)?;
         // Only propositions that move the sub-task (gain ≠ 0) can matter:
         // its value depends on the cell only through the distances to them.
+        // (Masking also those after which the sub-task goes on, whose own
+        // distance is redundant with their routes, was much worse: 30 %
+        // zero-shot on home-25 against 70 %, and slower training.)
         let mask = x
             .narrow(1, m.gains, m.props)?
             .ne(0f32)?
@@ -391,6 +416,7 @@ mod tests {
             context_dim: 0,
             head: Head::Gated,
             residual: false,
+            gate_inputs: GateInputs::Full,
         };
         let mut vars = VarMap::new();
         let dev = Device::Cpu;
@@ -454,11 +480,12 @@ mod tests {
             context_dim: 0,
             head: Head::Gated,
             residual: false,
+            gate_inputs: GateInputs::Full,
         };
         let mut vars = VarMap::new();
         let dev = Device::Cpu;
         let net = QNet::new(dims, &cfg, VarBuilder::from_varmap(&vars, DType::F32, &dev)).unwrap();
-        // Baseline 0.5, the single weights 0, every pair weight 1.
+        // Baseline 0.5, every weight 1.
         vars.set_one(
             "q_out.weight",
             Tensor::zeros((7, 17), DType::F32, &dev).unwrap(),
@@ -466,12 +493,16 @@ mod tests {
         .unwrap();
         vars.set_one(
             "q_out.bias",
-            Tensor::new(&[0.5f32, 0.0, 0.0, 1.0, 1.0, 1.0, 1.0], &dev).unwrap(),
+            Tensor::new(&[0.5f32, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0], &dev).unwrap(),
         )
         .unwrap();
         let route = |pair: usize| [0.1f32, 0.2, 0.3, 0.4].map(|v| v + pair as f32);
+        let m0 = [0.9f32, 0.8, 0.7, 0.6];
         let q = |first: [f32; 2], second: [f32; 4]| {
-            let mut x = vec![0.0; 10];
+            // p0's block carries m0, p1's zeros.
+            let mut x = vec![0.5];
+            x.extend(m0);
+            x.extend([0.0; 5]);
             for pair in 0..4 {
                 x.extend(route(pair));
             }
@@ -487,17 +518,63 @@ mod tests {
                 .unwrap()
         };
         let close = |a: &[f32], b: [f32; 4]| a.iter().zip(b).all(|(x, y)| (x - y).abs() < 1e-5);
-        // p0 then p1: only pair (0, 1) counts, though (1, 0) has a gain.
+        // p0 then p1: p0's distance and pair (0, 1) count, not (1, 0)
+        // though it has a gain.
+        let want: Vec<f32> = route(1).iter().zip(m0).map(|(r, m)| 0.5 + r + m).collect();
         assert!(close(
             &q([1.0, 0.0], [0.0, 2.0, 1.0, 0.0]),
-            route(1).map(|v| v + 0.5)
+            want.try_into().unwrap()
         ));
-        // p1 then p0.
+        // p1 (whose block is zeros) then p0.
         assert!(close(
             &q([0.0, 1.0], [0.0, 2.0, 1.0, 0.0]),
             route(2).map(|v| v + 0.5)
         ));
         // Nothing moves it: the baseline alone.
         assert!(close(&q([0.0, 0.0], [1.0, 1.0, 1.0, 1.0]), [0.5; 4]));
+        // p0 finishes it: its own distance counts, no route.
+        assert!(close(&q([1.0, 0.0], [0.0; 4]), m0.map(|v| v + 0.5)));
+    }
+
+    #[test]
+    fn task_gated_weights_ignore_the_cell_but_its_distances() {
+        // One proposition: window flags and γ^d (columns 0–1), the move
+        // values (2–5); encoding [g, gain] (6–7).
+        let dims = Dims {
+            obs: 6,
+            enc: 2,
+            actions: 4,
+            moves: Some(MoveValues {
+                offset: 1,
+                props: 1,
+                stride: 5,
+                lead: 1,
+                gains: 7,
+                routes: None,
+            }),
+        };
+        let q = |gate_inputs, rows: [[f32; 8]; 2]| {
+            let cfg = ModelConfig {
+                hidden: vec![8],
+                context_len: 0,
+                context_dim: 0,
+                head: Head::Gated,
+                residual: false,
+                gate_inputs,
+            };
+            let vars = VarMap::new();
+            let dev = Device::Cpu;
+            let net =
+                QNet::new(dims, &cfg, VarBuilder::from_varmap(&vars, DType::F32, &dev)).unwrap();
+            let x = Tensor::from_vec(rows.concat(), (2, 8), &dev).unwrap();
+            net.q(&x, None).unwrap().to_vec2::<f32>().unwrap()
+        };
+        let here = [1.0, 0.9, 0.81, 0.729, 0.81, 0.9, 0.9, 1.0];
+        // Another cell (other walls, farther) with the same move values.
+        let there = [0.0, 0.5, 0.81, 0.729, 0.81, 0.9, 0.9, 1.0];
+        let task = q(GateInputs::Task, [here, there]);
+        assert_eq!(task[0], task[1]);
+        let full = q(GateInputs::Full, [here, there]);
+        assert_ne!(full[0], full[1]);
     }
 }

@@ -652,6 +652,7 @@ mod tests {
                 context_dim: 0,
                 head: Head::Plain,
                 residual: false,
+                gate_inputs: Default::default(),
             },
             ..LearnerConfig::default()
         };
