@@ -13,7 +13,8 @@ use std::time::Instant;
 use candle_core::{Device, Tensor};
 use criterion::{Criterion, criterion_group, criterion_main};
 use learner::{
-    Dims, Encoding, Head, Learner, LearnerConfig, ModelConfig, MoveValues, Tables, encoding_dim,
+    Dims, Encoding, Head, Learner, LearnerConfig, ModelConfig, MoveValues, QNet, Tables,
+    encoding_dim,
 };
 use ltl::{Alphabet, Arena, Shaping, Subtasks};
 use replay::{Ring, Transition};
@@ -27,12 +28,7 @@ struct Case {
 }
 
 fn flops_per_update(dims: Dims, model: &ModelConfig, rows: usize, transitions: usize) -> f64 {
-    let z = if model.has_context() {
-        model.context_dim
-    } else {
-        0
-    };
-    let mut width = dims.core_obs() + dims.enc + z;
+    let mut width = QNet::input_width(&dims, model);
     let mut mlp = 0.0;
     let gated = dims.moves.filter(|_| model.head == Head::Gated);
     let outputs = gated.map_or(dims.actions, |m| 1 + m.weights());
@@ -144,12 +140,7 @@ fn bench(c: &mut Criterion) {
         }
         let per = t.elapsed().as_secs_f64() / n as f64;
         // sgemm of the first layer's shape: rows × in → hidden.
-        let z = if case.model.has_context() {
-            case.model.context_dim
-        } else {
-            0
-        };
-        let (k, m) = (dims.core_obs() + dims.enc + z, case.model.hidden[0]);
+        let (k, m) = (QNet::input_width(&dims, &case.model), case.model.hidden[0]);
         let a = Tensor::ones((rows, k), candle_core::DType::F32, &Device::Cpu).unwrap();
         let w = Tensor::ones((k, m), candle_core::DType::F32, &Device::Cpu).unwrap();
         let t = Instant::now();

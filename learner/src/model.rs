@@ -200,11 +200,6 @@ pub struct QNet {
 impl QNet {
     /// Builds the network's layers under `vb`.
     pub fn new(dims: Dims, cfg: &ModelConfig, vb: VarBuilder) -> Result<QNet> {
-        let z = if cfg.has_context() {
-            cfg.context_dim
-        } else {
-            0
-        };
         if let Some(m) = dims.moves
             && let Some(r) = m.routes
             && r + m.props * m.props * dims.actions != dims.obs
@@ -214,9 +209,7 @@ impl QNet {
         let moves = dims
             .moves
             .filter(|m| cfg.head == Head::Gated && m.props > 0);
-        let task_only = moves.is_some() && cfg.gate_inputs == GateInputs::Task;
-        let seen_obs = if task_only { 0 } else { dims.core_obs() };
-        let mut width = seen_obs + dims.enc + z;
+        let mut width = QNet::input_width(&dims, cfg);
         let mut layers = Vec::new();
         for (i, &h) in cfg.hidden.iter().enumerate() {
             layers.push(candle_nn::linear(width, h, vb.pp(format!("q{i}")))?);
@@ -252,6 +245,23 @@ impl QNet {
             cfg: cfg.clone(),
             dims,
         })
+    }
+
+    /// The MLP's input width: the observation (without route values, and
+    /// not at all under a task-gated head), the encoding, the context.
+    pub fn input_width(dims: &Dims, cfg: &ModelConfig) -> usize {
+        let gated = dims.moves.is_some_and(|m| m.props > 0) && cfg.head == Head::Gated;
+        let obs = if gated && cfg.gate_inputs == GateInputs::Task {
+            0
+        } else {
+            dims.core_obs()
+        };
+        let z = if cfg.has_context() {
+            cfg.context_dim
+        } else {
+            0
+        };
+        obs + dims.enc + z
     }
 
     /// The configuration it was built with.
