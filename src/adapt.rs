@@ -41,6 +41,8 @@ pub struct AdaptConfig {
     pub epsilon_steps: u64,
     /// Steps of D_new gathered before the first update. Default 32.
     pub learning_starts: u64,
+    /// Adam's learning rate while adapting; unset, the checkpoint's.
+    pub lr: Option<f64>,
     /// The curriculum's success threshold (the paper's 0.95 in
     /// adaptation).
     pub p_succ: f64,
@@ -73,6 +75,7 @@ impl Default for AdaptConfig {
             epsilon_end: 0.02,
             epsilon_steps: 1_000,
             learning_starts: 32,
+            lr: None,
             p_succ: 0.95,
             eval_every: 100,
             meta_batch: 32,
@@ -91,6 +94,10 @@ impl AdaptConfig {
         let checks = [
             (self.eval_every == 0, "eval_every must be at least 1"),
             (self.refit_every == 0, "refit_every must be at least 1"),
+            (
+                self.lr.is_some_and(|lr| !(lr > 0.0 && lr.is_finite())),
+                "lr must be a positive number",
+            ),
             (
                 self.propensity_samples == 0 || self.propensity_samples > 100_000,
                 "propensity_samples must lie in 1..=100,000",
@@ -446,6 +453,10 @@ pub fn adapt(
         (meta_ring(&ck.replay, setup, Some(&classes)), Some(tables))
     };
     let meta_transitions = meta.as_ref().map_or(0, Ring::len);
+    let mut ck = ck;
+    if let Some(lr) = cfg.lr {
+        ck.learner.set_learning_rate(lr);
+    }
     let mut adapter = Adapter::new(&ck.learner, meta, meta_tables, cfg)?;
     // The zero-shot test: θ_meta on the new tasks before any new data.
     let zero = Metrics::before_any_step(setup, &ck.learner, &run_cfg)?;

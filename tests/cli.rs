@@ -495,6 +495,7 @@ fn train_writes_a_checkpoint_that_eval_and_adapt_read() {
         ("typo-adapt.toml", &b"stepz = 1\n"[..], "stepz"),
         ("refit.toml", b"refit_every = 0\n", "refit_every"),
         ("clip.toml", b"[propensity]\nclip = -1.0\n", "clip"),
+        ("lr.toml", b"lr = 0.0\n", "lr must be"),
     ] {
         let cfg = scratch(file, text);
         let out = mqmt(&[

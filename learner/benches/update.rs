@@ -77,6 +77,7 @@ fn bench(c: &mut Criterion) {
                 head: Head::Plain,
                 residual: false,
                 gate_inputs: Default::default(),
+                signed: false,
             },
         },
     ];

@@ -32,6 +32,11 @@ pub struct ModelConfig {
     pub residual: bool,
     /// What the gated head's weights are computed from. Default `task`.
     pub gate_inputs: GateInputs,
+    /// Whether each gated weight takes the sign of its goals' gains
+    /// (softplus of the MLP's output times that sign): a goal that moves
+    /// the task on can only make nearing it better, one that fails the
+    /// task only worse. Default true.
+    pub signed: bool,
 }
 
 /// What the MLP under the gated head reads.
@@ -82,6 +87,7 @@ impl Default for ModelConfig {
             head: Head::Gated,
             residual: false,
             gate_inputs: GateInputs::Task,
+            signed: true,
         }
     }
 }
@@ -340,7 +346,20 @@ impl QNet {
             .narrow(1, m.gains, m.props)?
             .ne(0f32)?
             .to_dtype(x.dtype())?;
-        let weights = (h.narrow(1, 1, m.props)? * &mask)?.unsqueeze(2)?;
+        let raw = |t: Tensor| -> Result<Tensor> {
+            if self.cfg.signed {
+                // softplus(t) = relu(t) + ln(1 + e^−|t|), stable.
+                t.relu()? + (t.abs()?.neg()?.exp()? + 1.0)?.log()?
+            } else {
+                Ok(t)
+            }
+        };
+        let mask = if self.cfg.signed {
+            x.narrow(1, m.gains, m.props)?.sign()?
+        } else {
+            mask
+        };
+        let weights = (raw(h.narrow(1, 1, m.props)?)? * &mask)?.unsqueeze(2)?;
         let mut gated = values.broadcast_mul(&weights)?.sum(1)?;
         if let Some(routes) = m.routes {
             // Pair (p, q) matters when p moves the sub-task and q moves
@@ -365,10 +384,19 @@ impl QNet {
                 let mut pair_idx = Vec::with_capacity(rows * k);
                 let mut cols = Vec::with_capacity(rows * k * actions);
                 let mut valid = Vec::with_capacity(rows * k);
-                for a in &active {
+                for (rows_done, a) in active.iter().enumerate() {
                     for slot in 0..k {
                         let pair = a.get(slot).copied();
-                        valid.push(pair.is_some() as u8 as f32);
+                        let sign = match (pair, self.cfg.signed) {
+                            (None, _) => 0.0,
+                            (Some(_), false) => 1.0,
+                            (Some(k), true) => {
+                                let g = &gains[rows_done];
+                                let p = k as usize / m.props;
+                                g[p].signum() * g[m.props + k as usize].signum()
+                            }
+                        };
+                        valid.push(sign);
                         let pair = pair.unwrap_or(0);
                         pair_idx.push(pair);
                         let base = (routes + pair as usize * actions) as u32;
@@ -380,10 +408,10 @@ impl QNet {
                 let pair_idx = Tensor::from_vec(pair_idx, (rows, k), dev)?;
                 let valid = Tensor::from_vec(valid, (rows, k), dev)?.to_dtype(x.dtype())?;
                 let values = x.gather(&cols, 1)?.reshape((rows, k, actions))?;
-                let weights = (h
+                let weights = (raw(h
                     .narrow(1, 1 + m.props, pairs)?
                     .contiguous()?
-                    .gather(&pair_idx, 1)?
+                    .gather(&pair_idx, 1)?)?
                     * valid)?
                     .unsqueeze(2)?;
                 gated = (gated + values.broadcast_mul(&weights)?.sum(1)?)?;
@@ -427,6 +455,7 @@ mod tests {
             head: Head::Gated,
             residual: false,
             gate_inputs: GateInputs::Full,
+            signed: false,
         };
         let mut vars = VarMap::new();
         let dev = Device::Cpu;
@@ -491,6 +520,7 @@ mod tests {
             head: Head::Gated,
             residual: false,
             gate_inputs: GateInputs::Full,
+            signed: false,
         };
         let mut vars = VarMap::new();
         let dev = Device::Cpu;
@@ -571,6 +601,7 @@ mod tests {
                 head: Head::Gated,
                 residual: false,
                 gate_inputs,
+                signed: false,
             };
             let vars = VarMap::new();
             let dev = Device::Cpu;
@@ -586,5 +617,70 @@ mod tests {
         assert_eq!(task[0], task[1]);
         let full = q(GateInputs::Full, [here, there]);
         assert_ne!(full[0], full[1]);
+    }
+
+    #[test]
+    fn signed_weights_follow_the_gains_whatever_the_network_says() {
+        // Two propositions' blocks of 5; encoding [g, gain(p0), gain(p1)].
+        let dims = Dims {
+            obs: 10,
+            enc: 3,
+            actions: 4,
+            moves: Some(MoveValues {
+                offset: 0,
+                props: 2,
+                stride: 5,
+                lead: 1,
+                gains: 11,
+                routes: None,
+            }),
+        };
+        let cfg = ModelConfig {
+            hidden: vec![],
+            context_len: 0,
+            context_dim: 0,
+            head: Head::Gated,
+            residual: false,
+            gate_inputs: GateInputs::Task,
+            signed: true,
+        };
+        let mut vars = VarMap::new();
+        let dev = Device::Cpu;
+        let net = QNet::new(dims, &cfg, VarBuilder::from_varmap(&vars, DType::F32, &dev)).unwrap();
+        // The network asks for weights −3 (p0) and +2 (p1).
+        vars.set_one(
+            "q_out.weight",
+            Tensor::zeros((3, 3), DType::F32, &dev).unwrap(),
+        )
+        .unwrap();
+        vars.set_one(
+            "q_out.bias",
+            Tensor::new(&[0.0f32, -3.0, 2.0], &dev).unwrap(),
+        )
+        .unwrap();
+        let m0 = [0.9f32, 0.81, 0.729, 0.81];
+        let m1 = [0.5f32, 0.2, 0.3, 0.1];
+        let q = |gains: [f32; 2]| {
+            let mut x = vec![0.9];
+            x.extend(m0);
+            x.push(0.4);
+            x.extend(m1);
+            x.extend([0.9, gains[0], gains[1]]);
+            let x = Tensor::from_vec(x, (1, 13), &dev).unwrap();
+            net.q(&x, None)
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap()
+        };
+        let softplus = |v: f32| (1.0 + v.exp()).ln();
+        let close = |a: &[f32], b: &[f32]| a.iter().zip(b).all(|(x, y)| (x - y).abs() < 1e-5);
+        // p0 moves the task on: its weight is softplus(−3) > 0, not −3.
+        let want: Vec<f32> = m0.iter().map(|m| softplus(-3.0) * m).collect();
+        assert!(close(&q([1.0, 0.0]), &want));
+        // p1 fails the task: its weight is −softplus(2) < 0.
+        let want: Vec<f32> = m1.iter().map(|m| -softplus(2.0) * m).collect();
+        assert!(close(&q([0.0, -1.0]), &want));
     }
 }

@@ -346,6 +346,12 @@ impl Learner {
         self.updates
     }
 
+    /// Changes Adam's learning rate from here on.
+    pub fn set_learning_rate(&mut self, lr: f64) {
+        self.opt.set_learning_rate(lr);
+        self.cfg.lr = lr;
+    }
+
     /// How this network's context sequences are laid out.
     pub fn context_shape(&self) -> ContextShape {
         self.dims.context_shape(self.cfg.model.context_len)
@@ -653,6 +659,7 @@ mod tests {
                 head: Head::Plain,
                 residual: false,
                 gate_inputs: Default::default(),
+                signed: false,
             },
             ..LearnerConfig::default()
         };
