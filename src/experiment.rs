@@ -140,13 +140,14 @@ impl Suite {
 }
 
 /// The algorithms, as `--algorithms` takes them.
-pub const ALGORITHMS: [&str; 6] = [
+pub const ALGORITHMS: [&str; 7] = [
     "mqmt",
     "lpopl-rs",
     "lpopl-rs-context",
     "mqmt-no-shaping",
     "dqn",
     "mql",
+    "untrained",
 ];
 
 /// One algorithm of the comparison.
@@ -169,6 +170,9 @@ pub enum Algorithm {
     /// Meta-Q-Learning: the whole task formula encoded, reward only on
     /// completion, no decomposition; the context and MQL's adaptation.
     Mql,
+    /// MQMT's network as initialised, never updated: what the
+    /// architecture's prior scores alone (a reference, not a method).
+    Untrained,
 }
 
 impl Algorithm {
@@ -181,6 +185,7 @@ impl Algorithm {
             "mqmt-no-shaping" => Algorithm::MqmtNoShaping,
             "dqn" => Algorithm::Dqn,
             "mql" => Algorithm::Mql,
+            "untrained" => Algorithm::Untrained,
             other => {
                 return Err(format!(
                     "unknown algorithm '{other}': use some of {}",
@@ -209,6 +214,11 @@ impl Algorithm {
         };
         match self {
             Algorithm::Mqmt => {}
+            Algorithm::Untrained => {
+                // One step to test after, no update in either phase.
+                t.learning_starts = u64::MAX;
+                a.learning_starts = u64::MAX;
+            }
             Algorithm::LpoplRs => {
                 t.learner.model.context_len = 0;
                 plain_fine_tuning(&mut a);
@@ -374,7 +384,11 @@ fn run_cell(
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     let (mut tcfg, mut acfg) = alg.configs(&study.train, &study.adapt);
     tcfg.seed = seed;
-    tcfg.steps = steps;
+    tcfg.steps = if alg == Algorithm::Untrained {
+        1
+    } else {
+        steps
+    };
     acfg.seed = seed;
     let (map_name, map_text, tasks_name, tasks_text) = study.suite.training(map);
     let mut arena = Arena::new();
@@ -676,6 +690,9 @@ pub fn write_study(study: &Study, cells: &[Cell], out: &Path, wall_seconds: f64)
         study.workers
     );
     report += "Not run here: E-LDGBA, GNN_prog and HRL-L (the paper's other baselines).\n\n";
+    if study.algorithms.contains(&Algorithm::Untrained) {
+        report += "`untrained` is MQMT's network as initialised and never updated (one environment step, no update in either phase): what the architecture's prior scores alone. A method scoring no better than it has learnt nothing the report can show.\n\n";
+    }
     let training: Vec<Named> = study
         .algorithms
         .iter()

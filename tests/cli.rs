@@ -601,7 +601,7 @@ fn an_experiment_writes_its_report_and_a_rerun_skips_finished_cells() {
         "--seeds",
         "1",
         "--algorithms",
-        "lpopl-rs,dqn",
+        "lpopl-rs,dqn,untrained",
         "--train-steps",
         "240",
         "--adapt-steps",
@@ -625,7 +625,13 @@ fn an_experiment_writes_its_report_and_a_rerun_skips_finished_cells() {
         assert!(dir.join(f).exists(), "{f}");
     }
     let report = std::fs::read_to_string(dir.join("report.md")).unwrap();
-    for needle in ["| lpopl-rs | 1 |", "| dqn | 1 |", "Fig. 5", "zero-shot"] {
+    for needle in [
+        "| lpopl-rs | 1 |",
+        "| dqn | 1 |",
+        "| untrained | 1 |",
+        "Fig. 5",
+        "zero-shot",
+    ] {
         assert!(report.contains(needle), "{needle}:\n{report}");
     }
     let csv = std::fs::read_to_string(dir.join("adaptation.csv")).unwrap();
@@ -633,10 +639,25 @@ fn an_experiment_writes_its_report_and_a_rerun_skips_finished_cells() {
         csv.starts_with("step,lpopl-rs_mean,lpopl-rs_sd,dqn_mean,dqn_sd"),
         "{csv}"
     );
+    // The untrained reference never learns: its adaptation curve is flat.
+    let cell: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(dir.join("cells/untrained/train-240/seed-0/cell.json")).unwrap(),
+    )
+    .unwrap();
+    let scores: Vec<f64> = cell["adapt_curve"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|p| p[1].as_f64().unwrap())
+        .collect();
+    assert!(
+        scores.len() >= 2 && scores.iter().all(|&v| v == scores[0]),
+        "{scores:?}"
+    );
     let second = mqmt(&args);
     let log = String::from_utf8_lossy(&second.stderr);
     assert!(second.status.success(), "{log}");
-    assert_eq!(log.matches("done before, skipped").count(), 2, "{log}");
+    assert_eq!(log.matches("done before, skipped").count(), 3, "{log}");
     assert_eq!(
         std::fs::read_to_string(dir.join("adaptation.csv")).unwrap(),
         csv,
