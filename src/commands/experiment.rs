@@ -19,10 +19,11 @@ pub struct Args {
     /// Seeds per algorithm (0, 1, ...).
     #[arg(long, default_value_t = 5)]
     seeds: u64,
-    /// Comma-separated: mqmt, lpopl-rs, lpopl-rs-context, mqmt-no-shaping, dqn, mql.
+    /// Comma-separated: mqmt, lpopl-rs, lpopl-rs-context, mqmt-no-shaping, dqn, mql, and
+    /// untrained (MQMT's network never updated: the architecture's prior alone).
     #[arg(
         long,
-        default_value = "mqmt,lpopl-rs,lpopl-rs-context,mqmt-no-shaping,dqn,mql"
+        default_value = "mqmt,lpopl-rs,lpopl-rs-context,mqmt-no-shaping,dqn,mql,untrained"
     )]
     algorithms: String,
     /// Training steps per cell (default: 20,000 on the home suites, LPOPL's 100,000 on craft).
