@@ -4,7 +4,6 @@
 
 use std::path::PathBuf;
 
-use indicatif::{ProgressBar, ProgressStyle};
 use mqmt::adapt::{AdaptConfig, adapt};
 use mqmt::train::{out_paths, save_checkpoint, write_metrics};
 
@@ -82,12 +81,7 @@ pub fn run(args: &Args) -> CliResult {
         cfg.steps,
         cfg.seed
     );
-    let bar = ProgressBar::new(cfg.steps);
-    bar.set_style(
-        ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} steps  {msg}")
-            .map_err(anyhow::Error::from)?
-            .progress_chars("=> "),
-    );
+    let bar = super::step_bar(cfg.steps)?;
     let adapted = adapt(&setup, ck, &cfg, |m| {
         bar.set_position(m.step);
         bar.set_message(format!(

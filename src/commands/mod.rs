@@ -51,6 +51,20 @@ impl From<anyhow::Error> for CliError {
 
 pub type CliResult = Result<(), CliError>;
 
+/// The progress bar of a run of `steps` environment steps (drawn only on
+/// a terminal).
+pub fn step_bar(steps: u64) -> Result<indicatif::ProgressBar, CliError> {
+    let bar = indicatif::ProgressBar::new(steps);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(
+            "{elapsed_precise} [{bar:30}] {pos}/{len} steps  {msg}",
+        )
+        .map_err(anyhow::Error::from)?
+        .progress_chars("=> "),
+    );
+    Ok(bar)
+}
+
 /// Writes a command's output. A reader that went away (`| head`) is not an
 /// error and must not be a panic, as `println!` would make it.
 pub fn emit(text: &str) -> CliResult {

@@ -5,7 +5,6 @@
 use std::path::{Path, PathBuf};
 
 use actor::GridMap;
-use indicatif::{ProgressBar, ProgressStyle};
 use ltl::{Arena, TaskSet};
 use mqmt::train::{Setup, TrainConfig, layout, out_paths, save_checkpoint, train, write_metrics};
 
@@ -105,12 +104,7 @@ pub fn run(args: &Args) -> CliResult {
         cfg.steps,
         cfg.seed
     );
-    let bar = ProgressBar::new(cfg.steps);
-    bar.set_style(
-        ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} steps  {msg}")
-            .map_err(anyhow::Error::from)?
-            .progress_chars("=> "),
-    );
+    let bar = super::step_bar(cfg.steps)?;
     let trained = train(&setup, &cfg, |m| {
         bar.set_position(m.step);
         bar.set_message(format!(
