@@ -580,6 +580,19 @@ fn mean_sd(values: &[f64]) -> (f64, f64) {
     (m, v.sqrt())
 }
 
+/// "mean ± sd" of `f` over the cells that have it.
+fn mean_sd_text(cells: &[&Cell], f: &dyn Fn(&Cell) -> Option<f64>) -> String {
+    let v: Vec<f64> = cells.iter().filter_map(|c| f(c)).collect();
+    let (m, sd) = mean_sd(&v);
+    format!("{m:.3} ± {sd:.3}")
+}
+
+/// Writes `<stem>.csv` and `<stem>.png` of the named curves.
+fn figure(out: &Path, stem: &str, title: &str, curves: &[Named]) -> Result<()> {
+    write_curves_csv(&out.join(format!("{stem}.csv")), curves)?;
+    chart(&out.join(format!("{stem}.png")), title, curves)
+}
+
 const COLORS: [RGBColor; 6] = [
     RGBColor(200, 40, 40),
     RGBColor(40, 90, 200),
@@ -698,9 +711,9 @@ pub fn write_study(study: &Study, cells: &[Cell], out: &Path, wall_seconds: f64)
         .iter()
         .map(|&a| (a.name().to_string(), curves(&of(a), |c| &c.train_curve)))
         .collect();
-    write_curves_csv(&out.join("training.csv"), &training)?;
-    chart(
-        &out.join("training.png"),
+    figure(
+        out,
+        "training",
         &format!("{}: training (mean ± sd over seeds)", suite.name()),
         &training,
     )?;
@@ -708,22 +721,14 @@ pub fn write_study(study: &Study, cells: &[Cell], out: &Path, wall_seconds: f64)
         report += "| algorithm | runs | final training score (mean ± sd) | train min/run |\n| --- | --- | --- | --- |\n";
         for &a in &study.algorithms {
             let cs = of(a);
-            let finals: Vec<f64> = cs
-                .iter()
-                .filter_map(|c| c.train_curve.last().map(|p| p.1))
-                .collect();
-            let (m, sd) = mean_sd(&finals);
+            let finals = mean_sd_text(&cs, &|c| c.train_curve.last().map(|p| p.1));
             let t = mean_sd(
                 &cs.iter()
                     .map(|c| c.train_seconds / 60.0)
                     .collect::<Vec<_>>(),
             )
             .0;
-            report += &format!(
-                "| {} | {} | {m:.3} ± {sd:.3} | {t:.1} |\n",
-                a.name(),
-                cs.len()
-            );
+            report += &format!("| {} | {} | {finals} | {t:.1} |\n", a.name(), cs.len());
         }
         report += "\n![training](training.png)\n";
         std::fs::write(out.join("report.md"), &report)?;
@@ -734,9 +739,9 @@ pub fn write_study(study: &Study, cells: &[Cell], out: &Path, wall_seconds: f64)
         .iter()
         .map(|&a| (a.name().to_string(), curves(&of(a), |c| &c.adapt_curve)))
         .collect();
-    write_curves_csv(&out.join("adaptation.csv"), &adaptation)?;
-    chart(
-        &out.join("adaptation.png"),
+    figure(
+        out,
+        "adaptation",
         &format!(
             "{}: adaptation to unseen tasks on home-25 (Fig. 3a/4a)",
             suite.name()
@@ -747,11 +752,7 @@ pub fn write_study(study: &Study, cells: &[Cell], out: &Path, wall_seconds: f64)
     report += "| algorithm | seeds | training score | zero-shot | after 100 steps | final | AUC | train min | adapt min |\n| --- | --- | --- | --- | --- | --- | --- | --- | --- |\n";
     for &a in &study.algorithms {
         let cs = of(a);
-        let stat = |f: &dyn Fn(&Cell) -> Option<f64>| {
-            let v: Vec<f64> = cs.iter().filter_map(|c| f(c)).collect();
-            let (m, sd) = mean_sd(&v);
-            format!("{m:.3} ± {sd:.3}")
-        };
+        let stat = |f: &dyn Fn(&Cell) -> Option<f64>| mean_sd_text(&cs, f);
         report += &format!(
             "| {} | {} | {} | {} | {} | {} | {} | {:.1} | {:.1} |\n",
             a.name(),
@@ -834,11 +835,7 @@ pub fn write_study(study: &Study, cells: &[Cell], out: &Path, wall_seconds: f64)
                 .iter()
                 .filter(|c| c.algorithm == "mqmt" && c.train_steps == l)
                 .collect();
-            let stat = |f: &dyn Fn(&Cell) -> Option<f64>| {
-                let v: Vec<f64> = cs.iter().filter_map(|c| f(c)).collect();
-                let (m, sd) = mean_sd(&v);
-                format!("{m:.3} ± {sd:.3}")
-            };
+            let stat = |f: &dyn Fn(&Cell) -> Option<f64>| mean_sd_text(&cs, f);
             report += &format!(
                 "| {l} | {} | {} | {} | {} | {} |\n",
                 stat(&|c| c.train_curve.last().map(|p| p.1)),

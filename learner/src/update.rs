@@ -647,7 +647,7 @@ pub fn load_file(path: &Path) -> Result<(HashMap<String, Tensor>, HashMap<String
 mod tests {
     use super::*;
     use crate::model::Head;
-    use ltl::{Alphabet, Arena, Label};
+    use ltl::{Alphabet, Arena, Label, PropId};
     use replay::Transition;
 
     fn linear_learner(actions: usize) -> Learner {
@@ -801,19 +801,26 @@ mod tests {
         assert!(distance(&l.weights().unwrap(), &trained) > 0.1);
     }
 
-    #[test]
-    fn a_batch_relabels_one_transition_for_every_subtask() {
+    /// F(a & F b) over one proposition per step: the alphabet, its
+    /// sub-tasks, shaping (potentials on or off), encoding, and a, b.
+    fn a_then_b(potentials: bool) -> (Alphabet, Subtasks, Shaping, Encoding, PropId, PropId) {
         let mut ar = Arena::new();
         let f = ltl::parse(&mut ar, "F(a & F b)").unwrap();
         let (a, b) = (ar.find_prop("a").unwrap(), ar.find_prop("b").unwrap());
         let alphabet = Alphabet::singletons([a, b]);
         let st = Subtasks::build(&mut ar, &[f], &alphabet, 100).unwrap();
-        let sh = Shaping::new(&st, 0.9);
+        let sh = Shaping::new(&st, 0.9).with_potentials(potentials);
         let labels = [
             alphabet.id_of(Label::single(a)),
             alphabet.id_of(Label::single(b)),
         ];
         let enc = Encoding::new(&st, &sh, &labels);
+        (alphabet, st, sh, enc, a, b)
+    }
+
+    #[test]
+    fn a_batch_relabels_one_transition_for_every_subtask() {
+        let (alphabet, st, sh, enc, a, b) = a_then_b(true);
         let tables = Tables {
             subtasks: &st,
             shaping: &sh,
@@ -857,17 +864,7 @@ mod tests {
 
     #[test]
     fn acting_and_whole_relabelling_teach_only_the_acted_sub_task() {
-        let mut ar = Arena::new();
-        let f = ltl::parse(&mut ar, "F(a & F b)").unwrap();
-        let (a, b) = (ar.find_prop("a").unwrap(), ar.find_prop("b").unwrap());
-        let alphabet = Alphabet::singletons([a, b]);
-        let st = Subtasks::build(&mut ar, &[f], &alphabet, 100).unwrap();
-        let sh = Shaping::new(&st, 0.9).with_potentials(false);
-        let labels = [
-            alphabet.id_of(Label::single(a)),
-            alphabet.id_of(Label::single(b)),
-        ];
-        let enc = Encoding::new(&st, &sh, &labels);
+        let (alphabet, st, sh, enc, a, b) = a_then_b(false);
         let tables = Tables {
             subtasks: &st,
             shaping: &sh,
