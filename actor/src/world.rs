@@ -350,7 +350,7 @@ impl World {
     }
 
     /// Fewest moves from every free cell through one of `via` and on for
-    /// that cell's `then` distance: min over v of d(c, v) + then[v]
+    /// that cell's `then` distance: min over v of `d(c, v) + then[v]`
     /// (`u32::MAX` where no route exists).
     pub fn route_distances(&self, via: &[u32], then: &[u32]) -> Vec<u32> {
         let mut d = vec![u32::MAX; self.pos.len()];
