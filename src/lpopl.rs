@@ -42,21 +42,67 @@ pub fn suite_text(suite: &str) -> Result<&'static str> {
 /// One run's curve: (step, mean normalised reward) per greedy test.
 pub type Curve = Vec<(u64, f64)>;
 
+/// Where a finished run's curve is kept, so that a rerun skips it.
+fn run_path(runs_dir: &Path, suite: &str, map: usize, seed: u64) -> std::path::PathBuf {
+    runs_dir.join(format!("{suite}_map{map}_seed{seed}.csv"))
+}
+
+/// Writes one run's curve as `step,mean_normalized` (atomically: a file
+/// that exists is a finished run).
+fn save_curve(path: &Path, curve: &Curve) -> Result<()> {
+    let mut text = String::from("step,mean_normalized\n");
+    for (s, v) in curve {
+        text += &format!("{s},{v}\n");
+    }
+    let tmp = path.with_extension("csv.tmp");
+    std::fs::write(&tmp, text).with_context(|| format!("writing {}", tmp.display()))?;
+    std::fs::rename(&tmp, path).with_context(|| format!("writing {}", path.display()))
+}
+
+/// Reads a curve written by [`save_curve`].
+fn load_curve(path: &Path) -> Result<Curve> {
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    text.lines()
+        .enumerate()
+        .skip(1)
+        .map(|(i, line)| {
+            let bad = || anyhow!("{}:{}: expected `step,value`", path.display(), i + 1);
+            let (s, v) = line.split_once(',').ok_or_else(bad)?;
+            Ok((s.parse().map_err(|_| bad())?, v.parse().map_err(|_| bad())?))
+        })
+        .collect()
+}
+
 /// Trains every (map, seed) on `suite`, using up to `workers` threads.
+/// Each finished run's curve is kept in `runs_dir` (when given), and a run
+/// whose curve is already there is read back instead of trained again, so
+/// a long protocol survives an interruption. Delete the directory when the
+/// settings change.
 pub fn run_all(
     suite: &str,
     maps: &[usize],
     seeds: u64,
     cfg: &TrainConfig,
     workers: usize,
+    runs_dir: Option<&Path>,
 ) -> Result<Vec<(usize, u64, Curve)>> {
     let text = suite_text(suite)?;
-    let jobs: Vec<(usize, u64)> = maps
-        .iter()
-        .flat_map(|&m| (0..seeds).map(move |s| (m, s)))
-        .collect();
+    let mut done = Vec::new();
+    let mut jobs: Vec<(usize, u64)> = Vec::new();
+    for &m in maps {
+        for s in 0..seeds {
+            match runs_dir.map(|d| run_path(d, suite, m, s)) {
+                Some(p) if p.exists() => done.push((m, s, load_curve(&p)?)),
+                _ => jobs.push((m, s)),
+            }
+        }
+    }
+    if let Some(d) = runs_dir {
+        std::fs::create_dir_all(d).with_context(|| format!("creating {}", d.display()))?;
+    }
     let next = std::sync::atomic::AtomicUsize::new(0);
-    let results = std::sync::Mutex::new(Vec::new());
+    let results = std::sync::Mutex::new(done);
     std::thread::scope(|scope| -> Result<()> {
         let handles: Vec<_> = (0..workers.max(1))
             .map(|_| {
@@ -83,6 +129,9 @@ pub fn run_all(
                             .iter()
                             .map(|r| (r.step, r.mean_normalized()))
                             .collect();
+                        if let Some(d) = runs_dir {
+                            save_curve(&run_path(d, suite, m, seed), &curve)?;
+                        }
                         eprintln!("{suite}: map_{m} seed {seed} done");
                         results.lock().expect("results lock").push((m, seed, curve));
                     }
@@ -242,6 +291,20 @@ mod tests {
         assert_eq!(percentile(&mut v, 25.0), 2.0);
         let mut w = vec![0.0, 1.0];
         assert_eq!(percentile(&mut w, 75.0), 0.75);
+    }
+
+    #[test]
+    fn curves_round_trip_through_their_files() {
+        let dir = std::env::temp_dir().join(format!("mqmt-lpopl-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = run_path(&dir, "sequence", 3, 1);
+        let curve = vec![(0, 0.125), (1000, 0.9375)];
+        save_curve(&path, &curve).unwrap();
+        assert_eq!(load_curve(&path).unwrap(), curve);
+        std::fs::write(&path, "step,mean_normalized\n10;x\n").unwrap();
+        let err = load_curve(&path).unwrap_err().to_string();
+        assert!(err.contains(":2:"), "{err}");
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 
     #[test]

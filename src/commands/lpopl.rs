@@ -29,6 +29,8 @@ pub struct Args {
     #[arg(long)]
     workers: Option<usize>,
     /// Where to write curve_<suite>.csv, curve_<suite>.png and summary.md.
+    /// Each finished run is kept under `OUT/runs/`, and a rerun with the
+    /// same OUT skips it (delete `runs/` after changing the settings).
     #[arg(long, default_value = "lpopl-report")]
     out: String,
 }
@@ -89,6 +91,7 @@ pub fn run(args: &Args) -> CliResult {
     let out = PathBuf::from(&args.out);
     std::fs::create_dir_all(&out)
         .map_err(|e| CliError::Input(format!("{}: cannot create: {e}", out.display())))?;
+    check_settings(&out.join("runs"), &cfg)?;
     let workers = args
         .workers
         .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
@@ -103,7 +106,14 @@ pub fn run(args: &Args) -> CliResult {
     );
     summary += "| suite | maps | final median | median first ≥ 0.9 | median first ≥ 0.95 |\n| --- | --- | --- | --- | --- |\n";
     for suite in suites {
-        let runs = mqmt::lpopl::run_all(suite, &maps, args.seeds, &cfg, workers)?;
+        let runs = mqmt::lpopl::run_all(
+            suite,
+            &maps,
+            args.seeds,
+            &cfg,
+            workers,
+            Some(&out.join("runs")),
+        )?;
         summary += &mqmt::lpopl::write(&out, suite, &runs)?;
     }
     let path = out.join("summary.md");
@@ -112,4 +122,27 @@ pub fn run(args: &Args) -> CliResult {
     })?;
     eprint!("{summary}");
     Ok(())
+}
+
+/// Kept runs are only reused under the settings that made them: the first
+/// run writes `runs/settings.toml`, and a rerun with other settings is
+/// refused rather than mixed in.
+fn check_settings(runs: &Path, cfg: &TrainConfig) -> CliResult {
+    let text = toml::to_string(cfg).map_err(|e| CliError::Other(e.into()))?;
+    let path = runs.join("settings.toml");
+    match std::fs::read_to_string(&path) {
+        Ok(old) if old == text => Ok(()),
+        Ok(_) => Err(CliError::Input(format!(
+            "{}: the kept runs were made with other settings; use another --out or delete {}",
+            path.display(),
+            runs.display()
+        ))),
+        Err(_) => std::fs::create_dir_all(runs)
+            .and_then(|()| std::fs::write(&path, text))
+            .map_err(|e| {
+                CliError::Other(
+                    anyhow::Error::new(e).context(format!("writing {}", path.display())),
+                )
+            }),
+    }
 }
