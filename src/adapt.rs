@@ -514,6 +514,7 @@ mod tests {
                 root: vec![0; n],
                 terminal: vec![false; n],
                 prev: vec![-1, 0, 1, 2],
+                ..Snapshot::default()
             },
             // The old map's alphabet: b, nothing, z (not on this map), a.
             labels: vec![vec!["b".into()], vec![], vec!["z".into()], vec!["a".into()]],

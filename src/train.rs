@@ -396,6 +396,8 @@ fn push_step(
         terminal: false,
         episode,
         last: end,
+        cell: out.cell[i],
+        next_cell: out.next_cell[i],
     });
     (seq, end)
 }
@@ -980,6 +982,9 @@ fn read_replay(
         prev: columns[6].iter().map(|&p| p as i64).collect(),
         subtask: columns[7].iter().map(|&c| c as u32).collect(),
         root: columns[8].iter().map(|&c| c as u32).collect(),
+        // Cells belong to the training map; a checkpoint keeps the features.
+        cell: Vec::new(),
+        next_cell: Vec::new(),
     };
     Ok(ReplaySample { snapshot, labels })
 }

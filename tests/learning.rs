@@ -57,6 +57,8 @@ fn q_values_on_a_corridor_match_the_closed_form() {
                     terminal: false,
                     episode,
                     last: true,
+                    cell: 0,
+                    next_cell: 0,
                 });
                 episode += 1;
             }

@@ -115,6 +115,8 @@ fn bench(c: &mut Criterion) {
                 terminal: false,
                 episode: i / 50,
                 last: i % 50 == 49,
+                cell: 0,
+                next_cell: 0,
             });
         }
         let dims = Dims {

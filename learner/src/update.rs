@@ -839,6 +839,8 @@ mod tests {
             terminal: false,
             episode: 0,
             last: false,
+            cell: 0,
+            next_cell: 0,
         });
         let root = st.roots()[0];
         let fb = st.step(root, alphabet.id_of(Label::single(a)).unwrap());
@@ -885,6 +887,8 @@ mod tests {
             terminal: false,
             episode: 0,
             last: true,
+            cell: 0,
+            next_cell: 0,
         });
         let width = 1 + enc.dim();
         let ctx0 = ContextShape {
@@ -921,6 +925,8 @@ mod tests {
                 terminal: false,
                 episode: 5,
                 last,
+                cell: 0,
+                next_cell: 0,
             });
         }
         let mut before = Vec::new();

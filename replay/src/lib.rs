@@ -13,7 +13,8 @@
 //!
 //! let mut ring = Ring::new(4, 2);
 //! let t = Transition { obs: &[0.0, 1.0], action: 2, next_obs: &[1.0, 1.0], next_label: 3,
-//!     reward: 0.5, subtask: 0, root: 0, terminal: false, episode: 7, last: false };
+//!     reward: 0.5, subtask: 0, root: 0, terminal: false, episode: 7, last: false,
+//!     cell: 0, next_cell: 1 };
 //! let seq = ring.push(&t);
 //! assert_eq!(ring.len(), 1);
 //! assert_eq!(ring.action(ring.slot_of(seq).unwrap()), 2);
@@ -48,6 +49,11 @@ pub struct Transition<'a> {
     pub episode: u64,
     /// The episode ends after this transition.
     pub last: bool,
+    /// The grid cell of s (what a service sends instead of `obs`: every
+    /// process rebuilds the observation from the map).
+    pub cell: u32,
+    /// The grid cell of s'.
+    pub next_cell: u32,
 }
 
 const NONE: u64 = u64::MAX;
@@ -65,6 +71,8 @@ pub struct Ring {
     subtask: Vec<u32>,
     root: Vec<u32>,
     terminal: Vec<bool>,
+    cell: Vec<u32>,
+    next_cell: Vec<u32>,
     /// The sequence number held by each slot.
     seq: Vec<u64>,
     /// The sequence number of the same episode's previous transition.
@@ -89,6 +97,8 @@ impl Ring {
             subtask: vec![0; capacity],
             root: vec![0; capacity],
             terminal: vec![false; capacity],
+            cell: vec![0; capacity],
+            next_cell: vec![0; capacity],
             seq: vec![NONE; capacity],
             prev: vec![NONE; capacity],
             open: HashMap::new(),
@@ -138,6 +148,8 @@ impl Ring {
         self.subtask[slot] = t.subtask;
         self.root[slot] = t.root;
         self.terminal[slot] = t.terminal;
+        self.cell[slot] = t.cell;
+        self.next_cell[slot] = t.next_cell;
         self.seq[slot] = seq;
         self.prev[slot] = if t.last {
             self.open.remove(&t.episode).unwrap_or(NONE)
@@ -214,6 +226,16 @@ impl Ring {
         self.root[slot]
     }
 
+    /// The cell of s in a slot.
+    pub fn cell(&self, slot: usize) -> u32 {
+        self.cell[slot]
+    }
+
+    /// The cell of s' in a slot.
+    pub fn next_cell(&self, slot: usize) -> u32 {
+        self.next_cell[slot]
+    }
+
     /// The sequence number in a slot.
     pub fn seq(&self, slot: usize) -> u64 {
         self.seq[slot]
@@ -241,6 +263,8 @@ impl Ring {
             out.subtask.push(self.subtask[slot]);
             out.root.push(self.root[slot]);
             out.terminal.push(self.terminal[slot]);
+            out.cell.push(self.cell[slot]);
+            out.next_cell.push(self.next_cell[slot]);
             let prev = self.prev[slot];
             out.prev.push(if prev != NONE && prev >= first {
                 (prev - first) as i64
@@ -249,6 +273,58 @@ impl Ring {
             });
         }
         out
+    }
+
+    /// The transitions in `slots` together with up to `history` earlier
+    /// ones of each's episode (the context the update rebuilds), as a
+    /// snapshot in the order they were stored, and each of `slots`' index
+    /// in it. A ring made from the snapshot gives the same histories, so a
+    /// learner in another process lays out the same batch. Observations
+    /// are left out when `with_obs` is false (the cells stand for them).
+    pub fn gather(
+        &self,
+        slots: &[usize],
+        history: usize,
+        with_obs: bool,
+    ) -> (Snapshot, Vec<usize>) {
+        let mut needed: Vec<u64> = Vec::with_capacity(slots.len() * (history + 1));
+        for &slot in slots {
+            needed.push(self.seq[slot]);
+            needed.extend(self.history(slot, history).map(|s| self.seq[s]));
+        }
+        needed.sort_unstable();
+        needed.dedup();
+        let row_of = |seq: u64| needed.binary_search(&seq).ok();
+        let d = if with_obs { self.obs_dim } else { 0 };
+        let mut out = Snapshot {
+            obs_dim: d,
+            ..Snapshot::default()
+        };
+        for &seq in &needed {
+            let slot = self.slot_of(seq).expect("a gathered transition is stored");
+            if with_obs {
+                out.obs.extend_from_slice(self.obs(slot));
+                out.next_obs.extend_from_slice(self.next_obs(slot));
+            }
+            out.action.push(self.action[slot]);
+            out.next_label.push(self.next_label[slot]);
+            out.reward.push(self.reward[slot]);
+            out.subtask.push(self.subtask[slot]);
+            out.root.push(self.root[slot]);
+            out.terminal.push(self.terminal[slot]);
+            out.cell.push(self.cell[slot]);
+            out.next_cell.push(self.next_cell[slot]);
+            let prev = self.prev[slot];
+            out.prev.push(match self.slot_of(prev) {
+                Some(_) => row_of(prev).map_or(-1, |r| r as i64),
+                None => -1,
+            });
+        }
+        let rows = slots
+            .iter()
+            .map(|&s| row_of(self.seq[s]).expect("a sampled transition is gathered"))
+            .collect();
+        (out, rows)
     }
 
     /// A ring holding a snapshot's transitions, with the same histories;
@@ -267,6 +343,10 @@ impl Ring {
         .any(|&len| len != n)
             || snap.obs.len() != n * d
             || snap.next_obs.len() != n * d
+            || (!snap.cell.is_empty() && snap.cell.len() != n)
+            || snap.next_cell.len() != snap.cell.len()
+            || snap.subtask.len() != n
+            || snap.root.len() != n
             || snap.prev.iter().enumerate().any(|(i, &p)| p >= i as i64)
         {
             return Err("the replay snapshot's arrays do not agree".to_string());
@@ -304,6 +384,8 @@ impl Ring {
                 terminal: snap.terminal[i],
                 episode: episode[i],
                 last: !has_next[i],
+                cell: snap.cell.get(i).copied().unwrap_or(0),
+                next_cell: snap.next_cell.get(i).copied().unwrap_or(0),
             });
         }
         Ok(ring)
@@ -335,6 +417,10 @@ pub struct Snapshot {
     pub terminal: Vec<bool>,
     /// The previous transition of the same episode, or −1.
     pub prev: Vec<i64>,
+    /// Cells of s (empty in snapshots written before cells were kept).
+    pub cell: Vec<u32>,
+    /// Cells of s'.
+    pub next_cell: Vec<u32>,
 }
 
 impl Snapshot {
@@ -346,6 +432,18 @@ impl Snapshot {
     /// Whether it holds none.
     pub fn is_empty(&self) -> bool {
         self.action.is_empty()
+    }
+
+    /// Fills the observations from the cells with `obs` (the world's
+    /// features of a cell), replacing any there were.
+    pub fn fill_obs<'a>(&mut self, obs_dim: usize, obs: impl Fn(u32) -> &'a [f32]) {
+        self.obs_dim = obs_dim;
+        self.obs.clear();
+        self.next_obs.clear();
+        for (&c, &c2) in self.cell.iter().zip(&self.next_cell) {
+            self.obs.extend_from_slice(obs(c));
+            self.next_obs.extend_from_slice(obs(c2));
+        }
     }
 }
 
@@ -378,7 +476,7 @@ mod tests {
             for (i, &(episode, last, action)) in ops.iter().enumerate() {
                 let x = i as f32;
                 let seq = ring.push(&Transition { obs: &[x], action, next_obs: &[x + 0.5], next_label: action as u16,
-                    reward: -x, subtask: 0, root: 0, terminal: false, episode, last });
+                    reward: -x, subtask: 0, root: 0, terminal: false, episode, last, cell: i as u32, next_cell: i as u32 + 1 });
                 prop_assert_eq!(seq, i as u64);
                 model.alive.push_back((seq, episode, action, x));
                 model.all.push((episode, last));
@@ -415,6 +513,40 @@ mod tests {
         }
     }
 
+    proptest! {
+        /// A gathered sample, rebuilt in another ring from its cells, gives
+        /// every sampled transition the same fields and the same history:
+        /// what lets a learner in another process lay out the same batch.
+        #[test]
+        fn a_gathered_sample_keeps_its_histories(
+            capacity in 1usize..12,
+            ops in prop::collection::vec((0u64..4, any::<bool>()), 1..60),
+            h in 0usize..5,
+            seed in any::<u64>(),
+        ) {
+            let mut ring = Ring::new(capacity, 0);
+            for (i, &(episode, last)) in ops.iter().enumerate() {
+                ring.push(&Transition { obs: &[], action: (i % 4) as u8, next_obs: &[],
+                    next_label: 0, reward: i as f32, subtask: 0, root: 0, terminal: false,
+                    episode, last, cell: i as u32, next_cell: 1000 + i as u32 });
+            }
+            let mut rng = rand::rngs::SmallRng::seed_from_u64(seed);
+            let mut slots = Vec::new();
+            ring.sample(&mut rng, 6, &mut slots);
+            let (mut snap, rows) = ring.gather(&slots, h, false);
+            let table: Vec<[f32; 2]> = (0..2000).map(|c| [c as f32, -(c as f32)]).collect();
+            snap.fill_obs(2, |c| &table[c as usize][..]);
+            let copy = Ring::from_snapshot(&snap, |_| true).unwrap();
+            for (&slot, &row) in slots.iter().zip(&rows) {
+                prop_assert_eq!(copy.cell(row), ring.cell(slot));
+                prop_assert_eq!(copy.next_obs(row), &table[ring.next_cell(slot) as usize][..]);
+                let want: Vec<u32> = ring.history(slot, h).map(|s| ring.cell(s)).collect();
+                let got: Vec<u32> = copy.history(row, h).map(|s| copy.cell(s)).collect();
+                prop_assert_eq!(got, want);
+            }
+        }
+    }
+
     #[test]
     fn a_snapshot_keeps_the_newest_transitions_and_their_histories() {
         let mut ring = Ring::new(10, 1);
@@ -432,6 +564,8 @@ mod tests {
                 terminal: false,
                 episode,
                 last: i % 6 == 4,
+                cell: 0,
+                next_cell: 0,
             });
         }
         let snap = ring.snapshot(6);
@@ -475,6 +609,8 @@ mod tests {
                 terminal: false,
                 episode: i,
                 last: true,
+                cell: 0,
+                next_cell: 0,
             });
         }
         let mut rng = rand::rngs::SmallRng::seed_from_u64(1);
