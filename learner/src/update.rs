@@ -503,16 +503,23 @@ impl Learner {
         }
         let mut slots = Vec::new();
         ring.sample(&mut self.rng, self.cfg.batch_size, &mut slots);
+        Some(self.batch_on(ring, &slots, tables))
+    }
+
+    /// Lays out `slots` of `ring` against every sub-task or a random subset
+    /// (drawn here): the batch of one update. A learner fed by a replay
+    /// shard calls this on the ring it rebuilt from the shard's sample.
+    pub fn batch_on(&mut self, ring: &Ring, slots: &[usize], tables: &Tables<'_>) -> Batch {
         let all: Vec<SubtaskId> = tables.subtasks.ids().collect();
         let chosen = choose(&mut self.rng, all, self.cfg.subtasks_per_batch);
-        Some(Batch::laid_out(
+        Batch::laid_out(
             ring,
-            &slots,
+            slots,
             self.cfg.relabel,
             &chosen,
             tables,
             self.context_shape(),
-        ))
+        )
     }
 
     /// Samples a batch from `ring` and takes one gradient step. `None`

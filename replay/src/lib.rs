@@ -20,6 +20,8 @@
 //! assert_eq!(ring.action(ring.slot_of(seq).unwrap()), 2);
 //! ```
 
+pub mod shard;
+
 use std::collections::HashMap;
 
 use rand::RngExt;

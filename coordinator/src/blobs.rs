@@ -1,0 +1,116 @@
+//! Content-addressed checkpoint files: `DIR/<sha256>.safetensors`, written
+//! atomically (a temporary file, fsync, rename, fsync of the directory),
+//! so a reader never sees half a checkpoint and a crash leaves none.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use sha2::{Digest, Sha256};
+
+use crate::{Error, Result};
+
+/// The hex sha256 of `bytes`.
+pub fn sha256_hex(bytes: &[u8]) -> String {
+    hex(&Sha256::digest(bytes))
+}
+
+fn hex(bytes: &[u8]) -> String {
+    bytes.iter().map(|b| format!("{b:02x}")).collect()
+}
+
+/// Where checkpoints live.
+pub struct Blobs {
+    dir: PathBuf,
+}
+
+impl Blobs {
+    /// Opens (creating) the directory.
+    pub fn open(dir: &Path) -> Result<Blobs> {
+        std::fs::create_dir_all(dir)
+            .map_err(|e| Error::Other(format!("{}: cannot create: {e}", dir.display())))?;
+        Ok(Blobs {
+            dir: dir.to_path_buf(),
+        })
+    }
+
+    /// The file of a checkpoint by its hash (which must be 64 hex digits:
+    /// nothing else can name a path).
+    pub fn path(&self, sha256: &str) -> Result<PathBuf> {
+        if sha256.len() != 64 || !sha256.bytes().all(|b| b.is_ascii_hexdigit()) {
+            return Err(Error::Invalid(format!("{sha256:?} is not a sha256")));
+        }
+        Ok(self
+            .dir
+            .join(format!("{}.safetensors", sha256.to_ascii_lowercase())))
+    }
+
+    /// Stores `bytes`; returns their sha256. Storing the same bytes twice
+    /// keeps one file.
+    pub fn put(&self, bytes: &[u8]) -> Result<String> {
+        let sha = sha256_hex(bytes);
+        let path = self.path(&sha)?;
+        if path.exists() {
+            return Ok(sha);
+        }
+        let tmp = self
+            .dir
+            .join(format!(".{sha}.{}.tmp", rand::random::<u32>()));
+        let io = |e: std::io::Error| Error::Other(format!("{}: {e}", path.display()));
+        let mut f = std::fs::File::create(&tmp).map_err(io)?;
+        f.write_all(bytes).map_err(io)?;
+        f.sync_all().map_err(io)?;
+        drop(f);
+        std::fs::rename(&tmp, &path).map_err(io)?;
+        if let Ok(d) = std::fs::File::open(&self.dir) {
+            let _ = d.sync_all();
+        }
+        Ok(sha)
+    }
+
+    /// Reads a stored checkpoint and checks its hash.
+    pub fn get(&self, sha256: &str) -> Result<Vec<u8>> {
+        let path = self.path(sha256)?;
+        let bytes = std::fs::read(&path)
+            .map_err(|e| Error::NotFound(format!("checkpoint {sha256}: {e}")))?;
+        if sha256_hex(&bytes) != sha256.to_ascii_lowercase() {
+            return Err(Error::Other(format!(
+                "{}: the file does not match its hash (corrupted on disk)",
+                path.display()
+            )));
+        }
+        Ok(bytes)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_hash_is_sha256() {
+        // FIPS 180-2's "abc" test vector.
+        assert_eq!(
+            sha256_hex(b"abc"),
+            "ba7816bf8f01cfea414140de5dae2223b00361a396177a9cb410ff61f20015ad"
+        );
+    }
+
+    #[test]
+    fn blobs_round_trip_and_refuse_paths_and_corruption() {
+        let dir = std::env::temp_dir().join(format!("mqmt-blobs-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let blobs = Blobs::open(&dir).unwrap();
+        let sha = blobs.put(b"weights").unwrap();
+        assert_eq!(blobs.put(b"weights").unwrap(), sha);
+        assert_eq!(blobs.get(&sha).unwrap(), b"weights");
+        assert!(matches!(
+            blobs.path("../../etc/passwd"),
+            Err(Error::Invalid(_))
+        ));
+        std::fs::write(blobs.path(&sha).unwrap(), b"tampered").unwrap();
+        assert!(matches!(blobs.get(&sha), Err(Error::Other(_))));
+        // No temporary file is left behind.
+        let names: Vec<_> = std::fs::read_dir(&dir).unwrap().collect();
+        assert_eq!(names.len(), 1);
+    }
+}

@@ -1,0 +1,48 @@
+//! The mqmt coordinator: jobs in an embedded SQLite file ([`store`]),
+//! checkpoints as content-addressed files ([`blobs`]), and the gRPC job
+//! API that users and workers call ([`service`]), behind an optional
+//! bearer token ([`auth`]).
+
+pub mod auth;
+pub mod blobs;
+pub mod service;
+pub mod store;
+
+/// What a coordinator call can fail with; each maps to one gRPC code.
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    /// The request is malformed (INVALID_ARGUMENT).
+    #[error("{0}")]
+    Invalid(String),
+    /// No such job or checkpoint (NOT_FOUND).
+    #[error("{0}")]
+    NotFound(String),
+    /// Anything else (INTERNAL).
+    #[error("{0}")]
+    Other(String),
+}
+
+impl From<rusqlite::Error> for Error {
+    fn from(e: rusqlite::Error) -> Self {
+        Error::Other(format!("job store: {e}"))
+    }
+}
+
+impl From<prost::DecodeError> for Error {
+    fn from(e: prost::DecodeError) -> Self {
+        Error::Other(format!("job store: a stored record does not decode: {e}"))
+    }
+}
+
+impl From<Error> for tonic::Status {
+    fn from(e: Error) -> Self {
+        match e {
+            Error::Invalid(m) => tonic::Status::invalid_argument(m),
+            Error::NotFound(m) => tonic::Status::not_found(m),
+            Error::Other(m) => tonic::Status::internal(m),
+        }
+    }
+}
+
+/// The coordinator's results.
+pub type Result<T> = std::result::Result<T, Error>;

@@ -1,0 +1,13 @@
+//! The `mqmt.v1` wire protocol, generated from `proto/mqmt/v1/mqmt.proto`
+//! at build time without a system `protoc`.
+
+#![allow(missing_docs, clippy::all)]
+
+/// Messages and the coordinator, learner and replay services.
+pub mod v1 {
+    tonic::include_proto!("mqmt.v1");
+}
+
+/// The encoded file descriptor set of `mqmt.v1`, for gRPC reflection.
+pub const FILE_DESCRIPTOR_SET: &[u8] =
+    include_bytes!(concat!(env!("OUT_DIR"), "/mqmt_descriptor.bin"));

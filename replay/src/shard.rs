@@ -1,0 +1,311 @@
+//! A replay shard: the [`Ring`] of the in-process runner, fed by many
+//! actors, with a rate limiter that keeps the in-process runner's ratio of
+//! updates to environment steps whatever the speeds (as Reverb's
+//! sample-to-insert limiter does).
+//!
+//! The in-process runner makes its first update after `learning_starts`
+//! environment steps and one more every `train_every` steps. The shard
+//! lets the learner sample exactly that many batches for what it has
+//! inserted ([`Limiter::due`]), and stops taking transitions once the
+//! learner is more than `max_lead` batches behind, so the actors block
+//! (their shared-memory queue fills) rather than run ahead.
+
+use std::collections::HashMap;
+
+use rand::SeedableRng;
+
+use crate::{Ring, Snapshot, Transition};
+
+/// The update schedule a shard enforces.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Limiter {
+    /// Transitions before the first batch.
+    pub learning_starts: u64,
+    /// Transitions per batch after that.
+    pub train_every: u64,
+    /// Batches the learner may fall behind before inserts wait.
+    pub max_lead: u64,
+    /// The run's length: transitions beyond it are refused.
+    pub total: u64,
+}
+
+impl Limiter {
+    /// Batches due after `inserted` transitions: the in-process runner's
+    /// update count at that step.
+    pub fn due(&self, inserted: u64) -> u64 {
+        if inserted < self.learning_starts.max(1) {
+            0
+        } else {
+            (inserted - self.learning_starts.max(1) + 1) / self.train_every.max(1)
+        }
+    }
+
+    /// Whether one more transition may go in, `sampled` batches served.
+    pub fn may_insert(&self, inserted: u64, sampled: u64) -> bool {
+        inserted < self.total && self.due(inserted + 1) <= sampled + self.max_lead
+    }
+
+    /// Whether one more batch may be served.
+    pub fn may_sample(&self, inserted: u64, sampled: u64) -> bool {
+        sampled < self.due(inserted)
+    }
+}
+
+/// One transition as an actor sends it: cells, not features.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Sent {
+    /// The actor's own sequence number (0, 1, 2, ...).
+    pub seq: u64,
+    /// The actor's episode number.
+    pub episode: u64,
+    /// Cell of s.
+    pub cell: u32,
+    /// Cell of s'.
+    pub next_cell: u32,
+    /// The label of s'.
+    pub next_label: u16,
+    /// The action.
+    pub action: u8,
+    /// The acting reward.
+    pub reward: f32,
+    /// Acting sub-task class.
+    pub subtask: u32,
+    /// Acting task class.
+    pub root: u32,
+    /// s' is a dead end.
+    pub terminal: bool,
+    /// The episode ends here.
+    pub last: bool,
+}
+
+/// What a shard has seen.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Stats {
+    /// Transitions stored.
+    pub inserted: u64,
+    /// Batches served.
+    pub sampled: u64,
+    /// Transitions refused: past the run's length, or repeated or out of
+    /// order from their actor.
+    pub dropped: u64,
+}
+
+/// A replay shard.
+pub struct Shard {
+    ring: Ring,
+    limiter: Limiter,
+    stats: Stats,
+    /// Per actor: the next sequence number expected.
+    next: HashMap<u32, u64>,
+}
+
+impl Shard {
+    /// An empty shard of `capacity` transitions.
+    pub fn new(capacity: usize, limiter: Limiter) -> Shard {
+        Shard {
+            ring: Ring::new(capacity, 0),
+            limiter,
+            stats: Stats::default(),
+            next: HashMap::new(),
+        }
+    }
+
+    /// The counters.
+    pub fn stats(&self) -> Stats {
+        self.stats
+    }
+
+    /// The ring (cells only).
+    pub fn ring(&self) -> &Ring {
+        &self.ring
+    }
+
+    /// Whether the limiter takes one more transition now.
+    pub fn may_insert(&self) -> bool {
+        self.limiter
+            .may_insert(self.stats.inserted, self.stats.sampled)
+    }
+
+    /// Whether a batch is due now.
+    pub fn may_sample(&self) -> bool {
+        self.limiter
+            .may_sample(self.stats.inserted, self.stats.sampled)
+    }
+
+    /// Whether every transition of the run is in and every batch served.
+    pub fn finished(&self) -> bool {
+        self.stats.inserted >= self.limiter.total
+            && self.stats.sampled >= self.limiter.due(self.limiter.total)
+    }
+
+    /// Stores `t` from `actor`. A transition repeated or out of order (a
+    /// restarted actor starts a new sequence at 0 only after
+    /// [`Shard::restart`]) or past the run's length is dropped; returns
+    /// whether it was stored.
+    pub fn insert(&mut self, actor: u32, t: &Sent) -> bool {
+        let next = self.next.entry(actor).or_insert(0);
+        if t.seq != *next || self.stats.inserted >= self.limiter.total {
+            self.stats.dropped += 1;
+            return false;
+        }
+        *next += 1;
+        self.ring.push(&Transition {
+            obs: &[],
+            action: t.action,
+            next_obs: &[],
+            next_label: t.next_label,
+            reward: t.reward,
+            subtask: t.subtask,
+            root: t.root,
+            terminal: t.terminal,
+            // Episodes are numbered per actor.
+            episode: ((actor as u64) << 40) | (t.episode & ((1 << 40) - 1)),
+            last: t.last,
+            cell: t.cell,
+            next_cell: t.next_cell,
+        });
+        self.stats.inserted += 1;
+        true
+    }
+
+    /// An actor restarted: its sequence starts again at 0.
+    pub fn restart(&mut self, actor: u32) {
+        self.next.insert(actor, 0);
+    }
+
+    /// Samples a batch of `n` transitions with `history` steps of context
+    /// each (see [`Ring::gather`]); `None` when no batch is due.
+    pub fn sample(
+        &mut self,
+        rng: &mut rand::rngs::SmallRng,
+        n: usize,
+        history: usize,
+    ) -> Option<(Snapshot, Vec<usize>)> {
+        if !self.may_sample() || self.ring.is_empty() {
+            return None;
+        }
+        let mut slots = Vec::with_capacity(n);
+        self.ring.sample(rng, n, &mut slots);
+        self.stats.sampled += 1;
+        Some(self.ring.gather(&slots, history, false))
+    }
+
+    /// The newest `n` transitions with their links (the D_meta sample a
+    /// checkpoint keeps).
+    pub fn newest(&self, n: usize) -> Snapshot {
+        self.ring.snapshot(n)
+    }
+}
+
+/// A sampler's random source for stream `seed`.
+pub fn sampler(seed: u64) -> rand::rngs::SmallRng {
+    rand::rngs::SmallRng::seed_from_u64(seed ^ 0x5A3D)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn sent(seq: u64) -> Sent {
+        Sent {
+            seq,
+            episode: seq / 10,
+            cell: seq as u32,
+            next_cell: seq as u32 + 1,
+            next_label: 0,
+            action: 0,
+            reward: 0.0,
+            subtask: 0,
+            root: 0,
+            terminal: false,
+            last: seq % 10 == 9,
+        }
+    }
+
+    /// The limiter's schedule is the in-process runner's: its loop makes
+    /// an update after every `train_every` steps once `learning_starts`
+    /// have been taken.
+    #[test]
+    fn the_schedule_is_the_in_process_runners() {
+        for (starts, every) in [(1000, 1), (5, 3), (0, 2), (1, 1)] {
+            let l = Limiter {
+                learning_starts: starts,
+                train_every: every,
+                max_lead: 4,
+                total: 5000,
+            };
+            let (mut owed, mut updates) = (0u64, 0u64);
+            for step in 1..=3000u64 {
+                if step >= starts {
+                    owed += 1;
+                    while owed >= every {
+                        owed -= every;
+                        updates += 1;
+                    }
+                }
+                assert_eq!(
+                    l.due(step),
+                    updates,
+                    "starts {starts} every {every} step {step}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn inserts_wait_for_a_slow_learner_and_stop_at_the_end() {
+        let l = Limiter {
+            learning_starts: 10,
+            train_every: 1,
+            max_lead: 3,
+            total: 20,
+        };
+        let mut shard = Shard::new(100, l);
+        let mut seq = 0;
+        while shard.may_insert() {
+            assert!(shard.insert(7, &sent(seq)));
+            seq += 1;
+        }
+        // Ten to start, then three batches' lead.
+        assert_eq!(shard.stats().inserted, 12);
+        let mut rng = sampler(1);
+        let mut served = 0;
+        while let Some((snap, rows)) = shard.sample(&mut rng, 4, 2) {
+            assert_eq!(rows.len(), 4);
+            assert!(!snap.is_empty());
+            served += 1;
+        }
+        assert_eq!(served, 3);
+        for _round in 0..100 {
+            while shard.may_insert() {
+                shard.insert(7, &sent(seq));
+                seq += 1;
+            }
+            while shard.sample(&mut rng, 4, 2).is_some() {}
+        }
+        assert_eq!(shard.stats().inserted, 20);
+        assert_eq!(shard.stats().sampled, l.due(20));
+        assert!(shard.finished());
+        assert!(!shard.insert(7, &sent(seq)), "past the run's length");
+    }
+
+    #[test]
+    fn repeats_and_gaps_from_an_actor_are_dropped() {
+        let l = Limiter {
+            learning_starts: 1,
+            train_every: 1,
+            max_lead: 100,
+            total: 100,
+        };
+        let mut shard = Shard::new(10, l);
+        assert!(shard.insert(0, &sent(0)));
+        assert!(!shard.insert(0, &sent(0)));
+        assert!(!shard.insert(0, &sent(2)));
+        assert!(shard.insert(1, &sent(0)));
+        assert!(shard.insert(0, &sent(1)));
+        shard.restart(0);
+        assert!(shard.insert(0, &sent(0)));
+        assert_eq!(shard.stats().dropped, 2);
+        assert_eq!(shard.stats().inserted, 4);
+    }
+}
