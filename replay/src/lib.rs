@@ -21,6 +21,7 @@
 //! ```
 
 pub mod shard;
+pub mod shm;
 
 use std::collections::HashMap;
 

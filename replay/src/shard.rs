@@ -85,9 +85,12 @@ pub struct Stats {
     pub inserted: u64,
     /// Batches served.
     pub sampled: u64,
-    /// Transitions refused: past the run's length, or repeated or out of
-    /// order from their actor.
+    /// Transitions refused: past the run's length.
     pub dropped: u64,
+    /// Transitions that arrived twice (the second is ignored).
+    pub duplicates: u64,
+    /// Transitions an actor numbered but that never arrived.
+    pub lost: u64,
 }
 
 /// A replay shard.
@@ -138,17 +141,24 @@ impl Shard {
             && self.stats.sampled >= self.limiter.due(self.limiter.total)
     }
 
-    /// Stores `t` from `actor`. A transition repeated or out of order (a
-    /// restarted actor starts a new sequence at 0 only after
-    /// [`Shard::restart`]) or past the run's length is dropped; returns
-    /// whether it was stored.
+    /// Stores `t` from `actor`. A transition seen before (a repeat, or
+    /// older than the newest from its actor: a restarted actor starts a new
+    /// sequence at 0 only after [`Shard::restart`]) is a duplicate, one
+    /// past the run's length is dropped, and a gap in an actor's numbers
+    /// (batches it dropped) is counted as lost; returns whether it was
+    /// stored.
     pub fn insert(&mut self, actor: u32, t: &Sent) -> bool {
         let next = self.next.entry(actor).or_insert(0);
-        if t.seq != *next || self.stats.inserted >= self.limiter.total {
+        if t.seq < *next {
+            self.stats.duplicates += 1;
+            return false;
+        }
+        if self.stats.inserted >= self.limiter.total {
             self.stats.dropped += 1;
             return false;
         }
-        *next += 1;
+        self.stats.lost += t.seq - *next;
+        *next = t.seq + 1;
         self.ring.push(&Transition {
             obs: &[],
             action: t.action,
@@ -290,7 +300,7 @@ mod tests {
     }
 
     #[test]
-    fn repeats_and_gaps_from_an_actor_are_dropped() {
+    fn repeats_are_ignored_and_gaps_counted() {
         let l = Limiter {
             learning_starts: 1,
             train_every: 1,
@@ -300,12 +310,12 @@ mod tests {
         let mut shard = Shard::new(10, l);
         assert!(shard.insert(0, &sent(0)));
         assert!(!shard.insert(0, &sent(0)));
+        assert!(shard.insert(0, &sent(3)));
         assert!(!shard.insert(0, &sent(2)));
         assert!(shard.insert(1, &sent(0)));
-        assert!(shard.insert(0, &sent(1)));
         shard.restart(0);
         assert!(shard.insert(0, &sent(0)));
-        assert_eq!(shard.stats().dropped, 2);
-        assert_eq!(shard.stats().inserted, 4);
+        let s = shard.stats();
+        assert_eq!((s.inserted, s.duplicates, s.lost, s.dropped), (4, 2, 2, 0));
     }
 }

@@ -1,0 +1,443 @@
+//! The host-local transport from actors to their replay shard: iceoryx2
+//! publish-subscribe over shared memory. An actor writes fixed-size
+//! `#[repr(C)]` batches of transitions straight into a loaned sample (zero
+//! copy: the shard reads the same memory), and the shard drains them.
+//!
+//! Back-pressure is bounded: the service never overwrites (safe overflow
+//! off), each subscriber queue holds [`QUEUE`] batches, and when it is full
+//! an actor either waits ([`Backpressure::Block`], the default, so the
+//! shard's rate limiter paces the actors) or drops the batch
+//! ([`Backpressure::Drop`]). Nothing grows: an actor holds at most one
+//! batch of its own.
+
+use std::time::{Duration, Instant};
+
+use iceoryx2::port::update_connections::UpdateConnections;
+use iceoryx2::prelude::*;
+
+use crate::shard::Sent;
+
+/// Transitions per batch.
+pub const BATCH: usize = 64;
+
+/// Batches a shard's queue holds per actor before actors wait or drop.
+pub const QUEUE: usize = 16;
+
+/// The most actors one shard serves.
+pub const MAX_ACTORS: usize = 256;
+
+/// One transition on the wire: cells, not features (40 bytes).
+#[derive(Debug, Clone, Copy, ZeroCopySend)]
+#[repr(C)]
+pub struct WireTransition {
+    /// The actor's sequence number.
+    pub seq: u64,
+    /// The actor's episode.
+    pub episode: u64,
+    /// Cell of s.
+    pub cell: u32,
+    /// Cell of s'.
+    pub next_cell: u32,
+    /// Acting sub-task class.
+    pub subtask: u32,
+    /// Acting task class.
+    pub root: u32,
+    /// The acting reward.
+    pub reward: f32,
+    /// The label of s'.
+    pub next_label: u16,
+    /// The action.
+    pub action: u8,
+    /// Bit 0: s' is a dead end; bit 1: the episode ends here.
+    pub flags: u8,
+}
+
+const EMPTY: WireTransition = WireTransition {
+    seq: 0,
+    episode: 0,
+    cell: 0,
+    next_cell: 0,
+    subtask: 0,
+    root: 0,
+    reward: 0.0,
+    next_label: 0,
+    action: 0,
+    flags: 0,
+};
+
+/// A batch of up to [`BATCH`] transitions from one actor.
+#[derive(Debug, Clone, Copy, ZeroCopySend)]
+#[repr(C)]
+#[type_name("mqmt::TransitionBatch/v1")]
+pub struct WireBatch {
+    /// The sending actor.
+    pub actor: u32,
+    /// How many of `items` are filled.
+    pub len: u32,
+    /// The transitions.
+    pub items: [WireTransition; BATCH],
+}
+
+impl WireBatch {
+    /// An empty batch from `actor`.
+    pub const fn empty(actor: u32) -> WireBatch {
+        WireBatch {
+            actor,
+            len: 0,
+            items: [EMPTY; BATCH],
+        }
+    }
+
+    /// The filled transitions.
+    pub fn transitions(&self) -> impl Iterator<Item = Sent> + '_ {
+        self.items[..(self.len as usize).min(BATCH)]
+            .iter()
+            .map(|w| Sent {
+                seq: w.seq,
+                episode: w.episode,
+                cell: w.cell,
+                next_cell: w.next_cell,
+                next_label: w.next_label,
+                action: w.action,
+                reward: w.reward,
+                subtask: w.subtask,
+                root: w.root,
+                terminal: w.flags & 1 != 0,
+                last: w.flags & 2 != 0,
+            })
+    }
+}
+
+/// What an actor does when its shard's queue is full.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Backpressure {
+    /// Wait until the shard takes the batch (bounded by a timeout, after
+    /// which the shard is taken to be gone).
+    #[default]
+    Block,
+    /// Drop the batch and count it.
+    Drop,
+}
+
+/// A transport error.
+#[derive(Debug, thiserror::Error)]
+pub enum ShmError {
+    /// iceoryx2 refused.
+    #[error("shared memory transport: {0}")]
+    Ipc(String),
+    /// The shard took nothing for too long.
+    #[error("the replay shard took nothing for {0:?}: is it running?")]
+    Stalled(Duration),
+}
+
+fn ipc(e: impl std::fmt::Display) -> ShmError {
+    ShmError::Ipc(e.to_string())
+}
+
+type Svc = ipc::Service;
+type Factory = iceoryx2::service::port_factory::publish_subscribe::PortFactory<Svc, WireBatch, ()>;
+
+/// Where the processes of one host meet: the iceoryx2 prefix (isolating
+/// one deployment or test from another) and the service name (one per
+/// job and shard).
+#[derive(Clone, Debug)]
+pub struct Channel {
+    /// Prefix of every shared-memory object.
+    pub prefix: String,
+    /// The service's name.
+    pub service: String,
+}
+
+impl Channel {
+    fn node(&self) -> Result<Node<Svc>, ShmError> {
+        set_log_level_from_env_or(LogLevel::Warn);
+        let mut cfg = Config::default();
+        cfg.global.prefix = FileName::new(self.prefix.as_bytes()).map_err(ipc)?;
+        NodeBuilder::new()
+            .config(&cfg)
+            .signal_handling_mode(SignalHandlingMode::Disabled)
+            .create::<Svc>()
+            .map_err(ipc)
+    }
+
+    fn open(&self, node: &Node<Svc>) -> Result<Factory, ShmError> {
+        let name: ServiceName = self.service.as_str().try_into().map_err(ipc)?;
+        node.service_builder(&name)
+            .publish_subscribe::<WireBatch>()
+            .max_publishers(MAX_ACTORS)
+            .max_subscribers(1)
+            .max_nodes(MAX_ACTORS + 4)
+            .subscriber_max_buffer_size(QUEUE)
+            .history_size(0)
+            .enable_safe_overflow(false)
+            .open_or_create()
+            .map_err(ipc)
+    }
+}
+
+/// An actor's sending end.
+pub struct Sender {
+    _node: Node<Svc>,
+    service: Factory,
+    publisher: iceoryx2::port::publisher::Publisher<Svc, WireBatch, ()>,
+    policy: Backpressure,
+    timeout: Duration,
+    batch: WireBatch,
+    next_seq: u64,
+    dropped: u64,
+}
+
+impl Sender {
+    /// Opens `channel` for actor `actor`.
+    pub fn new(
+        channel: &Channel,
+        actor: u32,
+        policy: Backpressure,
+        timeout: Duration,
+    ) -> Result<Sender, ShmError> {
+        let node = channel.node()?;
+        let service = channel.open(&node)?;
+        let builder = service.publisher_builder().max_loaned_samples(1);
+        let publisher = match policy {
+            // A shard that died with a full queue would hold a blocked
+            // send forever: give up after the timeout.
+            Backpressure::Block => builder
+                .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
+                .set_backpressure_handler(move |info: &iceoryx2::port::BackpressureInfo| {
+                    if info.elapsed_time > timeout {
+                        iceoryx2::port::BackpressureAction::DiscardDataAndFail
+                    } else {
+                        iceoryx2::port::BackpressureAction::Retry
+                    }
+                }),
+            Backpressure::Drop => builder.backpressure_strategy(BackpressureStrategy::DiscardData),
+        }
+        .create()
+        .map_err(ipc)?;
+        Ok(Sender {
+            _node: node,
+            service,
+            publisher,
+            policy,
+            timeout,
+            batch: WireBatch::empty(actor),
+            next_seq: 0,
+            dropped: 0,
+        })
+    }
+
+    /// Batches dropped so far (only under [`Backpressure::Drop`]).
+    pub fn dropped(&self) -> u64 {
+        self.dropped
+    }
+
+    /// Queues one transition (its `seq` is assigned here, counting from
+    /// 0), sending the batch when it is full.
+    pub fn push(&mut self, mut t: WireTransition) -> Result<(), ShmError> {
+        t.seq = self.next_seq;
+        self.next_seq += 1;
+        let i = self.batch.len as usize;
+        self.batch.items[i] = t;
+        self.batch.len += 1;
+        if self.batch.len as usize == BATCH {
+            self.flush()?;
+        }
+        Ok(())
+    }
+
+    /// Sends what is queued.
+    pub fn flush(&mut self) -> Result<(), ShmError> {
+        if self.batch.len == 0 {
+            return Ok(());
+        }
+        let start = Instant::now();
+        let mut pause = Duration::from_micros(50);
+        loop {
+            let sample = self.publisher.loan_uninit().map_err(ipc)?;
+            let sample = sample.write_payload(self.batch);
+            let reached = match sample.send() {
+                Ok(n) => n,
+                Err(iceoryx2::port::SendError::UnableToDeliver) => {
+                    return Err(ShmError::Stalled(self.timeout));
+                }
+                Err(e) => return Err(ipc(e)),
+            };
+            if reached > 0 {
+                break;
+            }
+            if self.policy == Backpressure::Drop
+                && self.service.dynamic_config().number_of_subscribers() > 0
+            {
+                self.dropped += 1;
+                break;
+            }
+            // Not delivered: no subscriber yet, or its connection to this
+            // publisher not made yet. Send the same batch again.
+            if start.elapsed() > self.timeout {
+                return Err(ShmError::Stalled(self.timeout));
+            }
+            std::thread::sleep(pause);
+            pause = (pause * 2).min(Duration::from_millis(20));
+        }
+        self.batch.len = 0;
+        Ok(())
+    }
+}
+
+/// A shard's receiving end.
+pub struct Receiver {
+    _node: Node<Svc>,
+    _service: Factory,
+    subscriber: iceoryx2::port::subscriber::Subscriber<Svc, WireBatch, ()>,
+}
+
+impl Receiver {
+    /// Opens (creating) `channel`'s service as its one subscriber.
+    pub fn new(channel: &Channel) -> Result<Receiver, ShmError> {
+        let node = channel.node()?;
+        let service = channel.open(&node)?;
+        let subscriber = service.subscriber_builder().create().map_err(ipc)?;
+        Ok(Receiver {
+            _node: node,
+            _service: service,
+            subscriber,
+        })
+    }
+
+    /// Hands every waiting batch to `f`; returns how many there were.
+    /// Also connects publishers that appeared since the last call.
+    pub fn drain(&self, mut f: impl FnMut(&WireBatch)) -> Result<usize, ShmError> {
+        self.subscriber.update_connections().map_err(ipc)?;
+        let mut n = 0;
+        while let Some(sample) = self.subscriber.receive().map_err(ipc)? {
+            f(sample.payload());
+            n += 1;
+        }
+        Ok(n)
+    }
+
+    /// Takes at most one waiting batch.
+    pub fn take_one(&self, f: impl FnOnce(&WireBatch)) -> Result<bool, ShmError> {
+        match self.subscriber.receive().map_err(ipc)? {
+            Some(sample) => {
+                f(sample.payload());
+                Ok(true)
+            }
+            None => {
+                self.subscriber.update_connections().map_err(ipc)?;
+                Ok(false)
+            }
+        }
+    }
+}
+
+/// Removes what iceoryx2 left in `/dev/shm` under `prefix` (its
+/// per-prefix counter, and the segments of processes that were killed):
+/// for when every process of a deployment or test has stopped.
+pub fn remove_shm(prefix: &str) {
+    if prefix.is_empty() {
+        return;
+    }
+    if let Ok(dir) = std::fs::read_dir("/dev/shm") {
+        for e in dir.flatten() {
+            if e.file_name().to_string_lossy().starts_with(prefix) {
+                let _ = std::fs::remove_file(e.path());
+            }
+        }
+    }
+}
+
+/// A transition for the wire.
+pub fn wire(t: &Sent) -> WireTransition {
+    WireTransition {
+        seq: t.seq,
+        episode: t.episode,
+        cell: t.cell,
+        next_cell: t.next_cell,
+        subtask: t.subtask,
+        root: t.root,
+        reward: t.reward,
+        next_label: t.next_label,
+        action: t.action,
+        flags: t.terminal as u8 | ((t.last as u8) << 1),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Two actors in threads of this process (the transport test across
+    /// processes is in the workspace's tests): every transition arrives
+    /// exactly once, in order per actor, through a queue far smaller than
+    /// what is sent (so the senders block and resume).
+    #[test]
+    fn two_actors_arrive_exactly_once_in_order() {
+        let channel = Channel {
+            prefix: format!("mqmtut{}_", std::process::id()),
+            service: "test/transport".into(),
+        };
+        let rx = Receiver::new(&channel).unwrap();
+        const N: u64 = 5000;
+        let senders: Vec<_> = (0..2u32)
+            .map(|actor| {
+                let channel = channel.clone();
+                std::thread::spawn(move || {
+                    let mut tx = Sender::new(
+                        &channel,
+                        actor,
+                        Backpressure::Block,
+                        Duration::from_secs(20),
+                    )
+                    .unwrap();
+                    for i in 0..N {
+                        tx.push(wire(&Sent {
+                            seq: 0,
+                            episode: i / 7,
+                            cell: i as u32,
+                            next_cell: actor,
+                            next_label: 0,
+                            action: (i % 4) as u8,
+                            reward: 0.0,
+                            subtask: 0,
+                            root: 0,
+                            terminal: false,
+                            last: i % 7 == 6,
+                        }))
+                        .unwrap();
+                    }
+                    tx.flush().unwrap();
+                })
+            })
+            .collect();
+        let mut next = [0u64; 2];
+        let start = Instant::now();
+        while next.iter().any(|&n| n < N) {
+            assert!(
+                start.elapsed() < Duration::from_secs(60),
+                "stalled at {next:?}"
+            );
+            let got = rx
+                .drain(|b| {
+                    for t in b.transitions() {
+                        let a = b.actor as usize;
+                        assert_eq!(t.seq, next[a], "actor {a}");
+                        assert_eq!(t.cell as u64, next[a]);
+                        assert_eq!(t.next_cell, b.actor);
+                        next[a] += 1;
+                    }
+                })
+                .unwrap();
+            if got == 0 {
+                // A slow shard: the senders must wait, not drop.
+                std::thread::sleep(Duration::from_millis(1));
+            }
+        }
+        for s in senders {
+            s.join().unwrap();
+        }
+        assert_eq!(next, [N, N]);
+        drop(rx);
+        remove_shm(&channel.prefix);
+    }
+}
