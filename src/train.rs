@@ -373,19 +373,16 @@ impl Inputs {
     }
 }
 
-/// Stores environment `i`'s step from `out` in `ring`; returns its sequence
-/// number and whether it ended the episode.
-fn push_step(
-    ring: &mut Ring,
-    world: &World,
+/// Environment `i`'s step from `out` as a transition.
+fn transition<'a>(
+    world: &'a World,
     out: &Steps,
     action: u8,
     i: usize,
     task: usize,
     episode: u64,
-) -> (u64, bool) {
-    let end = out.done[i] || out.truncated[i];
-    let seq = ring.push(&Transition {
+) -> Transition<'a> {
+    Transition {
         obs: world.obs(out.cell[i]),
         action,
         next_obs: world.obs(out.next_cell[i]),
@@ -395,11 +392,10 @@ fn push_step(
         root: world.roots()[task].0,
         terminal: false,
         episode,
-        last: end,
+        last: out.done[i] || out.truncated[i],
         cell: out.cell[i],
         next_cell: out.next_cell[i],
-    });
-    (seq, end)
+    }
 }
 
 fn argmax(q: &[f32]) -> usize {
@@ -456,9 +452,9 @@ pub fn evaluate(setup: &Setup, learner: &Learner, max_steps: u32) -> Result<Vec<
             if finished[i].is_some() {
                 continue;
             }
-            let (seq, end) = push_step(&mut ring, &setup.world, &out, actions[i], i, i, i as u64);
-            last[i] = Some(seq);
-            if end {
+            let tr = transition(&setup.world, &out, actions[i], i, i, i as u64);
+            last[i] = Some(ring.push(&tr));
+            if tr.last {
                 finished[i] = Some((out.next_subtask[i] == SubtaskId::TRUE, t));
             }
         }
@@ -519,10 +515,10 @@ pub fn greedy_path(
         let q = learner.q_values(&inputs.x, 1, &inputs.ctx)?;
         let action = argmax(&q) as u8;
         envs.step(&setup.world, &[action], &mut out);
-        let (seq, end) = push_step(&mut ring, &setup.world, &out, action, 0, task, 0);
-        last[0] = Some(seq);
+        let t = transition(&setup.world, &out, action, 0, task, 0);
+        last[0] = Some(ring.push(&t));
         path.push(out.next_cell[0]);
-        if end {
+        if t.last {
             return Ok((path, out.next_subtask[0] == SubtaskId::TRUE));
         }
     }
@@ -646,24 +642,7 @@ pub fn run(
     let tables = setup.tables();
     let mut ring = Ring::new(cfg.replay_capacity, setup.world.obs_dim());
     let n = cfg.envs;
-    let env_cfg = EnvConfig {
-        slip: cfg.slip,
-        max_steps: cfg.max_episode_steps,
-        random_start: cfg.random_start,
-    };
-    let mut envs = Envs::new(&setup.world, n, 0, cfg.seed ^ 0xE4E5, env_cfg);
-    let mut rng = rand::rngs::SmallRng::seed_from_u64(cfg.seed ^ 0xAC7);
-    let mut curriculum = Curriculum {
-        tasks: setup.tasks.len(),
-        current: 0,
-        steps: 0,
-        episodes: 0,
-        hits: 0,
-    };
-    let mut last: Vec<Option<u64>> = vec![None; n];
-    let mut episode: Vec<u64> = (0..n as u64).collect();
-    let mut next_episode = n as u64;
-    let (mut inputs, mut out) = (Inputs::default(), Steps::default());
+    let mut acting = Acting::new(setup, cfg, cfg.seed, 0);
     let mut metrics = Vec::new();
     let (mut loss_sum, mut loss_n) = (0.0f64, 0u64);
     let mut owed = 0u64;
@@ -672,45 +651,9 @@ pub fn run(
     let mut step = 0u64;
     while step < cfg.steps {
         let eps = cfg.epsilon(step);
-        inputs.fill(setup, &envs, &last, &ring, &learner);
-        let q = learner.q_values(&inputs.x, n, &inputs.ctx)?;
-        let actions: Vec<u8> = q
-            .chunks_exact(NUM_ACTIONS)
-            .map(|q| {
-                if rng.random::<f64>() < eps {
-                    rng.random_range(0..NUM_ACTIONS) as u8
-                } else {
-                    argmax(q) as u8
-                }
-            })
-            .collect();
-        envs.step(&setup.world, &actions, &mut out);
-        for i in 0..n {
-            let (seq, end) = push_step(
-                &mut ring,
-                &setup.world,
-                &out,
-                actions[i],
-                i,
-                envs.tasks()[i] as usize,
-                episode[i],
-            );
-            last[i] = Some(seq);
-            if end {
-                last[i] = None;
-                episode[i] = next_episode;
-                next_episode += 1;
-                if envs.tasks()[i] as usize == curriculum.current {
-                    curriculum.record_episode(cfg, out.next_subtask[i] == SubtaskId::TRUE);
-                }
-                if envs.tasks()[i] as usize != curriculum.current {
-                    envs.set_task(&setup.world, i, curriculum.current);
-                }
-            }
-        }
+        acting.act(setup, cfg, &learner, &mut ring, eps, &mut |_| {})?;
         let before = step;
         step += n as u64;
-        curriculum.record_step(cfg, n as u64);
         if step >= cfg.learning_starts {
             owed += n as u64;
             while owed >= cfg.train_every {
@@ -749,6 +692,108 @@ pub fn run(
         metrics,
         replay,
     })
+}
+
+/// The acting half of a run: `envs` environments stepped together,
+/// ε-greedy on the network's Q-values, under the curriculum; what the
+/// in-process runner and each actor process do alike.
+pub struct Acting {
+    envs: Envs,
+    rng: rand::rngs::SmallRng,
+    curriculum: Curriculum,
+    last: Vec<Option<u64>>,
+    episode: Vec<u64>,
+    next_episode: u64,
+    inputs: Inputs,
+    out: Steps,
+}
+
+impl Acting {
+    /// Fresh environments for `cfg`, seeded by `seed` (and `stream`, so
+    /// that actors of one run differ).
+    pub fn new(setup: &Setup, cfg: &TrainConfig, seed: u64, stream: u64) -> Acting {
+        let n = cfg.envs;
+        let env_cfg = EnvConfig {
+            slip: cfg.slip,
+            max_steps: cfg.max_episode_steps,
+            random_start: cfg.random_start,
+        };
+        let mix = stream.wrapping_mul(0x9E37_79B9_7F4A_7C15);
+        Acting {
+            envs: Envs::new(&setup.world, n, 0, seed ^ 0xE4E5 ^ mix, env_cfg),
+            rng: rand::rngs::SmallRng::seed_from_u64(seed ^ 0xAC7 ^ mix),
+            curriculum: Curriculum {
+                tasks: setup.tasks.len(),
+                current: 0,
+                steps: 0,
+                episodes: 0,
+                hits: 0,
+            },
+            last: vec![None; n],
+            episode: (0..n as u64).collect(),
+            next_episode: n as u64,
+            inputs: Inputs::default(),
+            out: Steps::default(),
+        }
+    }
+
+    /// Steps every environment once with ε = `eps`, storing each step in
+    /// `ring` (which also holds the episodes' context) and handing it to
+    /// `sent`.
+    pub fn act(
+        &mut self,
+        setup: &Setup,
+        cfg: &TrainConfig,
+        learner: &Learner,
+        ring: &mut Ring,
+        eps: f64,
+        sent: &mut dyn FnMut(&Transition<'_>),
+    ) -> Result<()> {
+        let n = cfg.envs;
+        self.inputs
+            .fill(setup, &self.envs, &self.last, ring, learner);
+        let q = learner.q_values(&self.inputs.x, n, &self.inputs.ctx)?;
+        let rng = &mut self.rng;
+        let actions: Vec<u8> = q
+            .chunks_exact(NUM_ACTIONS)
+            .map(|q| {
+                if rng.random::<f64>() < eps {
+                    rng.random_range(0..NUM_ACTIONS) as u8
+                } else {
+                    argmax(q) as u8
+                }
+            })
+            .collect();
+        self.envs.step(&setup.world, &actions, &mut self.out);
+        for i in 0..n {
+            let task = self.envs.tasks()[i] as usize;
+            let t = transition(
+                &setup.world,
+                &self.out,
+                actions[i],
+                i,
+                task,
+                self.episode[i],
+            );
+            let seq = ring.push(&t);
+            sent(&t);
+            self.last[i] = Some(seq);
+            if t.last {
+                self.last[i] = None;
+                self.episode[i] = self.next_episode;
+                self.next_episode += 1;
+                if task == self.curriculum.current {
+                    self.curriculum
+                        .record_episode(cfg, self.out.next_subtask[i] == SubtaskId::TRUE);
+                }
+                if self.envs.tasks()[i] as usize != self.curriculum.current {
+                    self.envs.set_task(&setup.world, i, self.curriculum.current);
+                }
+            }
+        }
+        self.curriculum.record_step(cfg, n as u64);
+        Ok(())
+    }
 }
 
 /// Writes `metrics.csv`: step, ε, loss, updates, updates/s, the mean

@@ -555,6 +555,12 @@ impl Learner {
         save_vars(&self.online_vars, extra, path, metadata)
     }
 
+    /// θ as the bytes of a safetensors file: what a learner broadcasts to
+    /// its actors.
+    pub fn weights_bytes(&self) -> Result<Vec<u8>> {
+        vars_bytes(&self.online_vars, &[], HashMap::new())
+    }
+
     /// Loads θ (and θ⁻) from a file written by [`Learner::save`].
     pub fn load_weights(&mut self, tensors: &HashMap<String, Tensor>) -> Result<()> {
         {
@@ -601,6 +607,17 @@ pub fn save_vars(
     path: &Path,
     metadata: HashMap<String, String>,
 ) -> Result<()> {
+    let bytes = vars_bytes(vars, extra, metadata)?;
+    std::fs::write(path, bytes)?;
+    Ok(())
+}
+
+/// A var map, and `extra` tensors, as the bytes of a safetensors file.
+pub fn vars_bytes(
+    vars: &VarMap,
+    extra: &[Extra],
+    metadata: HashMap<String, String>,
+) -> Result<Vec<u8>> {
     let data = vars.data().lock().expect("var map lock");
     let mut names: Vec<&String> = data.keys().collect();
     names.sort();
@@ -626,15 +643,19 @@ pub fn save_vars(
                 .map_err(candle_core::Error::wrap)
         })
         .collect::<Result<_>>()?;
-    safetensors::serialize_to_file(views, Some(metadata), path).map_err(candle_core::Error::wrap)
+    safetensors::serialize(views, Some(metadata)).map_err(candle_core::Error::wrap)
 }
 
 /// Reads a safetensors file: its f32 tensors and metadata.
 pub fn load_file(path: &Path) -> Result<(HashMap<String, Tensor>, HashMap<String, String>)> {
-    let bytes = std::fs::read(path)?;
-    let st = safetensors::SafeTensors::deserialize(&bytes).map_err(candle_core::Error::wrap)?;
+    load_bytes(&std::fs::read(path)?)
+}
+
+/// Reads the bytes of a safetensors file: its f32 tensors and metadata.
+pub fn load_bytes(bytes: &[u8]) -> Result<(HashMap<String, Tensor>, HashMap<String, String>)> {
+    let st = safetensors::SafeTensors::deserialize(bytes).map_err(candle_core::Error::wrap)?;
     let (_, meta) =
-        safetensors::SafeTensors::read_metadata(&bytes).map_err(candle_core::Error::wrap)?;
+        safetensors::SafeTensors::read_metadata(bytes).map_err(candle_core::Error::wrap)?;
     let mut tensors = HashMap::new();
     for (name, view) in st.tensors() {
         if view.dtype() != safetensors::Dtype::F32 {
