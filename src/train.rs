@@ -765,12 +765,12 @@ impl Acting {
             })
             .collect();
         self.envs.step(&setup.world, &actions, &mut self.out);
-        for i in 0..n {
+        for (i, &action) in actions.iter().enumerate() {
             let task = self.envs.tasks()[i] as usize;
             let t = transition(
                 &setup.world,
                 &self.out,
-                actions[i],
+                action,
                 i,
                 task,
                 self.episode[i],
