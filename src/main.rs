@@ -36,6 +36,26 @@ enum Command {
     Experiment(commands::experiment::Args),
     /// LPOPL's benchmark protocol on its craft maps: percentile curves and a summary.
     Lpopl(commands::lpopl::Args),
+    /// The coordinator: jobs over gRPC, kept in SQLite, run by workers.
+    Serve(commands::serve::Args),
+    /// Submit a job to a running `mqmt serve`; prints its id.
+    Submit(commands::client::SubmitArgs),
+    /// List the jobs of a running `mqmt serve`.
+    Jobs(commands::client::JobsArgs),
+    /// Follow a job to its end (exit 0 when it succeeds, 1 otherwise).
+    Watch(commands::client::WatchArgs),
+    /// Cancel a job.
+    Cancel(commands::client::CancelArgs),
+    /// Download a job's checkpoint (its sha256 checked).
+    Download(commands::client::DownloadArgs),
+    /// A worker: takes jobs from the coordinator and runs their processes.
+    Worker(commands::worker::Args),
+    /// Process role: a host's replay shard (iceoryx2 in, gRPC `Sample` out).
+    Replay(commands::replay::Args),
+    /// Process role: the learner (samples the shards, updates, broadcasts weights).
+    Learner(commands::learner::Args),
+    /// Process role: an actor (steps environments, publishes transitions).
+    Actor(commands::actor::Args),
 }
 
 fn main() -> ExitCode {
@@ -50,6 +70,19 @@ fn main() -> ExitCode {
         Command::Eval(args) => commands::eval::run(&args),
         Command::Experiment(args) => commands::experiment::run(&args),
         Command::Lpopl(args) => commands::lpopl::run(&args),
+        Command::Serve(args) => commands::serve::run(&args),
+        Command::Submit(args) => commands::client::submit(&args),
+        Command::Jobs(args) => commands::client::jobs(&args),
+        Command::Watch(args) => match commands::client::watch(&args) {
+            Ok(code) => return ExitCode::from(code),
+            Err(e) => Err(e),
+        },
+        Command::Cancel(args) => commands::client::cancel(&args),
+        Command::Download(args) => commands::client::download(&args),
+        Command::Worker(args) => commands::worker::run(&args),
+        Command::Replay(args) => commands::replay::run(&args),
+        Command::Learner(args) => commands::learner::run(&args),
+        Command::Actor(args) => commands::actor::run(&args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

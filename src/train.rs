@@ -767,14 +767,7 @@ impl Acting {
         self.envs.step(&setup.world, &actions, &mut self.out);
         for (i, &action) in actions.iter().enumerate() {
             let task = self.envs.tasks()[i] as usize;
-            let t = transition(
-                &setup.world,
-                &self.out,
-                action,
-                i,
-                task,
-                self.episode[i],
-            );
+            let t = transition(&setup.world, &self.out, action, i, task, self.episode[i]);
             let seq = ring.push(&t);
             sent(&t);
             self.last[i] = Some(seq);

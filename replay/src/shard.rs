@@ -135,6 +135,12 @@ impl Shard {
             .may_sample(self.stats.inserted, self.stats.sampled)
     }
 
+    /// Whether every transition of the run is in (what comes after is
+    /// dropped).
+    pub fn full(&self) -> bool {
+        self.stats.inserted >= self.limiter.total
+    }
+
     /// Whether every transition of the run is in and every batch served.
     pub fn finished(&self) -> bool {
         self.stats.inserted >= self.limiter.total
@@ -142,8 +148,8 @@ impl Shard {
     }
 
     /// Stores `t` from `actor`. A transition seen before (a repeat, or
-    /// older than the newest from its actor: a restarted actor starts a new
-    /// sequence at 0 only after [`Shard::restart`]) is a duplicate, one
+    /// older than the newest from its actor; a restarted actor sends under
+    /// a new id) is a duplicate, one
     /// past the run's length is dropped, and a gap in an actor's numbers
     /// (batches it dropped) is counted as lost; returns whether it was
     /// stored.
@@ -176,11 +182,6 @@ impl Shard {
         });
         self.stats.inserted += 1;
         true
-    }
-
-    /// An actor restarted: its sequence starts again at 0.
-    pub fn restart(&mut self, actor: u32) {
-        self.next.insert(actor, 0);
     }
 
     /// Samples a batch of `n` transitions with `history` steps of context
@@ -313,8 +314,7 @@ mod tests {
         assert!(shard.insert(0, &sent(3)));
         assert!(!shard.insert(0, &sent(2)));
         assert!(shard.insert(1, &sent(0)));
-        shard.restart(0);
-        assert!(shard.insert(0, &sent(0)));
+        assert!(shard.insert(1, &sent(1)));
         let s = shard.stats();
         assert_eq!((s.inserted, s.duplicates, s.lost, s.dropped), (4, 2, 2, 0));
     }

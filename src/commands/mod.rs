@@ -1,19 +1,27 @@
 //! The subcommands, and what they share: reading inputs with errors that
 //! name file and position.
 
+pub mod actor;
 pub mod adapt;
 pub mod check;
+pub mod client;
 pub mod eval;
 pub mod experiment;
+pub mod grpc;
+pub mod job;
+pub mod learner;
 pub mod lpopl;
 pub mod optimal;
 pub mod render;
+pub mod replay;
+pub mod serve;
 pub mod subtasks;
 pub mod train;
+pub mod worker;
 
 use std::fmt;
 
-use actor::GridMap;
+use ::actor::GridMap;
 use ltl::{Alphabet, Arena, Label, TaskSet};
 
 /// A command's failure: bad input (exit 2) or anything else (exit 1).

@@ -1,7 +1,7 @@
 //! `mqmt optimal`: the fewest actions from `A` for each task, and the
 //! optimal discounted return γ^(k−1).
 
-use actor::{World, WorldConfig, feature_props, optimum};
+use ::actor::{World, WorldConfig, feature_props, optimum};
 use ltl::{Arena, print};
 use serde::Serialize;
 

@@ -3,7 +3,7 @@
 
 use std::path::Path;
 
-use actor::optimum;
+use ::actor::optimum;
 use mqmt::render::{Overlay, render};
 use mqmt::train::greedy_path;
 

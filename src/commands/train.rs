@@ -4,7 +4,7 @@
 
 use std::path::{Path, PathBuf};
 
-use actor::GridMap;
+use ::actor::GridMap;
 use ltl::{Arena, TaskSet};
 use mqmt::train::{Setup, TrainConfig, layout, out_paths, save_checkpoint, train, write_metrics};
 

@@ -1,0 +1,453 @@
+//! The client commands against a running `mqmt serve`: `submit`, `jobs`,
+//! `watch`, `cancel` and `download`.
+
+use std::io::Write;
+use std::path::Path;
+
+use mqmt_proto::v1::coordinator_client::CoordinatorClient;
+use mqmt_proto::v1::{
+    CancelJobRequest, DownloadCheckpointRequest, Job, JobSpec, JobState, ListJobsRequest,
+    SubmitJobRequest, WatchJobRequest, job_event,
+};
+use tokio_stream::StreamExt;
+
+use super::grpc::{self, Authed};
+use super::{CliError, CliResult, emit};
+
+/// Where the coordinator is, and the token.
+#[derive(clap::Args, Clone)]
+pub struct Conn {
+    /// The coordinator.
+    #[arg(long, default_value = "http://127.0.0.1:50051")]
+    pub server: String,
+    #[command(flatten)]
+    pub token: grpc::TokenArgs,
+}
+
+impl Conn {
+    /// A client of the coordinator.
+    pub fn client(&self) -> Result<CoordinatorClient<Authed>, CliError> {
+        let token = self.token.token()?;
+        Ok(CoordinatorClient::new(grpc::authed(
+            grpc::channel(&self.server)?,
+            token.as_deref(),
+        )?)
+        .max_decoding_message_size(grpc::MAX_MESSAGE)
+        .max_encoding_message_size(grpc::MAX_MESSAGE))
+    }
+}
+
+/// A refused call: bad input is exit 2, the rest exit 1.
+pub fn status_error(what: &str, s: tonic::Status) -> CliError {
+    let msg = format!("{what}: {}", s.message());
+    match s.code() {
+        tonic::Code::InvalidArgument | tonic::Code::NotFound | tonic::Code::Unauthenticated => {
+            CliError::Input(msg)
+        }
+        tonic::Code::Unavailable => CliError::Other(anyhow::anyhow!(
+            "{what}: the coordinator is not reachable ({})",
+            s.message()
+        )),
+        _ => CliError::Other(anyhow::anyhow!(msg)),
+    }
+}
+
+fn runtime() -> Result<tokio::runtime::Runtime, CliError> {
+    Ok(tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .map_err(anyhow::Error::from)?)
+}
+
+#[derive(clap::Args)]
+pub struct SubmitArgs {
+    /// The training map.
+    #[arg(long)]
+    map: String,
+    /// The training tasks.
+    #[arg(long)]
+    tasks: String,
+    /// Environment steps to train for.
+    #[arg(long)]
+    steps: Option<u64>,
+    /// A map to adapt the trained model on.
+    #[arg(long, requires = "adapt_tasks")]
+    adapt_map: Option<String>,
+    /// The new tasks to adapt to.
+    #[arg(long, requires = "adapt_map")]
+    adapt_tasks: Option<String>,
+    /// Environment steps of adaptation.
+    #[arg(long)]
+    adapt_steps: Option<u64>,
+    /// A TOML file of settings (train keys, and an `[adapt]` table).
+    #[arg(long)]
+    config: Option<String>,
+    /// Actor processes (default: the server's).
+    #[arg(long)]
+    actors: Option<u32>,
+    /// The seed of everything random.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// A name for the job.
+    #[arg(long, default_value = "")]
+    name: String,
+    #[command(flatten)]
+    conn: Conn,
+}
+
+fn read_text(path: &str) -> Result<String, CliError> {
+    let bytes =
+        std::fs::read(path).map_err(|e| CliError::Input(format!("{path}: cannot read: {e}")))?;
+    String::from_utf8(bytes).map_err(|e| {
+        CliError::Input(format!(
+            "{path}: not UTF-8 text (byte {})",
+            e.utf8_error().valid_up_to()
+        ))
+    })
+}
+
+/// The spec of a submission (read from files, named after them).
+pub fn spec_of(
+    map: &str,
+    tasks: &str,
+    adapt: Option<(&str, &str)>,
+    config: Option<&str>,
+) -> Result<JobSpec, CliError> {
+    let mut spec = JobSpec {
+        map_name: map.to_string(),
+        map_text: read_text(map)?,
+        tasks_name: tasks.to_string(),
+        tasks_text: read_text(tasks)?,
+        ..JobSpec::default()
+    };
+    if let Some((m, t)) = adapt {
+        spec.adapt_map_name = m.to_string();
+        spec.adapt_map_text = read_text(m)?;
+        spec.adapt_tasks_name = t.to_string();
+        spec.adapt_tasks_text = read_text(t)?;
+    }
+    if let Some(c) = config {
+        spec.config_toml = read_text(c)?;
+    }
+    Ok(spec)
+}
+
+pub fn submit(args: &SubmitArgs) -> CliResult {
+    let mut spec = spec_of(
+        &args.map,
+        &args.tasks,
+        args.adapt_map.as_deref().zip(args.adapt_tasks.as_deref()),
+        args.config.as_deref(),
+    )?;
+    spec.name = args.name.clone();
+    spec.steps = args.steps.unwrap_or(0);
+    spec.adapt_steps = args.adapt_steps.unwrap_or(0);
+    spec.actors = args.actors.unwrap_or(0);
+    spec.seed = args.seed;
+    // Checked here too, so a bad file is named before anything is sent.
+    super::job::validate(&spec).map_err(CliError::Input)?;
+    let rt = runtime()?;
+    let _entered = rt.enter();
+    let mut client = args.conn.client()?;
+    let job = rt
+        .block_on(client.submit_job(SubmitJobRequest { spec: Some(spec) }))
+        .map_err(|s| status_error("submit", s))?
+        .into_inner();
+    emit(&format!("{}\n", job.id))
+}
+
+fn state_name(s: JobState) -> &'static str {
+    match s {
+        JobState::Unspecified => "unknown",
+        JobState::Queued => "queued",
+        JobState::Running => "running",
+        JobState::Succeeded => "succeeded",
+        JobState::Failed => "failed",
+        JobState::Cancelled => "cancelled",
+    }
+}
+
+#[derive(clap::Args)]
+pub struct JobsArgs {
+    /// At most this many, newest first.
+    #[arg(long, default_value_t = 50)]
+    limit: u32,
+    /// Print JSON.
+    #[arg(long)]
+    json: bool,
+    #[command(flatten)]
+    conn: Conn,
+}
+
+pub fn jobs(args: &JobsArgs) -> CliResult {
+    let rt = runtime()?;
+    let _entered = rt.enter();
+    let mut client = args.conn.client()?;
+    let jobs = rt
+        .block_on(client.list_jobs(ListJobsRequest { limit: args.limit }))
+        .map_err(|s| status_error("jobs", s))?
+        .into_inner()
+        .jobs;
+    if args.json {
+        let rows: Vec<serde_json::Value> = jobs.iter().map(job_json).collect();
+        return emit(&format!("{}\n", serde_json::Value::Array(rows)));
+    }
+    let mut out = format!(
+        "{:<20} {:<10} {:>9} {:>10}  {}\n",
+        "JOB", "STATE", "STEPS", "NORMALISED", "NAME"
+    );
+    for j in &jobs {
+        let p = j.progress.clone().unwrap_or_default();
+        out += &format!(
+            "{:<20} {:<10} {:>9} {:>10.3}  {}\n",
+            j.id,
+            state_name(j.state()),
+            p.env_steps,
+            p.mean_normalized,
+            j.spec.as_ref().map_or("", |s| s.name.as_str())
+        );
+    }
+    emit(&out)
+}
+
+fn job_json(j: &Job) -> serde_json::Value {
+    let p = j.progress.clone().unwrap_or_default();
+    serde_json::json!({
+        "id": j.id,
+        "state": state_name(j.state()),
+        "reason": j.reason,
+        "name": j.spec.as_ref().map_or("", |s| s.name.as_str()),
+        "phase": p.phase,
+        "env_steps": p.env_steps,
+        "updates": p.updates,
+        "mean_normalized": p.mean_normalized,
+        "checkpoints": j.checkpoints.iter().map(|c| serde_json::json!({
+            "version": c.version, "sha256": c.sha256, "size": c.size, "phase": c.phase,
+        })).collect::<Vec<_>>(),
+    })
+}
+
+#[derive(clap::Args)]
+pub struct WatchArgs {
+    /// The job.
+    job: String,
+    #[command(flatten)]
+    conn: Conn,
+}
+
+/// The result table of a job's newest tests.
+pub fn result_table(job: &Job) -> String {
+    let mut out = String::new();
+    for e in &job.evaluations {
+        out += &format!(
+            "\n{} ({} steps): mean normalised reward {:.3}, success {:.0}%\n",
+            e.phase,
+            e.env_steps,
+            e.mean_normalized,
+            100.0 * e.success_rate
+        );
+        out += &format!(
+            "  {:<14} {:>7} {:>6} {:>8} {:>10}\n",
+            "task", "success", "steps", "optimal", "normalised"
+        );
+        for t in &e.tasks {
+            out += &format!(
+                "  {:<14} {:>7} {:>6} {:>8} {:>10.3}\n",
+                t.name,
+                if t.success { "yes" } else { "no" },
+                if t.success {
+                    t.steps.to_string()
+                } else {
+                    "-".into()
+                },
+                t.optimal_steps,
+                t.normalized
+            );
+        }
+    }
+    out
+}
+
+/// Follows a job to its end with a progress bar; returns it.
+pub async fn follow(client: &mut CoordinatorClient<Authed>, id: &str) -> Result<Job, CliError> {
+    let mut stream = client
+        .watch_job(WatchJobRequest {
+            job_id: id.to_string(),
+            after_seq: 0,
+        })
+        .await
+        .map_err(|s| status_error("watch", s))?
+        .into_inner();
+    let bar = super::step_bar(0)?;
+    let mut phase = String::new();
+    while let Some(event) = stream.next().await {
+        let event = event.map_err(|s| status_error("watch", s))?;
+        match event.kind {
+            Some(job_event::Kind::Progress(p)) => {
+                if p.phase != phase {
+                    phase = p.phase.clone();
+                    bar.reset();
+                    bar.set_length(p.total_steps);
+                    bar.set_prefix(phase.clone());
+                }
+                bar.set_position(p.env_steps.min(p.total_steps));
+                bar.set_message(format!(
+                    "{}: normalised {:.3}  success {:.0}%  {:.0} steps/s  {:.0} upd/s",
+                    p.phase,
+                    p.mean_normalized,
+                    100.0 * p.success_rate,
+                    p.env_steps_per_sec,
+                    p.updates_per_sec
+                ));
+            }
+            Some(job_event::Kind::State(s)) => {
+                let state = JobState::try_from(s.state).unwrap_or(JobState::Unspecified);
+                bar.println(format!(
+                    "{id}: {}{}",
+                    state_name(state),
+                    if s.reason.is_empty() {
+                        String::new()
+                    } else {
+                        format!(" ({})", s.reason)
+                    }
+                ));
+            }
+            Some(job_event::Kind::Checkpoint(c)) => {
+                bar.println(format!(
+                    "{id}: checkpoint {} ({}, {} bytes, sha256 {})",
+                    c.version,
+                    c.phase,
+                    c.size,
+                    &c.sha256[..c.sha256.len().min(12)]
+                ));
+            }
+            _ => {}
+        }
+    }
+    bar.finish_and_clear();
+    Ok(client
+        .get_job(mqmt_proto::v1::GetJobRequest {
+            job_id: id.to_string(),
+        })
+        .await
+        .map_err(|s| status_error("watch", s))?
+        .into_inner())
+}
+
+pub fn watch(args: &WatchArgs) -> Result<u8, CliError> {
+    coordinator::store::valid_job_id(&args.job).map_err(|e| CliError::Input(e.to_string()))?;
+    let rt = runtime()?;
+    let _entered = rt.enter();
+    let mut client = args.conn.client()?;
+    let job = rt.block_on(follow(&mut client, &args.job))?;
+    emit(&result_table(&job))?;
+    let state = job.state();
+    emit(&format!(
+        "{}: {}{}\n",
+        job.id,
+        state_name(state),
+        if job.reason.is_empty() {
+            String::new()
+        } else {
+            format!(" ({})", job.reason)
+        }
+    ))?;
+    Ok(if state == JobState::Succeeded { 0 } else { 1 })
+}
+
+#[derive(clap::Args)]
+pub struct CancelArgs {
+    /// The job.
+    job: String,
+    #[command(flatten)]
+    conn: Conn,
+}
+
+pub fn cancel(args: &CancelArgs) -> CliResult {
+    coordinator::store::valid_job_id(&args.job).map_err(|e| CliError::Input(e.to_string()))?;
+    let rt = runtime()?;
+    let _entered = rt.enter();
+    let mut client = args.conn.client()?;
+    let job = rt
+        .block_on(client.cancel_job(CancelJobRequest {
+            job_id: args.job.clone(),
+        }))
+        .map_err(|s| status_error("cancel", s))?
+        .into_inner();
+    emit(&format!("{}: {}\n", job.id, state_name(job.state())))
+}
+
+#[derive(clap::Args)]
+pub struct DownloadArgs {
+    /// The job.
+    job: String,
+    /// The checkpoint version (default: the newest).
+    #[arg(long, default_value_t = 0)]
+    version: u32,
+    /// Where to write it.
+    #[arg(long)]
+    out: String,
+    #[command(flatten)]
+    conn: Conn,
+}
+
+/// Downloads a checkpoint into `out`, checking its size and sha256; writes
+/// it atomically. Returns the sha256.
+pub async fn download_to(
+    client: &mut CoordinatorClient<Authed>,
+    job: &str,
+    version: u32,
+    out: &Path,
+) -> Result<String, CliError> {
+    let mut stream = client
+        .download_checkpoint(DownloadCheckpointRequest {
+            job_id: job.to_string(),
+            version,
+        })
+        .await
+        .map_err(|s| status_error("download", s))?
+        .into_inner();
+    let (mut bytes, mut want) = (Vec::new(), None);
+    while let Some(chunk) = stream.next().await {
+        let chunk = chunk.map_err(|s| status_error("download", s))?;
+        if chunk.offset != bytes.len() as u64 {
+            return Err(CliError::Other(anyhow::anyhow!(
+                "download: a chunk at {} after {} bytes",
+                chunk.offset,
+                bytes.len()
+            )));
+        }
+        want = Some((chunk.total_size, chunk.sha256.clone()));
+        bytes.extend_from_slice(&chunk.data);
+    }
+    let (size, sha) =
+        want.ok_or_else(|| CliError::Other(anyhow::anyhow!("download: the server sent nothing")))?;
+    let got = coordinator::blobs::sha256_hex(&bytes);
+    if bytes.len() as u64 != size || got != sha {
+        return Err(CliError::Other(anyhow::anyhow!(
+            "download: got {} bytes with sha256 {got}, expected {size} bytes with {sha}",
+            bytes.len()
+        )));
+    }
+    let tmp = out.with_extension("download.tmp");
+    let io = |e: std::io::Error| CliError::Input(format!("{}: cannot write: {e}", out.display()));
+    let mut f = std::fs::File::create(&tmp).map_err(io)?;
+    f.write_all(&bytes).map_err(io)?;
+    f.sync_all().map_err(io)?;
+    std::fs::rename(&tmp, out).map_err(io)?;
+    Ok(sha)
+}
+
+pub fn download(args: &DownloadArgs) -> CliResult {
+    coordinator::store::valid_job_id(&args.job).map_err(|e| CliError::Input(e.to_string()))?;
+    let rt = runtime()?;
+    let _entered = rt.enter();
+    let mut client = args.conn.client()?;
+    let sha = rt.block_on(download_to(
+        &mut client,
+        &args.job,
+        args.version,
+        Path::new(&args.out),
+    ))?;
+    emit(&format!("{} (sha256 {sha})\n", args.out))
+}

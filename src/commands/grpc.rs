@@ -1,0 +1,135 @@
+//! What every server and client of the service shares: binding and
+//! announcing an address, the token, health and reflection, channels.
+
+use std::net::SocketAddr;
+use std::path::Path;
+use std::time::Duration;
+
+use anyhow::{Context, Result, anyhow};
+use coordinator::auth::{Attach, Check};
+use tonic::service::interceptor::InterceptedService;
+use tonic::transport::{Channel, Endpoint};
+
+/// The largest message any server or client takes (a sampled batch, a
+/// chunk of weights or of a checkpoint is far smaller).
+pub const MAX_MESSAGE: usize = 64 << 20;
+
+/// The token shared flags: `--token-file`, else `MQMT_TOKEN`.
+#[derive(clap::Args, Clone, Debug, Default)]
+pub struct TokenArgs {
+    /// A file whose first line is the bearer token (else the MQMT_TOKEN
+    /// environment variable; neither: no token).
+    #[arg(long)]
+    pub token_file: Option<String>,
+}
+
+impl TokenArgs {
+    /// The token, if one is configured.
+    pub fn token(&self) -> Result<Option<String>, super::CliError> {
+        coordinator::auth::load_token(self.token_file.as_deref().map(Path::new))
+            .map_err(super::CliError::Input)
+    }
+}
+
+/// Binds `addr` (port 0 picks a free one).
+pub async fn bind(addr: &str) -> Result<tokio::net::TcpListener, super::CliError> {
+    tokio::net::TcpListener::bind(addr)
+        .await
+        .map_err(|e| super::CliError::Input(format!("--listen {addr}: cannot listen: {e}")))
+}
+
+/// Writes the bound address to `path` (atomically), for the process that
+/// started this one.
+pub fn announce(path: Option<&str>, addr: SocketAddr) -> Result<()> {
+    let Some(path) = path else {
+        return Ok(());
+    };
+    let tmp = format!("{path}.tmp");
+    std::fs::write(&tmp, addr.to_string()).with_context(|| format!("writing {tmp}"))?;
+    std::fs::rename(&tmp, path).with_context(|| format!("writing {path}"))?;
+    Ok(())
+}
+
+/// Waits for a child to announce its address in `path`.
+pub async fn wait_announced(
+    path: &Path,
+    timeout: Duration,
+    alive: impl Fn() -> bool,
+) -> Result<String> {
+    let start = std::time::Instant::now();
+    loop {
+        if let Ok(text) = std::fs::read_to_string(path) {
+            return Ok(text.trim().to_string());
+        }
+        if !alive() {
+            return Err(anyhow!("it exited before it was listening"));
+        }
+        if start.elapsed() > timeout {
+            return Err(anyhow!("not listening after {timeout:?}"));
+        }
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+}
+
+/// The server-side token check.
+pub fn check(token: Option<String>) -> Check {
+    Check::new(token)
+}
+
+/// Reflection over `mqmt.v1` and the health service.
+pub fn reflection() -> Result<
+    tonic_reflection::server::v1::ServerReflectionServer<
+        impl tonic_reflection::server::v1::ServerReflection,
+    >,
+> {
+    tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(mqmt_proto::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        .build_v1()
+        .map_err(|e| anyhow!("reflection: {e}"))
+}
+
+/// A lazily connecting channel to `url` (an `http://host:port` address, or
+/// a bare `host:port`).
+pub fn channel(url: &str) -> Result<Channel, super::CliError> {
+    let url = if url.contains("://") {
+        url.to_string()
+    } else {
+        format!("http://{url}")
+    };
+    let endpoint = Endpoint::from_shared(url.clone())
+        .map_err(|e| super::CliError::Input(format!("{url}: not a server address: {e}")))?
+        .connect_timeout(Duration::from_secs(5))
+        .tcp_nodelay(true);
+    Ok(endpoint.connect_lazy())
+}
+
+/// A channel with the token attached to every call.
+pub type Authed = InterceptedService<Channel, Attach>;
+
+/// Attaches `token` to `channel`.
+pub fn authed(channel: Channel, token: Option<&str>) -> Result<Authed, super::CliError> {
+    let attach = Attach::new(token).map_err(super::CliError::Input)?;
+    Ok(InterceptedService::new(channel, attach))
+}
+
+/// Exits this process when the one that started it is gone (the worker
+/// kills its children when it stops, but not when it is killed).
+pub fn exit_with_parent() {
+    let parent = std::os::unix::process::parent_id();
+    std::thread::spawn(move || {
+        loop {
+            std::thread::sleep(Duration::from_millis(500));
+            if std::os::unix::process::parent_id() != parent {
+                std::process::exit(3);
+            }
+        }
+    });
+}
+
+/// Now, in microseconds since the epoch.
+pub fn now_us() -> i64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_micros() as i64)
+}

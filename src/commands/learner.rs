@@ -1,0 +1,599 @@
+//! `mqmt learner`: samples the replay shards, makes the simultaneous
+//! sub-task double-DQN updates, broadcasts weights to the actors over
+//! `WatchWeights`, tests greedily, reports to the coordinator and uploads
+//! checkpoints; then, when the job asks for it, adapts the trained model to
+//! the new tasks and map and uploads that too.
+
+use std::path::{Path, PathBuf};
+use std::pin::Pin;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use learner::Learner;
+use mqmt::adapt::adapt;
+use mqmt::train::{Metrics, Setup, TrainConfig, Trained, evaluate, save_checkpoint};
+use mqmt_proto::v1::coordinator_client::CoordinatorClient;
+use mqmt_proto::v1::learner_server::{Learner as LearnerRpc, LearnerServer};
+use mqmt_proto::v1::replay_client::ReplayClient;
+use mqmt_proto::v1::{
+    Evaluation, FileChunk, Progress, ReplayStatsRequest, ReportRequest, SampleBatch, SampleRequest,
+    TaskScore, UploadCheckpointRequest, WatchWeightsRequest, WeightsChunk, report_request,
+};
+use replay::Ring;
+use tokio_stream::{Stream, StreamExt};
+use tonic::{Request, Response, Status};
+
+use super::grpc::{self, Authed};
+use super::job::JobDir;
+use super::{CliError, CliResult};
+
+#[derive(clap::Args)]
+pub struct Args {
+    /// The job's directory (written by the worker).
+    #[arg(long)]
+    job_dir: String,
+    /// The job's id at the coordinator.
+    #[arg(long)]
+    job: String,
+    /// The coordinator.
+    #[arg(long, default_value = "http://127.0.0.1:50051")]
+    server: String,
+    /// The replay shards to sample (comma-separated addresses).
+    #[arg(long)]
+    replay: String,
+    /// Where to serve `WatchWeights` (port 0: a free one).
+    #[arg(long, default_value = "127.0.0.1:0")]
+    listen: String,
+    /// Write the bound address here once listening.
+    #[arg(long)]
+    ready_file: Option<String>,
+    /// Broadcast the weights every this many updates.
+    #[arg(long, default_value_t = 25)]
+    publish_every: u64,
+    #[command(flatten)]
+    token: grpc::TokenArgs,
+}
+
+/// One version of the weights, ready to stream.
+struct Published {
+    version: u64,
+    updates: u64,
+    at_us: i64,
+    bytes: Vec<u8>,
+}
+
+type Weights = tokio::sync::watch::Receiver<Option<Arc<Published>>>;
+
+struct LearnerService {
+    weights: Weights,
+}
+
+/// The bytes per chunk of a weights message (well under gRPC's 4 MB
+/// default, so no client needs its limit raised).
+const CHUNK: usize = 1 << 20;
+
+#[tonic::async_trait]
+impl LearnerRpc for LearnerService {
+    type WatchWeightsStream =
+        Pin<Box<dyn Stream<Item = Result<WeightsChunk, Status>> + Send + 'static>>;
+
+    async fn watch_weights(
+        &self,
+        request: Request<WatchWeightsRequest>,
+    ) -> Result<Response<Self::WatchWeightsStream>, Status> {
+        let after = request.into_inner().after_version;
+        let mut rx = self.weights.clone();
+        let (tx, out) = tokio::sync::mpsc::channel(4);
+        tokio::spawn(async move {
+            let mut sent = after;
+            loop {
+                let current = rx.borrow_and_update().clone();
+                if let Some(w) = current.filter(|w| w.version > sent) {
+                    sent = w.version;
+                    let total = w.bytes.len() as u64;
+                    for (i, data) in w.bytes.chunks(CHUNK).enumerate() {
+                        let chunk = WeightsChunk {
+                            version: w.version,
+                            total_size: total,
+                            offset: (i * CHUNK) as u64,
+                            data: data.to_vec(),
+                            updates: w.updates,
+                            published_unix_us: w.at_us,
+                        };
+                        if tx.send(Ok(chunk)).await.is_err() {
+                            return;
+                        }
+                    }
+                }
+                // The sender dropping (training over) ends the stream.
+                if rx.changed().await.is_err() {
+                    return;
+                }
+            }
+        });
+        Ok(Response::new(Box::pin(
+            tokio_stream::wrappers::ReceiverStream::new(out),
+        )))
+    }
+}
+
+/// Talks to the coordinator from the compute thread.
+struct Reporter {
+    rt: tokio::runtime::Handle,
+    client: CoordinatorClient<Authed>,
+    job: String,
+}
+
+impl Reporter {
+    /// Sends a report; returns whether the job was cancelled.
+    fn send(&mut self, kind: report_request::Kind) -> anyhow::Result<bool> {
+        let req = ReportRequest {
+            job_id: self.job.clone(),
+            kind: Some(kind),
+        };
+        let mut client = self.client.clone();
+        let resp = self
+            .rt
+            .block_on(async move { client.report(req).await })
+            .map_err(|s| anyhow::anyhow!("the coordinator refused a report: {}", s.message()))?;
+        Ok(resp.into_inner().cancelled)
+    }
+
+    fn upload(&mut self, path: &Path, phase: &str, env_steps: u64) -> anyhow::Result<()> {
+        let bytes = std::fs::read(path)?;
+        let sha = coordinator::blobs::sha256_hex(&bytes);
+        let total = bytes.len() as u64;
+        let msgs: Vec<UploadCheckpointRequest> = bytes
+            .chunks(CHUNK)
+            .enumerate()
+            .map(|(i, data)| UploadCheckpointRequest {
+                job_id: self.job.clone(),
+                phase: phase.to_string(),
+                env_steps,
+                chunk: Some(FileChunk {
+                    total_size: total,
+                    sha256: sha.clone(),
+                    offset: (i * CHUNK) as u64,
+                    data: data.to_vec(),
+                    version: 0,
+                }),
+            })
+            .collect();
+        let mut client = self.client.clone();
+        self.rt
+            .block_on(async move { client.upload_checkpoint(tokio_stream::iter(msgs)).await })
+            .map_err(|s| anyhow::anyhow!("checkpoint upload refused: {}", s.message()))?;
+        Ok(())
+    }
+}
+
+/// A greedy test for the wire.
+pub fn evaluation(phase: &str, m: &Metrics) -> Evaluation {
+    Evaluation {
+        phase: phase.to_string(),
+        env_steps: m.step,
+        tasks: m
+            .eval
+            .iter()
+            .map(|r| TaskScore {
+                name: r.name.clone(),
+                formula: r.formula.clone(),
+                success: r.success,
+                steps: r.steps.unwrap_or(0) as u32,
+                optimal_steps: r.optimal_steps.unwrap_or(0) as u32,
+                discounted_return: r.discounted_return,
+                normalized: r.normalized,
+            })
+            .collect(),
+        mean_normalized: m.mean_normalized(),
+        success_rate: m.success_rate(),
+    }
+}
+
+/// Why the learner stopped early.
+#[derive(Debug)]
+struct Cancelled;
+
+impl std::fmt::Display for Cancelled {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("the job was cancelled")
+    }
+}
+
+impl std::error::Error for Cancelled {}
+
+/// The exit code of a learner whose job was cancelled.
+pub const EXIT_CANCELLED: u8 = 3;
+
+/// Turns a sampled batch into a ring with features, and the sampled rows.
+fn rebuild(setup: &Setup, b: &SampleBatch) -> anyhow::Result<(Ring, Vec<usize>)> {
+    let (mut snap, rows) = super::replay::from_batch(b).map_err(|e| anyhow::anyhow!(e))?;
+    let cells = setup.map.width() * setup.map.height();
+    if snap
+        .cell
+        .iter()
+        .chain(&snap.next_cell)
+        .any(|&c| c as usize >= cells)
+    {
+        anyhow::bail!("a sampled batch names a cell off the map");
+    }
+    snap.fill_obs(setup.world.obs_dim(), |c| setup.world.obs(c));
+    let ring = Ring::from_snapshot(&snap, |_| true).map_err(|e| anyhow::anyhow!(e))?;
+    Ok((ring, rows))
+}
+
+#[allow(clippy::too_many_arguments)]
+fn train_loop(
+    setup: &Setup,
+    cfg: &TrainConfig,
+    learner: &mut Learner,
+    batches: &mut tokio::sync::mpsc::Receiver<anyhow::Result<SampleBatch>>,
+    weights: &tokio::sync::watch::Sender<Option<Arc<Published>>>,
+    publish_every: u64,
+    reporter: &mut Reporter,
+    stats: &mut dyn FnMut() -> anyhow::Result<u64>,
+) -> anyhow::Result<Vec<Metrics>> {
+    let limiter = replay::shard::Limiter {
+        learning_starts: cfg.learning_starts,
+        train_every: cfg.train_every,
+        max_lead: 0,
+        total: cfg.steps,
+    };
+    let due = limiter.due(cfg.steps);
+    let tables = setup.tables();
+    let mut version = 0u64;
+    let publish = |learner: &Learner, version: &mut u64| -> anyhow::Result<()> {
+        *version += 1;
+        let bytes = learner.weights_bytes()?;
+        weights.send_replace(Some(Arc::new(Published {
+            version: *version,
+            updates: learner.updates(),
+            at_us: grpc::now_us(),
+            bytes,
+        })));
+        Ok(())
+    };
+    publish(learner, &mut version)?;
+    let mut metrics = vec![Metrics::before_any_step(setup, learner, cfg)?];
+    if reporter.send(report_request::Kind::Evaluation(evaluation(
+        "train",
+        &metrics[0],
+    )))? {
+        return Err(Cancelled.into());
+    }
+    // Greedy tests at every `eval_every` steps and at the end, once the
+    // updates due by then are made: where the in-process runner tests.
+    let (mut inserted, mut next_eval) = (0u64, cfg.eval_every.min(cfg.steps));
+    let (mut loss_sum, mut loss_n) = (0.0f64, 0u64);
+    let start = Instant::now();
+    let (mut clock, mut updates_at_clock, mut steps_at_clock) = (Instant::now(), 0u64, 0u64);
+    let mut last_report = Instant::now();
+    loop {
+        if learner.updates() >= due && inserted >= cfg.steps && next_eval == 0 {
+            break;
+        }
+        // When no batch is due (before learning starts, or after the last
+        // update), follow the shard's count.
+        let batch = match batches.try_recv() {
+            Ok(b) => Some(b?),
+            Err(tokio::sync::mpsc::error::TryRecvError::Empty) => {
+                if learner.updates() >= limiter.due(inserted.max(1)) {
+                    inserted = inserted.max(stats()?);
+                    if learner.updates() >= limiter.due(inserted) {
+                        std::thread::sleep(Duration::from_millis(5));
+                    }
+                    None
+                } else {
+                    match batches.blocking_recv() {
+                        Some(b) => Some(b?),
+                        None => anyhow::bail!("the replay shards closed their streams"),
+                    }
+                }
+            }
+            Err(_) => anyhow::bail!("the replay shards closed their streams"),
+        };
+        if let Some(batch) = batch {
+            inserted = inserted.max(batch.inserted);
+            let (ring, rows) = rebuild(setup, &batch)?;
+            let b = learner.batch_on(&ring, &rows, &tables);
+            loss_sum += learner.step(&b)? as f64;
+            loss_n += 1;
+            if learner.updates() % publish_every.max(1) == 0 {
+                publish(learner, &mut version)?;
+            }
+        }
+        if next_eval > 0 && inserted >= next_eval && learner.updates() >= limiter.due(next_eval) {
+            let step = next_eval;
+            next_eval = if step >= cfg.steps {
+                0
+            } else {
+                (step + cfg.eval_every).min(cfg.steps)
+            };
+            let secs = clock.elapsed().as_secs_f64().max(1e-9);
+            let m = Metrics {
+                step,
+                epsilon: cfg.epsilon(step),
+                loss: if loss_n > 0 {
+                    loss_sum / loss_n as f64
+                } else {
+                    f64::NAN
+                },
+                updates: learner.updates(),
+                updates_per_sec: (learner.updates() - updates_at_clock) as f64 / secs,
+                eval: evaluate(setup, learner, cfg.eval_max_steps)?,
+            };
+            (loss_sum, loss_n) = (0.0, 0);
+            let progress = Progress {
+                phase: "train".into(),
+                env_steps: inserted,
+                total_steps: cfg.steps,
+                updates: learner.updates(),
+                mean_normalized: m.mean_normalized(),
+                success_rate: m.success_rate(),
+                env_steps_per_sec: (inserted - steps_at_clock) as f64 / secs,
+                updates_per_sec: m.updates_per_sec,
+            };
+            clock = Instant::now();
+            (updates_at_clock, steps_at_clock) = (learner.updates(), inserted);
+            let cancelled = reporter
+                .send(report_request::Kind::Evaluation(evaluation("train", &m)))?
+                | reporter.send(report_request::Kind::Progress(progress))?;
+            metrics.push(m);
+            last_report = Instant::now();
+            if cancelled {
+                return Err(Cancelled.into());
+            }
+        } else if last_report.elapsed() > Duration::from_secs(1) {
+            last_report = Instant::now();
+            let secs = start.elapsed().as_secs_f64().max(1e-9);
+            let progress = Progress {
+                phase: "train".into(),
+                env_steps: inserted,
+                total_steps: cfg.steps,
+                updates: learner.updates(),
+                mean_normalized: metrics.last().map_or(0.0, |m| m.mean_normalized()),
+                success_rate: metrics.last().map_or(0.0, |m| m.success_rate()),
+                env_steps_per_sec: inserted as f64 / secs,
+                updates_per_sec: learner.updates() as f64 / secs,
+            };
+            if reporter.send(report_request::Kind::Progress(progress))? {
+                return Err(Cancelled.into());
+            }
+        }
+    }
+    Ok(metrics)
+}
+
+pub fn run(args: &Args) -> CliResult {
+    grpc::exit_with_parent();
+    let dir = JobDir::open(&args.job_dir);
+    let spec = dir.spec()?;
+    let (setup, cfg, adapt_cfg, props) = dir.train_setup()?;
+    let token = args.token.token()?;
+    let rt = tokio::runtime::Runtime::new().map_err(anyhow::Error::from)?;
+    let _entered = rt.enter();
+    let (wtx, wrx) = tokio::sync::watch::channel(None);
+    let listener = rt.block_on(grpc::bind(&args.listen))?;
+    let addr = listener.local_addr().map_err(anyhow::Error::from)?;
+    {
+        let token = token.clone();
+        let service = LearnerService { weights: wrx };
+        rt.spawn(async move {
+            let (reporter, health) = tonic_health::server::health_reporter();
+            reporter
+                .set_serving::<LearnerServer<LearnerService>>()
+                .await;
+            let reflection = match grpc::reflection() {
+                Ok(r) => r,
+                Err(e) => {
+                    eprintln!("error: {e:#}");
+                    return;
+                }
+            };
+            let served = tonic::transport::Server::builder()
+                .layer(tonic::service::InterceptorLayer::new(grpc::check(token)))
+                .add_service(health)
+                .add_service(reflection)
+                .add_service(LearnerServer::new(service))
+                .serve_with_incoming(tokio_stream::wrappers::TcpListenerStream::new(listener))
+                .await;
+            if let Err(e) = served {
+                eprintln!("error: learner server: {e}");
+            }
+        });
+    }
+    grpc::announce(args.ready_file.as_deref(), addr)?;
+    let coordinator = grpc::authed(grpc::channel(&args.server)?, token.as_deref())?;
+    let mut reporter = Reporter {
+        rt: rt.handle().clone(),
+        client: CoordinatorClient::new(coordinator),
+        job: args.job.clone(),
+    };
+    // Every shard streams batches into one queue.
+    let shards: Vec<ReplayClient<Authed>> = args
+        .replay
+        .split(',')
+        .filter(|a| !a.trim().is_empty())
+        .map(|a| {
+            Ok(
+                ReplayClient::new(grpc::authed(grpc::channel(a.trim())?, token.as_deref())?)
+                    .max_decoding_message_size(grpc::MAX_MESSAGE),
+            )
+        })
+        .collect::<Result<_, CliError>>()?;
+    if shards.is_empty() {
+        return Err(CliError::Input("--replay names no shard".into()));
+    }
+    let (btx, mut brx) = tokio::sync::mpsc::channel(4);
+    for (i, shard) in shards.iter().enumerate() {
+        let (mut shard, btx) = (shard.clone(), btx.clone());
+        let req = SampleRequest {
+            batch_size: cfg.learner.batch_size as u32,
+            history: cfg.learner.model.context_len as u32,
+            seed: cfg.seed ^ (i as u64 + 1).wrapping_mul(0x9E37_79B9),
+            newest: 0,
+        };
+        rt.spawn(async move {
+            let mut stream = match shard.sample(req).await {
+                Ok(s) => s.into_inner(),
+                Err(s) => {
+                    let _ = btx
+                        .send(Err(anyhow::anyhow!("replay shard: {}", s.message())))
+                        .await;
+                    return;
+                }
+            };
+            while let Some(b) = stream.next().await {
+                let b = b.map_err(|s| anyhow::anyhow!("replay shard: {}", s.message()));
+                if btx.send(b).await.is_err() {
+                    return;
+                }
+            }
+        });
+    }
+    drop(btx);
+    let handle = rt.handle().clone();
+    let mut stats = || -> anyhow::Result<u64> {
+        let mut total = 0;
+        for shard in &shards {
+            let mut shard = shard.clone();
+            let s = handle
+                .block_on(async move { shard.stats(ReplayStatsRequest {}).await })
+                .map_err(|s| anyhow::anyhow!("replay shard: {}", s.message()))?;
+            total += s.into_inner().inserted;
+        }
+        Ok(total)
+    };
+    let mut learner =
+        Learner::new(setup.dims(), cfg.learner.clone(), cfg.seed).map_err(anyhow::Error::from)?;
+    let out = dir.dir.join("out");
+    std::fs::create_dir_all(&out).map_err(anyhow::Error::from)?;
+    let result = (|| -> anyhow::Result<()> {
+        let metrics = train_loop(
+            &setup,
+            &cfg,
+            &mut learner,
+            &mut brx,
+            &wtx,
+            args.publish_every,
+            &mut reporter,
+            &mut stats,
+        )?;
+        // The D_meta sample: the newest transitions of the first shard.
+        let mut shard = shards[0].clone();
+        let newest = cfg.checkpoint_replay as u32;
+        let batch = rt
+            .block_on(async move {
+                let mut s = shard
+                    .sample(SampleRequest {
+                        newest,
+                        ..SampleRequest::default()
+                    })
+                    .await?
+                    .into_inner();
+                s.message().await
+            })
+            .map_err(|s| anyhow::anyhow!("replay shard: {}", s.message()))?
+            .ok_or_else(|| anyhow::anyhow!("the replay shard sent no sample"))?;
+        let (mut snap, _) = super::replay::from_batch(&batch).map_err(|e| anyhow::anyhow!(e))?;
+        snap.fill_obs(setup.world.obs_dim(), |c| setup.world.obs(c));
+        let trained = Trained {
+            learner,
+            metrics,
+            replay: snap,
+        };
+        let ck = out.join("train.safetensors");
+        save_checkpoint(&ck, &setup, &cfg, &props, cfg.steps, &trained)?;
+        mqmt::train::write_metrics(
+            &out.join("train-metrics.csv"),
+            &task_names(&setup),
+            &trained.metrics,
+        )?;
+        reporter.upload(&ck, "train", cfg.steps)?;
+        // Training is over: the actors' weight streams end.
+        drop(wtx);
+        if spec.adapt_map_text.is_empty() {
+            return Ok(());
+        }
+        adapt_phase(&dir, &ck, &out, &adapt_cfg, cfg.steps, &mut reporter)
+    })();
+    match result {
+        Ok(()) => Ok(()),
+        Err(e) if e.is::<Cancelled>() => {
+            eprintln!("learner: {e}");
+            std::process::exit(EXIT_CANCELLED as i32);
+        }
+        Err(e) => Err(CliError::Other(e)),
+    }
+}
+
+fn task_names(setup: &Setup) -> Vec<String> {
+    setup.tasks.tasks.iter().map(|t| t.name.clone()).collect()
+}
+
+/// Adapts the trained checkpoint to the job's new tasks and map (in this
+/// process: adaptation gathers little data), reporting as it goes.
+fn adapt_phase(
+    dir: &JobDir,
+    trained: &Path,
+    out: &Path,
+    cfg: &mqmt::adapt::AdaptConfig,
+    trained_steps: u64,
+    reporter: &mut Reporter,
+) -> anyhow::Result<()> {
+    let (setup, ck) = super::eval::setup_for_checkpoint(
+        &trained.display().to_string(),
+        &dir.file("adapt.map"),
+        &dir.file("adapt.ltl"),
+    )
+    .map_err(|e| anyhow::anyhow!("{e}"))?;
+    let run_cfg = cfg.run_config(&ck.config);
+    let props = ck.props.clone();
+    let mut failure: Option<anyhow::Error> = None;
+    let mut cancelled = false;
+    let start = Instant::now();
+    let adapted = adapt(&setup, ck, cfg, |m| {
+        if failure.is_some() || cancelled {
+            return;
+        }
+        let secs = start.elapsed().as_secs_f64().max(1e-9);
+        let progress = Progress {
+            phase: "adapt".into(),
+            env_steps: m.step,
+            total_steps: cfg.steps,
+            updates: m.updates,
+            mean_normalized: m.mean_normalized(),
+            success_rate: m.success_rate(),
+            env_steps_per_sec: m.step as f64 / secs,
+            updates_per_sec: m.updates as f64 / secs,
+        };
+        let sent = reporter
+            .send(report_request::Kind::Evaluation(evaluation("adapt", m)))
+            .and_then(|c| Ok(c | reporter.send(report_request::Kind::Progress(progress))?));
+        match sent {
+            Ok(c) => cancelled = c,
+            Err(e) => failure = Some(e),
+        }
+    })?;
+    if let Some(e) = failure {
+        return Err(e);
+    }
+    if cancelled {
+        return Err(Cancelled.into());
+    }
+    let ck_path: PathBuf = out.join("adapt.safetensors");
+    save_checkpoint(
+        &ck_path,
+        &setup,
+        &run_cfg,
+        &props,
+        trained_steps + cfg.steps,
+        &adapted.run,
+    )?;
+    mqmt::train::write_metrics(
+        &out.join("adapt-metrics.csv"),
+        &task_names(&setup),
+        &adapted.run.metrics,
+    )?;
+    reporter.upload(&ck_path, "adapt", cfg.steps)
+}

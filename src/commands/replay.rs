@@ -1,0 +1,291 @@
+//! `mqmt replay`: a host's replay shard. It drains its actors' batches from
+//! iceoryx2 shared memory into the replay ring, and serves sampled batches
+//! (cells and episode links; the learner rebuilds the features) over gRPC,
+//! at the in-process runner's ratio of updates to environment steps.
+
+use std::sync::{Arc, Condvar, Mutex};
+use std::time::Duration;
+
+use mqmt_proto::v1::replay_server::{Replay, ReplayServer};
+use mqmt_proto::v1::{ReplayStats, ReplayStatsRequest, SampleBatch, SampleRequest};
+use replay::Snapshot;
+use replay::shard::{Limiter, Shard, sampler};
+use replay::shm::{Channel, Receiver};
+use tokio_stream::wrappers::ReceiverStream;
+use tonic::{Request, Response, Status};
+
+use super::grpc;
+use super::job::JobDir;
+use super::{CliError, CliResult};
+
+#[derive(clap::Args)]
+pub struct Args {
+    /// The job's directory (written by the worker).
+    #[arg(long)]
+    job_dir: String,
+    /// The iceoryx2 prefix of this host's deployment.
+    #[arg(long, default_value = "mqmt_")]
+    prefix: String,
+    /// The iceoryx2 service the actors publish to.
+    #[arg(long)]
+    service: String,
+    /// Where to serve `Sample` (port 0: a free one).
+    #[arg(long, default_value = "127.0.0.1:0")]
+    listen: String,
+    /// Write the bound address here once listening.
+    #[arg(long)]
+    ready_file: Option<String>,
+    /// Batches the learner may fall behind before the actors wait.
+    #[arg(long, default_value_t = 32)]
+    max_lead: u64,
+    #[command(flatten)]
+    token: grpc::TokenArgs,
+}
+
+/// The shard and the signal that it changed.
+struct Shared {
+    shard: Mutex<Shard>,
+    changed: Condvar,
+}
+
+impl Shared {
+    fn lock(&self) -> std::sync::MutexGuard<'_, Shard> {
+        self.shard.lock().unwrap_or_else(|p| p.into_inner())
+    }
+}
+
+/// A snapshot (cells, links) as the wire's columns.
+pub fn to_batch(snap: &Snapshot, sampled: Vec<usize>, inserted: u64) -> SampleBatch {
+    SampleBatch {
+        cell: snap.cell.clone(),
+        next_cell: snap.next_cell.clone(),
+        action: snap.action.iter().map(|&a| a as u32).collect(),
+        next_label: snap.next_label.iter().map(|&l| l as u32).collect(),
+        reward: snap.reward.clone(),
+        subtask: snap.subtask.clone(),
+        root: snap.root.clone(),
+        terminal: snap.terminal.clone(),
+        prev: snap.prev.clone(),
+        sampled: sampled.into_iter().map(|r| r as u32).collect(),
+        inserted,
+    }
+}
+
+/// The wire's columns as a snapshot (without features), checked.
+pub fn from_batch(b: &SampleBatch) -> Result<(Snapshot, Vec<usize>), String> {
+    let n = b.cell.len();
+    let lens = [
+        b.next_cell.len(),
+        b.action.len(),
+        b.next_label.len(),
+        b.reward.len(),
+        b.subtask.len(),
+        b.root.len(),
+        b.terminal.len(),
+        b.prev.len(),
+    ];
+    if lens.iter().any(|&l| l != n)
+        || b.sampled.iter().any(|&r| r as usize >= n)
+        || b.action.iter().any(|&a| a > u8::MAX as u32)
+        || b.next_label.iter().any(|&l| l > u16::MAX as u32)
+    {
+        return Err("a sampled batch whose columns disagree".into());
+    }
+    let snap = Snapshot {
+        obs_dim: 0,
+        action: b.action.iter().map(|&a| a as u8).collect(),
+        next_label: b.next_label.iter().map(|&l| l as u16).collect(),
+        reward: b.reward.clone(),
+        subtask: b.subtask.clone(),
+        root: b.root.clone(),
+        terminal: b.terminal.clone(),
+        prev: b.prev.clone(),
+        cell: b.cell.clone(),
+        next_cell: b.next_cell.clone(),
+        ..Snapshot::default()
+    };
+    Ok((snap, b.sampled.iter().map(|&r| r as usize).collect()))
+}
+
+struct ReplayService {
+    shared: Arc<Shared>,
+    batch_size: usize,
+    history: usize,
+}
+
+type BatchStream = ReceiverStream<Result<SampleBatch, Status>>;
+
+#[tonic::async_trait]
+impl Replay for ReplayService {
+    type SampleStream = BatchStream;
+
+    async fn sample(
+        &self,
+        request: Request<SampleRequest>,
+    ) -> Result<Response<Self::SampleStream>, Status> {
+        let req = request.into_inner();
+        let (tx, rx) = tokio::sync::mpsc::channel(2);
+        let shared = self.shared.clone();
+        if req.newest > 0 {
+            let batch = {
+                let shard = shared.lock();
+                let snap = shard.newest(req.newest as usize);
+                let rows = (0..snap.len()).collect();
+                to_batch(&snap, rows, shard.stats().inserted)
+            };
+            let _ = tx.send(Ok(batch)).await;
+            return Ok(Response::new(ReceiverStream::new(rx)));
+        }
+        let n = match req.batch_size {
+            0 => self.batch_size,
+            b if b as usize > 65_536 => {
+                return Err(Status::invalid_argument("batch_size is over 65,536"));
+            }
+            b => b as usize,
+        };
+        let history = if req.history == 0 {
+            self.history
+        } else {
+            (req.history as usize).min(1024)
+        };
+        let mut rng = sampler(req.seed);
+        std::thread::spawn(move || {
+            loop {
+                let batch = {
+                    let mut shard = shared.lock();
+                    loop {
+                        if tx.is_closed() {
+                            return;
+                        }
+                        let inserted = shard.stats().inserted;
+                        if let Some((snap, rows)) = shard.sample(&mut rng, n, history) {
+                            break to_batch(&snap, rows, inserted);
+                        }
+                        shard = shared
+                            .changed
+                            .wait_timeout(shard, Duration::from_millis(100))
+                            .unwrap_or_else(|p| p.into_inner())
+                            .0;
+                    }
+                };
+                // A batch was taken: inserts may go on.
+                shared.changed.notify_all();
+                if tx.blocking_send(Ok(batch)).is_err() {
+                    return;
+                }
+            }
+        });
+        Ok(Response::new(ReceiverStream::new(rx)))
+    }
+
+    async fn stats(
+        &self,
+        _request: Request<ReplayStatsRequest>,
+    ) -> Result<Response<ReplayStats>, Status> {
+        let shard = self.shared.lock();
+        let s = shard.stats();
+        Ok(Response::new(ReplayStats {
+            inserted: s.inserted,
+            stored: shard.ring().len() as u64,
+            sampled_batches: s.sampled,
+            dropped: s.dropped,
+            duplicates: s.duplicates,
+            lost: s.lost,
+            finished: shard.finished(),
+        }))
+    }
+}
+
+/// Drains the actors' batches into the shard while the limiter allows.
+fn ingest(channel: Channel, shared: Arc<Shared>) -> anyhow::Result<()> {
+    let rx = Receiver::new(&channel)?;
+    loop {
+        let mut shard = shared.lock();
+        if shard.full() {
+            // The run has its steps: take and drop the rest, so that no
+            // actor waits on a queue that will never drain.
+            rx.drain(|b| {
+                for t in b.transitions() {
+                    shard.insert(b.actor, &t);
+                }
+            })?;
+            drop(shard);
+            std::thread::sleep(Duration::from_millis(1));
+            continue;
+        }
+        if !shard.may_insert() {
+            // The learner is behind: let the actors' queue fill.
+            let _ = shared
+                .changed
+                .wait_timeout(shard, Duration::from_millis(50))
+                .unwrap_or_else(|p| p.into_inner());
+            continue;
+        }
+        let took = rx.take_one(|b| {
+            for t in b.transitions() {
+                shard.insert(b.actor, &t);
+            }
+        })?;
+        drop(shard);
+        if took {
+            shared.changed.notify_all();
+        } else {
+            std::thread::sleep(Duration::from_micros(200));
+        }
+    }
+}
+
+pub fn run(args: &Args) -> CliResult {
+    grpc::exit_with_parent();
+    let dir = JobDir::open(&args.job_dir);
+    let (_, cfg, _, _) = dir.train_setup()?;
+    let token = args.token.token()?;
+    let limiter = Limiter {
+        learning_starts: cfg.learning_starts,
+        train_every: cfg.train_every,
+        max_lead: args.max_lead.max(1),
+        total: cfg.steps,
+    };
+    let shared = Arc::new(Shared {
+        shard: Mutex::new(Shard::new(cfg.replay_capacity, limiter)),
+        changed: Condvar::new(),
+    });
+    let channel = Channel {
+        prefix: args.prefix.clone(),
+        service: args.service.clone(),
+    };
+    {
+        let shared = shared.clone();
+        std::thread::spawn(move || {
+            if let Err(e) = ingest(channel, shared) {
+                eprintln!("error: replay shard: {e:#}");
+                std::process::exit(1);
+            }
+        });
+    }
+    let service = ReplayService {
+        shared,
+        batch_size: cfg.learner.batch_size,
+        history: cfg.learner.model.context_len,
+    };
+    let rt = tokio::runtime::Runtime::new().map_err(anyhow::Error::from)?;
+    rt.block_on(async move {
+        let listener = grpc::bind(&args.listen).await?;
+        let addr = listener.local_addr().map_err(anyhow::Error::from)?;
+        grpc::announce(args.ready_file.as_deref(), addr)?;
+        let (reporter, health) = tonic_health::server::health_reporter();
+        reporter.set_serving::<ReplayServer<ReplayService>>().await;
+        tonic::transport::Server::builder()
+            .layer(tonic::service::InterceptorLayer::new(grpc::check(token)))
+            .add_service(health)
+            .add_service(grpc::reflection()?)
+            .add_service(
+                ReplayServer::new(service)
+                    .max_decoding_message_size(grpc::MAX_MESSAGE)
+                    .max_encoding_message_size(grpc::MAX_MESSAGE),
+            )
+            .serve_with_incoming(tokio_stream::wrappers::TcpListenerStream::new(listener))
+            .await
+            .map_err(|e| CliError::Other(anyhow::anyhow!("replay server: {e}")))
+    })
+}

@@ -1,0 +1,152 @@
+//! `mqmt serve`: the coordinator. Jobs live in `DATA/jobs.sqlite`,
+//! checkpoints in `DATA/checkpoints/`; in local mode it starts its workers
+//! itself (child processes of this binary) and restarts one that dies.
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Duration;
+
+use coordinator::blobs::Blobs;
+use coordinator::service::{Limits, Service};
+use coordinator::store::Store;
+use mqmt_proto::v1::coordinator_server::CoordinatorServer;
+
+use super::grpc;
+use super::{CliError, CliResult};
+
+#[derive(clap::Args, Clone)]
+pub struct Args {
+    /// Where to listen for users and workers.
+    #[arg(long, default_value = "127.0.0.1:50051")]
+    pub listen: String,
+    /// Where jobs and checkpoints are kept.
+    #[arg(long, default_value = "./mqmt-data")]
+    pub data: String,
+    /// Workers to start on this host (0: wait for remote ones).
+    #[arg(long, default_value_t = 1)]
+    pub local_workers: u32,
+    /// Actor processes per job when a job does not say.
+    #[arg(long, default_value_t = 2)]
+    pub actors: u32,
+    /// Write the bound address here once listening.
+    #[arg(long)]
+    pub ready_file: Option<String>,
+    /// The iceoryx2 prefix for local workers.
+    #[arg(long, default_value = "mqmt_")]
+    pub prefix: String,
+    #[command(flatten)]
+    pub token: grpc::TokenArgs,
+}
+
+/// Starts the coordinator on `listener`; returns when it stops (ctrl-c or
+/// `shutdown`).
+pub async fn serve(
+    args: &Args,
+    listener: tokio::net::TcpListener,
+    shutdown: impl std::future::Future<Output = ()> + Send + 'static,
+) -> CliResult {
+    let token = args.token.token()?;
+    let data = PathBuf::from(&args.data);
+    std::fs::create_dir_all(&data)
+        .map_err(|e| CliError::Input(format!("--data {}: cannot create: {e}", data.display())))?;
+    let store = Store::open(&data.join("jobs.sqlite"))
+        .map_err(|e| CliError::Other(anyhow::anyhow!("{e}")))?;
+    let requeued = store
+        .requeue_running()
+        .map_err(|e| CliError::Other(anyhow::anyhow!("{e}")))?;
+    if !requeued.is_empty() {
+        eprintln!(
+            "serve: {} job(s) were running when the coordinator stopped; queued again",
+            requeued.len()
+        );
+    }
+    let blobs = Blobs::open(&data.join("checkpoints"))
+        .map_err(|e| CliError::Other(anyhow::anyhow!("{e}")))?;
+    let service = Service::new(
+        Arc::new(store),
+        Arc::new(blobs),
+        Limits::default(),
+        Arc::new(super::job::validate),
+    );
+    let addr: SocketAddr = listener.local_addr().map_err(anyhow::Error::from)?;
+    let (reporter, health) = tonic_health::server::health_reporter();
+    reporter.set_serving::<CoordinatorServer<Service>>().await;
+    let url = format!("http://{addr}");
+    for i in 0..args.local_workers {
+        let args = args.clone();
+        let url = url.clone();
+        tokio::spawn(async move { supervise_worker(&args, &url, i).await });
+    }
+    grpc::announce(args.ready_file.as_deref(), addr)?;
+    eprintln!("serve: listening on {addr}, data in {}", data.display());
+    tonic::transport::Server::builder()
+        .layer(tonic::service::InterceptorLayer::new(grpc::check(token)))
+        .add_service(health)
+        .add_service(grpc::reflection()?)
+        .add_service(
+            CoordinatorServer::new(service)
+                .max_decoding_message_size(grpc::MAX_MESSAGE)
+                .max_encoding_message_size(grpc::MAX_MESSAGE),
+        )
+        .serve_with_incoming_shutdown(
+            tokio_stream::wrappers::TcpListenerStream::new(listener),
+            shutdown,
+        )
+        .await
+        .map_err(|e| CliError::Other(anyhow::anyhow!("coordinator: {e}")))
+}
+
+/// Keeps local worker `i` running.
+async fn supervise_worker(args: &Args, url: &str, i: u32) {
+    let exe = match std::env::current_exe() {
+        Ok(e) => e,
+        Err(e) => {
+            eprintln!("serve: cannot find this binary to start workers: {e}");
+            return;
+        }
+    };
+    let work = PathBuf::from(&args.data)
+        .join("work")
+        .join(format!("worker-{i}"));
+    let mut crashes = 0u32;
+    loop {
+        let mut cmd = tokio::process::Command::new(&exe);
+        cmd.args([
+            "worker",
+            "--server",
+            url,
+            "--work",
+            &work.display().to_string(),
+            "--host",
+            &format!("local-{i}"),
+            "--actors",
+            &args.actors.to_string(),
+            "--prefix",
+            &args.prefix,
+            "--exit-with-parent",
+        ])
+        .kill_on_drop(true);
+        if let Some(f) = &args.token.token_file {
+            cmd.args(["--token-file", f]);
+        }
+        let status = match cmd.spawn() {
+            Ok(mut child) => child.wait().await,
+            Err(e) => Err(e),
+        };
+        crashes += 1;
+        eprintln!("serve: local worker {i} stopped ({status:?}); restarting");
+        tokio::time::sleep(Duration::from_millis(500 * crashes.min(20) as u64)).await;
+    }
+}
+
+pub fn run(args: &Args) -> CliResult {
+    let rt = tokio::runtime::Runtime::new().map_err(anyhow::Error::from)?;
+    rt.block_on(async {
+        let listener = grpc::bind(&args.listen).await?;
+        serve(args, listener, async {
+            let _ = tokio::signal::ctrl_c().await;
+        })
+        .await
+    })
+}
