@@ -232,28 +232,27 @@ pub fn run(args: &Args) -> CliResult {
             args.apex_alpha,
         );
         let mut failed = None;
-        acting
-            .act(&setup, &cfg, &learner, &mut ring, eps, &mut |t| {
-                if failed.is_some() {
-                    return;
-                }
-                let sent = Sent {
-                    seq: 0,
-                    episode: t.episode,
-                    cell: t.cell,
-                    next_cell: t.next_cell,
-                    next_label: t.next_label,
-                    action: t.action,
-                    reward: t.reward,
-                    subtask: t.subtask,
-                    root: t.root,
-                    terminal: t.terminal,
-                    last: t.last,
-                };
-                if let Err(e) = sender.push(wire(&sent)) {
-                    failed = Some(e);
-                }
-            })?;
+        acting.act(&setup, &cfg, &learner, &mut ring, eps, &mut |t| {
+            if failed.is_some() {
+                return;
+            }
+            let sent = Sent {
+                seq: 0,
+                episode: t.episode,
+                cell: t.cell,
+                next_cell: t.next_cell,
+                next_label: t.next_label,
+                action: t.action,
+                reward: t.reward,
+                subtask: t.subtask,
+                root: t.root,
+                terminal: t.terminal,
+                last: t.last,
+            };
+            if let Err(e) = sender.push(wire(&sent)) {
+                failed = Some(e);
+            }
+        })?;
         if let Some(e) = failed {
             return Err(CliError::Other(e.into()));
         }

@@ -1,0 +1,136 @@
+//! The actor → shard transport across real processes and real iceoryx2
+//! shared memory: two actor processes publish numbered transitions, and the
+//! shard receives every one exactly once, in order per actor, though its
+//! queue is far smaller than what is sent and it drains slowly at first
+//! (so the actors block and resume).
+//!
+//! The actors are this test binary run again as children (the
+//! `publisher_child` test, which does nothing unless its environment says
+//! so).
+
+use std::process::Command;
+use std::time::{Duration, Instant};
+
+use replay::shard::{Limiter, Sent, Shard};
+use replay::shm::{Backpressure, Channel, Receiver, Sender, remove_shm, wire};
+
+const N: u64 = 20_000;
+
+fn sent(i: u64, actor: u32) -> Sent {
+    Sent {
+        seq: 0,
+        episode: i / 9,
+        cell: i as u32,
+        next_cell: actor,
+        next_label: (i % 3) as u16,
+        action: (i % 4) as u8,
+        reward: i as f32,
+        subtask: 0,
+        root: 0,
+        terminal: false,
+        last: i % 9 == 8,
+    }
+}
+
+#[test]
+fn publisher_child() {
+    let (Ok(prefix), Ok(actor)) = (
+        std::env::var("MQMT_TEST_PREFIX"),
+        std::env::var("MQMT_TEST_ACTOR"),
+    ) else {
+        return;
+    };
+    let actor: u32 = actor.parse().unwrap();
+    let channel = Channel {
+        prefix,
+        service: "test/processes".into(),
+    };
+    let mut tx = Sender::new(
+        &channel,
+        actor,
+        Backpressure::Block,
+        Duration::from_secs(30),
+    )
+    .unwrap();
+    for i in 0..N {
+        tx.push(wire(&sent(i, actor))).unwrap();
+    }
+    tx.flush().unwrap();
+}
+
+#[test]
+fn two_actor_processes_arrive_exactly_once_in_order() {
+    let prefix = format!("mqmtit{}_", std::process::id());
+    let channel = Channel {
+        prefix: prefix.clone(),
+        service: "test/processes".into(),
+    };
+    let rx = Receiver::new(&channel).unwrap();
+    let exe = std::env::current_exe().unwrap();
+    let mut children: Vec<_> = (0..2)
+        .map(|actor| {
+            Command::new(&exe)
+                .args([
+                    "--exact",
+                    "publisher_child",
+                    "--nocapture",
+                    "--test-threads",
+                    "1",
+                ])
+                .env("MQMT_TEST_PREFIX", &prefix)
+                .env("MQMT_TEST_ACTOR", actor.to_string())
+                .spawn()
+                .unwrap()
+        })
+        .collect();
+    let mut shard = Shard::new(
+        (2 * N) as usize,
+        Limiter {
+            learning_starts: 1,
+            train_every: 1,
+            max_lead: u64::MAX / 4,
+            total: 2 * N,
+        },
+    );
+    let mut next = [0u64; 2];
+    let start = Instant::now();
+    while next.iter().any(|&n| n < N) {
+        assert!(
+            start.elapsed() < Duration::from_secs(120),
+            "stalled at {next:?}"
+        );
+        let got = rx
+            .drain(|b| {
+                for t in b.transitions() {
+                    let a = b.actor as usize;
+                    // In order, and each exactly once.
+                    assert_eq!(t.seq, next[a], "actor {a}");
+                    assert_eq!(
+                        t,
+                        Sent {
+                            seq: next[a],
+                            ..sent(next[a], b.actor)
+                        }
+                    );
+                    next[a] += 1;
+                    assert!(shard.insert(b.actor, &t));
+                }
+            })
+            .unwrap();
+        if start.elapsed() < Duration::from_millis(500) {
+            // A slow shard at first: the actors must wait, not drop.
+            std::thread::sleep(Duration::from_millis(20));
+        } else if got == 0 {
+            std::thread::sleep(Duration::from_millis(1));
+        }
+    }
+    for c in &mut children {
+        assert!(c.wait().unwrap().success());
+    }
+    let s = shard.stats();
+    assert_eq!((s.inserted, s.duplicates, s.lost), (2 * N, 0, 0));
+    // Nothing more arrives.
+    assert_eq!(rx.drain(|_| {}).unwrap(), 0);
+    drop(rx);
+    remove_shm(&prefix);
+}

@@ -1,0 +1,661 @@
+//! The distributed service with real processes, real iceoryx2 shared
+//! memory, real gRPC and the real SQLite file: `mqmt serve` with local
+//! workers on a free port, a job submitted, watched to success, its
+//! checkpoint downloaded and evaluated; the token refused or missing on
+//! every RPC; a Python client generated from `proto/` against the server.
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Output, Stdio};
+use std::time::{Duration, Instant};
+
+use mqmt_proto::v1::coordinator_client::CoordinatorClient;
+use mqmt_proto::v1::learner_client::LearnerClient;
+use mqmt_proto::v1::replay_client::ReplayClient;
+use mqmt_proto::v1::*;
+use tonic::transport::Channel;
+
+const BIN: &str = env!("CARGO_BIN_EXE_mqmt");
+const ROOT: &str = env!("CARGO_MANIFEST_DIR");
+
+fn temp_dir(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("mqmt-svc-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+/// A process killed (with its children, which exit with it) on drop.
+struct Proc(Child);
+
+impl Drop for Proc {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+fn wait_file(path: &Path, child: &mut Child) -> String {
+    let start = Instant::now();
+    loop {
+        if let Ok(t) = std::fs::read_to_string(path) {
+            return t.trim().to_string();
+        }
+        assert!(
+            child.try_wait().unwrap().is_none(),
+            "the process exited before listening"
+        );
+        assert!(start.elapsed() < Duration::from_secs(60), "not listening");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+/// `mqmt serve` on a free port.
+struct Serve {
+    proc: Proc,
+    url: String,
+    prefix: String,
+}
+
+impl Serve {
+    fn start(dir: &Path, workers: u32, token_file: Option<&Path>) -> Serve {
+        let prefix = format!(
+            "mqmtsv{}{}_",
+            std::process::id(),
+            dir.file_name().unwrap().to_string_lossy().len()
+        );
+        let ready = dir.join("addr");
+        let mut cmd = Command::new(BIN);
+        cmd.args(["serve", "--listen", "127.0.0.1:0", "--actors", "2"])
+            .arg("--data")
+            .arg(dir.join("data"))
+            .arg("--ready-file")
+            .arg(&ready)
+            .args(["--local-workers", &workers.to_string(), "--prefix", &prefix])
+            .env_remove("MQMT_TOKEN")
+            .stdout(Stdio::null())
+            .stderr(Stdio::null());
+        if let Some(f) = token_file {
+            cmd.arg("--token-file").arg(f);
+        }
+        let mut child = cmd.spawn().unwrap();
+        let addr = wait_file(&ready, &mut child);
+        Serve {
+            proc: Proc(child),
+            url: format!("http://{addr}"),
+            prefix,
+        }
+    }
+}
+
+impl Drop for Serve {
+    fn drop(&mut self) {
+        let _ = self.proc.0.kill();
+        let _ = self.proc.0.wait();
+        // Its workers and their children exit with it.
+        std::thread::sleep(Duration::from_millis(1200));
+        replay::shm::remove_shm(&self.prefix);
+    }
+}
+
+fn mqmt(args: &[&str], token_file: Option<&Path>) -> Output {
+    let mut cmd = Command::new(BIN);
+    cmd.args(args).env_remove("MQMT_TOKEN");
+    if let Some(f) = token_file {
+        cmd.arg("--token-file").arg(f);
+    }
+    cmd.output().unwrap()
+}
+
+fn text(o: &Output) -> String {
+    format!(
+        "{}{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    )
+}
+
+const SETTINGS: &str = "learning_starts = 200\neval_every = 500\n\n[adapt]\neval_every = 50\n";
+
+#[test]
+fn a_job_runs_end_to_end_and_its_checkpoint_evaluates() {
+    let dir = temp_dir("e2e");
+    let token = dir.join("token");
+    std::fs::write(&token, "s3cret-for-the-e2e\n").unwrap();
+    let serve = Serve::start(&dir, 1, Some(&token));
+    let config = dir.join("job.toml");
+    std::fs::write(&config, SETTINGS).unwrap();
+    let map = format!("{ROOT}/maps/home-21.map");
+    let tasks = format!("{ROOT}/tasks/home-sequential-train.ltl");
+    let adapt_map = format!("{ROOT}/maps/home-25.map");
+    let adapt_tasks = format!("{ROOT}/tasks/home-sequential-unseen.ltl");
+    let out = mqmt(
+        &[
+            "submit",
+            "--server",
+            &serve.url,
+            "--map",
+            &map,
+            "--tasks",
+            &tasks,
+            "--steps",
+            "1000",
+            "--adapt-map",
+            &adapt_map,
+            "--adapt-tasks",
+            &adapt_tasks,
+            "--adapt-steps",
+            "100",
+            "--config",
+            config.to_str().unwrap(),
+            "--name",
+            "e2e",
+        ],
+        Some(&token),
+    );
+    assert!(out.status.success(), "{}", text(&out));
+    let stdout = String::from_utf8(out.stdout).unwrap();
+    let job = stdout.lines().last().unwrap().to_string();
+    assert!(job.starts_with("j-"), "{stdout}");
+    let out = mqmt(&["watch", "--server", &serve.url, &job], Some(&token));
+    let shown = text(&out);
+    assert!(out.status.success(), "{shown}");
+    assert!(shown.contains("succeeded"), "{shown}");
+    assert!(shown.contains("train (1000 steps)"), "{shown}");
+    assert!(shown.contains("adapt (100 steps)"), "{shown}");
+    // Version 1 is the trained model, version 2 the adapted one.
+    let ck = dir.join("train.safetensors");
+    let out = mqmt(
+        &[
+            "download",
+            "--server",
+            &serve.url,
+            &job,
+            "--version",
+            "1",
+            "--out",
+            ck.to_str().unwrap(),
+        ],
+        Some(&token),
+    );
+    assert!(out.status.success(), "{}", text(&out));
+    let out = mqmt(
+        &[
+            "eval",
+            "--checkpoint",
+            ck.to_str().unwrap(),
+            "--map",
+            &map,
+            "--tasks",
+            &tasks,
+            "--json",
+        ],
+        None,
+    );
+    assert!(out.status.success(), "{}", text(&out));
+    let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(report["tasks"].as_array().unwrap().len(), 12);
+    let mean = report["mean_normalized"].as_f64().unwrap();
+    assert!((0.0..=1.0).contains(&mean), "{mean}");
+    let adapted = dir.join("adapt.safetensors");
+    let out = mqmt(
+        &[
+            "download",
+            "--server",
+            &serve.url,
+            &job,
+            "--out",
+            adapted.to_str().unwrap(),
+        ],
+        Some(&token),
+    );
+    assert!(out.status.success(), "{}", text(&out));
+    let out = mqmt(
+        &[
+            "eval",
+            "--checkpoint",
+            adapted.to_str().unwrap(),
+            "--map",
+            &adapt_map,
+            "--tasks",
+            &adapt_tasks,
+            "--json",
+        ],
+        None,
+    );
+    assert!(out.status.success(), "{}", text(&out));
+    // The job and its two checkpoints are in the listing, as JSON.
+    let out = mqmt(&["jobs", "--server", &serve.url, "--json"], Some(&token));
+    let jobs: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(jobs[0]["id"], job.as_str());
+    assert_eq!(jobs[0]["state"], "succeeded");
+    assert_eq!(jobs[0]["checkpoints"].as_array().unwrap().len(), 2);
+    // A bad submission: exit 2, naming the file and position.
+    let bad = dir.join("bad.ltl");
+    std::fs::write(&bad, "ok: F Kitchen\nbroken: F (Kitchen &\n").unwrap();
+    let out = mqmt(
+        &[
+            "submit",
+            "--server",
+            &serve.url,
+            "--map",
+            &map,
+            "--tasks",
+            bad.to_str().unwrap(),
+        ],
+        Some(&token),
+    );
+    assert_eq!(out.status.code(), Some(2), "{}", text(&out));
+    assert!(text(&out).contains("bad.ltl:2:"), "{}", text(&out));
+}
+
+fn runtime() -> tokio::runtime::Runtime {
+    tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap()
+}
+
+/// Calls every coordinator RPC on `ch`; returns each one's status code
+/// (`Ok` as `Code::Ok`).
+async fn coordinator_codes(ch: Channel, token: Option<&str>) -> Vec<(&'static str, tonic::Code)> {
+    let value: Option<tonic::metadata::MetadataValue<_>> =
+        token.map(|t| format!("Bearer {t}").parse().unwrap());
+    let mut c = CoordinatorClient::with_interceptor(ch, move |mut r: tonic::Request<()>| {
+        if let Some(v) = &value {
+            r.metadata_mut().insert("authorization", v.clone());
+        }
+        Ok(r)
+    });
+    let code = |r: Result<tonic::Code, tonic::Status>| match r {
+        Ok(c) => c,
+        Err(s) => s.code(),
+    };
+    let id = "j-0000000000000000".to_string();
+    let mut out = Vec::new();
+    out.push((
+        "SubmitJob",
+        code(
+            c.submit_job(SubmitJobRequest { spec: None })
+                .await
+                .map(|_| tonic::Code::Ok),
+        ),
+    ));
+    out.push((
+        "GetJob",
+        code(
+            c.get_job(GetJobRequest { job_id: id.clone() })
+                .await
+                .map(|_| tonic::Code::Ok),
+        ),
+    ));
+    out.push((
+        "ListJobs",
+        code(
+            c.list_jobs(ListJobsRequest { limit: 1 })
+                .await
+                .map(|_| tonic::Code::Ok),
+        ),
+    ));
+    out.push((
+        "WatchJob",
+        code(
+            c.watch_job(WatchJobRequest {
+                job_id: id.clone(),
+                after_seq: 0,
+            })
+            .await
+            .map(|_| tonic::Code::Ok),
+        ),
+    ));
+    out.push((
+        "CancelJob",
+        code(
+            c.cancel_job(CancelJobRequest { job_id: id.clone() })
+                .await
+                .map(|_| tonic::Code::Ok),
+        ),
+    ));
+    out.push((
+        "DownloadCheckpoint",
+        code(
+            c.download_checkpoint(DownloadCheckpointRequest {
+                job_id: id.clone(),
+                version: 0,
+            })
+            .await
+            .map(|_| tonic::Code::Ok),
+        ),
+    ));
+    out.push((
+        "RegisterWorker",
+        code(
+            c.register_worker(RegisterWorkerRequest {
+                host: "t".into(),
+                actor_slots: 1,
+            })
+            .await
+            .map(|_| tonic::Code::Ok),
+        ),
+    ));
+    out.push((
+        "Heartbeat",
+        code(
+            c.heartbeat(HeartbeatRequest {
+                worker_id: "w-x".into(),
+            })
+            .await
+            .map(|_| tonic::Code::Ok),
+        ),
+    ));
+    out.push((
+        "Assignments",
+        code(
+            c.assignments(AssignmentsRequest {
+                worker_id: "w-x".into(),
+            })
+            .await
+            .map(|_| tonic::Code::Ok),
+        ),
+    ));
+    out.push((
+        "Report",
+        code(
+            c.report(ReportRequest {
+                job_id: id.clone(),
+                kind: None,
+            })
+            .await
+            .map(|_| tonic::Code::Ok),
+        ),
+    ));
+    out.push((
+        "UploadCheckpoint",
+        code(
+            c.upload_checkpoint(tokio_stream::iter(Vec::<UploadCheckpointRequest>::new()))
+                .await
+                .map(|_| tonic::Code::Ok),
+        ),
+    ));
+    out
+}
+
+/// Health and reflection, on any of the servers.
+async fn stock_codes(ch: Channel, token: Option<&str>) -> Vec<(&'static str, tonic::Code)> {
+    let value: Option<tonic::metadata::MetadataValue<_>> =
+        token.map(|t| format!("Bearer {t}").parse().unwrap());
+    let attach = move |mut r: tonic::Request<()>| {
+        if let Some(v) = &value {
+            r.metadata_mut().insert("authorization", v.clone());
+        }
+        Ok(r)
+    };
+    let mut health =
+        tonic_health::pb::health_client::HealthClient::with_interceptor(ch.clone(), attach.clone());
+    let h = health
+        .check(tonic_health::pb::HealthCheckRequest {
+            service: String::new(),
+        })
+        .await;
+    use tonic_reflection::pb::v1::server_reflection_client::ServerReflectionClient;
+    use tonic_reflection::pb::v1::{ServerReflectionRequest, server_reflection_request};
+    let mut refl = ServerReflectionClient::with_interceptor(ch, attach);
+    let req = ServerReflectionRequest {
+        host: String::new(),
+        message_request: Some(server_reflection_request::MessageRequest::ListServices(
+            String::new(),
+        )),
+    };
+    let r = match refl
+        .server_reflection_info(tokio_stream::iter(vec![req]))
+        .await
+    {
+        Ok(mut s) => match s.get_mut().message().await {
+            Ok(_) => tonic::Code::Ok,
+            Err(e) => e.code(),
+        },
+        Err(e) => e.code(),
+    };
+    vec![
+        (
+            "Health.Check",
+            h.map_or_else(|e| e.code(), |_| tonic::Code::Ok),
+        ),
+        ("ServerReflectionInfo", r),
+    ]
+}
+
+async fn replay_codes(ch: Channel, token: Option<&str>) -> Vec<(&'static str, tonic::Code)> {
+    let value: Option<tonic::metadata::MetadataValue<_>> =
+        token.map(|t| format!("Bearer {t}").parse().unwrap());
+    let mut c = ReplayClient::with_interceptor(ch, move |mut r: tonic::Request<()>| {
+        if let Some(v) = &value {
+            r.metadata_mut().insert("authorization", v.clone());
+        }
+        Ok(r)
+    });
+    let s = c.stats(ReplayStatsRequest {}).await;
+    let n = c
+        .sample(SampleRequest {
+            newest: 1,
+            ..SampleRequest::default()
+        })
+        .await;
+    vec![
+        (
+            "Replay.Stats",
+            s.map_or_else(|e| e.code(), |_| tonic::Code::Ok),
+        ),
+        (
+            "Replay.Sample",
+            n.map_or_else(|e| e.code(), |_| tonic::Code::Ok),
+        ),
+    ]
+}
+
+async fn learner_codes(ch: Channel, token: Option<&str>) -> Vec<(&'static str, tonic::Code)> {
+    let value: Option<tonic::metadata::MetadataValue<_>> =
+        token.map(|t| format!("Bearer {t}").parse().unwrap());
+    let mut c = LearnerClient::with_interceptor(ch, move |mut r: tonic::Request<()>| {
+        if let Some(v) = &value {
+            r.metadata_mut().insert("authorization", v.clone());
+        }
+        Ok(r)
+    });
+    let w = match c
+        .watch_weights(WatchWeightsRequest { after_version: 0 })
+        .await
+    {
+        // With the token, the first version of the weights arrives.
+        Ok(mut s) => match s.get_mut().message().await {
+            Ok(Some(chunk)) if chunk.version >= 1 && !chunk.data.is_empty() => tonic::Code::Ok,
+            Ok(_) => tonic::Code::DataLoss,
+            Err(e) => e.code(),
+        },
+        Err(e) => e.code(),
+    };
+    vec![("Learner.WatchWeights", w)]
+}
+
+fn all_refused(codes: &[(&str, tonic::Code)], how: &str) {
+    for (rpc, code) in codes {
+        assert_eq!(*code, tonic::Code::Unauthenticated, "{rpc} {how}");
+    }
+}
+
+fn none_refused(codes: &[(&str, tonic::Code)]) {
+    for (rpc, code) in codes {
+        assert_ne!(*code, tonic::Code::Unauthenticated, "{rpc} with the token");
+    }
+}
+
+#[test]
+fn every_rpc_of_every_server_needs_the_token() {
+    let dir = temp_dir("auth");
+    let token_file = dir.join("token");
+    let token = "right-token";
+    std::fs::write(&token_file, format!("{token}\n")).unwrap();
+    // A coordinator without workers: the job stays queued.
+    let serve = Serve::start(&dir, 0, Some(&token_file));
+    let rt = runtime();
+    let coord = rt.block_on(async {
+        tonic::transport::Endpoint::from_shared(serve.url.clone())
+            .unwrap()
+            .connect()
+            .await
+            .unwrap()
+    });
+    // A job, so that a learner has something to report to.
+    let map_text = std::fs::read_to_string(format!("{ROOT}/maps/home-21.map")).unwrap();
+    let tasks_text =
+        std::fs::read_to_string(format!("{ROOT}/tasks/home-sequential-train.ltl")).unwrap();
+    let spec = JobSpec {
+        map_name: "home-21.map".into(),
+        map_text,
+        tasks_name: "home-sequential-train.ltl".into(),
+        tasks_text,
+        steps: 1000,
+        ..JobSpec::default()
+    };
+    let job = rt.block_on(async {
+        let t: tonic::metadata::MetadataValue<_> = format!("Bearer {token}").parse().unwrap();
+        let mut c =
+            CoordinatorClient::with_interceptor(coord.clone(), move |mut r: tonic::Request<()>| {
+                r.metadata_mut().insert("authorization", t.clone());
+                Ok(r)
+            });
+        c.submit_job(SubmitJobRequest {
+            spec: Some(spec.clone()),
+        })
+        .await
+        .unwrap()
+        .into_inner()
+        .id
+    });
+    // A replay shard and a learner for it, as a worker would start them.
+    let job_dir = dir.join("job");
+    std::fs::create_dir_all(&job_dir).unwrap();
+    use prost::Message;
+    std::fs::write(job_dir.join("spec.pb"), spec.encode_to_vec()).unwrap();
+    std::fs::write(job_dir.join("train.map"), &spec.map_text).unwrap();
+    std::fs::write(job_dir.join("train.ltl"), &spec.tasks_text).unwrap();
+    let start = |role: &[&str], ready: &Path| -> (Proc, String) {
+        let mut child = Command::new(BIN)
+            .args(role)
+            .arg("--job-dir")
+            .arg(&job_dir)
+            .arg("--ready-file")
+            .arg(ready)
+            .arg("--token-file")
+            .arg(&token_file)
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap();
+        let addr = wait_file(ready, &mut child);
+        (Proc(child), format!("http://{addr}"))
+    };
+    let prefix = format!("{}job_", serve.prefix);
+    let (_replay, replay_url) = start(
+        &["replay", "--prefix", &prefix, "--service", "auth/test"],
+        &dir.join("replay.addr"),
+    );
+    let (_learner, learner_url) = start(
+        &[
+            "learner",
+            "--job",
+            &job,
+            "--server",
+            &serve.url,
+            "--replay",
+            &replay_url,
+        ],
+        &dir.join("learner.addr"),
+    );
+    let connect = |url: &str| {
+        rt.block_on(async {
+            tonic::transport::Endpoint::from_shared(url.to_string())
+                .unwrap()
+                .connect()
+                .await
+                .unwrap()
+        })
+    };
+    let (replay_ch, learner_ch) = (connect(&replay_url), connect(&learner_url));
+    for (how, t) in [
+        ("without a token", None),
+        ("with a wrong token", Some("wrong")),
+    ] {
+        all_refused(&rt.block_on(coordinator_codes(coord.clone(), t)), how);
+        all_refused(&rt.block_on(replay_codes(replay_ch.clone(), t)), how);
+        all_refused(&rt.block_on(learner_codes(learner_ch.clone(), t)), how);
+        for ch in [&coord, &replay_ch, &learner_ch] {
+            all_refused(&rt.block_on(stock_codes(ch.clone(), t)), how);
+        }
+    }
+    none_refused(&rt.block_on(coordinator_codes(coord.clone(), Some(token))));
+    none_refused(&rt.block_on(replay_codes(replay_ch.clone(), Some(token))));
+    let learner = rt.block_on(learner_codes(learner_ch.clone(), Some(token)));
+    assert_eq!(learner[0].1, tonic::Code::Ok, "{learner:?}");
+    for ch in [&coord, &replay_ch, &learner_ch] {
+        let codes = rt.block_on(stock_codes(ch.clone(), Some(token)));
+        assert!(
+            codes.iter().all(|(_, c)| *c == tonic::Code::Ok),
+            "{codes:?}"
+        );
+    }
+    // Bad requests with the token are INVALID_ARGUMENT with a reason.
+    let codes = rt.block_on(coordinator_codes(coord.clone(), Some(token)));
+    let get = |name: &str| codes.iter().find(|(n, _)| *n == name).unwrap().1;
+    assert_eq!(get("SubmitJob"), tonic::Code::InvalidArgument);
+    assert_eq!(get("GetJob"), tonic::Code::NotFound);
+    replay::shm::remove_shm(&prefix);
+}
+
+#[test]
+fn a_python_client_generated_from_the_proto_works() {
+    let dir = temp_dir("python");
+    let serve = Serve::start(&dir, 0, None);
+    let gen_dir = dir.join("gen");
+    std::fs::create_dir_all(&gen_dir).unwrap();
+    let out = Command::new("python3")
+        .args(["-m", "grpc_tools.protoc", "-I"])
+        .arg(format!("{ROOT}/proto"))
+        .arg(format!("--python_out={}", gen_dir.display()))
+        .arg(format!("--grpc_python_out={}", gen_dir.display()))
+        .arg(format!("{ROOT}/proto/mqmt/v1/mqmt.proto"))
+        .output()
+        .expect("python3 with grpcio-tools (.ci/run installs it)");
+    assert!(out.status.success(), "{}", text(&out));
+    let map_text = std::fs::read_to_string(format!("{ROOT}/maps/home-21.map")).unwrap();
+    let script = r#"
+import sys, grpc
+sys.path.insert(0, sys.argv[1])
+from mqmt.v1 import mqmt_pb2 as pb, mqmt_pb2_grpc as rpc
+stub = rpc.CoordinatorStub(grpc.insecure_channel(sys.argv[2].replace("http://", "")))
+spec = pb.JobSpec(name="from-python", map_name="home-21.map", map_text=open(sys.argv[3]).read(),
+                  tasks_name="t.ltl", tasks_text="serve: F(Kitchen & F Dinning_Room)\n", steps=500)
+job = stub.SubmitJob(pb.SubmitJobRequest(spec=spec))
+assert job.state == pb.JOB_STATE_QUEUED, job
+listed = stub.ListJobs(pb.ListJobsRequest(limit=10))
+assert [j.id for j in listed.jobs] == [job.id], listed
+try:
+    stub.SubmitJob(pb.SubmitJobRequest(spec=pb.JobSpec(map_text="x", tasks_text="bad: F (")))
+    raise SystemExit("a bad spec was accepted")
+except grpc.RpcError as e:
+    assert e.code() == grpc.StatusCode.INVALID_ARGUMENT, e
+    print("refused:", e.details())
+print(job.id)
+"#;
+    let map_path = format!("{ROOT}/maps/home-21.map");
+    let _ = map_text;
+    let out = Command::new("python3")
+        .arg("-c")
+        .arg(script)
+        .arg(&gen_dir)
+        .arg(&serve.url)
+        .arg(&map_path)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", text(&out));
+    assert!(String::from_utf8_lossy(&out.stdout).contains("j-"));
+}
