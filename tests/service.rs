@@ -659,3 +659,105 @@ print(job.id)
     assert!(out.status.success(), "{}", text(&out));
     assert!(String::from_utf8_lossy(&out.stdout).contains("j-"));
 }
+
+/// The last greedy test's mean normalised reward in a `metrics.csv`.
+fn final_score(csv: &Path) -> f64 {
+    let text = std::fs::read_to_string(csv).unwrap();
+    let header: Vec<&str> = text.lines().next().unwrap().split(',').collect();
+    let col = header.iter().position(|h| *h == "mean_normalized").unwrap();
+    let last = text.lines().last().unwrap();
+    last.split(',').nth(col).unwrap().parse().unwrap()
+}
+
+/// `mqmt train` on the local service computes what the in-process runner
+/// does: at equal environment steps the two reach scores within 0.05, on a
+/// setting where the untrained network (seed 0) scores far lower, so both
+/// must really have learned.
+#[test]
+fn the_service_and_the_in_process_runner_reach_comparable_scores() {
+    let dir = temp_dir("compare");
+    let map = dir.join("room.map");
+    std::fs::write(
+        &map,
+        "XXXXXXXXX\nXa......X\nX...A...X\nX.......X\nX......bX\nXXXXXXXXX\n",
+    )
+    .unwrap();
+    let tasks = dir.join("room.ltl");
+    std::fs::write(&tasks, "ab: F(a & F b)\nba: F(b & F a)\nb: F b\n").unwrap();
+    let settings = "routes = false\neval_every = 250\n[learner.model]\nsigned = false\n";
+    let config = dir.join("room.toml");
+    std::fs::write(&config, format!("learning_starts = 200\n{settings}")).unwrap();
+    let untrained = dir.join("untrained.toml");
+    std::fs::write(&untrained, format!("learning_starts = 100000\n{settings}")).unwrap();
+    let (m, t) = (map.to_str().unwrap(), tasks.to_str().unwrap());
+    let run = |args: &[&str]| {
+        let out = Command::new(BIN)
+            .args(args)
+            .current_dir(&dir)
+            .env("RAYON_NUM_THREADS", "1")
+            .output()
+            .unwrap();
+        assert!(out.status.success(), "{}", text(&out));
+    };
+    let before = dir.join("before");
+    run(&[
+        "train",
+        "--inprocess",
+        "--map",
+        m,
+        "--tasks",
+        t,
+        "--steps",
+        "250",
+        "--config",
+        untrained.to_str().unwrap(),
+        "--out",
+        before.to_str().unwrap(),
+    ]);
+    let inproc = dir.join("inprocess");
+    run(&[
+        "train",
+        "--inprocess",
+        "--map",
+        m,
+        "--tasks",
+        t,
+        "--steps",
+        "1500",
+        "--config",
+        config.to_str().unwrap(),
+        "--out",
+        inproc.to_str().unwrap(),
+    ]);
+    let service = dir.join("service");
+    run(&[
+        "train",
+        "--map",
+        m,
+        "--tasks",
+        t,
+        "--steps",
+        "1500",
+        "--actors",
+        "2",
+        "--config",
+        config.to_str().unwrap(),
+        "--out",
+        service.to_str().unwrap(),
+    ]);
+    for f in [
+        "checkpoint.safetensors",
+        "metrics.csv",
+        "curve.png",
+        "report.md",
+    ] {
+        assert!(service.join(f).exists(), "{f}");
+    }
+    let (zero, a, b) = (
+        final_score(&before.join("metrics.csv")),
+        final_score(&inproc.join("metrics.csv")),
+        final_score(&service.join("metrics.csv")),
+    );
+    assert!(a - zero > 0.5, "in process: {zero} untrained → {a}");
+    assert!((a - b).abs() <= 0.05, "in process {a}, service {b}");
+}

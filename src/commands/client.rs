@@ -128,6 +128,7 @@ pub fn spec_of(
     }
     if let Some(c) = config {
         spec.config_toml = read_text(c)?;
+        spec.config_name = c.to_string();
     }
     Ok(spec)
 }

@@ -16,21 +16,24 @@ use super::CliError;
 /// The training and adaptation settings a spec asks for: its TOML holds
 /// `mqmt train --config` keys, and an `[adapt]` table of `mqmt adapt`'s.
 pub fn settings(spec: &JobSpec) -> Result<(TrainConfig, AdaptConfig), String> {
+    let name = or_default(&spec.config_name, "config_toml");
     let mut table: toml::Table =
-        toml::from_str(&spec.config_toml).map_err(|e| format!("config_toml: {e}"))?;
+        toml::from_str(&spec.config_toml).map_err(|e| format!("{name}: {e}"))?;
     let adapt = table.remove("adapt");
     let mut train: TrainConfig = table
         .try_into()
-        .map_err(|e: toml::de::Error| format!("config_toml: {e}"))?;
+        .map_err(|e: toml::de::Error| format!("{name}: {e}"))?;
     if spec.steps > 0 {
         train.steps = spec.steps;
     }
     train.seed = spec.seed;
-    train.validate().map_err(|e| format!("settings: {e}"))?;
+    train
+        .validate()
+        .map_err(|e| format!("{name}: settings: {e}"))?;
     let mut adapt: AdaptConfig = match adapt {
         Some(v) => v
             .try_into()
-            .map_err(|e: toml::de::Error| format!("config_toml [adapt]: {e}"))?,
+            .map_err(|e: toml::de::Error| format!("{name}: [adapt]: {e}"))?,
         None => AdaptConfig::default(),
     };
     if spec.adapt_steps > 0 {

@@ -268,7 +268,11 @@ fn train_loop(
     let start = Instant::now();
     let (mut clock, mut updates_at_clock, mut steps_at_clock) = (Instant::now(), 0u64, 0u64);
     let mut last_report = Instant::now();
+    let mut warm: Option<(f64, u64)> = None;
     loop {
+        if warm.is_none() && inserted >= cfg.learning_starts {
+            warm = Some((start.elapsed().as_secs_f64(), inserted));
+        }
         if learner.updates() >= due && inserted >= cfg.steps && next_eval == 0 {
             break;
         }
@@ -361,6 +365,19 @@ fn train_loop(
             }
         }
     }
+    // What the closing figures read: the actors' own speed while the
+    // replay fills, and the paced speed after (one update per
+    // `train_every` steps).
+    let secs = start.elapsed().as_secs_f64();
+    let (warm_secs, warm_steps) = warm.unwrap_or((secs, inserted));
+    let paced = (secs - warm_secs).max(1e-9);
+    eprintln!(
+        "learner: {inserted} env steps, {} updates in {secs:.1} s; filling the replay: {:.0} env steps/s; then {:.1} env steps/s and {:.1} updates/s",
+        learner.updates(),
+        warm_steps as f64 / warm_secs.max(1e-9),
+        (inserted - warm_steps) as f64 / paced,
+        learner.updates() as f64 / paced,
+    );
     Ok(metrics)
 }
 

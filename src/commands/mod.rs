@@ -10,6 +10,7 @@ pub mod experiment;
 pub mod grpc;
 pub mod job;
 pub mod learner;
+pub mod local;
 pub mod lpopl;
 pub mod optimal;
 pub mod render;

@@ -14,38 +14,61 @@ use super::{CliError, CliResult, load_map, load_tasks};
 pub const HOME_MAP: &str = include_str!("../../maps/home-21.map");
 /// The home world's sequential training tasks.
 pub const HOME_TASKS: &str = include_str!("../../tasks/home-sequential-train.ltl");
+/// The paper's 25×25 home, where the default job adapts.
+pub const HOME_ADAPT_MAP: &str = include_str!("../../maps/home-25.map");
+/// The unseen sequential tasks the default job adapts to.
+pub const HOME_ADAPT_TASKS: &str = include_str!("../../tasks/home-sequential-unseen.ltl");
 
 #[derive(clap::Args)]
 pub struct Args {
-    /// Run actor, replay and learner in this process (the only mode until
-    /// the distributed service lands).
+    /// Run actor, replay and learner in this process, on one schedule
+    /// (training only); without it, the job runs on a local service: a
+    /// coordinator, a replay shard, a learner and `--actors` actors.
     #[arg(long)]
-    inprocess: bool,
+    pub inprocess: bool,
+    /// Actor processes (the service only).
+    #[arg(long, default_value_t = 2)]
+    pub actors: u32,
+    /// A map to adapt on after training (the service only; default with
+    /// the embedded world: the 25×25 home).
+    #[arg(long, requires = "adapt_tasks")]
+    pub adapt_map: Option<String>,
+    /// The new tasks to adapt to (default with the embedded world: the
+    /// unseen sequential suite).
+    #[arg(long, requires = "adapt_map")]
+    pub adapt_tasks: Option<String>,
+    /// Environment steps of adaptation.
+    #[arg(long)]
+    pub adapt_steps: Option<u64>,
     /// The training map (default: the embedded home-21 map).
     #[arg(long, requires = "tasks")]
-    map: Option<String>,
+    pub map: Option<String>,
     /// The training tasks (default: the embedded home sequential suite).
     #[arg(long, requires = "map")]
-    tasks: Option<String>,
+    pub tasks: Option<String>,
     /// A TOML file of settings (see the README); flags override it.
     #[arg(long)]
-    config: Option<String>,
+    pub config: Option<String>,
     /// Environment steps to train for.
     #[arg(long)]
-    steps: Option<u64>,
+    pub steps: Option<u64>,
     /// The seed of everything random.
     #[arg(long)]
-    seed: Option<u64>,
+    pub seed: Option<u64>,
     /// Environments stepped together.
     #[arg(long)]
-    envs: Option<usize>,
-    /// Where to write checkpoint.safetensors, metrics.csv, curve.png and report.md.
-    #[arg(long, default_value = "mqmt-run")]
-    out: String,
+    pub envs: Option<usize>,
+    /// Where to write checkpoint.safetensors, metrics.csv, curve.png and
+    /// report.md (default: `mqmt-run` in process, `runs/<job>` on the
+    /// service).
+    #[arg(long)]
+    pub out: Option<String>,
 }
 
 pub fn run(args: &Args) -> CliResult {
-    let _ = args.inprocess;
+    if !args.inprocess {
+        return super::local::run(args);
+    }
     let mut cfg = match &args.config {
         Some(path) => TrainConfig::from_toml(Path::new(path))
             .map_err(|e| CliError::Input(format!("{e:#}")))?,
@@ -94,7 +117,7 @@ pub fn run(args: &Args) -> CliResult {
             setup.tasks.tasks[i].name
         )));
     }
-    let out = PathBuf::from(&args.out);
+    let out = PathBuf::from(args.out.as_deref().unwrap_or("mqmt-run"));
     std::fs::create_dir_all(&out)
         .map_err(|e| CliError::Input(format!("{}: cannot create: {e}", out.display())))?;
     eprintln!(

@@ -1,0 +1,304 @@
+//! `mqmt train` on a local service: a coordinator in this process, one
+//! worker starting a replay shard, a learner and `--actors` actors as child
+//! processes; the job trains, then adapts to the new tasks and map, and
+//! its checkpoints, metrics, plots and report land in `runs/<job>/`.
+
+use std::path::{Path, PathBuf};
+
+use ::actor::GridMap;
+use ltl::{Arena, TaskSet};
+use mqmt::train::{Metrics, Setup, TaskResult, layout};
+use mqmt_proto::v1::coordinator_client::CoordinatorClient;
+use mqmt_proto::v1::{
+    Evaluation, Job, JobSpec, JobState, SubmitJobRequest, WatchJobRequest, job_event,
+};
+use tokio_stream::StreamExt;
+
+use super::client::{download_to, follow, result_table, status_error};
+use super::grpc::{self, Authed};
+use super::job::{settings, validate};
+use super::train::{Args, HOME_ADAPT_MAP, HOME_ADAPT_TASKS, HOME_MAP, HOME_TASKS};
+use super::{CliError, CliResult, emit};
+
+fn read(path: &str) -> Result<String, CliError> {
+    std::fs::read_to_string(path).map_err(|e| CliError::Input(format!("{path}: cannot read: {e}")))
+}
+
+/// The job `args` describe.
+fn spec(args: &Args) -> Result<JobSpec, CliError> {
+    let mut spec = match (&args.map, &args.tasks) {
+        (Some(m), Some(t)) => JobSpec {
+            map_name: m.clone(),
+            map_text: read(m)?,
+            tasks_name: t.clone(),
+            tasks_text: read(t)?,
+            ..JobSpec::default()
+        },
+        _ => JobSpec {
+            name: "home-sequential".into(),
+            map_name: "home-21.map (embedded)".into(),
+            map_text: HOME_MAP.into(),
+            tasks_name: "home-sequential-train.ltl (embedded)".into(),
+            tasks_text: HOME_TASKS.into(),
+            adapt_map_name: "home-25.map (embedded)".into(),
+            adapt_map_text: HOME_ADAPT_MAP.into(),
+            adapt_tasks_name: "home-sequential-unseen.ltl (embedded)".into(),
+            adapt_tasks_text: HOME_ADAPT_TASKS.into(),
+            ..JobSpec::default()
+        },
+    };
+    if let (Some(m), Some(t)) = (&args.adapt_map, &args.adapt_tasks) {
+        spec.adapt_map_name = m.clone();
+        spec.adapt_map_text = read(m)?;
+        spec.adapt_tasks_name = t.clone();
+        spec.adapt_tasks_text = read(t)?;
+    }
+    let mut table: toml::Table = match &args.config {
+        Some(p) => toml::from_str(&read(p)?).map_err(|e| CliError::Input(format!("{p}: {e}")))?,
+        None => toml::Table::new(),
+    };
+    if let Some(e) = args.envs {
+        table.insert("envs".into(), toml::Value::Integer(e as i64));
+    }
+    spec.config_toml = toml::to_string(&table).map_err(anyhow::Error::from)?;
+    spec.config_name = args.config.clone().unwrap_or_default();
+    spec.steps = args.steps.unwrap_or(0);
+    spec.seed = args.seed.unwrap_or(0);
+    spec.adapt_steps = args.adapt_steps.unwrap_or(0);
+    spec.actors = args.actors;
+    Ok(spec)
+}
+
+/// The greedy tests of one phase, from the job's events, as metrics rows.
+fn rows(events: &[Evaluation], phase: &str) -> Vec<Metrics> {
+    events
+        .iter()
+        .filter(|e| e.phase == phase)
+        .map(|e| Metrics {
+            step: e.env_steps,
+            epsilon: f64::NAN,
+            loss: f64::NAN,
+            updates: 0,
+            updates_per_sec: f64::NAN,
+            eval: e
+                .tasks
+                .iter()
+                .map(|t| TaskResult {
+                    name: t.name.clone(),
+                    formula: t.formula.clone(),
+                    success: t.success,
+                    steps: t.success.then_some(t.steps as usize),
+                    discounted_return: t.discounted_return,
+                    optimal_steps: Some(t.optimal_steps as usize),
+                    normalized: t.normalized,
+                })
+                .collect(),
+        })
+        .collect()
+}
+
+fn setup_of(
+    map_name: &str,
+    map: &str,
+    tasks_name: &str,
+    tasks: &str,
+    props: Option<&[String]>,
+    cfg: &mqmt::train::TrainConfig,
+) -> anyhow::Result<Setup> {
+    let map = GridMap::parse(map_name, map).map_err(|e| anyhow::anyhow!("{e}"))?;
+    let mut arena = Arena::new();
+    let tasks =
+        TaskSet::parse(&mut arena, tasks_name, tasks).map_err(|e| anyhow::anyhow!("{e}"))?;
+    let props = match props {
+        Some(p) => p.to_vec(),
+        None => layout(&map, &arena, &tasks),
+    };
+    Setup::new(arena, tasks, map, &props, cfg)
+}
+
+/// Writes the metrics, plots and reports of a finished job into `out`.
+fn write_outputs(
+    out: &Path,
+    spec: &JobSpec,
+    events: &[Evaluation],
+) -> anyhow::Result<Vec<PathBuf>> {
+    let (cfg, adapt_cfg) = settings(spec).map_err(|e| anyhow::anyhow!(e))?;
+    let mut written = Vec::new();
+    let train = setup_of(
+        &spec.map_name,
+        &spec.map_text,
+        &spec.tasks_name,
+        &spec.tasks_text,
+        None,
+        &cfg,
+    )?;
+    let names = |s: &Setup| {
+        s.tasks
+            .tasks
+            .iter()
+            .map(|t| t.name.clone())
+            .collect::<Vec<_>>()
+    };
+    let phases = [("train", "metrics.csv", "curve.png", "report.md")];
+    for (phase, csv, png, md) in phases {
+        let r = rows(events, phase);
+        let source = format!("{} with {}", spec.map_name, spec.tasks_name);
+        mqmt::train::write_metrics(&out.join(csv), &names(&train), &r)?;
+        mqmt::report::learning_curve(&r, &out.join(png), &format!("MQMT training on {source}"))?;
+        mqmt::report::write_report(&out.join(md), &source, &cfg, &train, &r)?;
+        written.extend([out.join(csv), out.join(png), out.join(md)]);
+    }
+    if !spec.adapt_map_text.is_empty() {
+        let props = layout(&train.map, &train.arena, &train.tasks);
+        let run_cfg = adapt_cfg.run_config(&cfg);
+        let setup = setup_of(
+            &spec.adapt_map_name,
+            &spec.adapt_map_text,
+            &spec.adapt_tasks_name,
+            &spec.adapt_tasks_text,
+            Some(&props),
+            &run_cfg,
+        )?;
+        let r = rows(events, "adapt");
+        let source = format!("{} with {}", spec.adapt_map_name, spec.adapt_tasks_name);
+        mqmt::train::write_metrics(&out.join("adapt-metrics.csv"), &names(&setup), &r)?;
+        mqmt::report::learning_curve(
+            &r,
+            &out.join("adapt-curve.png"),
+            &format!("MQMT adaptation on {source}"),
+        )?;
+        mqmt::report::write_report(&out.join("adapt-report.md"), &source, &run_cfg, &setup, &r)?;
+        written.extend([
+            out.join("adapt-metrics.csv"),
+            out.join("adapt-curve.png"),
+            out.join("adapt-report.md"),
+        ]);
+    }
+    Ok(written)
+}
+
+async fn evaluations(
+    client: &mut CoordinatorClient<Authed>,
+    id: &str,
+) -> Result<Vec<Evaluation>, CliError> {
+    let mut stream = client
+        .watch_job(WatchJobRequest {
+            job_id: id.to_string(),
+            after_seq: 0,
+        })
+        .await
+        .map_err(|s| status_error("watch", s))?
+        .into_inner();
+    let mut out = Vec::new();
+    while let Some(e) = stream.next().await {
+        if let Some(job_event::Kind::Evaluation(ev)) = e.map_err(|s| status_error("watch", s))?.kind
+        {
+            out.push(ev);
+        }
+    }
+    Ok(out)
+}
+
+pub fn run(args: &Args) -> CliResult {
+    let spec = spec(args)?;
+    validate(&spec).map_err(CliError::Input)?;
+    let runs = PathBuf::from("runs");
+    let data = runs.join(".service");
+    let prefix = format!("mqmt{}_", std::process::id());
+    let serve_args = super::serve::Args {
+        listen: "127.0.0.1:0".into(),
+        data: data.display().to_string(),
+        local_workers: 1,
+        actors: args.actors.max(1),
+        ready_file: None,
+        prefix: prefix.clone(),
+        token: grpc::TokenArgs::default(),
+    };
+    let rt = tokio::runtime::Runtime::new().map_err(anyhow::Error::from)?;
+    let result = rt.block_on(async {
+        let listener = grpc::bind(&serve_args.listen).await?;
+        let url = format!(
+            "http://{}",
+            listener.local_addr().map_err(anyhow::Error::from)?
+        );
+        let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
+        let server = {
+            let serve_args = serve_args.clone();
+            tokio::spawn(async move {
+                super::serve::serve(&serve_args, listener, async {
+                    let _ = stopped.await;
+                })
+                .await
+            })
+        };
+        let token = serve_args.token.token()?;
+        let mut client =
+            CoordinatorClient::new(grpc::authed(grpc::channel(&url)?, token.as_deref())?)
+                .max_decoding_message_size(grpc::MAX_MESSAGE);
+        let job = client
+            .submit_job(SubmitJobRequest {
+                spec: Some(spec.clone()),
+            })
+            .await
+            .map_err(|s| status_error("submit", s))?
+            .into_inner();
+        eprintln!(
+            "job {} on a local service ({} actors): training on {} with {}{}",
+            job.id,
+            args.actors.max(1),
+            spec.map_name,
+            spec.tasks_name,
+            if spec.adapt_map_text.is_empty() {
+                String::new()
+            } else {
+                format!(
+                    ", then adapting on {} to {}",
+                    spec.adapt_map_name, spec.adapt_tasks_name
+                )
+            }
+        );
+        let done: Job = follow(&mut client, &job.id).await?;
+        let out = match &args.out {
+            Some(o) => PathBuf::from(o),
+            None => runs.join(&done.id),
+        };
+        std::fs::create_dir_all(&out)
+            .map_err(|e| CliError::Input(format!("{}: cannot create: {e}", out.display())))?;
+        let mut written = Vec::new();
+        for c in &done.checkpoints {
+            let name = if c.phase == "adapt" {
+                "adapted.safetensors"
+            } else {
+                "checkpoint.safetensors"
+            };
+            let path = out.join(name);
+            download_to(&mut client, &done.id, c.version, &path).await?;
+            written.push(path);
+        }
+        let events = evaluations(&mut client, &done.id).await?;
+        written.extend(write_outputs(&out, &spec, &events)?);
+        let _ = stop.send(());
+        let _ = server.await;
+        Ok::<_, CliError>((done, written))
+    });
+    drop(rt);
+    replay::shm::remove_shm(&prefix);
+    let (done, written) = result?;
+    emit(&result_table(&done))?;
+    let list: Vec<String> = written.iter().map(|p| p.display().to_string()).collect();
+    if done.state() == JobState::Succeeded {
+        eprintln!("job {} succeeded; wrote {}", done.id, list.join(", "));
+        Ok(())
+    } else {
+        Err(CliError::Other(anyhow::anyhow!(
+            "job {} {}: {}",
+            done.id,
+            if done.state() == JobState::Cancelled {
+                "was cancelled"
+            } else {
+                "failed"
+            },
+            done.reason
+        )))
+    }
+}
