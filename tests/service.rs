@@ -58,11 +58,13 @@ struct Serve {
 
 impl Serve {
     fn start(dir: &Path, workers: u32, token_file: Option<&Path>) -> Serve {
-        let prefix = format!(
-            "mqmtsv{}{}_",
-            std::process::id(),
-            dir.file_name().unwrap().to_string_lossy().len()
-        );
+        Serve::start_with(dir, workers, token_file, &[])
+    }
+
+    fn start_with(dir: &Path, workers: u32, token_file: Option<&Path>, extra: &[&str]) -> Serve {
+        // The directory's name is unique per test and process.
+        let name = dir.file_name().unwrap().to_string_lossy().replace('-', "");
+        let prefix = format!("{name}_");
         let ready = dir.join("addr");
         let mut cmd = Command::new(BIN);
         cmd.args(["serve", "--listen", "127.0.0.1:0", "--actors", "2"])
@@ -71,6 +73,7 @@ impl Serve {
             .arg("--ready-file")
             .arg(&ready)
             .args(["--local-workers", &workers.to_string(), "--prefix", &prefix])
+            .args(extra)
             .env_remove("MQMT_TOKEN")
             .stdout(Stdio::null())
             .stderr(Stdio::null());
@@ -79,9 +82,15 @@ impl Serve {
         }
         let mut child = cmd.spawn().unwrap();
         let addr = wait_file(&ready, &mut child);
+        let url = if extra.contains(&"--tls-cert") {
+            // The test certificate names localhost.
+            format!("https://localhost:{}", addr.rsplit(':').next().unwrap())
+        } else {
+            format!("http://{addr}")
+        };
         Serve {
             proc: Proc(child),
-            url: format!("http://{addr}"),
+            url,
             prefix,
         }
     }
@@ -98,8 +107,15 @@ impl Drop for Serve {
 }
 
 fn mqmt(args: &[&str], token_file: Option<&Path>) -> Output {
+    mqmt_with(args, token_file, None)
+}
+
+fn mqmt_with(args: &[&str], token_file: Option<&Path>, tls_ca: Option<&str>) -> Output {
     let mut cmd = Command::new(BIN);
     cmd.args(args).env_remove("MQMT_TOKEN");
+    if let Some(ca) = tls_ca {
+        cmd.args(["--tls-ca", ca]);
+    }
     if let Some(f) = token_file {
         cmd.arg("--token-file").arg(f);
     }
@@ -121,14 +137,30 @@ fn a_job_runs_end_to_end_and_its_checkpoint_evaluates() {
     let dir = temp_dir("e2e");
     let token = dir.join("token");
     std::fs::write(&token, "s3cret-for-the-e2e\n").unwrap();
-    let serve = Serve::start(&dir, 1, Some(&token));
+    // Over TLS (a self-signed test certificate), with a token.
+    let cert = format!("{ROOT}/tests/tls/server.crt");
+    let ca = format!("{ROOT}/tests/tls/ca.crt");
+    let key = format!("{ROOT}/tests/tls/server.key");
+    let serve = Serve::start_with(
+        &dir,
+        1,
+        Some(&token),
+        &[
+            "--tls-cert",
+            &cert,
+            "--tls-key",
+            &key,
+            "--workers-tls-ca",
+            &ca,
+        ],
+    );
     let config = dir.join("job.toml");
     std::fs::write(&config, SETTINGS).unwrap();
     let map = format!("{ROOT}/maps/home-21.map");
     let tasks = format!("{ROOT}/tasks/home-sequential-train.ltl");
     let adapt_map = format!("{ROOT}/maps/home-25.map");
     let adapt_tasks = format!("{ROOT}/tasks/home-sequential-unseen.ltl");
-    let out = mqmt(
+    let out = mqmt_with(
         &[
             "submit",
             "--server",
@@ -151,12 +183,17 @@ fn a_job_runs_end_to_end_and_its_checkpoint_evaluates() {
             "e2e",
         ],
         Some(&token),
+        Some(&ca),
     );
     assert!(out.status.success(), "{}", text(&out));
     let stdout = String::from_utf8(out.stdout).unwrap();
     let job = stdout.lines().last().unwrap().to_string();
     assert!(job.starts_with("j-"), "{stdout}");
-    let out = mqmt(&["watch", "--server", &serve.url, &job], Some(&token));
+    let out = mqmt_with(
+        &["watch", "--server", &serve.url, &job],
+        Some(&token),
+        Some(&ca),
+    );
     let shown = text(&out);
     assert!(out.status.success(), "{shown}");
     assert!(shown.contains("succeeded"), "{shown}");
@@ -164,7 +201,7 @@ fn a_job_runs_end_to_end_and_its_checkpoint_evaluates() {
     assert!(shown.contains("adapt (100 steps)"), "{shown}");
     // Version 1 is the trained model, version 2 the adapted one.
     let ck = dir.join("train.safetensors");
-    let out = mqmt(
+    let out = mqmt_with(
         &[
             "download",
             "--server",
@@ -176,9 +213,10 @@ fn a_job_runs_end_to_end_and_its_checkpoint_evaluates() {
             ck.to_str().unwrap(),
         ],
         Some(&token),
+        Some(&ca),
     );
     assert!(out.status.success(), "{}", text(&out));
-    let out = mqmt(
+    let out = mqmt_with(
         &[
             "eval",
             "--checkpoint",
@@ -190,6 +228,7 @@ fn a_job_runs_end_to_end_and_its_checkpoint_evaluates() {
             "--json",
         ],
         None,
+        None,
     );
     assert!(out.status.success(), "{}", text(&out));
     let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
@@ -197,7 +236,7 @@ fn a_job_runs_end_to_end_and_its_checkpoint_evaluates() {
     let mean = report["mean_normalized"].as_f64().unwrap();
     assert!((0.0..=1.0).contains(&mean), "{mean}");
     let adapted = dir.join("adapt.safetensors");
-    let out = mqmt(
+    let out = mqmt_with(
         &[
             "download",
             "--server",
@@ -207,9 +246,10 @@ fn a_job_runs_end_to_end_and_its_checkpoint_evaluates() {
             adapted.to_str().unwrap(),
         ],
         Some(&token),
+        Some(&ca),
     );
     assert!(out.status.success(), "{}", text(&out));
-    let out = mqmt(
+    let out = mqmt_with(
         &[
             "eval",
             "--checkpoint",
@@ -221,18 +261,27 @@ fn a_job_runs_end_to_end_and_its_checkpoint_evaluates() {
             "--json",
         ],
         None,
+        None,
     );
     assert!(out.status.success(), "{}", text(&out));
     // The job and its two checkpoints are in the listing, as JSON.
-    let out = mqmt(&["jobs", "--server", &serve.url, "--json"], Some(&token));
+    let out = mqmt_with(
+        &["jobs", "--server", &serve.url, "--json"],
+        Some(&token),
+        Some(&ca),
+    );
     let jobs: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(jobs[0]["id"], job.as_str());
     assert_eq!(jobs[0]["state"], "succeeded");
     assert_eq!(jobs[0]["checkpoints"].as_array().unwrap().len(), 2);
+    // A plain-text client cannot talk to the TLS server.
+    let plain = serve.url.replace("https://", "http://");
+    let out = mqmt(&["jobs", "--server", &plain], Some(&token));
+    assert!(!out.status.success(), "{}", text(&out));
     // A bad submission: exit 2, naming the file and position.
     let bad = dir.join("bad.ltl");
     std::fs::write(&bad, "ok: F Kitchen\nbroken: F (Kitchen &\n").unwrap();
-    let out = mqmt(
+    let out = mqmt_with(
         &[
             "submit",
             "--server",
@@ -243,6 +292,7 @@ fn a_job_runs_end_to_end_and_its_checkpoint_evaluates() {
             bad.to_str().unwrap(),
         ],
         Some(&token),
+        Some(&ca),
     );
     assert_eq!(out.status.code(), Some(2), "{}", text(&out));
     assert!(text(&out).contains("bad.ltl:2:"), "{}", text(&out));

@@ -22,6 +22,8 @@ pub struct Conn {
     pub server: String,
     #[command(flatten)]
     pub token: grpc::TokenArgs,
+    #[command(flatten)]
+    pub tls: grpc::ClientTls,
 }
 
 impl Conn {
@@ -29,7 +31,7 @@ impl Conn {
     pub fn client(&self) -> Result<CoordinatorClient<Authed>, CliError> {
         let token = self.token.token()?;
         Ok(CoordinatorClient::new(grpc::authed(
-            grpc::channel(&self.server)?,
+            grpc::channel_tls(&self.server, &self.tls)?,
             token.as_deref(),
         )?)
         .max_decoding_message_size(grpc::MAX_MESSAGE)

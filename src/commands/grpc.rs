@@ -8,7 +8,9 @@ use std::time::Duration;
 use anyhow::{Context, Result, anyhow};
 use coordinator::auth::{Attach, Check};
 use tonic::service::interceptor::InterceptedService;
-use tonic::transport::{Channel, Endpoint};
+use tonic::transport::{
+    Certificate, Channel, ClientTlsConfig, Endpoint, Identity, ServerTlsConfig,
+};
 
 /// The largest message any server or client takes (a sampled batch, a
 /// chunk of weights or of a checkpoint is far smaller).
@@ -29,6 +31,41 @@ impl TokenArgs {
         coordinator::auth::load_token(self.token_file.as_deref().map(Path::new))
             .map_err(super::CliError::Input)
     }
+}
+
+/// A server's TLS flags: both or neither.
+#[derive(clap::Args, Clone, Debug, Default)]
+pub struct ServerTls {
+    /// Serve TLS with this PEM certificate (chain) ...
+    #[arg(long, requires = "tls_key")]
+    pub tls_cert: Option<String>,
+    /// ... and this PEM private key.
+    #[arg(long, requires = "tls_cert")]
+    pub tls_key: Option<String>,
+}
+
+impl ServerTls {
+    /// The rustls configuration, when TLS is asked for.
+    pub fn config(&self) -> Result<Option<ServerTlsConfig>, super::CliError> {
+        let (Some(cert), Some(key)) = (&self.tls_cert, &self.tls_key) else {
+            return Ok(None);
+        };
+        let read = |p: &str| {
+            std::fs::read(p).map_err(|e| super::CliError::Input(format!("{p}: cannot read: {e}")))
+        };
+        Ok(Some(
+            ServerTlsConfig::new().identity(Identity::from_pem(read(cert)?, read(key)?)),
+        ))
+    }
+}
+
+/// A client's TLS flag.
+#[derive(clap::Args, Clone, Debug, Default)]
+pub struct ClientTls {
+    /// Trust this PEM certificate (a CA, or a self-signed server's own) for
+    /// `https://` servers; without it, the system's roots.
+    #[arg(long)]
+    pub tls_ca: Option<String>,
 }
 
 /// Binds `addr` (port 0 picks a free one).
@@ -89,19 +126,43 @@ pub fn reflection() -> Result<
         .map_err(|e| anyhow!("reflection: {e}"))
 }
 
-/// A lazily connecting channel to `url` (an `http://host:port` address, or
-/// a bare `host:port`).
-pub fn channel(url: &str) -> Result<Channel, super::CliError> {
+/// A lazily connecting channel to `url` (an `http://host:port` or
+/// `https://host:port` address, or a bare `host:port`), trusting `tls`'s
+/// certificate for `https`.
+pub fn channel_tls(url: &str, tls: &ClientTls) -> Result<Channel, super::CliError> {
     let url = if url.contains("://") {
         url.to_string()
     } else {
         format!("http://{url}")
     };
-    let endpoint = Endpoint::from_shared(url.clone())
+    let mut endpoint = Endpoint::from_shared(url.clone())
         .map_err(|e| super::CliError::Input(format!("{url}: not a server address: {e}")))?
         .connect_timeout(Duration::from_secs(5))
         .tcp_nodelay(true);
+    if url.starts_with("https://") {
+        let config = match &tls.tls_ca {
+            Some(p) => {
+                let pem = std::fs::read(p)
+                    .map_err(|e| super::CliError::Input(format!("{p}: cannot read: {e}")))?;
+                ClientTlsConfig::new().ca_certificate(Certificate::from_pem(pem))
+            }
+            None => ClientTlsConfig::new().with_native_roots(),
+        };
+        endpoint = endpoint
+            .tls_config(config)
+            .map_err(|e| super::CliError::Input(format!("{url}: TLS: {e}")))?;
+    } else if tls.tls_ca.is_some() {
+        return Err(super::CliError::Input(format!(
+            "--tls-ca given for {url}: use an https:// address"
+        )));
+    }
     Ok(endpoint.connect_lazy())
+}
+
+/// A lazily connecting plain channel (the processes of one job on one
+/// host).
+pub fn channel(url: &str) -> Result<Channel, super::CliError> {
+    channel_tls(url, &ClientTls::default())
 }
 
 /// A channel with the token attached to every call.

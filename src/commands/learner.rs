@@ -52,6 +52,8 @@ pub struct Args {
     publish_every: u64,
     #[command(flatten)]
     token: grpc::TokenArgs,
+    #[command(flatten)]
+    tls: grpc::ClientTls,
 }
 
 /// One version of the weights, ready to stream.
@@ -420,7 +422,10 @@ pub fn run(args: &Args) -> CliResult {
         });
     }
     grpc::announce(args.ready_file.as_deref(), addr)?;
-    let coordinator = grpc::authed(grpc::channel(&args.server)?, token.as_deref())?;
+    let coordinator = grpc::authed(
+        grpc::channel_tls(&args.server, &args.tls)?,
+        token.as_deref(),
+    )?;
     let mut reporter = Reporter {
         rt: rt.handle().clone(),
         client: CoordinatorClient::new(coordinator),

@@ -213,6 +213,8 @@ pub fn run(args: &Args) -> CliResult {
         ready_file: None,
         prefix: prefix.clone(),
         token: grpc::TokenArgs::default(),
+        tls: grpc::ServerTls::default(),
+        workers_tls_ca: None,
     };
     let rt = tokio::runtime::Runtime::new().map_err(anyhow::Error::from)?;
     let result = rt.block_on(async {

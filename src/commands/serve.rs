@@ -37,6 +37,12 @@ pub struct Args {
     pub prefix: String,
     #[command(flatten)]
     pub token: grpc::TokenArgs,
+    #[command(flatten)]
+    pub tls: grpc::ServerTls,
+    /// The certificate local workers trust for this server (default: its
+    /// own `--tls-cert`, right for a self-signed one).
+    #[arg(long)]
+    pub workers_tls_ca: Option<String>,
 }
 
 /// Starts the coordinator on `listener`; returns when it stops (ctrl-c or
@@ -69,10 +75,16 @@ pub async fn serve(
         Limits::default(),
         Arc::new(super::job::validate),
     );
+    let tls = args.tls.config()?;
     let addr: SocketAddr = listener.local_addr().map_err(anyhow::Error::from)?;
     let (reporter, health) = tonic_health::server::health_reporter();
     reporter.set_serving::<CoordinatorServer<Service>>().await;
-    let url = format!("http://{addr}");
+    let url = if tls.is_some() {
+        // The certificate names localhost, not an IP, as a rule.
+        format!("https://localhost:{}", addr.port())
+    } else {
+        format!("http://{addr}")
+    };
     for i in 0..args.local_workers {
         let args = args.clone();
         let url = url.clone();
@@ -80,7 +92,13 @@ pub async fn serve(
     }
     grpc::announce(args.ready_file.as_deref(), addr)?;
     eprintln!("serve: listening on {addr}, data in {}", data.display());
-    tonic::transport::Server::builder()
+    let mut builder = tonic::transport::Server::builder();
+    if let Some(tls) = tls {
+        builder = builder
+            .tls_config(tls)
+            .map_err(|e| CliError::Input(format!("--tls-cert/--tls-key: {e}")))?;
+    }
+    builder
         .layer(tonic::service::InterceptorLayer::new(grpc::check(token)))
         .add_service(health)
         .add_service(grpc::reflection()?)
@@ -129,6 +147,9 @@ async fn supervise_worker(args: &Args, url: &str, i: u32) {
         .kill_on_drop(true);
         if let Some(f) = &args.token.token_file {
             cmd.args(["--token-file", f]);
+        }
+        if let Some(ca) = args.workers_tls_ca.as_ref().or(args.tls.tls_cert.as_ref()) {
+            cmd.args(["--tls-ca", ca]);
         }
         let status = match cmd.spawn() {
             Ok(mut child) => child.wait().await,

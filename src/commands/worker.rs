@@ -46,6 +46,8 @@ pub struct Args {
     pub max_restarts: u32,
     #[command(flatten)]
     pub token: grpc::TokenArgs,
+    #[command(flatten)]
+    pub tls: grpc::ClientTls,
 }
 
 /// How a job's processes ended.
@@ -176,6 +178,9 @@ async fn run_job(args: &Args, client: &mut CoordinatorClient<Authed>, a: Assignm
         ready("learner").display().to_string(),
     ];
     learner_args.extend(token_args.clone());
+    if let Some(ca) = &args.tls.tls_ca {
+        learner_args.extend(["--tls-ca".to_string(), ca.clone()]);
+    }
     let mut learner = match Proc::spawn("learner", &learner_args, &log("learner")) {
         Ok(p) => p,
         Err(e) => {
@@ -319,7 +324,7 @@ async fn run_job(args: &Args, client: &mut CoordinatorClient<Authed>, a: Assignm
 
 pub async fn serve_jobs(args: Args) -> CliResult {
     let token = args.token.token()?;
-    let channel = grpc::channel(&args.server)?;
+    let channel = grpc::channel_tls(&args.server, &args.tls)?;
     let mut client = CoordinatorClient::new(grpc::authed(channel, token.as_deref())?);
     std::fs::create_dir_all(&args.work)
         .map_err(|e| CliError::Input(format!("--work {}: cannot create: {e}", args.work)))?;
