@@ -189,6 +189,9 @@ fn a_job_runs_end_to_end_and_its_checkpoint_evaluates() {
     let stdout = String::from_utf8(out.stdout).unwrap();
     let job = stdout.lines().last().unwrap().to_string();
     assert!(job.starts_with("j-"), "{stdout}");
+    // An actor crashes (killed as soon as it starts): the worker restarts
+    // it and the job still succeeds.
+    let killed = kill_an_actor_of(&job);
     let out = mqmt_with(
         &["watch", "--server", &serve.url, &job],
         Some(&token),
@@ -199,6 +202,11 @@ fn a_job_runs_end_to_end_and_its_checkpoint_evaluates() {
     assert!(shown.contains("succeeded"), "{shown}");
     assert!(shown.contains("train (1000 steps)"), "{shown}");
     assert!(shown.contains("adapt (100 steps)"), "{shown}");
+    let restarted = dir
+        .join("data/work/worker-0")
+        .join(&job)
+        .join(format!("actor-{killed}.1.log"));
+    assert!(restarted.exists(), "no restart of actor {killed}");
     // Version 1 is the trained model, version 2 the adapted one.
     let ck = dir.join("train.safetensors");
     let out = mqmt_with(
@@ -296,6 +304,47 @@ fn a_job_runs_end_to_end_and_its_checkpoint_evaluates() {
     );
     assert_eq!(out.status.code(), Some(2), "{}", text(&out));
     assert!(text(&out).contains("bad.ltl:2:"), "{}", text(&out));
+}
+
+/// Finds an actor process of `job` (by its command line) and kills it;
+/// returns its index.
+fn kill_an_actor_of(job: &str) -> u32 {
+    let start = Instant::now();
+    loop {
+        for entry in std::fs::read_dir("/proc").unwrap().flatten() {
+            let Ok(pid) = entry.file_name().to_string_lossy().parse::<i32>() else {
+                continue;
+            };
+            let Ok(cmd) = std::fs::read(entry.path().join("cmdline")) else {
+                continue;
+            };
+            let args: Vec<String> = cmd
+                .split(|&b| b == 0)
+                .map(|a| String::from_utf8_lossy(a).into_owned())
+                .collect();
+            if args.get(1).map(String::as_str) == Some("actor")
+                && args.iter().any(|a| a.contains(job))
+            {
+                let index = args
+                    .iter()
+                    .position(|a| a == "--index")
+                    .and_then(|i| args.get(i + 1))
+                    .and_then(|v| v.parse().ok())
+                    .unwrap();
+                let killed = Command::new("kill")
+                    .args(["-9", &pid.to_string()])
+                    .status()
+                    .unwrap();
+                assert!(killed.success());
+                return index;
+            }
+        }
+        assert!(
+            start.elapsed() < Duration::from_secs(60),
+            "no actor of {job} started"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
 }
 
 fn runtime() -> tokio::runtime::Runtime {
