@@ -888,6 +888,28 @@ pub fn save_checkpoint(
     steps: u64,
     trained: &Trained,
 ) -> Result<()> {
+    save_learner(
+        path,
+        setup,
+        cfg,
+        props,
+        steps,
+        &trained.learner,
+        &trained.replay,
+    )
+}
+
+/// [`save_checkpoint`] of a learner and a replay sample that a run still
+/// holds (a checkpoint in the middle of training).
+pub fn save_learner(
+    path: &Path,
+    setup: &Setup,
+    cfg: &TrainConfig,
+    props: &[String],
+    steps: u64,
+    learner: &Learner,
+    replay: &Snapshot,
+) -> Result<()> {
     let mut meta = checkpoint_metadata(setup, cfg, props, steps)?;
     // Labels are alphabet indices of this map: keep their propositions, so
     // another map's alphabet can read them.
@@ -901,7 +923,7 @@ pub fn save_checkpoint(
         })
         .collect();
     meta.insert("replay_labels".to_string(), serde_json::to_string(&labels)?);
-    let r = &trained.replay;
+    let r = replay;
     let (n, d) = (r.len(), r.obs_dim);
     let floats = |v: &mut dyn Iterator<Item = f32>| v.collect::<Vec<f32>>();
     let extra = vec![
@@ -943,8 +965,7 @@ pub fn save_checkpoint(
             floats(&mut r.root.iter().map(|&c| c as f32)),
         ),
     ];
-    trained
-        .learner
+    learner
         .save(path, &extra, meta)
         .with_context(|| format!("writing {}", path.display()))
 }

@@ -11,7 +11,7 @@ use std::time::{Duration, Instant};
 
 use learner::Learner;
 use mqmt::adapt::adapt;
-use mqmt::train::{Metrics, Setup, TrainConfig, Trained, evaluate, save_checkpoint};
+use mqmt::train::{Metrics, Setup, TrainConfig, Trained, evaluate, save_checkpoint, save_learner};
 use mqmt_proto::v1::coordinator_client::CoordinatorClient;
 use mqmt_proto::v1::learner_server::{Learner as LearnerRpc, LearnerServer};
 use mqmt_proto::v1::replay_client::ReplayClient;
@@ -50,6 +50,9 @@ pub struct Args {
     /// Broadcast the weights every this many updates.
     #[arg(long, default_value_t = 25)]
     publish_every: u64,
+    /// Upload a checkpoint every this many updates (0: only at the end).
+    #[arg(long, default_value_t = 5000)]
+    checkpoint_every: u64,
     #[command(flatten)]
     token: grpc::TokenArgs,
     #[command(flatten)]
@@ -234,6 +237,8 @@ fn train_loop(
     publish_every: u64,
     reporter: &mut Reporter,
     stats: &mut dyn FnMut() -> anyhow::Result<u64>,
+    checkpoint_every: u64,
+    checkpoint: &mut dyn FnMut(&Learner, &mut Reporter, u64) -> anyhow::Result<()>,
 ) -> anyhow::Result<Vec<Metrics>> {
     let limiter = replay::shard::Limiter {
         learning_starts: cfg.learning_starts,
@@ -306,6 +311,12 @@ fn train_loop(
             loss_n += 1;
             if learner.updates() % publish_every.max(1) == 0 {
                 publish(learner, &mut version)?;
+            }
+            if checkpoint_every > 0
+                && learner.updates() % checkpoint_every == 0
+                && learner.updates() < due
+            {
+                checkpoint(learner, reporter, inserted)?;
             }
         }
         if next_eval > 0 && inserted >= next_eval && learner.updates() >= limiter.due(next_eval) {
@@ -491,6 +502,33 @@ pub fn run(args: &Args) -> CliResult {
     let out = dir.dir.join("out");
     std::fs::create_dir_all(&out).map_err(anyhow::Error::from)?;
     let result = (|| -> anyhow::Result<()> {
+        // The D_meta sample: the newest transitions of the first shard.
+        let meta_sample = || -> anyhow::Result<replay::Snapshot> {
+            let mut shard = shards[0].clone();
+            let newest = cfg.checkpoint_replay as u32;
+            let batch = rt
+                .block_on(async move {
+                    let mut s = shard
+                        .sample(SampleRequest {
+                            newest,
+                            ..SampleRequest::default()
+                        })
+                        .await?
+                        .into_inner();
+                    s.message().await
+                })
+                .map_err(|s| anyhow::anyhow!("replay shard: {}", s.message()))?
+                .ok_or_else(|| anyhow::anyhow!("the replay shard sent no sample"))?;
+            let (mut snap, _) =
+                super::replay::from_batch(&batch).map_err(|e| anyhow::anyhow!(e))?;
+            snap.fill_obs(setup.world.obs_dim(), |c| setup.world.obs(c));
+            Ok(snap)
+        };
+        let mut checkpoint = |l: &Learner, r: &mut Reporter, steps: u64| -> anyhow::Result<()> {
+            let path = out.join("train-partial.safetensors");
+            save_learner(&path, &setup, &cfg, &props, steps, l, &meta_sample()?)?;
+            r.upload(&path, "train", steps)
+        };
         let metrics = train_loop(
             &setup,
             &cfg,
@@ -500,25 +538,10 @@ pub fn run(args: &Args) -> CliResult {
             args.publish_every,
             &mut reporter,
             &mut stats,
+            args.checkpoint_every,
+            &mut checkpoint,
         )?;
-        // The D_meta sample: the newest transitions of the first shard.
-        let mut shard = shards[0].clone();
-        let newest = cfg.checkpoint_replay as u32;
-        let batch = rt
-            .block_on(async move {
-                let mut s = shard
-                    .sample(SampleRequest {
-                        newest,
-                        ..SampleRequest::default()
-                    })
-                    .await?
-                    .into_inner();
-                s.message().await
-            })
-            .map_err(|s| anyhow::anyhow!("replay shard: {}", s.message()))?
-            .ok_or_else(|| anyhow::anyhow!("the replay shard sent no sample"))?;
-        let (mut snap, _) = super::replay::from_batch(&batch).map_err(|e| anyhow::anyhow!(e))?;
-        snap.fill_obs(setup.world.obs_dim(), |c| setup.world.obs(c));
+        let snap = meta_sample()?;
         let trained = Trained {
             learner,
             metrics,
