@@ -21,7 +21,12 @@ use crate::shard::Sent;
 pub const BATCH: usize = 64;
 
 /// Batches a shard's queue holds per actor before actors wait or drop.
-pub const QUEUE: usize = 16;
+/// Small, because a shard that may take more drains every actor's queue
+/// at once (iceoryx2 hands out a subscriber's samples publisher by
+/// publisher, so taking one at a time would starve all but the first):
+/// the learner can fall behind by at most this many batches per actor on
+/// top of the limiter's lead.
+pub const QUEUE: usize = 4;
 
 /// The most actors one shard serves.
 pub const MAX_ACTORS: usize = 256;
@@ -314,20 +319,6 @@ impl Receiver {
             n += 1;
         }
         Ok(n)
-    }
-
-    /// Takes at most one waiting batch.
-    pub fn take_one(&self, f: impl FnOnce(&WireBatch)) -> Result<bool, ShmError> {
-        match self.subscriber.receive().map_err(ipc)? {
-            Some(sample) => {
-                f(sample.payload());
-                Ok(true)
-            }
-            None => {
-                self.subscriber.update_connections().map_err(ipc)?;
-                Ok(false)
-            }
-        }
     }
 }
 

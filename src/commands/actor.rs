@@ -166,7 +166,9 @@ pub fn run(args: &Args) -> CliResult {
         ));
     }
     let wire_id = args.index | (args.generation << 16);
-    let mut sender = Sender::new(&channel, wire_id, policy, Duration::from_secs(60))
+    // A shard that dies fails the job at its worker; the timeout is the
+    // last resort for an actor left alone.
+    let mut sender = Sender::new(&channel, wire_id, policy, Duration::from_secs(600))
         .map_err(anyhow::Error::from)?;
     let mut acting = Acting::new(&setup, &cfg, cfg.seed, args.index as u64 + 1);
     // Enough for the context of every environment's current episode.

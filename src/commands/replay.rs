@@ -221,13 +221,14 @@ fn ingest(channel: Channel, shared: Arc<Shared>) -> anyhow::Result<()> {
                 .unwrap_or_else(|p| p.into_inner());
             continue;
         }
-        let took = rx.take_one(|b| {
+        // Everything waiting, from every actor: fair to all of them.
+        let took = rx.drain(|b| {
             for t in b.transitions() {
                 shard.insert(b.actor, &t);
             }
         })?;
         drop(shard);
-        if took {
+        if took > 0 {
             shared.changed.notify_all();
         } else {
             std::thread::sleep(Duration::from_micros(200));
