@@ -306,6 +306,37 @@ fn a_job_runs_end_to_end_and_its_checkpoint_evaluates() {
     assert!(text(&out).contains("bad.ltl:2:"), "{}", text(&out));
 }
 
+/// An actor that keeps crashing fails its job, with the reason.
+#[test]
+fn a_job_whose_actor_keeps_crashing_fails_with_the_reason() {
+    let dir = temp_dir("crash");
+    let serve = Serve::start_with(&dir, 1, None, &["--max-restarts", "0"]);
+    let map = format!("{ROOT}/maps/home-21.map");
+    let tasks = format!("{ROOT}/tasks/home-sequential-train.ltl");
+    let out = mqmt(
+        &[
+            "submit", "--server", &serve.url, "--map", &map, "--tasks", &tasks, "--steps", "20000",
+        ],
+        None,
+    );
+    assert!(out.status.success(), "{}", text(&out));
+    let job = String::from_utf8(out.stdout)
+        .unwrap()
+        .lines()
+        .last()
+        .unwrap()
+        .to_string();
+    let killed = kill_an_actor_of(&job);
+    let out = mqmt(&["watch", "--server", &serve.url, &job], None);
+    let shown = text(&out);
+    assert_eq!(out.status.code(), Some(1), "{shown}");
+    assert!(
+        shown.contains(&format!("actor {killed} crashed 1 times")),
+        "{shown}"
+    );
+    assert!(shown.contains("failed"), "{shown}");
+}
+
 /// Finds an actor process of `job` (by its command line) and kills it;
 /// returns its index.
 fn kill_an_actor_of(job: &str) -> u32 {

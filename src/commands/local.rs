@@ -211,6 +211,7 @@ pub fn run(args: &Args) -> CliResult {
         local_workers: 1,
         actors: args.actors.max(1),
         ready_file: None,
+        max_restarts: 3,
         prefix: prefix.clone(),
         token: grpc::TokenArgs::default(),
         tls: grpc::ServerTls::default(),

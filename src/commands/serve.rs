@@ -32,6 +32,9 @@ pub struct Args {
     /// Write the bound address here once listening.
     #[arg(long)]
     pub ready_file: Option<String>,
+    /// Restarts of one actor before its job fails (local workers).
+    #[arg(long, default_value_t = 3)]
+    pub max_restarts: u32,
     /// The iceoryx2 prefix for local workers.
     #[arg(long, default_value = "mqmt_")]
     pub prefix: String,
@@ -143,6 +146,8 @@ async fn supervise_worker(args: &Args, url: &str, i: u32) {
             "--prefix",
             &args.prefix,
             "--exit-with-parent",
+            "--max-restarts",
+            &args.max_restarts.to_string(),
         ])
         .kill_on_drop(true);
         if let Some(f) = &args.token.token_file {
