@@ -306,6 +306,93 @@ fn a_job_runs_end_to_end_and_its_checkpoint_evaluates() {
     assert!(text(&out).contains("bad.ltl:2:"), "{}", text(&out));
 }
 
+/// A worker killed mid-job loses nothing: the coordinator puts the job
+/// back in the queue, the restarted worker runs it again, and it succeeds.
+#[test]
+fn a_job_survives_its_worker_being_killed() {
+    let dir = temp_dir("worker");
+    let serve = Serve::start(&dir, 1, None);
+    let config = dir.join("job.toml");
+    std::fs::write(&config, SETTINGS).unwrap();
+    let map = format!("{ROOT}/maps/home-21.map");
+    let tasks = format!("{ROOT}/tasks/home-sequential-train.ltl");
+    let out = mqmt(
+        &[
+            "submit",
+            "--server",
+            &serve.url,
+            "--map",
+            &map,
+            "--tasks",
+            &tasks,
+            "--steps",
+            "600",
+            "--config",
+            config.to_str().unwrap(),
+        ],
+        None,
+    );
+    assert!(out.status.success(), "{}", text(&out));
+    let job = String::from_utf8(out.stdout)
+        .unwrap()
+        .lines()
+        .last()
+        .unwrap()
+        .to_string();
+    // Once the job's actors run, kill the worker that started them.
+    kill_processes(
+        |args| {
+            args.get(1).map(String::as_str) == Some("actor")
+                && args.iter().any(|a| a.contains(&job))
+        },
+        false,
+    );
+    let data = dir.join("data").display().to_string();
+    kill_processes(
+        |args| {
+            args.get(1).map(String::as_str) == Some("worker")
+                && args.iter().any(|a| a.contains(&data))
+        },
+        true,
+    );
+    let out = mqmt(&["watch", "--server", &serve.url, &job], None);
+    let shown = text(&out);
+    assert!(out.status.success(), "{shown}");
+    assert!(shown.contains("queued (its worker went away)"), "{shown}");
+}
+
+/// Waits for a process whose arguments satisfy `which`, and kills it when
+/// `kill`.
+fn kill_processes(which: impl Fn(&[String]) -> bool, kill: bool) {
+    let start = Instant::now();
+    loop {
+        for entry in std::fs::read_dir("/proc").unwrap().flatten() {
+            let Ok(pid) = entry.file_name().to_string_lossy().parse::<i32>() else {
+                continue;
+            };
+            let Ok(cmd) = std::fs::read(entry.path().join("cmdline")) else {
+                continue;
+            };
+            let args: Vec<String> = cmd
+                .split(|&b| b == 0)
+                .map(|a| String::from_utf8_lossy(a).into_owned())
+                .collect();
+            if which(&args) {
+                if kill {
+                    let killed = Command::new("kill")
+                        .args(["-9", &pid.to_string()])
+                        .status()
+                        .unwrap();
+                    assert!(killed.success());
+                }
+                return;
+            }
+        }
+        assert!(start.elapsed() < Duration::from_secs(60), "no such process");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
 /// An actor that keeps crashing fails its job, with the reason.
 #[test]
 fn a_job_whose_actor_keeps_crashing_fails_with_the_reason() {

@@ -305,7 +305,8 @@ pub async fn follow(client: &mut CoordinatorClient<Authed>, id: &str) -> Result<
             }
             Some(job_event::Kind::State(s)) => {
                 let state = JobState::try_from(s.state).unwrap_or(JobState::Unspecified);
-                bar.println(format!(
+                // Shown on a terminal or not: logs read these.
+                let line = format!(
                     "{id}: {}{}",
                     state_name(state),
                     if s.reason.is_empty() {
@@ -313,16 +314,18 @@ pub async fn follow(client: &mut CoordinatorClient<Authed>, id: &str) -> Result<
                     } else {
                         format!(" ({})", s.reason)
                     }
-                ));
+                );
+                bar.suspend(|| eprintln!("{line}"));
             }
             Some(job_event::Kind::Checkpoint(c)) => {
-                bar.println(format!(
+                let line = format!(
                     "{id}: checkpoint {} ({}, {} bytes, sha256 {})",
                     c.version,
                     c.phase,
                     c.size,
                     &c.sha256[..c.sha256.len().min(12)]
-                ));
+                );
+                bar.suspend(|| eprintln!("{line}"));
             }
             _ => {}
         }
