@@ -222,6 +222,10 @@ fn rebuild(setup: &Setup, b: &SampleBatch) -> anyhow::Result<(Ring, Vec<usize>)>
     {
         anyhow::bail!("a sampled batch names a cell off the map");
     }
+    let labels = setup.world.subtasks().alphabet().len();
+    if snap.next_label.iter().any(|&l| l as usize >= labels) {
+        anyhow::bail!("a sampled batch names a label the map does not have");
+    }
     snap.fill_obs(setup.world.obs_dim(), |c| setup.world.obs(c));
     let ring = Ring::from_snapshot(&snap, |_| true).map_err(|e| anyhow::anyhow!(e))?;
     Ok((ring, rows))
