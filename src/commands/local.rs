@@ -203,7 +203,10 @@ pub fn run(args: &Args) -> CliResult {
     let spec = spec(args)?;
     validate(&spec).map_err(CliError::Input)?;
     let runs = PathBuf::from("runs");
-    let data = runs.join(".service");
+    // A service of this run's own: a job left from an earlier run that
+    // was stopped must not run first. It moves to `runs/<job>/service/`
+    // at the end (the job store, the worker's logs).
+    let data = runs.join(format!(".service-{}", std::process::id()));
     let prefix = format!("mqmt{}_", std::process::id());
     let serve_args = super::serve::Args {
         listen: "127.0.0.1:0".into(),
@@ -282,11 +285,15 @@ pub fn run(args: &Args) -> CliResult {
         written.extend(write_outputs(&out, &spec, &events)?);
         let _ = stop.send(());
         let _ = server.await;
-        Ok::<_, CliError>((done, written))
+        Ok::<_, CliError>((done, written, out))
     });
     drop(rt);
     replay::shm::remove_shm(&prefix);
-    let (done, written) = result?;
+    let (done, written, out) = result?;
+    let kept = out.join("service");
+    if std::fs::rename(&data, &kept).is_ok() {
+        eprintln!("the service's job store and logs are in {}", kept.display());
+    }
     emit(&result_table(&done))?;
     let list: Vec<String> = written.iter().map(|p| p.display().to_string()).collect();
     if done.state() == JobState::Succeeded {
