@@ -340,7 +340,7 @@ fn a_job_survives_its_worker_being_killed() {
         .unwrap()
         .to_string();
     // Once the job's actors run, kill the worker that started them.
-    kill_processes(
+    wait_for_process(
         |args| {
             args.get(1).map(String::as_str) == Some("actor")
                 && args.iter().any(|a| a.contains(&job))
@@ -348,7 +348,7 @@ fn a_job_survives_its_worker_being_killed() {
         false,
     );
     let data = dir.join("data").display().to_string();
-    kill_processes(
+    wait_for_process(
         |args| {
             args.get(1).map(String::as_str) == Some("worker")
                 && args.iter().any(|a| a.contains(&data))
@@ -362,8 +362,8 @@ fn a_job_survives_its_worker_being_killed() {
 }
 
 /// Waits for a process whose arguments satisfy `which`, and kills it when
-/// `kill`.
-fn kill_processes(which: impl Fn(&[String]) -> bool, kill: bool) {
+/// `kill`; returns its arguments.
+fn wait_for_process(which: impl Fn(&[String]) -> bool, kill: bool) -> Vec<String> {
     let start = Instant::now();
     loop {
         for entry in std::fs::read_dir("/proc").unwrap().flatten() {
@@ -385,7 +385,7 @@ fn kill_processes(which: impl Fn(&[String]) -> bool, kill: bool) {
                         .unwrap();
                     assert!(killed.success());
                 }
-                return;
+                return args;
             }
         }
         assert!(start.elapsed() < Duration::from_secs(60), "no such process");
@@ -427,42 +427,12 @@ fn a_job_whose_actor_keeps_crashing_fails_with_the_reason() {
 /// Finds an actor process of `job` (by its command line) and kills it;
 /// returns its index.
 fn kill_an_actor_of(job: &str) -> u32 {
-    let start = Instant::now();
-    loop {
-        for entry in std::fs::read_dir("/proc").unwrap().flatten() {
-            let Ok(pid) = entry.file_name().to_string_lossy().parse::<i32>() else {
-                continue;
-            };
-            let Ok(cmd) = std::fs::read(entry.path().join("cmdline")) else {
-                continue;
-            };
-            let args: Vec<String> = cmd
-                .split(|&b| b == 0)
-                .map(|a| String::from_utf8_lossy(a).into_owned())
-                .collect();
-            if args.get(1).map(String::as_str) == Some("actor")
-                && args.iter().any(|a| a.contains(job))
-            {
-                let index = args
-                    .iter()
-                    .position(|a| a == "--index")
-                    .and_then(|i| args.get(i + 1))
-                    .and_then(|v| v.parse().ok())
-                    .unwrap();
-                let killed = Command::new("kill")
-                    .args(["-9", &pid.to_string()])
-                    .status()
-                    .unwrap();
-                assert!(killed.success());
-                return index;
-            }
-        }
-        assert!(
-            start.elapsed() < Duration::from_secs(60),
-            "no actor of {job} started"
-        );
-        std::thread::sleep(Duration::from_millis(20));
-    }
+    let args = wait_for_process(
+        |a| a.get(1).map(String::as_str) == Some("actor") && a.iter().any(|x| x.contains(job)),
+        true,
+    );
+    let at = args.iter().position(|a| a == "--index").unwrap();
+    args[at + 1].parse().unwrap()
 }
 
 fn runtime() -> tokio::runtime::Runtime {
@@ -472,17 +442,24 @@ fn runtime() -> tokio::runtime::Runtime {
         .unwrap()
 }
 
-/// Calls every coordinator RPC on `ch`; returns each one's status code
-/// (`Ok` as `Code::Ok`).
-async fn coordinator_codes(ch: Channel, token: Option<&str>) -> Vec<(&'static str, tonic::Code)> {
+/// A client interceptor that sends `token` when there is one.
+fn bearer(
+    token: Option<&str>,
+) -> impl FnMut(tonic::Request<()>) -> Result<tonic::Request<()>, tonic::Status> + Clone {
     let value: Option<tonic::metadata::MetadataValue<_>> =
         token.map(|t| format!("Bearer {t}").parse().unwrap());
-    let mut c = CoordinatorClient::with_interceptor(ch, move |mut r: tonic::Request<()>| {
+    move |mut r: tonic::Request<()>| {
         if let Some(v) = &value {
             r.metadata_mut().insert("authorization", v.clone());
         }
         Ok(r)
-    });
+    }
+}
+
+/// Calls every coordinator RPC on `ch`; returns each one's status code
+/// (`Ok` as `Code::Ok`).
+async fn coordinator_codes(ch: Channel, token: Option<&str>) -> Vec<(&'static str, tonic::Code)> {
+    let mut c = CoordinatorClient::with_interceptor(ch, bearer(token));
     let code = |r: Result<tonic::Code, tonic::Status>| match r {
         Ok(c) => c,
         Err(s) => s.code(),
@@ -598,14 +575,7 @@ async fn coordinator_codes(ch: Channel, token: Option<&str>) -> Vec<(&'static st
 
 /// Health and reflection, on any of the servers.
 async fn stock_codes(ch: Channel, token: Option<&str>) -> Vec<(&'static str, tonic::Code)> {
-    let value: Option<tonic::metadata::MetadataValue<_>> =
-        token.map(|t| format!("Bearer {t}").parse().unwrap());
-    let attach = move |mut r: tonic::Request<()>| {
-        if let Some(v) = &value {
-            r.metadata_mut().insert("authorization", v.clone());
-        }
-        Ok(r)
-    };
+    let attach = bearer(token);
     let mut health =
         tonic_health::pb::health_client::HealthClient::with_interceptor(ch.clone(), attach.clone());
     let h = health
@@ -642,14 +612,7 @@ async fn stock_codes(ch: Channel, token: Option<&str>) -> Vec<(&'static str, ton
 }
 
 async fn replay_codes(ch: Channel, token: Option<&str>) -> Vec<(&'static str, tonic::Code)> {
-    let value: Option<tonic::metadata::MetadataValue<_>> =
-        token.map(|t| format!("Bearer {t}").parse().unwrap());
-    let mut c = ReplayClient::with_interceptor(ch, move |mut r: tonic::Request<()>| {
-        if let Some(v) = &value {
-            r.metadata_mut().insert("authorization", v.clone());
-        }
-        Ok(r)
-    });
+    let mut c = ReplayClient::with_interceptor(ch, bearer(token));
     let s = c.stats(ReplayStatsRequest {}).await;
     let n = c
         .sample(SampleRequest {
@@ -670,14 +633,7 @@ async fn replay_codes(ch: Channel, token: Option<&str>) -> Vec<(&'static str, to
 }
 
 async fn learner_codes(ch: Channel, token: Option<&str>) -> Vec<(&'static str, tonic::Code)> {
-    let value: Option<tonic::metadata::MetadataValue<_>> =
-        token.map(|t| format!("Bearer {t}").parse().unwrap());
-    let mut c = LearnerClient::with_interceptor(ch, move |mut r: tonic::Request<()>| {
-        if let Some(v) = &value {
-            r.metadata_mut().insert("authorization", v.clone());
-        }
-        Ok(r)
-    });
+    let mut c = LearnerClient::with_interceptor(ch, bearer(token));
     let w = match c
         .watch_weights(WatchWeightsRequest { after_version: 0 })
         .await
@@ -734,12 +690,7 @@ fn every_rpc_of_every_server_needs_the_token() {
         ..JobSpec::default()
     };
     let job = rt.block_on(async {
-        let t: tonic::metadata::MetadataValue<_> = format!("Bearer {token}").parse().unwrap();
-        let mut c =
-            CoordinatorClient::with_interceptor(coord.clone(), move |mut r: tonic::Request<()>| {
-                r.metadata_mut().insert("authorization", t.clone());
-                Ok(r)
-            });
+        let mut c = CoordinatorClient::with_interceptor(coord.clone(), bearer(Some(token)));
         c.submit_job(SubmitJobRequest {
             spec: Some(spec.clone()),
         })

@@ -97,7 +97,8 @@ pub struct SubmitArgs {
     conn: Conn,
 }
 
-fn read_text(path: &str) -> Result<String, CliError> {
+/// A text file, or exit 2 naming it.
+pub fn read_text(path: &str) -> Result<String, CliError> {
     let bytes =
         std::fs::read(path).map_err(|e| CliError::Input(format!("{path}: cannot read: {e}")))?;
     String::from_utf8(bytes).map_err(|e| {

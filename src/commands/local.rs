@@ -14,15 +14,11 @@ use mqmt_proto::v1::{
 };
 use tokio_stream::StreamExt;
 
-use super::client::{download_to, follow, result_table, status_error};
+use super::client::{download_to, follow, read_text as read, result_table, status_error};
 use super::grpc::{self, Authed};
 use super::job::{settings, validate};
 use super::train::{Args, HOME_ADAPT_MAP, HOME_ADAPT_TASKS, HOME_MAP, HOME_TASKS};
 use super::{CliError, CliResult, emit};
-
-fn read(path: &str) -> Result<String, CliError> {
-    std::fs::read_to_string(path).map_err(|e| CliError::Input(format!("{path}: cannot read: {e}")))
-}
 
 /// The job `args` describe.
 fn spec(args: &Args) -> Result<JobSpec, CliError> {

@@ -93,6 +93,17 @@ impl Proc {
         lines.into_iter().rev().collect::<Vec<_>>().join(" / ")
     }
 
+    /// The address it announces in `path`, or why it never did.
+    async fn announced(&mut self, path: &Path, timeout: Duration) -> Result<String, String> {
+        let child = std::sync::Mutex::new(&mut self.child);
+        let alive = || {
+            let mut c = child.lock().unwrap_or_else(|p| p.into_inner());
+            matches!(c.try_wait(), Ok(None))
+        };
+        let got = grpc::wait_announced(path, timeout, alive).await;
+        got.map_err(|e| format!("the {}: {e} ({})", self.name, self.tail()))
+    }
+
     fn alive(&mut self) -> bool {
         matches!(self.child.try_wait(), Ok(None))
     }
@@ -149,19 +160,14 @@ async fn run_job(args: &Args, client: &mut CoordinatorClient<Authed>, a: Assignm
         Ok(p) => p,
         Err(e) => return Outcome::Failed(format!("starting the replay shard: {e:#}")),
     };
-    let replay_addr = {
-        let child = std::sync::Mutex::new(&mut replay.child);
-        let alive = || {
-            let mut c = child.lock().unwrap_or_else(|p| p.into_inner());
-            matches!(c.try_wait(), Ok(None))
-        };
-        match grpc::wait_announced(&ready("replay"), Duration::from_secs(30), alive).await {
-            Ok(a) => a,
-            Err(e) => {
-                let reason = format!("the replay shard: {e} ({})", replay.tail());
-                replay.stop().await;
-                return Outcome::Failed(reason);
-            }
+    let replay_addr = match replay
+        .announced(&ready("replay"), Duration::from_secs(30))
+        .await
+    {
+        Ok(a) => a,
+        Err(reason) => {
+            replay.stop().await;
+            return Outcome::Failed(reason);
         }
     };
     let mut learner_args: Vec<String> = vec![
@@ -188,20 +194,15 @@ async fn run_job(args: &Args, client: &mut CoordinatorClient<Authed>, a: Assignm
             return Outcome::Failed(format!("starting the learner: {e:#}"));
         }
     };
-    let learner_addr = {
-        let child = std::sync::Mutex::new(&mut learner.child);
-        let alive = || {
-            let mut c = child.lock().unwrap_or_else(|p| p.into_inner());
-            matches!(c.try_wait(), Ok(None))
-        };
-        match grpc::wait_announced(&ready("learner"), Duration::from_secs(60), alive).await {
-            Ok(a) => a,
-            Err(e) => {
-                let reason = format!("the learner: {e} ({})", learner.tail());
-                learner.stop().await;
-                replay.stop().await;
-                return Outcome::Failed(reason);
-            }
+    let learner_addr = match learner
+        .announced(&ready("learner"), Duration::from_secs(60))
+        .await
+    {
+        Ok(a) => a,
+        Err(reason) => {
+            learner.stop().await;
+            replay.stop().await;
+            return Outcome::Failed(reason);
         }
     };
     let actor_args = |i: u32, generation: u32| -> Vec<String> {
