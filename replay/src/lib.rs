@@ -258,24 +258,33 @@ impl Ring {
             let slot = self
                 .slot_of(seq)
                 .expect("the newest transitions are stored");
-            out.obs.extend_from_slice(self.obs(slot));
-            out.next_obs.extend_from_slice(self.next_obs(slot));
-            out.action.push(self.action[slot]);
-            out.next_label.push(self.next_label[slot]);
-            out.reward.push(self.reward[slot]);
-            out.subtask.push(self.subtask[slot]);
-            out.root.push(self.root[slot]);
-            out.terminal.push(self.terminal[slot]);
-            out.cell.push(self.cell[slot]);
-            out.next_cell.push(self.next_cell[slot]);
             let prev = self.prev[slot];
-            out.prev.push(if prev != NONE && prev >= first {
+            let prev = if prev != NONE && prev >= first {
                 (prev - first) as i64
             } else {
                 -1
-            });
+            };
+            self.copy_to(&mut out, slot, true, prev);
         }
         out
+    }
+
+    /// Appends the transition in `slot` to `out` (its features when
+    /// `with_obs`), linked to row `prev`.
+    fn copy_to(&self, out: &mut Snapshot, slot: usize, with_obs: bool, prev: i64) {
+        if with_obs {
+            out.obs.extend_from_slice(self.obs(slot));
+            out.next_obs.extend_from_slice(self.next_obs(slot));
+        }
+        out.action.push(self.action[slot]);
+        out.next_label.push(self.next_label[slot]);
+        out.reward.push(self.reward[slot]);
+        out.subtask.push(self.subtask[slot]);
+        out.root.push(self.root[slot]);
+        out.terminal.push(self.terminal[slot]);
+        out.cell.push(self.cell[slot]);
+        out.next_cell.push(self.next_cell[slot]);
+        out.prev.push(prev);
     }
 
     /// The transitions in `slots` together with up to `history` earlier
@@ -305,23 +314,12 @@ impl Ring {
         };
         for &seq in &needed {
             let slot = self.slot_of(seq).expect("a gathered transition is stored");
-            if with_obs {
-                out.obs.extend_from_slice(self.obs(slot));
-                out.next_obs.extend_from_slice(self.next_obs(slot));
-            }
-            out.action.push(self.action[slot]);
-            out.next_label.push(self.next_label[slot]);
-            out.reward.push(self.reward[slot]);
-            out.subtask.push(self.subtask[slot]);
-            out.root.push(self.root[slot]);
-            out.terminal.push(self.terminal[slot]);
-            out.cell.push(self.cell[slot]);
-            out.next_cell.push(self.next_cell[slot]);
             let prev = self.prev[slot];
-            out.prev.push(match self.slot_of(prev) {
+            let prev = match self.slot_of(prev) {
                 Some(_) => row_of(prev).map_or(-1, |r| r as i64),
                 None => -1,
-            });
+            };
+            self.copy_to(&mut out, slot, with_obs, prev);
         }
         let rows = slots
             .iter()
