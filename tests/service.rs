@@ -858,61 +858,29 @@ fn the_service_and_the_in_process_runner_reach_comparable_scores() {
     let untrained = dir.join("untrained.toml");
     std::fs::write(&untrained, format!("learning_starts = 100000\n{settings}")).unwrap();
     let (m, t) = (map.to_str().unwrap(), tasks.to_str().unwrap());
-    let run = |args: &[&str]| {
-        let out = Command::new(BIN)
-            .args(args)
+    // `mqmt train` on the room for `steps` with `config`, into `out`.
+    let train = |extra: &[&str], steps: &str, config: &Path, out: &Path| {
+        let output = Command::new(BIN)
+            .arg("train")
+            .args(extra)
+            .args(["--map", m, "--tasks", t, "--steps", steps, "--config"])
+            .arg(config)
+            .arg("--out")
+            .arg(out)
             .current_dir(&dir)
             .env("RAYON_NUM_THREADS", "1")
             .output()
             .unwrap();
-        assert!(out.status.success(), "{}", text(&out));
+        assert!(output.status.success(), "{}", text(&output));
     };
-    let before = dir.join("before");
-    run(&[
-        "train",
-        "--inprocess",
-        "--map",
-        m,
-        "--tasks",
-        t,
-        "--steps",
-        "250",
-        "--config",
-        untrained.to_str().unwrap(),
-        "--out",
-        before.to_str().unwrap(),
-    ]);
-    let inproc = dir.join("inprocess");
-    run(&[
-        "train",
-        "--inprocess",
-        "--map",
-        m,
-        "--tasks",
-        t,
-        "--steps",
-        "1500",
-        "--config",
-        config.to_str().unwrap(),
-        "--out",
-        inproc.to_str().unwrap(),
-    ]);
-    let service = dir.join("service");
-    run(&[
-        "train",
-        "--map",
-        m,
-        "--tasks",
-        t,
-        "--steps",
-        "1500",
-        "--actors",
-        "2",
-        "--config",
-        config.to_str().unwrap(),
-        "--out",
-        service.to_str().unwrap(),
-    ]);
+    let (before, inproc, service) = (
+        dir.join("before"),
+        dir.join("inprocess"),
+        dir.join("service"),
+    );
+    train(&["--inprocess"], "250", &untrained, &before);
+    train(&["--inprocess"], "1500", &config, &inproc);
+    train(&["--actors", "2"], "1500", &config, &service);
     for f in [
         "checkpoint.safetensors",
         "metrics.csv",
