@@ -11,7 +11,7 @@ use mqmt_proto::v1::WatchWeightsRequest;
 use mqmt_proto::v1::learner_client::LearnerClient;
 use replay::Ring;
 use replay::shard::Sent;
-use replay::shm::{Backpressure, Channel, Sender, wire};
+use replay::shm::{Backpressure, Sender, wire};
 use tokio_stream::StreamExt;
 
 use super::grpc;
@@ -20,15 +20,8 @@ use super::{CliError, CliResult};
 
 #[derive(clap::Args)]
 pub struct Args {
-    /// The job's directory (written by the worker).
-    #[arg(long)]
-    job_dir: String,
-    /// The iceoryx2 prefix of this host's deployment.
-    #[arg(long, default_value = "mqmt_")]
-    prefix: String,
-    /// The iceoryx2 service of this host's replay shard.
-    #[arg(long)]
-    service: String,
+    #[command(flatten)]
+    host: super::job::HostJob,
     /// The learner serving `WatchWeights`.
     #[arg(long)]
     learner: String,
@@ -92,7 +85,7 @@ pub fn run(args: &Args) -> CliResult {
             )));
         }
     };
-    let dir = JobDir::open(&args.job_dir);
+    let dir = JobDir::open(&args.host.job_dir);
     let (setup, cfg, _, _) = dir.train_setup()?;
     let token = args.token.token()?;
     let rt = tokio::runtime::Runtime::new().map_err(anyhow::Error::from)?;
@@ -156,10 +149,7 @@ pub fn run(args: &Args) -> CliResult {
     }
     let mut learner =
         Learner::new(setup.dims(), cfg.learner.clone(), cfg.seed).map_err(anyhow::Error::from)?;
-    let channel = Channel {
-        prefix: args.prefix.clone(),
-        service: args.service.clone(),
-    };
+    let channel = args.host.channel();
     if args.generation >= 256 || args.index >= 1 << 16 {
         return Err(CliError::Input(
             "--generation must be under 256 and --index under 65,536".into(),

@@ -114,6 +114,31 @@ pub fn validate(spec: &JobSpec) -> Result<(), String> {
     Ok(())
 }
 
+/// Where a job's processes on one host meet: its directory and the
+/// iceoryx2 channel from its actors to its replay shard.
+#[derive(clap::Args)]
+pub struct HostJob {
+    /// The job's directory (written by the worker).
+    #[arg(long)]
+    pub job_dir: String,
+    /// The iceoryx2 prefix of this host's deployment.
+    #[arg(long, default_value = "mqmt_")]
+    pub prefix: String,
+    /// The iceoryx2 service from the job's actors to its replay shard.
+    #[arg(long)]
+    pub service: String,
+}
+
+impl HostJob {
+    /// The shared-memory channel.
+    pub fn channel(&self) -> replay::shm::Channel {
+        replay::shm::Channel {
+            prefix: self.prefix.clone(),
+            service: self.service.clone(),
+        }
+    }
+}
+
 /// A job's directory on a worker: the spec and its files.
 #[derive(Clone, Debug)]
 pub struct JobDir {

@@ -20,15 +20,8 @@ use super::{CliError, CliResult};
 
 #[derive(clap::Args)]
 pub struct Args {
-    /// The job's directory (written by the worker).
-    #[arg(long)]
-    job_dir: String,
-    /// The iceoryx2 prefix of this host's deployment.
-    #[arg(long, default_value = "mqmt_")]
-    prefix: String,
-    /// The iceoryx2 service the actors publish to.
-    #[arg(long)]
-    service: String,
+    #[command(flatten)]
+    host: super::job::HostJob,
     /// Where to serve `Sample` (port 0: a free one).
     #[arg(long, default_value = "127.0.0.1:0")]
     listen: String,
@@ -238,7 +231,7 @@ fn ingest(channel: Channel, shared: Arc<Shared>) -> anyhow::Result<()> {
 
 pub fn run(args: &Args) -> CliResult {
     grpc::exit_with_parent();
-    let dir = JobDir::open(&args.job_dir);
+    let dir = JobDir::open(&args.host.job_dir);
     let (_, cfg, _, _) = dir.train_setup()?;
     let token = args.token.token()?;
     let limiter = Limiter {
@@ -251,10 +244,7 @@ pub fn run(args: &Args) -> CliResult {
         shard: Mutex::new(Shard::new(cfg.replay_capacity, limiter)),
         changed: Condvar::new(),
     });
-    let channel = Channel {
-        prefix: args.prefix.clone(),
-        service: args.service.clone(),
-    };
+    let channel = args.host.channel();
     {
         let shared = shared.clone();
         std::thread::spawn(move || {
