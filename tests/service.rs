@@ -526,6 +526,7 @@ async fn coordinator_codes(ch: Channel, token: Option<&str>) -> Vec<(&'static st
             c.register_worker(RegisterWorkerRequest {
                 host: "t".into(),
                 actor_slots: 1,
+                role: WorkerRole::All as i32,
             })
             .await
             .map(|_| tonic::Code::Ok),
@@ -568,6 +569,30 @@ async fn coordinator_codes(ch: Channel, token: Option<&str>) -> Vec<(&'static st
             c.upload_checkpoint(tokio_stream::iter(Vec::<UploadCheckpointRequest>::new()))
                 .await
                 .map(|_| tonic::Code::Ok),
+        ),
+    ));
+    out.push((
+        "Announce",
+        code(
+            c.announce(AnnounceRequest {
+                job_id: id.clone(),
+                worker_id: "w-x".into(),
+                kind: "shard".into(),
+                address: "127.0.0.1:1".into(),
+            })
+            .await
+            .map(|_| tonic::Code::Ok),
+        ),
+    ));
+    out.push((
+        "Endpoints",
+        code(
+            c.endpoints(EndpointsRequest {
+                job_id: id.clone(),
+                worker_id: String::new(),
+            })
+            .await
+            .map(|_| tonic::Code::Ok),
         ),
     ));
     out

@@ -3,18 +3,19 @@
 //! checkpoints. Everything durable goes through the [`Store`] and the
 //! [`Blobs`]; what lives only in memory is which worker holds which job.
 
-use std::collections::HashMap;
+use std::collections::{BTreeMap, HashMap};
 use std::pin::Pin;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use mqmt_proto::v1::coordinator_server::Coordinator;
 use mqmt_proto::v1::{
-    Assignment, AssignmentsRequest, CancelJobRequest, DownloadCheckpointRequest, FileChunk,
-    GetJobRequest, HeartbeatRequest, HeartbeatResponse, Job, JobEvent, JobSpec, JobState,
-    ListJobsRequest, ListJobsResponse, RegisterWorkerRequest, RegisterWorkerResponse,
-    ReportRequest, ReportResponse, SubmitJobRequest, UploadCheckpointRequest,
-    UploadCheckpointResponse, WatchJobRequest, report_request,
+    AnnounceRequest, AnnounceResponse, Assignment, AssignmentsRequest, CancelJobRequest,
+    DownloadCheckpointRequest, EndpointsRequest, EndpointsResponse, FileChunk, GetJobRequest,
+    HeartbeatRequest, HeartbeatResponse, Job, JobEvent, JobSpec, JobState, ListJobsRequest,
+    ListJobsResponse, Notice, RegisterWorkerRequest, RegisterWorkerResponse, ReportRequest,
+    ReportResponse, SubmitJobRequest, UploadCheckpointRequest, UploadCheckpointResponse,
+    WatchJobRequest, WorkerRole, report_request,
 };
 use tokio::sync::{Notify, mpsc};
 use tokio_stream::{Stream, StreamExt, wrappers::ReceiverStream};
@@ -29,8 +30,10 @@ use crate::{Error, Result};
 pub struct Limits {
     /// Bytes of a map or task file.
     pub max_text: usize,
-    /// Actor processes per job.
+    /// Actor processes per job (per host).
     pub max_actors: u32,
+    /// Rollout hosts per job.
+    pub max_hosts: u32,
     /// Bytes of an uploaded checkpoint.
     pub max_checkpoint: u64,
     /// Bytes per streamed chunk.
@@ -42,6 +45,7 @@ impl Default for Limits {
         Limits {
             max_text: 1 << 20,
             max_actors: 64,
+            max_hosts: 1024,
             max_checkpoint: 1 << 30,
             chunk: 1 << 20,
         }
@@ -57,7 +61,166 @@ pub const HEARTBEAT: Duration = Duration::from_millis(1000);
 
 struct Worker {
     seen: Instant,
-    job: Option<String>,
+    host: String,
+    role: WorkerRole,
+    job: Option<Held>,
+}
+
+/// A job a worker runs: as its learner (`host_index` 0) or as one of its
+/// rollout hosts, in one run of the job.
+#[derive(Clone)]
+struct Held {
+    job: String,
+    host_index: u32,
+    run: u64,
+}
+
+/// Where one run of a job listens: its learner and its shards (by the
+/// rollout worker that announced each).
+#[derive(Default)]
+struct Run {
+    run: u64,
+    learner: String,
+    shards: BTreeMap<String, String>,
+}
+
+/// What lives only in memory: the workers, and the running jobs' runs.
+#[derive(Default)]
+struct Live {
+    workers: HashMap<String, Worker>,
+    runs: HashMap<String, Run>,
+    next_run: u64,
+}
+
+impl Live {
+    /// Drops worker `id`: a learner's job goes back to the queue; a
+    /// rollout host's shard leaves its job, which goes on without it.
+    fn lose(&mut self, store: &Store, id: &str, why: &str) {
+        let Some(w) = self.workers.remove(id) else {
+            return;
+        };
+        let Some(held) = w.job else {
+            return;
+        };
+        if w.role == WorkerRole::Rollout {
+            let current = self.runs.get_mut(&held.job).filter(|r| r.run == held.run);
+            if let Some(run) = current {
+                run.shards.remove(id);
+                let _ = store.notice(
+                    &held.job,
+                    &Notice {
+                        source: "coordinator".into(),
+                        message: format!(
+                            "rollout host {} ({}) was lost: {why}",
+                            held.host_index, w.host
+                        ),
+                    },
+                );
+            }
+        } else if self.runs.get(&held.job).is_some_and(|r| r.run == held.run) {
+            self.runs.remove(&held.job);
+            let _ = store.transition(&held.job, JobState::Queued, why);
+        }
+    }
+
+    /// Whether the worker's job still needs it.
+    fn busy(&self, store: &Store, w: &Worker) -> bool {
+        let Some(held) = &w.job else {
+            return false;
+        };
+        let current = self.runs.get(&held.job).is_some_and(|r| r.run == held.run);
+        let state = store.get(&held.job).map(|j| j.state());
+        match w.role {
+            WorkerRole::Rollout => current && state.is_ok_and(|s| s == JobState::Running),
+            _ => state.is_ok_and(|s| !is_final(s)),
+        }
+    }
+
+    /// The next job for worker `id`, if one needs it, recorded as held.
+    fn assign(&mut self, store: &Store, id: &str) -> Option<(Held, WorkerRole)> {
+        let w = self.workers.get(id)?;
+        if self.busy(store, w) {
+            return None;
+        }
+        let role = w.role;
+        if let Some(held) = self.workers.get_mut(id).and_then(|w| w.job.take()) {
+            if let Some(run) = self.runs.get_mut(&held.job) {
+                run.shards.remove(id);
+            }
+        }
+        if role == WorkerRole::Rollout {
+            return self.join_rollout(store, id);
+        }
+        let queued = store.in_state(JobState::Queued).ok()?;
+        for job in queued {
+            let Some(spec) = store.get(&job).ok().and_then(|j| j.spec) else {
+                continue;
+            };
+            // A learner-only worker needs rollout hosts to feed it.
+            if role == WorkerRole::Learner && spec.rollout_hosts == 0 {
+                continue;
+            }
+            if !matches!(store.transition(&job, JobState::Running, ""), Ok((_, true))) {
+                continue;
+            }
+            self.next_run += 1;
+            let held = Held {
+                job: job.clone(),
+                host_index: 0,
+                run: self.next_run,
+            };
+            self.runs.insert(
+                job,
+                Run {
+                    run: self.next_run,
+                    ..Run::default()
+                },
+            );
+            if let Some(w) = self.workers.get_mut(id) {
+                w.job = Some(held.clone());
+            }
+            let as_role = if spec.rollout_hosts > 0 {
+                WorkerRole::Learner
+            } else {
+                WorkerRole::All
+            };
+            return Some((held, as_role));
+        }
+        None
+    }
+
+    /// A rollout host's place in the oldest running job short of hosts.
+    fn join_rollout(&mut self, store: &Store, id: &str) -> Option<(Held, WorkerRole)> {
+        let running = store.in_state(JobState::Running).ok()?;
+        for job in running {
+            let Some(run) = self.runs.get(&job) else {
+                continue;
+            };
+            let Some(spec) = store.get(&job).ok().and_then(|j| j.spec) else {
+                continue;
+            };
+            let taken: Vec<u32> = self
+                .workers
+                .values()
+                .filter_map(|w| w.job.as_ref().filter(|_| w.role == WorkerRole::Rollout))
+                .filter(|h| h.job == job && h.run == run.run)
+                .map(|h| h.host_index)
+                .collect();
+            let Some(index) = (0..spec.rollout_hosts).find(|i| !taken.contains(i)) else {
+                continue;
+            };
+            let held = Held {
+                job,
+                host_index: index,
+                run: run.run,
+            };
+            if let Some(w) = self.workers.get_mut(id) {
+                w.job = Some(held.clone());
+            }
+            return Some((held, WorkerRole::Rollout));
+        }
+        None
+    }
 }
 
 /// The coordinator.
@@ -66,7 +229,7 @@ pub struct Service {
     blobs: Arc<Blobs>,
     limits: Limits,
     validate: Arc<Validator>,
-    workers: Arc<Mutex<HashMap<String, Worker>>>,
+    live: Arc<Mutex<Live>>,
     changed: Arc<Notify>,
 }
 
@@ -83,45 +246,40 @@ impl Service {
             blobs,
             limits,
             validate,
-            workers: Arc::new(Mutex::new(HashMap::new())),
+            live: Arc::new(Mutex::new(Live::default())),
             changed: Arc::new(Notify::new()),
         };
         service.spawn_reaper();
         service
     }
 
-    fn workers(&self) -> std::sync::MutexGuard<'_, HashMap<String, Worker>> {
-        self.workers.lock().unwrap_or_else(|p| p.into_inner())
+    fn live(&self) -> std::sync::MutexGuard<'_, Live> {
+        self.live.lock().unwrap_or_else(|p| p.into_inner())
     }
 
-    /// Requeues the jobs of workers whose heartbeats stopped.
+    /// Drops the workers whose heartbeats stopped.
     fn spawn_reaper(&self) {
-        let (workers, store, changed) = (
-            self.workers.clone(),
-            self.store.clone(),
-            self.changed.clone(),
-        );
+        let (live, store, changed) = (self.live.clone(), self.store.clone(), self.changed.clone());
         if tokio::runtime::Handle::try_current().is_err() {
             return;
         }
         tokio::spawn(async move {
             loop {
                 tokio::time::sleep(HEARTBEAT).await;
-                let lost: Vec<(String, Option<String>)> = {
-                    let mut w = workers.lock().unwrap_or_else(|p| p.into_inner());
-                    let dead: Vec<String> = w
-                        .iter()
-                        .filter(|(_, v)| v.seen.elapsed() > HEARTBEAT * 5)
-                        .map(|(k, _)| k.clone())
-                        .collect();
-                    dead.into_iter()
-                        .filter_map(|k| w.remove(&k).map(|v| (k, v.job)))
-                        .collect()
-                };
-                for (_, job) in lost {
-                    if let Some(job) = job {
-                        let _ = store.transition(&job, JobState::Queued, "its worker was lost");
-                    }
+                let mut l = live.lock().unwrap_or_else(|p| p.into_inner());
+                let dead: Vec<String> = l
+                    .workers
+                    .iter()
+                    .filter(|(_, v)| v.seen.elapsed() > HEARTBEAT * 5)
+                    .map(|(k, _)| k.clone())
+                    .collect();
+                for id in &dead {
+                    l.lose(&store, id, "its worker was lost");
+                }
+                l.runs
+                    .retain(|job, _| store.get(job).is_ok_and(|j| !is_final(j.state())));
+                drop(l);
+                if !dead.is_empty() {
                     changed.notify_waiters();
                 }
             }
@@ -162,6 +320,12 @@ impl Service {
                 spec.actors, self.limits.max_actors
             )));
         }
+        if spec.rollout_hosts > self.limits.max_hosts {
+            return Err(Error::Invalid(format!(
+                "rollout_hosts = {}; the limit is {}",
+                spec.rollout_hosts, self.limits.max_hosts
+            )));
+        }
         if spec.map_text.trim().is_empty() || spec.tasks_text.trim().is_empty() {
             return Err(Error::Invalid("a job needs map_text and tasks_text".into()));
         }
@@ -173,12 +337,14 @@ impl Service {
         (self.validate)(spec).map_err(Error::Invalid)
     }
 
-    fn worker_job(&self, worker: &str) -> Result<Option<String>> {
-        let w = self.workers();
-        let v = w
-            .get(worker)
-            .ok_or_else(|| Error::NotFound(format!("no worker {worker}: register again")))?;
-        Ok(v.job.clone())
+    fn known(&self, worker: &str) -> Result<()> {
+        if self.live().workers.contains_key(worker) {
+            Ok(())
+        } else {
+            Err(Error::NotFound(format!(
+                "no worker {worker}: register again"
+            )))
+        }
     }
 }
 
@@ -335,11 +501,15 @@ impl Coordinator for Service {
         if req.host.len() > 256 {
             return Err(Status::invalid_argument("host is longer than 256 bytes"));
         }
+        let role = WorkerRole::try_from(req.role)
+            .map_err(|_| Status::invalid_argument(format!("role {} is unknown", req.role)))?;
         let id = format!("w-{:016x}", rand::random::<u64>());
-        self.workers().insert(
+        self.live().workers.insert(
             id.clone(),
             Worker {
                 seen: Instant::now(),
+                host: req.host,
+                role,
                 job: None,
             },
         );
@@ -354,7 +524,7 @@ impl Coordinator for Service {
         request: Request<HeartbeatRequest>,
     ) -> std::result::Result<Response<HeartbeatResponse>, Status> {
         let id = request.into_inner().worker_id;
-        match self.workers().get_mut(&id) {
+        match self.live().workers.get_mut(&id) {
             Some(w) => w.seen = Instant::now(),
             None => return Err(Status::not_found(format!("no worker {id}: register again"))),
         }
@@ -368,53 +538,33 @@ impl Coordinator for Service {
         request: Request<AssignmentsRequest>,
     ) -> std::result::Result<Response<Self::AssignmentsStream>, Status> {
         let worker = request.into_inner().worker_id;
-        self.worker_job(&worker)?;
+        self.known(&worker)?;
         let (tx, rx) = mpsc::channel(1);
-        let (store, changed, workers) = (
-            self.store.clone(),
-            self.changed.clone(),
-            self.workers.clone(),
-        );
+        let (store, changed, live) = (self.store.clone(), self.changed.clone(), self.live.clone());
         tokio::spawn(async move {
             loop {
                 let notified = changed.notified();
                 let next = {
-                    let mut w = workers.lock().unwrap_or_else(|p| p.into_inner());
-                    let Some(me) = w.get_mut(&worker) else {
+                    let mut l = live.lock().unwrap_or_else(|p| p.into_inner());
+                    if !l.workers.contains_key(&worker) {
                         return;
-                    };
-                    // Busy until its job is over.
-                    let busy = me
-                        .job
-                        .as_ref()
-                        .is_some_and(|j| store.get(j).is_ok_and(|job| !is_final(job.state())));
-                    if busy {
-                        None
-                    } else {
-                        me.job = None;
-                        match store.next_queued() {
-                            Ok(Some(id)) => match store.transition(&id, JobState::Running, "") {
-                                Ok((_, true)) => {
-                                    me.job = Some(id.clone());
-                                    Some(id)
-                                }
-                                _ => None,
-                            },
-                            _ => None,
-                        }
                     }
+                    l.assign(&store, &worker)
                 };
-                if let Some(id) = next {
+                if let Some((held, role)) = next {
                     changed.notify_waiters();
-                    let spec = store.get(&id).ok().and_then(|j| j.spec);
+                    let spec = store.get(&held.job).ok().and_then(|j| j.spec);
                     let sent = tx
                         .send(Ok(Assignment {
-                            job_id: id.clone(),
+                            job_id: held.job.clone(),
                             spec,
+                            role: role as i32,
+                            host_index: held.host_index,
                         }))
                         .await;
                     if sent.is_err() {
-                        let _ = store.transition(&id, JobState::Queued, "its worker went away");
+                        let mut l = live.lock().unwrap_or_else(|p| p.into_inner());
+                        l.lose(&store, &worker, "its worker went away");
                         changed.notify_waiters();
                         return;
                     }
@@ -424,22 +574,95 @@ impl Coordinator for Service {
                     _ = notified => {}
                     _ = tokio::time::sleep(Duration::from_millis(500)) => {}
                     _ = tx.closed() => {
-                        // The worker hung up: its running job goes back to the queue.
-                        let job = workers
-                            .lock()
-                            .unwrap_or_else(|p| p.into_inner())
-                            .get_mut(&worker)
-                            .and_then(|w| w.job.take());
-                        if let Some(job) = job {
-                            let _ = store.transition(&job, JobState::Queued, "its worker went away");
-                            changed.notify_waiters();
-                        }
+                        // The worker hung up: a learner's job goes back to
+                        // the queue, a rollout host's shard leaves its job.
+                        let mut l = live.lock().unwrap_or_else(|p| p.into_inner());
+                        l.lose(&store, &worker, "its worker went away");
+                        drop(l);
+                        changed.notify_waiters();
                         return;
                     }
                 }
             }
         });
         Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
+    }
+
+    async fn announce(
+        &self,
+        request: Request<AnnounceRequest>,
+    ) -> std::result::Result<Response<AnnounceResponse>, Status> {
+        let req = request.into_inner();
+        valid_job_id(&req.job_id)?;
+        if req.address.is_empty() || req.address.len() > 256 || !req.address.contains(':') {
+            return Err(Status::invalid_argument(
+                "address must be host:port, at most 256 bytes",
+            ));
+        }
+        let job = self.store.get(&req.job_id)?;
+        {
+            let mut l = self.live();
+            let held = l
+                .workers
+                .get(&req.worker_id)
+                .and_then(|w| w.job.clone())
+                .filter(|h| h.job == req.job_id)
+                .ok_or_else(|| {
+                    Status::failed_precondition(format!(
+                        "worker {} does not run job {}",
+                        req.worker_id, req.job_id
+                    ))
+                })?;
+            let run = l
+                .runs
+                .get_mut(&req.job_id)
+                .filter(|r| r.run == held.run)
+                .ok_or_else(|| {
+                    Status::failed_precondition(format!("job {} has moved on", req.job_id))
+                })?;
+            match req.kind.as_str() {
+                "learner" => run.learner = req.address,
+                "shard" => {
+                    run.shards.insert(req.worker_id, req.address);
+                }
+                other => {
+                    return Err(Status::invalid_argument(format!(
+                        "kind {other:?}: use learner or shard"
+                    )));
+                }
+            }
+        }
+        self.changed.notify_waiters();
+        Ok(Response::new(AnnounceResponse {
+            cancelled: job.state() == JobState::Cancelled,
+        }))
+    }
+
+    async fn endpoints(
+        &self,
+        request: Request<EndpointsRequest>,
+    ) -> std::result::Result<Response<EndpointsResponse>, Status> {
+        let req = request.into_inner();
+        valid_job_id(&req.job_id)?;
+        let running = self.store.get(&req.job_id)?.state() == JobState::Running;
+        let l = self.live();
+        let run = l.runs.get(&req.job_id);
+        let mine = req.worker_id.is_empty()
+            || l.workers
+                .get(&req.worker_id)
+                .and_then(|w| w.job.as_ref())
+                .is_some_and(|h| h.job == req.job_id && run.is_some_and(|r| r.run == h.run));
+        let Some(run) = run.filter(|_| running && mine) else {
+            return Ok(Response::new(EndpointsResponse {
+                finished: true,
+                ..EndpointsResponse::default()
+            }));
+        };
+        Ok(Response::new(EndpointsResponse {
+            learner: run.learner.clone(),
+            shards: run.shards.values().cloned().collect(),
+            finished: false,
+        }))
     }
 
     async fn report(
@@ -455,6 +678,14 @@ impl Coordinator for Service {
         match req.kind {
             Some(report_request::Kind::Progress(p)) => self.store.progress(&req.job_id, &p)?,
             Some(report_request::Kind::Evaluation(e)) => self.store.evaluation(&req.job_id, &e)?,
+            Some(report_request::Kind::Notice(n)) => {
+                if n.source.len() > 256 || n.message.len() > 4096 {
+                    return Err(Status::invalid_argument(
+                        "a notice's source is at most 256 bytes and its message 4,096",
+                    ));
+                }
+                self.store.notice(&req.job_id, &n)?
+            }
             Some(report_request::Kind::State(s)) => {
                 let to = JobState::try_from(s.state)
                     .ok()

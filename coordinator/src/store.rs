@@ -7,7 +7,7 @@ use std::path::Path;
 use std::sync::Mutex;
 
 use mqmt_proto::v1::{
-    CheckpointInfo, Evaluation, Job, JobEvent, JobSpec, JobState, Progress, StateChange,
+    CheckpointInfo, Evaluation, Job, JobEvent, JobSpec, JobState, Notice, Progress, StateChange,
     job_event::Kind,
 };
 use prost::Message;
@@ -213,6 +213,17 @@ impl Store {
         ids.iter().map(|id| self.get(id)).collect()
     }
 
+    /// The jobs in `state`, oldest first.
+    pub fn in_state(&self, state: JobState) -> Result<Vec<String>> {
+        let db = self.db();
+        let mut stmt =
+            db.prepare("SELECT id FROM jobs WHERE state = ?1 ORDER BY created_ms, id")?;
+        let ids = stmt
+            .query_map(params![state as i32], |r| r.get(0))?
+            .collect::<rusqlite::Result<_>>()?;
+        Ok(ids)
+    }
+
     /// The oldest queued job, if any.
     pub fn next_queued(&self) -> Result<Option<String>> {
         let db = self.db();
@@ -291,6 +302,17 @@ impl Store {
             params![id, e.phase, e.encode_to_vec()],
         )?;
         append(&tx, id, now_ms(), Kind::Evaluation(e.clone()))?;
+        tx.commit()?;
+        Ok(())
+    }
+
+    /// Records a notice: something that happened to the job's processes.
+    pub fn notice(&self, id: &str, n: &Notice) -> Result<()> {
+        valid_job_id(id)?;
+        let mut db = self.db();
+        let tx = db.transaction()?;
+        exists(&tx, id)?;
+        append(&tx, id, now_ms(), Kind::Notice(n.clone()))?;
         tx.commit()?;
         Ok(())
     }

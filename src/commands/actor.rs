@@ -90,6 +90,7 @@ pub fn run(args: &Args) -> CliResult {
     let token = args.token.token()?;
     let rt = tokio::runtime::Runtime::new().map_err(anyhow::Error::from)?;
     let _entered = rt.enter();
+    grpc::watch_sigterm();
     let latest = Arc::new(Mutex::new(Latest::default()));
     {
         let latest = latest.clone();
@@ -199,8 +200,9 @@ pub fn run(args: &Args) -> CliResult {
                     .map_err(anyhow::Error::from)?;
             }
         }
-        if ended {
-            // Training is over.
+        if ended || grpc::terminating() {
+            // Training is over, or this actor is asked to stop: what it
+            // has gathered goes to the shard first.
             sender.flush().map_err(anyhow::Error::from)?;
             return Ok(());
         }

@@ -84,9 +84,14 @@ pub struct SubmitArgs {
     /// A TOML file of settings (train keys, and an `[adapt]` table).
     #[arg(long)]
     config: Option<String>,
-    /// Actor processes (default: the server's).
+    /// Actor processes per host (default: the worker's).
     #[arg(long)]
     actors: Option<u32>,
+    /// Run on this many rollout hosts (`mqmt worker --role rollout`), each
+    /// a replay shard and its actors, with the learner on a `--role
+    /// learner` worker; 0 runs the whole job on one worker.
+    #[arg(long, default_value_t = 0)]
+    rollout_hosts: u32,
     /// The seed of everything random.
     #[arg(long, default_value_t = 0)]
     seed: u64,
@@ -147,6 +152,7 @@ pub fn submit(args: &SubmitArgs) -> CliResult {
     spec.steps = args.steps.unwrap_or(0);
     spec.adapt_steps = args.adapt_steps.unwrap_or(0);
     spec.actors = args.actors.unwrap_or(0);
+    spec.rollout_hosts = args.rollout_hosts;
     spec.seed = args.seed;
     // Checked here too, so a bad file is named before anything is sent.
     super::job::validate(&spec).map_err(CliError::Input)?;
@@ -225,6 +231,10 @@ fn job_json(j: &Job) -> serde_json::Value {
         "env_steps": p.env_steps,
         "updates": p.updates,
         "mean_normalized": p.mean_normalized,
+        "shards": p.shards.iter().map(|s| serde_json::json!({
+            "address": s.address, "inserted": s.inserted, "batches": s.batches,
+            "connected": s.connected,
+        })).collect::<Vec<_>>(),
         "checkpoints": j.checkpoints.iter().map(|c| serde_json::json!({
             "version": c.version, "sha256": c.sha256, "size": c.size, "phase": c.phase,
         })).collect::<Vec<_>>(),
@@ -326,6 +336,10 @@ pub async fn follow(client: &mut CoordinatorClient<Authed>, id: &str) -> Result<
                     c.size,
                     &c.sha256[..c.sha256.len().min(12)]
                 );
+                bar.suspend(|| eprintln!("{line}"));
+            }
+            Some(job_event::Kind::Notice(n)) => {
+                let line = format!("{id}: {}: {}", n.source, n.message);
                 bar.suspend(|| eprintln!("{line}"));
             }
             _ => {}

@@ -194,3 +194,51 @@ pub fn now_us() -> i64 {
         .duration_since(std::time::UNIX_EPOCH)
         .map_or(0, |d| d.as_micros() as i64)
 }
+
+static TERMINATING: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
+/// Sets [`terminating`] on SIGTERM or SIGINT (Kubernetes stopping a pod,
+/// a user's ^C) instead of dying at once, so the role can drain and
+/// checkpoint. Needs a tokio runtime.
+pub fn watch_sigterm() {
+    use tokio::signal::unix::{SignalKind, signal};
+    let (Ok(mut term), Ok(mut int)) = (
+        signal(SignalKind::terminate()),
+        signal(SignalKind::interrupt()),
+    ) else {
+        return;
+    };
+    tokio::spawn(async move {
+        tokio::select! {
+            _ = term.recv() => {}
+            _ = int.recv() => {}
+        }
+        TERMINATING.store(true, std::sync::atomic::Ordering::SeqCst);
+    });
+}
+
+/// Whether this process has been asked to stop.
+pub fn terminating() -> bool {
+    TERMINATING.load(std::sync::atomic::Ordering::SeqCst)
+}
+
+/// Resolves once this process has been asked to stop.
+pub async fn until_terminating() {
+    while !terminating() {
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+}
+
+/// `addr` as other hosts reach it: its port on `host` (a name or an IP;
+/// empty keeps `addr`, for processes on one host).
+pub fn advertised(addr: &str, host: &str) -> String {
+    if host.is_empty() {
+        return addr.to_string();
+    }
+    let port = addr.rsplit(':').next().unwrap_or("0");
+    if host.contains(':') && !host.starts_with('[') {
+        format!("[{host}]:{port}")
+    } else {
+        format!("{host}:{port}")
+    }
+}

@@ -4,9 +4,11 @@
 //! checkpoints; then, when the job asks for it, adapts the trained model to
 //! the new tasks and map and uploads that too.
 
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::pin::Pin;
-use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use learner::Learner;
@@ -16,8 +18,9 @@ use mqmt_proto::v1::coordinator_client::CoordinatorClient;
 use mqmt_proto::v1::learner_server::{Learner as LearnerRpc, LearnerServer};
 use mqmt_proto::v1::replay_client::ReplayClient;
 use mqmt_proto::v1::{
-    Evaluation, FileChunk, Progress, ReplayStatsRequest, ReportRequest, SampleBatch, SampleRequest,
-    TaskScore, UploadCheckpointRequest, WatchWeightsRequest, WeightsChunk, report_request,
+    EndpointsRequest, Evaluation, FileChunk, Notice, Progress, ReplayStatsRequest, ReportRequest,
+    SampleBatch, SampleRequest, ShardProgress, TaskScore, UploadCheckpointRequest,
+    WatchWeightsRequest, WeightsChunk, report_request,
 };
 use replay::Ring;
 use tokio_stream::{Stream, StreamExt};
@@ -39,8 +42,15 @@ pub struct Args {
     #[arg(long, default_value = "http://127.0.0.1:50051")]
     server: String,
     /// The replay shards to sample (comma-separated addresses).
-    #[arg(long)]
+    #[arg(long, env = "MQMT_REPLAY", default_value = "")]
     replay: String,
+    /// Also sample every shard the coordinator lists for the job (its
+    /// rollout hosts announce theirs), joining new ones as they come.
+    #[arg(long)]
+    discover: bool,
+    /// Fail when no shard has been connected for this many seconds.
+    #[arg(long, default_value_t = 300)]
+    shard_timeout: u64,
     /// Where to serve `WatchWeights` (port 0: a free one).
     #[arg(long, default_value = "127.0.0.1:0")]
     listen: String,
@@ -231,16 +241,209 @@ fn rebuild(setup: &Setup, b: &SampleBatch) -> anyhow::Result<(Ring, Vec<usize>)>
     Ok((ring, rows))
 }
 
+/// What the learner knows of one replay shard.
+struct Feed {
+    address: String,
+    client: ReplayClient<Authed>,
+    /// Transitions taken in, by each run of the shard (a restarted shard
+    /// counts from 0 again).
+    inserted: Mutex<BTreeMap<u64, u64>>,
+    batches: AtomicU64,
+    connected: AtomicBool,
+}
+
+impl Feed {
+    fn saw(&self, instance: u64, inserted: u64) {
+        let mut m = self.inserted.lock().unwrap_or_else(|p| p.into_inner());
+        let e = m.entry(instance).or_insert(0);
+        *e = (*e).max(inserted);
+    }
+
+    fn total(&self) -> u64 {
+        let m = self.inserted.lock().unwrap_or_else(|p| p.into_inner());
+        m.values().sum()
+    }
+}
+
+/// The shards the learner samples, streaming into one queue.
+struct Feeds {
+    list: Mutex<Vec<Arc<Feed>>>,
+    tx: tokio::sync::mpsc::Sender<SampleBatch>,
+    request: SampleRequest,
+    token: Option<String>,
+    /// When some shard was last connected.
+    last_connected: Mutex<Instant>,
+}
+
+impl Feeds {
+    fn feeds(&self) -> Vec<Arc<Feed>> {
+        self.list.lock().unwrap_or_else(|p| p.into_inner()).clone()
+    }
+
+    /// Starts sampling `address` unless it already is. The stream is
+    /// opened again whenever it breaks (a shard restarted on the same
+    /// address, a network hiccup), for as long as the learner runs.
+    fn join(self: &Arc<Self>, address: &str) -> Result<(), CliError> {
+        let address = address.trim().to_string();
+        if address.is_empty() || self.feeds().iter().any(|f| f.address == address) {
+            return Ok(());
+        }
+        let client = ReplayClient::new(grpc::authed(
+            grpc::channel(&address)?,
+            self.token.as_deref(),
+        )?)
+        .max_decoding_message_size(grpc::MAX_MESSAGE);
+        let index = {
+            let mut list = self.list.lock().unwrap_or_else(|p| p.into_inner());
+            list.push(Arc::new(Feed {
+                address: address.clone(),
+                client,
+                inserted: Mutex::new(BTreeMap::new()),
+                batches: AtomicU64::new(0),
+                connected: AtomicBool::new(false),
+            }));
+            list.len() - 1
+        };
+        let feed = self.feeds()[index].clone();
+        let feeds = self.clone();
+        eprintln!("learner: sampling the replay shard at {address}");
+        tokio::spawn(async move {
+            let mut attempt = 0u64;
+            loop {
+                attempt += 1;
+                let req = SampleRequest {
+                    seed: feeds.request.seed
+                        ^ (index as u64 + 1).wrapping_mul(0x9E37_79B9)
+                        ^ (attempt - 1).wrapping_mul(0x85EB_CA6B),
+                    ..feeds.request
+                };
+                let mut client = feed.client.clone();
+                if let Ok(stream) = client.sample(req).await {
+                    let mut stream = stream.into_inner();
+                    feed.connected.store(true, Ordering::SeqCst);
+                    while let Some(Ok(b)) = stream.next().await {
+                        *feeds
+                            .last_connected
+                            .lock()
+                            .unwrap_or_else(|p| p.into_inner()) = Instant::now();
+                        feed.saw(b.instance, b.inserted);
+                        feed.batches.fetch_add(1, Ordering::SeqCst);
+                        if feeds.tx.send(b).await.is_err() {
+                            return;
+                        }
+                    }
+                    feed.connected.store(false, Ordering::SeqCst);
+                    eprintln!("learner: lost the replay shard at {}", feed.address);
+                }
+                tokio::time::sleep(Duration::from_millis(500)).await;
+            }
+        });
+        Ok(())
+    }
+
+    /// Transitions every shard has taken in, asking the connected ones.
+    async fn inserted(&self) -> u64 {
+        for feed in self.feeds() {
+            let mut client = feed.client.clone();
+            let asked =
+                tokio::time::timeout(Duration::from_secs(2), client.stats(ReplayStatsRequest {}))
+                    .await;
+            if let Ok(Ok(s)) = asked {
+                let s = s.into_inner();
+                feed.saw(s.instance, s.inserted);
+                *self
+                    .last_connected
+                    .lock()
+                    .unwrap_or_else(|p| p.into_inner()) = Instant::now();
+            }
+        }
+        self.total()
+    }
+
+    fn total(&self) -> u64 {
+        self.feeds().iter().map(|f| f.total()).sum()
+    }
+
+    fn progress(&self) -> Vec<ShardProgress> {
+        self.feeds()
+            .iter()
+            .map(|f| ShardProgress {
+                address: f.address.clone(),
+                inserted: f.total(),
+                batches: f.batches.load(Ordering::SeqCst),
+                connected: f.connected.load(Ordering::SeqCst),
+            })
+            .collect()
+    }
+
+    fn idle_for(&self) -> Duration {
+        self.last_connected
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .elapsed()
+    }
+}
+
+/// Why the learner stopped early: SIGTERM (it checkpointed first).
+#[derive(Debug)]
+struct Terminated;
+
+impl std::fmt::Display for Terminated {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("asked to stop: checkpointed and left")
+    }
+}
+
+impl std::error::Error for Terminated {}
+
+/// The exit code of a learner that was asked to stop (SIGTERM).
+pub const EXIT_TERMINATED: u8 = 4;
+
+/// Where the training loop gets its batches and the shards' counts.
+struct Source<'a> {
+    rt: &'a tokio::runtime::Handle,
+    feeds: &'a Arc<Feeds>,
+    batches: tokio::sync::mpsc::Receiver<SampleBatch>,
+    shard_timeout: Duration,
+}
+
+impl Source<'_> {
+    /// The next batch, waiting for one; fails when no shard has been
+    /// reachable for the timeout, or when asked to stop.
+    fn next(&mut self) -> anyhow::Result<Option<SampleBatch>> {
+        let (rt, batches) = (self.rt, &mut self.batches);
+        let got = rt.block_on(async {
+            tokio::time::timeout(Duration::from_millis(500), batches.recv()).await
+        });
+        match got {
+            Ok(Some(b)) => Ok(Some(b)),
+            Ok(None) => anyhow::bail!("the replay shards closed their streams"),
+            Err(_) if self.feeds.idle_for() > self.shard_timeout => anyhow::bail!(
+                "no replay shard reachable for {} s",
+                self.shard_timeout.as_secs()
+            ),
+            Err(_) => Ok(None),
+        }
+    }
+
+    fn try_next(&mut self) -> Option<SampleBatch> {
+        self.batches.try_recv().ok()
+    }
+
+    fn inserted(&self) -> u64 {
+        self.rt.block_on(self.feeds.inserted())
+    }
+}
+
 #[allow(clippy::too_many_arguments)]
 fn train_loop(
     setup: &Setup,
     cfg: &TrainConfig,
     learner: &mut Learner,
-    batches: &mut tokio::sync::mpsc::Receiver<anyhow::Result<SampleBatch>>,
+    source: &mut Source<'_>,
     weights: &tokio::sync::watch::Sender<Option<Arc<Published>>>,
     publish_every: u64,
     reporter: &mut Reporter,
-    stats: &mut dyn FnMut() -> anyhow::Result<u64>,
     checkpoint_every: u64,
     checkpoint: &mut dyn FnMut(&Learner, &mut Reporter, u64) -> anyhow::Result<()>,
 ) -> anyhow::Result<Vec<Metrics>> {
@@ -287,28 +490,29 @@ fn train_loop(
         if learner.updates() >= due && inserted >= cfg.steps && next_eval == 0 {
             break;
         }
+        if grpc::terminating() {
+            // Drain: what has been learned goes to the coordinator.
+            checkpoint(learner, reporter, inserted)?;
+            return Err(Terminated.into());
+        }
         // When no batch is due (before learning starts, or after the last
-        // update), follow the shard's count.
-        let batch = match batches.try_recv() {
-            Ok(b) => Some(b?),
-            Err(tokio::sync::mpsc::error::TryRecvError::Empty) => {
+        // update), follow the shards' counts.
+        let batch = match source.try_next() {
+            Some(b) => Some(b),
+            None => {
                 if learner.updates() >= limiter.due(inserted.max(1)) {
-                    inserted = inserted.max(stats()?);
+                    inserted = inserted.max(source.inserted());
                     if learner.updates() >= limiter.due(inserted) {
                         std::thread::sleep(Duration::from_millis(5));
                     }
                     None
                 } else {
-                    match batches.blocking_recv() {
-                        Some(b) => Some(b?),
-                        None => anyhow::bail!("the replay shards closed their streams"),
-                    }
+                    source.next()?
                 }
             }
-            Err(_) => anyhow::bail!("the replay shards closed their streams"),
         };
         if let Some(batch) = batch {
-            inserted = inserted.max(batch.inserted);
+            inserted = inserted.max(source.feeds.total());
             let (ring, rows) = rebuild(setup, &batch)?;
             let b = learner.batch_on(&ring, &rows, &tables);
             loss_sum += learner.step(&b)? as f64;
@@ -353,6 +557,7 @@ fn train_loop(
                 success_rate: m.success_rate(),
                 env_steps_per_sec: (inserted - steps_at_clock) as f64 / secs,
                 updates_per_sec: m.updates_per_sec,
+                shards: source.feeds.progress(),
             };
             clock = Instant::now();
             (updates_at_clock, steps_at_clock) = (learner.updates(), inserted);
@@ -376,6 +581,7 @@ fn train_loop(
                 success_rate: metrics.last().map_or(0.0, |m| m.success_rate()),
                 env_steps_per_sec: inserted as f64 / secs,
                 updates_per_sec: learner.updates() as f64 / secs,
+                shards: source.feeds.progress(),
             };
             if reporter.send(report_request::Kind::Progress(progress))? {
                 return Err(Cancelled.into());
@@ -406,6 +612,7 @@ pub fn run(args: &Args) -> CliResult {
     let token = args.token.token()?;
     let rt = tokio::runtime::Runtime::new().map_err(anyhow::Error::from)?;
     let _entered = rt.enter();
+    grpc::watch_sigterm();
     let (wtx, wrx) = tokio::sync::watch::channel(None);
     let listener = rt.block_on(grpc::bind(&args.listen))?;
     let addr = listener.local_addr().map_err(anyhow::Error::from)?;
@@ -447,71 +654,69 @@ pub fn run(args: &Args) -> CliResult {
         job: args.job.clone(),
     };
     // Every shard streams batches into one queue.
-    let shards: Vec<ReplayClient<Authed>> = args
-        .replay
-        .split(',')
-        .filter(|a| !a.trim().is_empty())
-        .map(|a| {
-            Ok(
-                ReplayClient::new(grpc::authed(grpc::channel(a.trim())?, token.as_deref())?)
-                    .max_decoding_message_size(grpc::MAX_MESSAGE),
-            )
-        })
-        .collect::<Result<_, CliError>>()?;
-    if shards.is_empty() {
-        return Err(CliError::Input("--replay names no shard".into()));
-    }
-    let (btx, mut brx) = tokio::sync::mpsc::channel(4);
-    for (i, shard) in shards.iter().enumerate() {
-        let (mut shard, btx) = (shard.clone(), btx.clone());
-        let req = SampleRequest {
+    let (btx, brx) = tokio::sync::mpsc::channel(4);
+    let feeds = Arc::new(Feeds {
+        list: Mutex::new(Vec::new()),
+        tx: btx,
+        request: SampleRequest {
             batch_size: cfg.learner.batch_size as u32,
             history: cfg.learner.model.context_len as u32,
-            seed: cfg.seed ^ (i as u64 + 1).wrapping_mul(0x9E37_79B9),
+            seed: cfg.seed,
             newest: 0,
-        };
+        },
+        token: token.clone(),
+        last_connected: Mutex::new(Instant::now()),
+    });
+    for address in args.replay.split(',') {
+        feeds.join(address)?;
+    }
+    if args.discover {
+        // The shards the job's rollout hosts announce, as they come.
+        let (feeds, mut client) = (feeds.clone(), reporter.client.clone());
+        let job = args.job.clone();
         rt.spawn(async move {
-            let mut stream = match shard.sample(req).await {
-                Ok(s) => s.into_inner(),
-                Err(s) => {
-                    let _ = btx
-                        .send(Err(anyhow::anyhow!("replay shard: {}", s.message())))
-                        .await;
-                    return;
+            loop {
+                let asked = client
+                    .endpoints(EndpointsRequest {
+                        job_id: job.clone(),
+                        worker_id: String::new(),
+                    })
+                    .await;
+                if let Ok(e) = asked {
+                    for address in e.into_inner().shards {
+                        if let Err(e) = feeds.join(&address) {
+                            eprintln!("learner: shard {address}: {e}");
+                        }
+                    }
                 }
-            };
-            while let Some(b) = stream.next().await {
-                let b = b.map_err(|s| anyhow::anyhow!("replay shard: {}", s.message()));
-                if btx.send(b).await.is_err() {
-                    return;
-                }
+                tokio::time::sleep(Duration::from_secs(1)).await;
             }
         });
+    } else if feeds.feeds().is_empty() {
+        return Err(CliError::Input(
+            "--replay names no shard (or give --discover)".into(),
+        ));
     }
-    drop(btx);
-    let handle = rt.handle().clone();
-    let mut stats = || -> anyhow::Result<u64> {
-        let mut total = 0;
-        for shard in &shards {
-            let mut shard = shard.clone();
-            let s = handle
-                .block_on(async move { shard.stats(ReplayStatsRequest {}).await })
-                .map_err(|s| anyhow::anyhow!("replay shard: {}", s.message()))?;
-            total += s.into_inner().inserted;
-        }
-        Ok(total)
+    let mut source = Source {
+        rt: rt.handle(),
+        feeds: &feeds,
+        batches: brx,
+        shard_timeout: Duration::from_secs(args.shard_timeout.max(1)),
     };
     let mut learner =
         Learner::new(setup.dims(), cfg.learner.clone(), cfg.seed).map_err(anyhow::Error::from)?;
     let out = dir.dir.join("out");
     std::fs::create_dir_all(&out).map_err(anyhow::Error::from)?;
     let result = (|| -> anyhow::Result<()> {
-        // The D_meta sample: the newest transitions of the first shard.
+        // The D_meta sample: the newest transitions of the first shard
+        // that answers.
         let meta_sample = || -> anyhow::Result<replay::Snapshot> {
-            let mut shard = shards[0].clone();
             let newest = cfg.checkpoint_replay as u32;
-            let batch = rt
-                .block_on(async move {
+            let mut last = anyhow::anyhow!("no replay shard to take the D_meta sample from");
+            let mut got = None;
+            for feed in feeds.feeds() {
+                let mut shard = feed.client.clone();
+                let asked = rt.block_on(async move {
                     let mut s = shard
                         .sample(SampleRequest {
                             newest,
@@ -520,9 +725,17 @@ pub fn run(args: &Args) -> CliResult {
                         .await?
                         .into_inner();
                     s.message().await
-                })
-                .map_err(|s| anyhow::anyhow!("replay shard: {}", s.message()))?
-                .ok_or_else(|| anyhow::anyhow!("the replay shard sent no sample"))?;
+                });
+                match asked {
+                    Ok(Some(b)) => {
+                        got = Some(b);
+                        break;
+                    }
+                    Ok(None) => last = anyhow::anyhow!("the replay shard sent no sample"),
+                    Err(s) => last = anyhow::anyhow!("replay shard: {}", s.message()),
+                }
+            }
+            let batch = got.ok_or(last)?;
             let (mut snap, _) =
                 super::replay::from_batch(&batch).map_err(|e| anyhow::anyhow!(e))?;
             snap.fill_obs(setup.world.obs_dim(), |c| setup.world.obs(c));
@@ -537,14 +750,22 @@ pub fn run(args: &Args) -> CliResult {
             &setup,
             &cfg,
             &mut learner,
-            &mut brx,
+            &mut source,
             &wtx,
             args.publish_every,
             &mut reporter,
-            &mut stats,
             args.checkpoint_every,
             &mut checkpoint,
         )?;
+        for shard in feeds.progress() {
+            reporter.send(report_request::Kind::Notice(Notice {
+                source: "learner".into(),
+                message: format!(
+                    "sampled {} batches from the replay shard at {} ({} transitions in)",
+                    shard.batches, shard.address, shard.inserted
+                ),
+            }))?;
+        }
         let snap = meta_sample()?;
         let trained = Trained {
             learner,
@@ -571,6 +792,10 @@ pub fn run(args: &Args) -> CliResult {
         Err(e) if e.is::<Cancelled>() => {
             eprintln!("learner: {e}");
             std::process::exit(EXIT_CANCELLED as i32);
+        }
+        Err(e) if e.is::<Terminated>() => {
+            eprintln!("learner: {e}");
+            std::process::exit(EXIT_TERMINATED as i32);
         }
         Err(e) => Err(CliError::Other(e)),
     }
@@ -615,6 +840,7 @@ fn adapt_phase(
             success_rate: m.success_rate(),
             env_steps_per_sec: m.step as f64 / secs,
             updates_per_sec: m.updates as f64 / secs,
+            shards: Vec::new(),
         };
         let sent = reporter
             .send(report_request::Kind::Evaluation(evaluation("adapt", m)))

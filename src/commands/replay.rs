@@ -48,7 +48,7 @@ impl Shared {
 }
 
 /// A snapshot (cells, links) as the wire's columns.
-pub fn to_batch(snap: &Snapshot, sampled: Vec<usize>, inserted: u64) -> SampleBatch {
+pub fn to_batch(snap: &Snapshot, sampled: Vec<usize>, inserted: u64, instance: u64) -> SampleBatch {
     SampleBatch {
         cell: snap.cell.clone(),
         next_cell: snap.next_cell.clone(),
@@ -61,6 +61,7 @@ pub fn to_batch(snap: &Snapshot, sampled: Vec<usize>, inserted: u64) -> SampleBa
         prev: snap.prev.clone(),
         sampled: sampled.into_iter().map(|r| r as u32).collect(),
         inserted,
+        instance,
     }
 }
 
@@ -102,6 +103,7 @@ pub fn from_batch(b: &SampleBatch) -> Result<(Snapshot, Vec<usize>), String> {
 
 struct ReplayService {
     shared: Arc<Shared>,
+    instance: u64,
     batch_size: usize,
     history: usize,
 }
@@ -124,7 +126,7 @@ impl Replay for ReplayService {
                 let shard = shared.lock();
                 let snap = shard.newest(req.newest as usize);
                 let rows = (0..snap.len()).collect();
-                to_batch(&snap, rows, shard.stats().inserted)
+                to_batch(&snap, rows, shard.stats().inserted, self.instance)
             };
             let _ = tx.send(Ok(batch)).await;
             return Ok(Response::new(ReceiverStream::new(rx)));
@@ -142,6 +144,7 @@ impl Replay for ReplayService {
             (req.history as usize).min(1024)
         };
         let mut rng = sampler(req.seed);
+        let instance = self.instance;
         std::thread::spawn(move || {
             loop {
                 let batch = {
@@ -152,7 +155,7 @@ impl Replay for ReplayService {
                         }
                         let inserted = shard.stats().inserted;
                         if let Some((snap, rows)) = shard.sample(&mut rng, n, history) {
-                            break to_batch(&snap, rows, inserted);
+                            break to_batch(&snap, rows, inserted, instance);
                         }
                         shard = shared
                             .changed
@@ -185,6 +188,7 @@ impl Replay for ReplayService {
             duplicates: s.duplicates,
             lost: s.lost,
             finished: shard.finished(),
+            instance: self.instance,
         }))
     }
 }
@@ -234,8 +238,11 @@ pub fn run(args: &Args) -> CliResult {
     let dir = JobDir::open(&args.host.job_dir);
     let (_, cfg, _, _) = dir.train_setup()?;
     let token = args.token.token()?;
+    // With several rollout hosts, each shard holds its part of the
+    // learning-starts steps; the updates per step stay the run's.
+    let hosts = u64::from(dir.spec()?.rollout_hosts.max(1));
     let limiter = Limiter {
-        learning_starts: cfg.learning_starts,
+        learning_starts: cfg.learning_starts.div_ceil(hosts),
         train_every: cfg.train_every,
         max_lead: args.max_lead.max(1),
         total: cfg.steps,
@@ -256,17 +263,19 @@ pub fn run(args: &Args) -> CliResult {
     }
     let service = ReplayService {
         shared,
+        instance: rand::random::<u64>() | 1,
         batch_size: cfg.learner.batch_size,
         history: cfg.learner.model.context_len,
     };
     let rt = tokio::runtime::Runtime::new().map_err(anyhow::Error::from)?;
     rt.block_on(async move {
+        grpc::watch_sigterm();
         let listener = grpc::bind(&args.listen).await?;
         let addr = listener.local_addr().map_err(anyhow::Error::from)?;
         grpc::announce(args.ready_file.as_deref(), addr)?;
         let (reporter, health) = tonic_health::server::health_reporter();
         reporter.set_serving::<ReplayServer<ReplayService>>().await;
-        tonic::transport::Server::builder()
+        let served = tonic::transport::Server::builder()
             .layer(tonic::service::InterceptorLayer::new(grpc::check(token)))
             .add_service(health)
             .add_service(grpc::reflection()?)
@@ -275,8 +284,17 @@ pub fn run(args: &Args) -> CliResult {
                     .max_decoding_message_size(grpc::MAX_MESSAGE)
                     .max_encoding_message_size(grpc::MAX_MESSAGE),
             )
-            .serve_with_incoming(tokio_stream::wrappers::TcpListenerStream::new(listener))
-            .await
-            .map_err(|e| CliError::Other(anyhow::anyhow!("replay server: {e}")))
+            .serve_with_incoming_shutdown(
+                tokio_stream::wrappers::TcpListenerStream::new(listener),
+                grpc::until_terminating(),
+            );
+        // Asked to stop: refuse new calls, give open streams a moment.
+        tokio::select! {
+            r = served => r.map_err(|e| CliError::Other(anyhow::anyhow!("replay server: {e}"))),
+            _ = async {
+                grpc::until_terminating().await;
+                tokio::time::sleep(Duration::from_secs(2)).await;
+            } => Ok(()),
+        }
     })
 }

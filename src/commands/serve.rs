@@ -170,9 +170,19 @@ pub fn run(args: &Args) -> CliResult {
     let rt = tokio::runtime::Runtime::new().map_err(anyhow::Error::from)?;
     rt.block_on(async {
         let listener = grpc::bind(&args.listen).await?;
-        serve(args, listener, async {
-            let _ = tokio::signal::ctrl_c().await;
-        })
-        .await
+        // SIGTERM (Kubernetes) or ^C: stop taking calls, finish the open
+        // ones; the job store is consistent after every write.
+        grpc::watch_sigterm();
+        tokio::select! {
+            r = serve(args, listener, grpc::until_terminating()) => r,
+            // Workers' assignment streams never end by themselves.
+            _ = async {
+                grpc::until_terminating().await;
+                tokio::time::sleep(Duration::from_secs(5)).await;
+            } => {
+                eprintln!("serve: stopped");
+                Ok(())
+            }
+        }
     })
 }

@@ -10,8 +10,9 @@ use std::time::Duration;
 
 use mqmt_proto::v1::coordinator_client::CoordinatorClient;
 use mqmt_proto::v1::{
-    Assignment, AssignmentsRequest, HeartbeatRequest, JobState, RegisterWorkerRequest,
-    ReportRequest, StateChange, report_request,
+    AnnounceRequest, Assignment, AssignmentsRequest, EndpointsRequest, HeartbeatRequest, JobSpec,
+    JobState, Notice, RegisterWorkerRequest, ReportRequest, StateChange, WorkerRole,
+    report_request,
 };
 use tokio::process::{Child, Command};
 use tokio_stream::StreamExt;
@@ -23,8 +24,25 @@ use super::{CliError, CliResult};
 #[derive(clap::Args, Clone)]
 pub struct Args {
     /// The coordinator.
-    #[arg(long, default_value = "http://127.0.0.1:50051")]
+    #[arg(long, env = "MQMT_SERVER", default_value = "http://127.0.0.1:50051")]
     pub server: String,
+    /// What this worker runs: `all` (whole jobs on this host), `learner`
+    /// (the learners of jobs with rollout hosts) or `rollout` (one host's
+    /// replay shard and actors of such a job).
+    #[arg(long, env = "MQMT_ROLE", default_value = "all")]
+    pub role: String,
+    /// The name or IP other hosts reach this one by (a Kubernetes pod's
+    /// DNS name or IP). Set, the learner and the shard listen on every
+    /// interface and are announced under it; empty, they stay on loopback.
+    #[arg(long, env = "MQMT_ADVERTISE", default_value = "")]
+    pub advertise: String,
+    /// The port of a rollout host's replay shard (0: a free one). A shard
+    /// that dies is started again on the same port.
+    #[arg(long, env = "MQMT_SHARD_PORT", default_value_t = 0)]
+    pub shard_port: u16,
+    /// The port of the learner's `WatchWeights` (0: a free one).
+    #[arg(long, env = "MQMT_LEARNER_PORT", default_value_t = 0)]
+    pub learner_port: u16,
     /// Where job directories go.
     #[arg(long, default_value = "./mqmt-worker")]
     pub work: String,
@@ -50,11 +68,43 @@ pub struct Args {
     pub tls: grpc::ClientTls,
 }
 
+impl Args {
+    fn role(&self) -> WorkerRole {
+        match self.role.as_str() {
+            "learner" => WorkerRole::Learner,
+            "rollout" => WorkerRole::Rollout,
+            _ => WorkerRole::All,
+        }
+    }
+
+    fn role_checked(&self) -> CliResult {
+        match self.role.as_str() {
+            "all" | "learner" | "rollout" => Ok(()),
+            other => Err(CliError::Input(format!(
+                "--role {other}: use all, learner or rollout"
+            ))),
+        }
+    }
+
+    fn host_name(&self) -> String {
+        if self.host.is_empty() {
+            std::fs::read_to_string("/proc/sys/kernel/hostname")
+                .map(|h| h.trim().to_string())
+                .unwrap_or_else(|_| "worker".into())
+        } else {
+            self.host.clone()
+        }
+    }
+}
+
 /// How a job's processes ended.
 enum Outcome {
     Succeeded,
     Failed(String),
     Cancelled,
+    /// This worker's part is over, but not the job (a rollout host, or a
+    /// worker asked to stop): the coordinator decides what happens next.
+    Left,
 }
 
 struct Proc {
@@ -112,10 +162,290 @@ impl Proc {
         let _ = self.child.start_kill();
         let _ = tokio::time::timeout(Duration::from_secs(5), self.child.wait()).await;
     }
+
+    /// Asks it to stop (SIGTERM: it drains, and a learner checkpoints),
+    /// and kills it if it has not after `grace`.
+    async fn terminate(&mut self, grace: Duration) {
+        if let Some(pid) = self.child.id() {
+            let pid = nix::unistd::Pid::from_raw(pid as i32);
+            let _ = nix::sys::signal::kill(pid, nix::sys::signal::Signal::SIGTERM);
+            if tokio::time::timeout(grace, self.child.wait()).await.is_ok() {
+                return;
+            }
+        }
+        self.stop().await;
+    }
 }
 
-/// Runs one job to its end.
-async fn run_job(args: &Args, client: &mut CoordinatorClient<Authed>, a: Assignment) -> Outcome {
+/// What the worker runs a job with: its directory, its channel and the
+/// flags every child gets.
+struct JobCtx<'a> {
+    args: &'a Args,
+    id: String,
+    job: JobDir,
+    spec: JobSpec,
+    service: String,
+    actors: u32,
+    token_args: Vec<String>,
+}
+
+impl JobCtx<'_> {
+    fn ready(&self, name: &str) -> PathBuf {
+        self.job.dir.join(format!("{name}.addr"))
+    }
+
+    fn log(&self, name: &str) -> PathBuf {
+        self.job.dir.join(format!("{name}.log"))
+    }
+
+    fn host_flags(&self) -> Vec<String> {
+        vec![
+            "--job-dir".into(),
+            self.job.dir.display().to_string(),
+            "--prefix".into(),
+            self.args.prefix.clone(),
+            "--service".into(),
+            self.service.clone(),
+        ]
+    }
+
+    /// The address a role binds: this host's network when other hosts
+    /// must reach it, else loopback.
+    fn listen(&self, port: u16) -> String {
+        let host = if self.args.advertise.is_empty() {
+            "127.0.0.1"
+        } else {
+            "0.0.0.0"
+        };
+        format!("{host}:{port}")
+    }
+
+    /// Starts the replay shard on `port`; returns it and its address.
+    async fn shard(&self, port: u16, log: &Path) -> Result<(Proc, String), String> {
+        let _ = std::fs::remove_file(self.ready("replay"));
+        let mut a: Vec<String> = vec!["replay".into()];
+        a.extend(self.host_flags());
+        a.extend([
+            "--listen".into(),
+            self.listen(port),
+            "--ready-file".into(),
+            self.ready("replay").display().to_string(),
+        ]);
+        a.extend(self.token_args.clone());
+        let mut p = Proc::spawn("replay shard", &a, log)
+            .map_err(|e| format!("starting the replay shard: {e:#}"))?;
+        match p
+            .announced(&self.ready("replay"), Duration::from_secs(30))
+            .await
+        {
+            Ok(addr) => Ok((p, addr)),
+            Err(reason) => {
+                p.stop().await;
+                Err(reason)
+            }
+        }
+    }
+
+    /// Starts the learner, sampling `replay` or (empty) the shards the
+    /// coordinator names; returns it and its address.
+    async fn learner(&self, replay: &str) -> Result<(Proc, String), String> {
+        let mut a: Vec<String> = vec![
+            "learner".into(),
+            "--job-dir".into(),
+            self.job.dir.display().to_string(),
+            "--job".into(),
+            self.id.clone(),
+            "--server".into(),
+            self.args.server.clone(),
+            "--listen".into(),
+            self.listen(self.args.learner_port),
+            "--ready-file".into(),
+            self.ready("learner").display().to_string(),
+        ];
+        if replay.is_empty() {
+            a.push("--discover".into());
+        } else {
+            a.extend(["--replay".into(), replay.to_string()]);
+        }
+        a.extend(self.token_args.clone());
+        if let Some(ca) = &self.args.tls.tls_ca {
+            a.extend(["--tls-ca".to_string(), ca.clone()]);
+        }
+        let mut p = Proc::spawn("learner", &a, &self.log("learner"))
+            .map_err(|e| format!("starting the learner: {e:#}"))?;
+        match p
+            .announced(&self.ready("learner"), Duration::from_secs(60))
+            .await
+        {
+            Ok(addr) => Ok((p, addr)),
+            Err(reason) => {
+                p.stop().await;
+                Err(reason)
+            }
+        }
+    }
+
+    /// Starts actor `i` of this host (global index `first + i` of `total`).
+    fn actor(
+        &self,
+        i: u32,
+        first: u32,
+        total: u32,
+        generation: u32,
+        learner: &str,
+    ) -> anyhow::Result<Proc> {
+        let mut a: Vec<String> = vec!["actor".into()];
+        a.extend(self.host_flags());
+        a.extend([
+            "--learner".into(),
+            learner.to_string(),
+            "--index".into(),
+            (first + i).to_string(),
+            "--actors".into(),
+            total.to_string(),
+            "--generation".into(),
+            generation.to_string(),
+            "--latency-log".into(),
+            self.job
+                .dir
+                .join(format!("actor-{i}.latency"))
+                .display()
+                .to_string(),
+        ]);
+        a.extend(self.token_args.clone());
+        let log = match generation {
+            0 => self.log(&format!("actor-{i}")),
+            g => self.job.dir.join(format!("actor-{i}.{g}.log")),
+        };
+        Proc::spawn(&format!("actor {i}"), &a, &log)
+    }
+
+    /// Starts this host's actors.
+    fn actors(&self, first: u32, total: u32, learner: &str) -> Result<Vec<Proc>, String> {
+        (0..self.actors)
+            .map(|i| {
+                self.actor(i, first, total, 0, learner)
+                    .map_err(|e| format!("starting actor {i}: {e:#}"))
+            })
+            .collect()
+    }
+}
+
+/// Restarts the actors that crashed; `Err` once one crashed too often.
+fn supervise_actors(
+    ctx: &JobCtx<'_>,
+    procs: &mut [Proc],
+    restarts: &mut [u32],
+    (first, total): (u32, u32),
+    learner: &str,
+    notices: &mut Vec<String>,
+) -> Result<(), String> {
+    for (i, p) in procs.iter_mut().enumerate() {
+        let Ok(Some(status)) = p.child.try_wait() else {
+            continue;
+        };
+        if status.success() {
+            // Its weights stream ended: training is over.
+            continue;
+        }
+        restarts[i] += 1;
+        if restarts[i] > ctx.args.max_restarts {
+            return Err(format!(
+                "{} crashed {} times, last with {status} ({})",
+                p.name,
+                restarts[i],
+                p.tail()
+            ));
+        }
+        let line = format!(
+            "{} exited with {status}; restarting ({}/{})",
+            p.name, restarts[i], ctx.args.max_restarts
+        );
+        eprintln!("worker: job {}: {line}", ctx.id);
+        notices.push(line);
+        *p = ctx
+            .actor(i as u32, first, total, restarts[i], learner)
+            .map_err(|e| format!("restarting {}: {e:#}", p.name))?;
+    }
+    Ok(())
+}
+
+async fn stop_all(procs: &mut [Proc]) {
+    for p in procs.iter_mut() {
+        let _ = p.child.start_kill();
+    }
+    for p in procs {
+        p.stop().await;
+    }
+}
+
+/// Whether the coordinator has cancelled the job (a job still starting
+/// up might not report for a while, so the worker asks).
+async fn cancelled(client: &mut CoordinatorClient<Authed>, id: &str) -> bool {
+    client
+        .get_job(mqmt_proto::v1::GetJobRequest {
+            job_id: id.to_string(),
+        })
+        .await
+        .is_ok_and(|j| j.into_inner().state() == JobState::Cancelled)
+}
+
+/// Reports what happened to the job's processes, for its event log.
+async fn notice(client: &mut CoordinatorClient<Authed>, id: &str, source: &str, message: String) {
+    let _ = client
+        .report(ReportRequest {
+            job_id: id.to_string(),
+            kind: Some(report_request::Kind::Notice(Notice {
+                source: source.to_string(),
+                message,
+            })),
+        })
+        .await;
+}
+
+/// Tells the coordinator where a role of the job listens.
+async fn announce(
+    client: &mut CoordinatorClient<Authed>,
+    ctx: &JobCtx<'_>,
+    worker: &str,
+    kind: &str,
+    addr: &str,
+) -> Result<(), String> {
+    client
+        .announce(AnnounceRequest {
+            job_id: ctx.id.clone(),
+            worker_id: worker.to_string(),
+            kind: kind.to_string(),
+            address: grpc::advertised(addr, &ctx.args.advertise),
+        })
+        .await
+        .map(|_| ())
+        .map_err(|s| format!("announcing the {kind}: {}", s.message()))
+}
+
+/// The learner's outcome from its exit status.
+fn learner_outcome(learner: &mut Proc) -> Option<Outcome> {
+    let Ok(Some(status)) = learner.child.try_wait() else {
+        return None;
+    };
+    Some(match status.code() {
+        Some(0) => Outcome::Succeeded,
+        Some(c) if c == super::learner::EXIT_CANCELLED as i32 => Outcome::Cancelled,
+        _ => Outcome::Failed(format!(
+            "the learner exited with {status} ({})",
+            learner.tail()
+        )),
+    })
+}
+
+/// Runs one job (or this host's part of it) to its end.
+async fn run_job(
+    args: &Args,
+    client: &mut CoordinatorClient<Authed>,
+    worker: &str,
+    a: Assignment,
+) -> Outcome {
+    let role = a.role();
     let Some(spec) = a.spec else {
         return Outcome::Failed("the assignment had no spec".into());
     };
@@ -131,136 +461,56 @@ async fn run_job(args: &Args, client: &mut CoordinatorClient<Authed>, a: Assignm
     if let Err(e) = settings(&spec) {
         return Outcome::Failed(e);
     }
-    let actors = if spec.actors > 0 {
-        spec.actors
-    } else {
-        args.actors.max(1)
+    let ctx = JobCtx {
+        args,
+        id: a.job_id.clone(),
+        job,
+        actors: if spec.actors > 0 {
+            spec.actors
+        } else {
+            args.actors.max(1)
+        },
+        spec,
+        service: format!("mqmt/{}/{}", a.job_id, std::process::id()),
+        token_args: match &args.token.token_file {
+            Some(f) => vec!["--token-file".into(), f.clone()],
+            None => vec![],
+        },
     };
-    let service = format!("mqmt/{}/{}", a.job_id, std::process::id());
-    let dir_arg = job.dir.display().to_string();
-    let token_args: Vec<String> = match &args.token.token_file {
-        Some(f) => vec!["--token-file".into(), f.clone()],
-        None => vec![],
+    match role {
+        WorkerRole::All => run_whole(&ctx, client).await,
+        WorkerRole::Learner => run_learner(&ctx, client, worker).await,
+        WorkerRole::Rollout => run_rollout(&ctx, client, worker, a.host_index).await,
+    }
+}
+
+/// The whole job on this host: shard, learner and actors.
+async fn run_whole(ctx: &JobCtx<'_>, client: &mut CoordinatorClient<Authed>) -> Outcome {
+    let (mut replay, replay_addr) = match ctx.shard(0, &ctx.log("replay")).await {
+        Ok(r) => r,
+        Err(reason) => return Outcome::Failed(reason),
     };
-    let ready = |name: &str| job.dir.join(format!("{name}.addr"));
-    let log = |name: &str| job.dir.join(format!("{name}.log"));
-    let mut replay_args: Vec<String> = vec![
-        "replay".into(),
-        "--job-dir".into(),
-        dir_arg.clone(),
-        "--prefix".into(),
-        args.prefix.clone(),
-        "--service".into(),
-        service.clone(),
-        "--ready-file".into(),
-        ready("replay").display().to_string(),
-    ];
-    replay_args.extend(token_args.clone());
-    let mut replay = match Proc::spawn("replay shard", &replay_args, &log("replay")) {
-        Ok(p) => p,
-        Err(e) => return Outcome::Failed(format!("starting the replay shard: {e:#}")),
-    };
-    let replay_addr = match replay
-        .announced(&ready("replay"), Duration::from_secs(30))
-        .await
-    {
-        Ok(a) => a,
+    let (mut learner, learner_addr) = match ctx.learner(&replay_addr).await {
+        Ok(l) => l,
         Err(reason) => {
             replay.stop().await;
             return Outcome::Failed(reason);
         }
     };
-    let mut learner_args: Vec<String> = vec![
-        "learner".into(),
-        "--job-dir".into(),
-        dir_arg.clone(),
-        "--job".into(),
-        a.job_id.clone(),
-        "--server".into(),
-        args.server.clone(),
-        "--replay".into(),
-        replay_addr,
-        "--ready-file".into(),
-        ready("learner").display().to_string(),
-    ];
-    learner_args.extend(token_args.clone());
-    if let Some(ca) = &args.tls.tls_ca {
-        learner_args.extend(["--tls-ca".to_string(), ca.clone()]);
-    }
-    let mut learner = match Proc::spawn("learner", &learner_args, &log("learner")) {
+    let span = (0, ctx.actors);
+    let mut procs = match ctx.actors(span.0, span.1, &learner_addr) {
         Ok(p) => p,
-        Err(e) => {
-            replay.stop().await;
-            return Outcome::Failed(format!("starting the learner: {e:#}"));
-        }
-    };
-    let learner_addr = match learner
-        .announced(&ready("learner"), Duration::from_secs(60))
-        .await
-    {
-        Ok(a) => a,
         Err(reason) => {
             learner.stop().await;
             replay.stop().await;
             return Outcome::Failed(reason);
         }
     };
-    let actor_args = |i: u32, generation: u32| -> Vec<String> {
-        let mut v: Vec<String> = vec![
-            "actor".into(),
-            "--job-dir".into(),
-            dir_arg.clone(),
-            "--prefix".into(),
-            args.prefix.clone(),
-            "--service".into(),
-            service.clone(),
-            "--learner".into(),
-            learner_addr.clone(),
-            "--index".into(),
-            i.to_string(),
-            "--actors".into(),
-            actors.to_string(),
-            "--generation".into(),
-            generation.to_string(),
-            "--latency-log".into(),
-            job.dir
-                .join(format!("actor-{i}.latency"))
-                .display()
-                .to_string(),
-        ];
-        v.extend(token_args.clone());
-        v
-    };
-    let mut procs: Vec<Proc> = Vec::new();
-    for i in 0..actors {
-        match Proc::spawn(
-            &format!("actor {i}"),
-            &actor_args(i, 0),
-            &log(&format!("actor-{i}")),
-        ) {
-            Ok(p) => procs.push(p),
-            Err(e) => {
-                for p in &mut procs {
-                    p.stop().await;
-                }
-                learner.stop().await;
-                replay.stop().await;
-                return Outcome::Failed(format!("starting actor {i}: {e:#}"));
-            }
-        }
-    }
-    let mut restarts = vec![0u32; actors as usize];
+    let mut restarts = vec![0u32; procs.len()];
     let outcome = loop {
         tokio::time::sleep(Duration::from_millis(200)).await;
-        if let Ok(Some(status)) = learner.child.try_wait() {
-            break match status.code() {
-                Some(0) => Outcome::Succeeded,
-                Some(c) if c == super::learner::EXIT_CANCELLED as i32 => Outcome::Cancelled,
-                _ => Outcome::Failed(format!(
-                    "the learner exited with {status} ({})",
-                    learner.tail()
-                )),
-            };
+        if let Some(o) = learner_outcome(&mut learner) {
+            break o;
         }
         if !replay.alive() {
             break Outcome::Failed(format!(
@@ -268,59 +518,226 @@ async fn run_job(args: &Args, client: &mut CoordinatorClient<Authed>, a: Assignm
                 replay.tail()
             ));
         }
-        let mut failed = None;
-        for (i, p) in procs.iter_mut().enumerate() {
-            let Ok(Some(status)) = p.child.try_wait() else {
-                continue;
-            };
-            if status.success() {
-                // Its weights stream ended: training is over.
-                continue;
+        let mut notices = Vec::new();
+        let supervised = supervise_actors(
+            ctx,
+            &mut procs,
+            &mut restarts,
+            span,
+            &learner_addr,
+            &mut notices,
+        );
+        for n in notices {
+            notice(client, &ctx.id, "worker", n).await;
+        }
+        if let Err(reason) = supervised {
+            break Outcome::Failed(reason);
+        }
+        if grpc::terminating() {
+            // Drain: the learner checkpoints; the job goes back to the
+            // queue when this worker is gone.
+            learner.terminate(Duration::from_secs(25)).await;
+            break Outcome::Left;
+        }
+        if cancelled(client, &ctx.id).await {
+            break Outcome::Cancelled;
+        }
+    };
+    stop_all(&mut procs).await;
+    learner.stop().await;
+    replay.stop().await;
+    outcome
+}
+
+/// Only the learner: the job's rollout hosts run its shards and actors.
+async fn run_learner(
+    ctx: &JobCtx<'_>,
+    client: &mut CoordinatorClient<Authed>,
+    worker: &str,
+) -> Outcome {
+    let (mut learner, addr) = match ctx.learner("").await {
+        Ok(l) => l,
+        Err(reason) => return Outcome::Failed(reason),
+    };
+    if let Err(reason) = announce(client, ctx, worker, "learner", &addr).await {
+        learner.stop().await;
+        return Outcome::Failed(reason);
+    }
+    let outcome = loop {
+        tokio::time::sleep(Duration::from_millis(200)).await;
+        if let Some(o) = learner_outcome(&mut learner) {
+            break o;
+        }
+        if grpc::terminating() {
+            learner.terminate(Duration::from_secs(25)).await;
+            break Outcome::Left;
+        }
+        if cancelled(client, &ctx.id).await {
+            break Outcome::Cancelled;
+        }
+    };
+    learner.stop().await;
+    outcome
+}
+
+/// One rollout host: a replay shard and its actors, fed by the job's
+/// learner wherever it runs. A shard that dies is started again on the
+/// same port (the learner reconnects, the actors' publishers find the new
+/// subscriber); the host leaves the job when the coordinator says it is
+/// over. It never decides the job's outcome.
+async fn run_rollout(
+    ctx: &JobCtx<'_>,
+    client: &mut CoordinatorClient<Authed>,
+    worker: &str,
+    host_index: u32,
+) -> Outcome {
+    let source = format!("rollout {host_index} ({})", ctx.args.host_name());
+    let hosts = ctx.spec.rollout_hosts.max(1);
+    let span = (host_index * ctx.actors, hosts * ctx.actors);
+    let mut lives = 0u32;
+    let (mut replay, replay_addr) = match ctx.shard(ctx.args.shard_port, &ctx.log("replay")).await {
+        Ok(r) => r,
+        Err(reason) => {
+            notice(
+                client,
+                &ctx.id,
+                &source,
+                format!("{reason}; leaving the job"),
+            )
+            .await;
+            return Outcome::Left;
+        }
+    };
+    let port: u16 = replay_addr
+        .rsplit(':')
+        .next()
+        .and_then(|p| p.parse().ok())
+        .unwrap_or(0);
+    let endpoints = |client: &mut CoordinatorClient<Authed>| {
+        let mut client = client.clone();
+        let req = EndpointsRequest {
+            job_id: ctx.id.clone(),
+            worker_id: worker.to_string(),
+        };
+        async move { client.endpoints(req).await.map(|r| r.into_inner()) }
+    };
+    let mut replay_now = replay_addr.clone();
+    'job: {
+        if let Err(reason) = announce(client, ctx, worker, "shard", &replay_addr).await {
+            notice(client, &ctx.id, &source, reason).await;
+            break 'job;
+        }
+        // The learner may still be starting.
+        let learner = loop {
+            match endpoints(client).await {
+                Ok(e) if e.finished => break 'job,
+                Ok(e) if !e.learner.is_empty() => break e.learner,
+                _ => {}
             }
-            restarts[i] += 1;
-            if restarts[i] > args.max_restarts {
-                failed = Some(format!(
-                    "{} crashed {} times, last with {status} ({})",
-                    p.name,
-                    restarts[i],
-                    p.tail()
-                ));
+            if grpc::terminating() {
+                break 'job;
+            }
+            tokio::time::sleep(Duration::from_millis(200)).await;
+        };
+        let mut procs = match ctx.actors(span.0, span.1, &learner) {
+            Ok(p) => p,
+            Err(reason) => {
+                notice(client, &ctx.id, &source, reason).await;
+                break 'job;
+            }
+        };
+        let mut restarts = vec![0u32; procs.len()];
+        let mut asked = std::time::Instant::now();
+        loop {
+            tokio::time::sleep(Duration::from_millis(200)).await;
+            if grpc::terminating() {
                 break;
             }
-            eprintln!(
-                "worker: {} of job {} exited with {status}; restarting ({}/{})",
-                p.name, a.job_id, restarts[i], args.max_restarts
-            );
-            let log = job.dir.join(format!("actor-{i}.{}.log", restarts[i]));
-            match Proc::spawn(&p.name, &actor_args(i as u32, restarts[i]), &log) {
-                Ok(np) => *p = np,
-                Err(e) => {
-                    failed = Some(format!("restarting {}: {e:#}", p.name));
+            if !replay.alive() {
+                lives += 1;
+                let line = format!("its replay shard died ({})", replay.tail());
+                if lives > ctx.args.max_restarts {
+                    notice(client, &ctx.id, &source, format!("{line}; leaving the job")).await;
+                    break;
+                }
+                notice(
+                    client,
+                    &ctx.id,
+                    &source,
+                    format!(
+                        "{line}; restarting it on port {port} ({lives}/{})",
+                        ctx.args.max_restarts
+                    ),
+                )
+                .await;
+                let log = ctx.job.dir.join(format!("replay.{lives}.log"));
+                match ctx.shard(port, &log).await {
+                    Ok((p, addr)) => {
+                        replay = p;
+                        replay_now = addr.clone();
+                        if let Err(reason) = announce(client, ctx, worker, "shard", &addr).await {
+                            notice(client, &ctx.id, &source, reason).await;
+                            break;
+                        }
+                    }
+                    Err(reason) => {
+                        notice(client, &ctx.id, &source, reason).await;
+                        break;
+                    }
+                }
+            }
+            let mut notices = Vec::new();
+            let supervised =
+                supervise_actors(ctx, &mut procs, &mut restarts, span, &learner, &mut notices);
+            for n in notices {
+                notice(client, &ctx.id, &source, n).await;
+            }
+            if let Err(reason) = supervised {
+                notice(
+                    client,
+                    &ctx.id,
+                    &source,
+                    format!("{reason}; leaving the job"),
+                )
+                .await;
+                break;
+            }
+            if asked.elapsed() > Duration::from_secs(1) {
+                asked = std::time::Instant::now();
+                if endpoints(client).await.is_ok_and(|e| e.finished) {
                     break;
                 }
             }
         }
-        if let Some(reason) = failed {
-            break Outcome::Failed(reason);
-        }
-        // A cancelled job: the learner learns it at its next report, but
-        // a job still starting up might not report for a while.
-        if let Ok(job) = client
-            .get_job(mqmt_proto::v1::GetJobRequest {
-                job_id: a.job_id.clone(),
-            })
-            .await
-            && job.into_inner().state() == JobState::Cancelled
-        {
-            break Outcome::Cancelled;
-        }
-    };
-    for p in &mut procs {
-        p.stop().await;
+        stop_all(&mut procs).await;
     }
-    learner.stop().await;
+    if let Some(stats) = shard_stats(&replay_now, &ctx.token_args).await {
+        notice(client, &ctx.id, &source, stats).await;
+    }
     replay.stop().await;
-    outcome
+    Outcome::Left
+}
+
+/// What a shard took in, for the job's events.
+async fn shard_stats(addr: &str, token_args: &[String]) -> Option<String> {
+    let token = match token_args.get(1) {
+        Some(f) => coordinator::auth::load_token(Some(Path::new(f))).ok()?,
+        None => coordinator::auth::load_token(None).ok()?,
+    };
+    let channel = grpc::authed(grpc::channel(addr).ok()?, token.as_deref()).ok()?;
+    let mut client = mqmt_proto::v1::replay_client::ReplayClient::new(channel);
+    let s = tokio::time::timeout(
+        Duration::from_secs(2),
+        client.stats(mqmt_proto::v1::ReplayStatsRequest {}),
+    )
+    .await
+    .ok()?
+    .ok()?
+    .into_inner();
+    Some(format!(
+        "its replay shard took in {} transitions ({} stored, {} batches sampled, {} lost)",
+        s.inserted, s.stored, s.sampled_batches, s.lost
+    ))
 }
 
 pub async fn serve_jobs(args: Args) -> CliResult {
@@ -329,13 +746,8 @@ pub async fn serve_jobs(args: Args) -> CliResult {
     let mut client = CoordinatorClient::new(grpc::authed(channel, token.as_deref())?);
     std::fs::create_dir_all(&args.work)
         .map_err(|e| CliError::Input(format!("--work {}: cannot create: {e}", args.work)))?;
-    let host = if args.host.is_empty() {
-        std::fs::read_to_string("/proc/sys/kernel/hostname")
-            .map(|h| h.trim().to_string())
-            .unwrap_or_else(|_| "worker".into())
-    } else {
-        args.host.clone()
-    };
+    args.role_checked()?;
+    let host = args.host_name();
     // The coordinator may still be starting.
     let mut registered = None;
     for _ in 0..100 {
@@ -343,6 +755,7 @@ pub async fn serve_jobs(args: Args) -> CliResult {
             .register_worker(RegisterWorkerRequest {
                 host: host.clone(),
                 actor_slots: args.actors,
+                role: args.role() as i32,
             })
             .await
         {
@@ -387,16 +800,31 @@ pub async fn serve_jobs(args: Args) -> CliResult {
         .await
         .map_err(|s| CliError::Other(anyhow::anyhow!("assignments: {}", s.message())))?
         .into_inner();
-    while let Some(a) = stream.next().await {
+    loop {
+        // Between jobs there is nothing to drain.
+        let a = tokio::select! {
+            a = stream.next() => a,
+            _ = grpc::until_terminating() => None,
+        };
+        let Some(a) = a else {
+            break;
+        };
         let a = a.map_err(|s| CliError::Other(anyhow::anyhow!("assignments: {}", s.message())))?;
         let id = a.job_id.clone();
         eprintln!("worker: running job {id}");
-        let outcome = run_job(&args, &mut client, a).await;
+        let outcome = run_job(&args, &mut client, &reg.worker_id, a).await;
         let (state, reason) = match outcome {
             Outcome::Succeeded => (JobState::Succeeded, String::new()),
             Outcome::Failed(r) => (JobState::Failed, r),
             Outcome::Cancelled => {
                 eprintln!("worker: job {id} cancelled");
+                continue;
+            }
+            Outcome::Left => {
+                eprintln!("worker: left job {id}");
+                if grpc::terminating() {
+                    return Ok(());
+                }
                 continue;
             }
         };
@@ -419,5 +847,8 @@ pub fn run(args: &Args) -> CliResult {
         grpc::exit_with_parent();
     }
     let rt = tokio::runtime::Runtime::new().map_err(anyhow::Error::from)?;
-    rt.block_on(serve_jobs(args.clone()))
+    rt.block_on(async {
+        grpc::watch_sigterm();
+        serve_jobs(args.clone()).await
+    })
 }
