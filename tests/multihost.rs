@@ -5,7 +5,9 @@
 //! namespaces; the learner samples both shards; the learner's weights reach
 //! all four actors. Mid-job host B's shard is killed: the learner goes on
 //! with C, B's worker starts the shard again on the same port, B's actors'
-//! publishers find it, and the learner reconnects.
+//! publishers find it, and the learner reconnects. C's actors run as a
+//! pod's actor containers would: processes of their own following the
+//! slots C's worker publishes (`mqmt actor --follow`).
 //!
 //! Needs root (`ip netns`), as CI has. Without it the test fails, saying so,
 //! unless `MQMT_SKIP_NETNS=1` asks to skip it.
@@ -217,8 +219,22 @@ fn a_job_runs_across_three_hosts_and_survives_a_shard_dying() {
         ],
         &dir.join("worker-a.log"),
     );
+    // Host C's actors run as containers of a pod would: processes of their
+    // own that follow the slots its worker publishes.
+    let slots = dir.join("slots-c").display().to_string();
+    for slot in ["0", "1"] {
+        net.spawn(
+            "c",
+            &["actor", "--follow", &slots, "--slot", slot],
+            &dir.join(format!("follower-{slot}.log")),
+        );
+    }
     for (h, addr) in [("b", "10.231.0.2"), ("c", "10.231.0.3")] {
         let prefix = format!("{}{h}_", net.tag);
+        let mut args = vec![];
+        if h == "c" {
+            args = vec!["--external-actors", &slots];
+        }
         net.spawn(
             h,
             &[
@@ -239,7 +255,10 @@ fn a_job_runs_across_three_hosts_and_survives_a_shard_dying() {
                 &work(h).display().to_string(),
                 "--host",
                 &format!("host-{h}"),
-            ],
+            ]
+            .into_iter()
+            .chain(args)
+            .collect::<Vec<_>>(),
             &dir.join(format!("worker-{h}.log")),
         );
     }

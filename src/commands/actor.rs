@@ -20,11 +20,26 @@ use super::{CliError, CliResult};
 
 #[derive(clap::Args)]
 pub struct Args {
-    #[command(flatten)]
-    host: super::job::HostJob,
+    /// Run in a container of its own: follow the slot the host's worker
+    /// publishes in this directory (`mqmt worker --external-actors`),
+    /// running whatever actor it names; the other flags come from there.
+    #[arg(long, conflicts_with_all = ["job_dir", "learner"])]
+    follow: Option<String>,
+    /// The slot to follow.
+    #[arg(long, default_value_t = 0, requires = "follow")]
+    slot: u32,
+    /// The job's directory (written by the worker).
+    #[arg(long)]
+    job_dir: Option<String>,
+    /// The iceoryx2 prefix of this host's deployment.
+    #[arg(long, default_value = "mqmt_")]
+    prefix: String,
+    /// The iceoryx2 service from the job's actors to its replay shard.
+    #[arg(long)]
+    service: Option<String>,
     /// The learner serving `WatchWeights`.
     #[arg(long)]
-    learner: String,
+    learner: Option<String>,
     /// This actor's index, 0-based.
     #[arg(long, default_value_t = 0)]
     index: u32,
@@ -69,6 +84,21 @@ pub fn apex_epsilon(eps: f64, i: u32, n: u32, alpha: f64) -> f64 {
 }
 
 pub fn run(args: &Args) -> CliResult {
+    if let Some(dir) = &args.follow {
+        return super::follow::run(dir, args.slot);
+    }
+    let (Some(job_dir), Some(service), Some(learner)) =
+        (&args.job_dir, &args.service, &args.learner)
+    else {
+        return Err(CliError::Input(
+            "an actor needs --job-dir, --service and --learner (or --follow DIR)".into(),
+        ));
+    };
+    let host = super::job::HostJob {
+        job_dir: job_dir.clone(),
+        prefix: args.prefix.clone(),
+        service: service.clone(),
+    };
     grpc::exit_with_parent();
     if args.actors == 0 || args.index >= args.actors {
         return Err(CliError::Input(format!(
@@ -85,7 +115,7 @@ pub fn run(args: &Args) -> CliResult {
             )));
         }
     };
-    let dir = JobDir::open(&args.host.job_dir);
+    let dir = JobDir::open(&host.job_dir);
     let (setup, cfg, _, _) = dir.train_setup()?;
     let token = args.token.token()?;
     let rt = tokio::runtime::Runtime::new().map_err(anyhow::Error::from)?;
@@ -94,63 +124,70 @@ pub fn run(args: &Args) -> CliResult {
     let latest = Arc::new(Mutex::new(Latest::default()));
     {
         let latest = latest.clone();
-        let mut client = LearnerClient::new(grpc::authed(
-            grpc::channel(&args.learner)?,
-            token.as_deref(),
-        )?);
+        let mut client =
+            LearnerClient::new(grpc::authed(grpc::channel(learner)?, token.as_deref())?);
         rt.spawn(async move {
             let set_error = |e: String| {
                 let mut l = latest.lock().unwrap_or_else(|p| p.into_inner());
                 l.error = Some(e);
             };
-            // The learner may still be starting: retry the first call.
-            let mut stream = None;
-            for _ in 0..100 {
-                match client
-                    .watch_weights(WatchWeightsRequest { after_version: 0 })
+            // The learner may still be starting, and a broken stream (a
+            // network hiccup between hosts) is opened again from the
+            // version after the last one taken; a learner unreachable for
+            // a minute is gone.
+            let mut after = 0u64;
+            let mut unreachable_since = std::time::Instant::now();
+            'connect: loop {
+                let mut stream = match client
+                    .watch_weights(WatchWeightsRequest {
+                        after_version: after,
+                    })
                     .await
                 {
-                    Ok(s) => {
-                        stream = Some(s.into_inner());
-                        break;
-                    }
-                    Err(_) => tokio::time::sleep(Duration::from_millis(100)).await,
-                }
-            }
-            let Some(mut stream) = stream else {
-                set_error("cannot reach the learner".into());
-                return;
-            };
-            let mut buf: Vec<u8> = Vec::new();
-            while let Some(chunk) = stream.next().await {
-                let chunk = match chunk {
-                    Ok(c) => c,
+                    Ok(s) => s.into_inner(),
                     Err(s) => {
-                        set_error(format!("the learner's weights stream: {}", s.message()));
-                        return;
+                        if unreachable_since.elapsed() > Duration::from_secs(60) {
+                            set_error(format!("cannot reach the learner: {}", s.message()));
+                            return;
+                        }
+                        tokio::time::sleep(Duration::from_millis(250)).await;
+                        continue;
                     }
                 };
-                if chunk.offset == 0 {
-                    buf.clear();
+                let mut buf: Vec<u8> = Vec::new();
+                while let Some(chunk) = stream.next().await {
+                    let chunk = match chunk {
+                        Ok(c) => c,
+                        Err(s) => {
+                            eprintln!("actor: the learner's weights stream broke: {}", s.message());
+                            unreachable_since = std::time::Instant::now();
+                            continue 'connect;
+                        }
+                    };
+                    if chunk.offset == 0 {
+                        buf.clear();
+                    }
+                    if chunk.offset != buf.len() as u64 || chunk.total_size > 1 << 31 {
+                        set_error("the learner sent weights out of order".into());
+                        return;
+                    }
+                    buf.extend_from_slice(&chunk.data);
+                    if buf.len() as u64 == chunk.total_size {
+                        after = chunk.version;
+                        let mut l = latest.lock().unwrap_or_else(|p| p.into_inner());
+                        l.version = chunk.version;
+                        l.published_us = chunk.published_unix_us;
+                        l.bytes = Some(std::mem::take(&mut buf));
+                    }
                 }
-                if chunk.offset != buf.len() as u64 || chunk.total_size > 1 << 31 {
-                    set_error("the learner sent weights out of order".into());
-                    return;
-                }
-                buf.extend_from_slice(&chunk.data);
-                if buf.len() as u64 == chunk.total_size {
-                    let mut l = latest.lock().unwrap_or_else(|p| p.into_inner());
-                    l.version = chunk.version;
-                    l.published_us = chunk.published_unix_us;
-                    l.bytes = Some(std::mem::take(&mut buf));
-                }
+                break;
             }
             latest.lock().unwrap_or_else(|p| p.into_inner()).ended = true;
         });
     }
     let mut learner =
         Learner::new(setup.dims(), cfg.learner.clone(), cfg.seed).map_err(anyhow::Error::from)?;
-    let channel = args.host.channel();
+    let channel = host.channel();
     if args.generation >= 256 || args.index >= 1 << 16 {
         return Err(CliError::Input(
             "--generation must be under 256 and --index under 65,536".into(),
@@ -166,8 +203,12 @@ pub fn run(args: &Args) -> CliResult {
     let context = cfg.learner.model.context_len + 1;
     let mut ring = Ring::new((cfg.envs * context * 4).max(64), setup.world.obs_dim());
     let mut latency = match &args.latency_log {
+        // Appended to: a restarted actor keeps its predecessor's lines.
         Some(p) => Some(
-            std::fs::File::create(p)
+            std::fs::OpenOptions::new()
+                .create(true)
+                .append(true)
+                .open(p)
                 .map_err(|e| CliError::Input(format!("{p}: cannot create: {e}")))?,
         ),
         None => None,

@@ -242,3 +242,49 @@ pub fn advertised(addr: &str, host: &str) -> String {
         format!("{host}:{port}")
     }
 }
+
+/// The probe flag: a plaintext `grpc.health.v1` server on its own port,
+/// without the token, for Kubernetes' gRPC probes (which send no
+/// metadata). It carries health and nothing else.
+#[derive(clap::Args, Clone, Debug, Default)]
+pub struct HealthArgs {
+    /// Serve gRPC health (only) here, without the token, for probes.
+    #[arg(long, env = "MQMT_HEALTH_LISTEN")]
+    pub health_listen: Option<String>,
+}
+
+impl HealthArgs {
+    /// Starts the probe server when asked for; the reporter marks the
+    /// process serving or not.
+    pub async fn start(
+        &self,
+    ) -> Result<Option<tonic_health::server::HealthReporter>, super::CliError> {
+        let Some(addr) = &self.health_listen else {
+            return Ok(None);
+        };
+        let listener = bind(addr).await?;
+        let (reporter, health) = tonic_health::server::health_reporter();
+        tokio::spawn(async move {
+            let served = tonic::transport::Server::builder()
+                .add_service(health)
+                .serve_with_incoming(tokio_stream::wrappers::TcpListenerStream::new(listener))
+                .await;
+            if let Err(e) = served {
+                eprintln!("error: health server: {e}");
+            }
+        });
+        Ok(Some(reporter))
+    }
+}
+
+/// Marks the whole process (service "") serving or not.
+pub async fn set_health(reporter: Option<&tonic_health::server::HealthReporter>, serving: bool) {
+    if let Some(r) = reporter {
+        let status = if serving {
+            tonic_health::ServingStatus::Serving
+        } else {
+            tonic_health::ServingStatus::NotServing
+        };
+        r.set_service_status("", status).await;
+    }
+}

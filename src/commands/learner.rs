@@ -780,8 +780,10 @@ pub fn run(args: &Args) -> CliResult {
             &trained.metrics,
         )?;
         reporter.upload(&ck, "train", cfg.steps)?;
-        // Training is over: the actors' weight streams end.
+        // Training is over: the actors' weight streams end (given a
+        // moment to close cleanly before this process might exit).
         drop(wtx);
+        std::thread::sleep(Duration::from_millis(300));
         if spec.adapt_map_text.is_empty() {
             return Ok(());
         }

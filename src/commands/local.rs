@@ -214,6 +214,7 @@ pub fn run(args: &Args) -> CliResult {
         prefix: prefix.clone(),
         token: grpc::TokenArgs::default(),
         tls: grpc::ServerTls::default(),
+        health: grpc::HealthArgs::default(),
         workers_tls_ca: None,
     };
     let rt = tokio::runtime::Runtime::new().map_err(anyhow::Error::from)?;

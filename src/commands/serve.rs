@@ -42,6 +42,8 @@ pub struct Args {
     pub token: grpc::TokenArgs,
     #[command(flatten)]
     pub tls: grpc::ServerTls,
+    #[command(flatten)]
+    pub health: grpc::HealthArgs,
     /// The certificate local workers trust for this server (default: its
     /// own `--tls-cert`, right for a self-signed one).
     #[arg(long)]
@@ -82,6 +84,8 @@ pub async fn serve(
     let addr: SocketAddr = listener.local_addr().map_err(anyhow::Error::from)?;
     let (reporter, health) = tonic_health::server::health_reporter();
     reporter.set_serving::<CoordinatorServer<Service>>().await;
+    let probe = args.health.start().await?;
+    grpc::set_health(probe.as_ref(), true).await;
     let url = if tls.is_some() {
         // The certificate names localhost, not an IP, as a rule.
         format!("https://localhost:{}", addr.port())
@@ -150,6 +154,17 @@ async fn supervise_worker(args: &Args, url: &str, i: u32) {
             &args.max_restarts.to_string(),
         ])
         .kill_on_drop(true);
+        // A local worker runs whole jobs on loopback, whatever the
+        // environment says for this process.
+        for var in [
+            "MQMT_ROLE",
+            "MQMT_ADVERTISE",
+            "MQMT_SHARD_PORT",
+            "MQMT_LEARNER_PORT",
+            "MQMT_HEALTH_LISTEN",
+        ] {
+            cmd.env_remove(var);
+        }
         if let Some(f) = &args.token.token_file {
             cmd.args(["--token-file", f]);
         }

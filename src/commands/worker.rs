@@ -17,6 +17,7 @@ use mqmt_proto::v1::{
 use tokio::process::{Child, Command};
 use tokio_stream::StreamExt;
 
+use super::follow;
 use super::grpc::{self, Authed};
 use super::job::{JobDir, settings};
 use super::{CliError, CliResult};
@@ -59,6 +60,11 @@ pub struct Args {
     /// serve` starts its local workers).
     #[arg(long)]
     pub exit_with_parent: bool,
+    /// Run no actors here: publish each actor's command in this directory
+    /// for the actor containers beside this one (`mqmt actor --follow DIR
+    /// --slot I`), which must see `--work` and `/dev/shm` too.
+    #[arg(long, env = "MQMT_EXTERNAL_ACTORS")]
+    pub external_actors: Option<String>,
     /// Restarts of one actor before its job fails.
     #[arg(long, default_value_t = 3)]
     pub max_restarts: u32,
@@ -66,6 +72,8 @@ pub struct Args {
     pub token: grpc::TokenArgs,
     #[command(flatten)]
     pub tls: grpc::ClientTls,
+    #[command(flatten)]
+    pub health: grpc::HealthArgs,
 }
 
 impl Args {
@@ -107,6 +115,18 @@ enum Outcome {
     Left,
 }
 
+/// The last lines of a log, for a failure's reason.
+fn log_tail(log: &Path) -> String {
+    let text = std::fs::read_to_string(log).unwrap_or_default();
+    let lines: Vec<&str> = text
+        .lines()
+        .filter(|l| !l.trim().is_empty())
+        .rev()
+        .take(3)
+        .collect();
+    lines.into_iter().rev().collect::<Vec<_>>().join(" / ")
+}
+
 struct Proc {
     name: String,
     child: Child,
@@ -133,14 +153,7 @@ impl Proc {
 
     /// The end of its log, for a failure's reason.
     fn tail(&self) -> String {
-        let text = std::fs::read_to_string(&self.log).unwrap_or_default();
-        let lines: Vec<&str> = text
-            .lines()
-            .filter(|l| !l.trim().is_empty())
-            .rev()
-            .take(3)
-            .collect();
-        lines.into_iter().rev().collect::<Vec<_>>().join(" / ")
+        log_tail(&self.log)
     }
 
     /// The address it announces in `path`, or why it never did.
@@ -174,6 +187,49 @@ impl Proc {
             }
         }
         self.stop().await;
+    }
+}
+
+/// One of the job's actors: a child of this worker, or a slot that an
+/// actor container follows (`--external-actors`).
+enum Actor {
+    Child(Proc),
+    Slot { name: String, slot: follow::Slot },
+}
+
+impl Actor {
+    fn name(&self) -> &str {
+        match self {
+            Actor::Child(p) => &p.name,
+            Actor::Slot { name, .. } => name,
+        }
+    }
+
+    /// How it exited, once it has: success, and a description.
+    fn exited(&mut self) -> Option<(bool, String)> {
+        match self {
+            Actor::Child(p) => match p.child.try_wait() {
+                Ok(Some(status)) => Some((status.success(), status.to_string())),
+                _ => None,
+            },
+            Actor::Slot { slot, .. } => slot
+                .exited()
+                .map(|code| (code == 0, format!("exit status: {code}"))),
+        }
+    }
+
+    fn tail(&self) -> String {
+        match self {
+            Actor::Child(p) => p.tail(),
+            Actor::Slot { slot, .. } => log_tail(&slot.log),
+        }
+    }
+
+    async fn stop(&mut self) {
+        match self {
+            Actor::Child(p) => p.stop().await,
+            Actor::Slot { slot, .. } => slot.withdraw(),
+        }
     }
 }
 
@@ -293,7 +349,7 @@ impl JobCtx<'_> {
         total: u32,
         generation: u32,
         learner: &str,
-    ) -> anyhow::Result<Proc> {
+    ) -> anyhow::Result<Actor> {
         let mut a: Vec<String> = vec!["actor".into()];
         a.extend(self.host_flags());
         a.extend([
@@ -317,11 +373,18 @@ impl JobCtx<'_> {
             0 => self.log(&format!("actor-{i}")),
             g => self.job.dir.join(format!("actor-{i}.{g}.log")),
         };
-        Proc::spawn(&format!("actor {i}"), &a, &log)
+        let name = format!("actor {i}");
+        match &self.args.external_actors {
+            Some(dir) => Ok(Actor::Slot {
+                slot: follow::Slot::publish(Path::new(dir), i, &log, &a)?,
+                name,
+            }),
+            None => Ok(Actor::Child(Proc::spawn(&name, &a, &log)?)),
+        }
     }
 
     /// Starts this host's actors.
-    fn actors(&self, first: u32, total: u32, learner: &str) -> Result<Vec<Proc>, String> {
+    fn actors(&self, first: u32, total: u32, learner: &str) -> Result<Vec<Actor>, String> {
         (0..self.actors)
             .map(|i| {
                 self.actor(i, first, total, 0, learner)
@@ -334,17 +397,17 @@ impl JobCtx<'_> {
 /// Restarts the actors that crashed; `Err` once one crashed too often.
 fn supervise_actors(
     ctx: &JobCtx<'_>,
-    procs: &mut [Proc],
+    procs: &mut [Actor],
     restarts: &mut [u32],
     (first, total): (u32, u32),
     learner: &str,
     notices: &mut Vec<String>,
 ) -> Result<(), String> {
     for (i, p) in procs.iter_mut().enumerate() {
-        let Ok(Some(status)) = p.child.try_wait() else {
+        let Some((success, status)) = p.exited() else {
             continue;
         };
-        if status.success() {
+        if success {
             // Its weights stream ended: training is over.
             continue;
         }
@@ -352,27 +415,31 @@ fn supervise_actors(
         if restarts[i] > ctx.args.max_restarts {
             return Err(format!(
                 "{} crashed {} times, last with {status} ({})",
-                p.name,
+                p.name(),
                 restarts[i],
                 p.tail()
             ));
         }
         let line = format!(
             "{} exited with {status}; restarting ({}/{})",
-            p.name, restarts[i], ctx.args.max_restarts
+            p.name(),
+            restarts[i],
+            ctx.args.max_restarts
         );
         eprintln!("worker: job {}: {line}", ctx.id);
         notices.push(line);
         *p = ctx
             .actor(i as u32, first, total, restarts[i], learner)
-            .map_err(|e| format!("restarting {}: {e:#}", p.name))?;
+            .map_err(|e| format!("restarting {}: {e:#}", p.name()))?;
     }
     Ok(())
 }
 
-async fn stop_all(procs: &mut [Proc]) {
+async fn stop_all(procs: &mut [Actor]) {
     for p in procs.iter_mut() {
-        let _ = p.child.start_kill();
+        if let Actor::Child(c) = p {
+            let _ = c.child.start_kill();
+        }
     }
     for p in procs {
         p.stop().await;
@@ -748,6 +815,9 @@ pub async fn serve_jobs(args: Args) -> CliResult {
         .map_err(|e| CliError::Input(format!("--work {}: cannot create: {e}", args.work)))?;
     args.role_checked()?;
     let host = args.host_name();
+    // Live from the start, serving once registered.
+    let probe = args.health.start().await?;
+    grpc::set_health(probe.as_ref(), false).await;
     // The coordinator may still be starting.
     let mut registered = None;
     for _ in 0..100 {
@@ -778,6 +848,7 @@ pub async fn serve_jobs(args: Args) -> CliResult {
             args.server
         ))
     })?;
+    grpc::set_health(probe.as_ref(), true).await;
     {
         let mut client = client.clone();
         let id = reg.worker_id.clone();

@@ -1,0 +1,147 @@
+//! Actors in containers of their own (a Kubernetes pod's actor containers
+//! beside its replay container): the worker publishes each actor slot's
+//! command in a directory both see, and `mqmt actor --follow DIR --slot I`
+//! runs whatever its slot says, as its own child, and writes back how it
+//! went. The worker still supervises: a crashed actor's slot gets a new
+//! command (a new generation), a finished job's slot is withdrawn.
+//!
+//! Files, for slot I (each written whole, by rename):
+//! - `actor-I.cmd`: the log file's path on its first line, then one
+//!   argument per line (written by the worker);
+//! - `actor-I.state`: the command's hash, then `running` or `exited CODE`
+//!   (written by the follower).
+
+use std::path::{Path, PathBuf};
+use std::process::Stdio;
+use std::time::Duration;
+
+use super::grpc;
+use super::{CliError, CliResult};
+
+/// FNV-1a: the same on both sides, in every process.
+fn hash(text: &str) -> u64 {
+    text.bytes().fold(0xcbf2_9ce4_8422_2325, |h, b| {
+        (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3)
+    })
+}
+
+fn write_atomic(path: &Path, text: &str) -> std::io::Result<()> {
+    let tmp = path.with_extension("tmp");
+    std::fs::write(&tmp, text)?;
+    std::fs::rename(&tmp, path)
+}
+
+/// The worker's side of one slot.
+pub struct Slot {
+    cmd: PathBuf,
+    state: PathBuf,
+    hash: u64,
+    /// The actor's log (written by the follower).
+    pub log: PathBuf,
+}
+
+impl Slot {
+    /// Publishes `args` as slot `i`'s command.
+    pub fn publish(dir: &Path, i: u32, log: &Path, args: &[String]) -> std::io::Result<Slot> {
+        std::fs::create_dir_all(dir)?;
+        let mut text = format!("{}\n", log.display());
+        for a in args {
+            if a.contains('\n') {
+                return Err(std::io::Error::other("an argument with a newline"));
+            }
+            text.push_str(a);
+            text.push('\n');
+        }
+        let cmd = dir.join(format!("actor-{i}.cmd"));
+        write_atomic(&cmd, &text)?;
+        Ok(Slot {
+            cmd,
+            state: dir.join(format!("actor-{i}.state")),
+            hash: hash(&text),
+            log: log.to_path_buf(),
+        })
+    }
+
+    /// The command's exit code once its follower says it has exited.
+    pub fn exited(&self) -> Option<i32> {
+        let text = std::fs::read_to_string(&self.state).ok()?;
+        let mut lines = text.lines();
+        if lines.next()?.parse::<u64>().ok()? != self.hash {
+            return None;
+        }
+        lines.next()?.strip_prefix("exited ")?.parse().ok()
+    }
+
+    /// Takes the command back: the follower stops it.
+    pub fn withdraw(&self) {
+        if std::fs::read_to_string(&self.cmd).is_ok_and(|t| hash(&t) == self.hash) {
+            let _ = std::fs::remove_file(&self.cmd);
+        }
+    }
+}
+
+/// Runs slot `slot`'s commands, one at a time, until SIGTERM.
+pub fn run(follow: &str, slot: u32) -> CliResult {
+    let dir = PathBuf::from(follow);
+    std::fs::create_dir_all(&dir)
+        .map_err(|e| CliError::Input(format!("--follow {}: cannot create: {e}", dir.display())))?;
+    let cmd_path = dir.join(format!("actor-{}.cmd", slot));
+    let state_path = dir.join(format!("actor-{}.state", slot));
+    let exe = std::env::current_exe().map_err(anyhow::Error::from)?;
+    let rt = tokio::runtime::Runtime::new().map_err(anyhow::Error::from)?;
+    let _entered = rt.enter();
+    grpc::watch_sigterm();
+    let mut current: Option<(u64, std::process::Child)> = None;
+    let mut done: Option<u64> = None;
+    eprintln!("actor: following slot {} in {}", slot, dir.display());
+    loop {
+        let text = std::fs::read_to_string(&cmd_path).ok();
+        let wanted = text.as_deref().map(hash);
+        // A withdrawn or replaced command: stop what runs.
+        if let Some((h, child)) = current.as_mut()
+            && (wanted != Some(*h) || grpc::terminating())
+        {
+            let _ = child.kill();
+            let _ = child.wait();
+            current = None;
+        }
+        if grpc::terminating() {
+            return Ok(());
+        }
+        if let Some((h, child)) = current.as_mut()
+            && let Ok(Some(status)) = child.try_wait()
+        {
+            let code = status.code().unwrap_or(-1);
+            let _ = write_atomic(&state_path, &format!("{h}\nexited {code}\n"));
+            done = Some(*h);
+            current = None;
+        }
+        if let (None, Some(text), Some(h)) = (&current, &text, wanted)
+            && done != Some(h)
+        {
+            let mut lines = text.lines();
+            let log = lines.next().unwrap_or("/dev/null");
+            let argv: Vec<&str> = lines.collect();
+            let spawned = std::fs::File::create(log).and_then(|f| {
+                std::process::Command::new(&exe)
+                    .args(&argv)
+                    .stdin(Stdio::null())
+                    .stdout(f.try_clone()?)
+                    .stderr(f)
+                    .spawn()
+            });
+            match spawned {
+                Ok(child) => {
+                    let _ = write_atomic(&state_path, &format!("{h}\nrunning\n"));
+                    current = Some((h, child));
+                }
+                Err(e) => {
+                    eprintln!("actor: slot {}: cannot start: {e}", slot);
+                    let _ = write_atomic(&state_path, &format!("{h}\nexited 127\n"));
+                    done = Some(h);
+                }
+            }
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
