@@ -674,3 +674,64 @@ fn an_experiment_writes_its_report_and_a_rerun_skips_finished_cells() {
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("mqmt-no-shaping"));
 }
+
+/// The `args:` lists of a Kubernetes manifest (block or inline form).
+fn manifest_args(yaml: &str) -> Vec<Vec<String>> {
+    let mut found = Vec::new();
+    let lines: Vec<&str> = yaml.lines().collect();
+    for (i, line) in lines.iter().enumerate() {
+        let t = line.trim_start();
+        let Some(rest) = t.strip_prefix("args:") else {
+            continue;
+        };
+        let rest = rest.trim();
+        if let Some(inline) = rest.strip_prefix('[') {
+            let inner = inline.trim_end_matches(']');
+            found.push(inner.split(',').map(|a| a.trim().to_string()).collect());
+            continue;
+        }
+        let indent = line.len() - t.len();
+        let items = lines[i + 1..]
+            .iter()
+            .take_while(|l| {
+                let lt = l.trim_start();
+                lt.starts_with("- ") && l.len() - lt.len() >= indent
+            })
+            .map(|l| l.trim_start()[2..].trim().to_string())
+            .collect();
+        found.push(items);
+    }
+    found
+}
+
+#[test]
+fn every_command_line_in_the_kubernetes_manifests_is_one_the_binary_takes() {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("deploy/k8s/base");
+    let mut seen = Vec::new();
+    for entry in std::fs::read_dir(&dir).unwrap().flatten() {
+        let yaml = std::fs::read_to_string(entry.path()).unwrap();
+        for args in manifest_args(&yaml) {
+            // The flags parse (clap refuses an unknown flag or a bad value
+            // before it gets to --help).
+            let mut full = args.clone();
+            full.push("--help".into());
+            let refs: Vec<&str> = full.iter().map(String::as_str).collect();
+            let out = mqmt(&refs);
+            assert!(
+                out.status.success(),
+                "{}: mqmt {}: {}",
+                entry.path().display(),
+                args.join(" "),
+                String::from_utf8_lossy(&out.stderr)
+            );
+            seen.push(args[0].clone());
+        }
+    }
+    seen.sort();
+    seen.dedup();
+    // The coordinator, the learner and rollout workers, and the actors.
+    assert_eq!(seen, ["actor", "serve", "worker"], "{seen:?}");
+    // And the check itself can fail.
+    let out = mqmt(&["worker", "--role-typo=learner", "--help"]);
+    assert!(!out.status.success());
+}

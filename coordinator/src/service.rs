@@ -52,9 +52,10 @@ impl Default for Limits {
     }
 }
 
-/// Checks a job's contents (maps, tasks, settings) before it is queued;
-/// `Err` is the reason it is refused.
-pub type Validator = dyn Fn(&JobSpec) -> std::result::Result<(), String> + Send + Sync;
+/// Checks a job's contents (maps, tasks, settings) before it is queued,
+/// filling in what the deployment's defaults say; `Err` is the reason it
+/// is refused.
+pub type Validator = dyn Fn(&mut JobSpec) -> std::result::Result<(), String> + Send + Sync;
 
 /// The heartbeat period workers are told to keep.
 pub const HEARTBEAT: Duration = Duration::from_millis(1000);
@@ -286,7 +287,7 @@ impl Service {
         });
     }
 
-    fn check_spec(&self, spec: &JobSpec) -> Result<()> {
+    fn check_spec(&self, spec: &mut JobSpec) -> Result<()> {
         let texts = [
             ("map_text", &spec.map_text),
             ("tasks_text", &spec.tasks_text),
@@ -356,11 +357,11 @@ impl Coordinator for Service {
         &self,
         request: Request<SubmitJobRequest>,
     ) -> std::result::Result<Response<Job>, Status> {
-        let spec = request
+        let mut spec = request
             .into_inner()
             .spec
             .ok_or_else(|| Status::invalid_argument("the request has no spec"))?;
-        self.check_spec(&spec)?;
+        self.check_spec(&mut spec)?;
         let job = self.store.create(&spec)?;
         self.changed.notify_waiters();
         Ok(Response::new(job))

@@ -46,6 +46,41 @@ pub fn settings(spec: &JobSpec) -> Result<(TrainConfig, AdaptConfig), String> {
     Ok((train, adapt))
 }
 
+/// A deployment's job defaults (`mqmt serve --job-defaults`), checked.
+pub fn load_defaults(path: &str) -> Result<toml::Table, CliError> {
+    let text = super::client::read_text(path)?;
+    let table: toml::Table =
+        toml::from_str(&text).map_err(|e| CliError::Input(format!("{path}: {e}")))?;
+    let probe = JobSpec {
+        config_toml: text,
+        config_name: path.to_string(),
+        ..JobSpec::default()
+    };
+    settings(&probe).map_err(CliError::Input)?;
+    Ok(table)
+}
+
+/// Puts `defaults` under the spec's own settings: its keys win, table by
+/// table.
+pub fn with_defaults(spec: &mut JobSpec, defaults: &toml::Table) -> Result<(), String> {
+    let name = or_default(&spec.config_name, "config_toml");
+    let own: toml::Table = toml::from_str(&spec.config_toml).map_err(|e| format!("{name}: {e}"))?;
+    fn merge(into: &mut toml::Table, over: toml::Table) {
+        for (k, v) in over {
+            match (into.get_mut(&k), v) {
+                (Some(toml::Value::Table(a)), toml::Value::Table(b)) => merge(a, b),
+                (_, v) => {
+                    into.insert(k, v);
+                }
+            }
+        }
+    }
+    let mut merged = defaults.clone();
+    merge(&mut merged, own);
+    spec.config_toml = toml::to_string(&merged).map_err(|e| format!("{name}: {e}"))?;
+    Ok(())
+}
+
 fn parse_tasks(arena: &mut Arena, name: &str, text: &str) -> Result<TaskSet, String> {
     TaskSet::parse(arena, name, text).map_err(|e| {
         let lines: Vec<String> = e.errors.iter().map(|e| e.to_string()).collect();
@@ -194,5 +229,40 @@ impl JobDir {
         let setup = Setup::new(arena, tasks, map, &props, &cfg)
             .map_err(|e| CliError::Input(format!("{e:#}")))?;
         Ok((setup, cfg, adapt, props))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_jobs_own_settings_override_the_defaults_key_by_key() {
+        let defaults: toml::Table = toml::from_str(
+            "steps = 5000\neval_every = 250\n[learner]\nlr = 0.001\n[adapt]\nsteps = 300\n",
+        )
+        .unwrap();
+        let mut spec = JobSpec {
+            config_toml: "eval_every = 100\n[learner]\nbatch_size = 64\n".into(),
+            ..JobSpec::default()
+        };
+        with_defaults(&mut spec, &defaults).unwrap();
+        let (train, adapt) = settings(&spec).unwrap();
+        assert_eq!(train.steps, 5000);
+        assert_eq!(train.eval_every, 100);
+        assert_eq!(train.learner.lr, 0.001);
+        assert_eq!(train.learner.batch_size, 64);
+        assert_eq!(adapt.steps, 300);
+        // A job's broken settings are still named.
+        let mut bad = JobSpec {
+            config_toml: "eval_every = [".into(),
+            config_name: "job.toml".into(),
+            ..JobSpec::default()
+        };
+        assert!(
+            with_defaults(&mut bad, &defaults)
+                .unwrap_err()
+                .starts_with("job.toml:")
+        );
     }
 }

@@ -215,6 +215,7 @@ pub fn run(args: &Args) -> CliResult {
         token: grpc::TokenArgs::default(),
         tls: grpc::ServerTls::default(),
         health: grpc::HealthArgs::default(),
+        job_defaults: None,
         workers_tls_ca: None,
     };
     let rt = tokio::runtime::Runtime::new().map_err(anyhow::Error::from)?;

@@ -44,6 +44,11 @@ pub struct Args {
     pub tls: grpc::ServerTls,
     #[command(flatten)]
     pub health: grpc::HealthArgs,
+    /// A TOML file of settings every job starts from (the keys of `mqmt
+    /// train --config`, and `[adapt]`); a job's own settings override them
+    /// key by key.
+    #[arg(long, env = "MQMT_JOB_DEFAULTS")]
+    pub job_defaults: Option<String>,
     /// The certificate local workers trust for this server (default: its
     /// own `--tls-cert`, right for a self-signed one).
     #[arg(long)]
@@ -72,13 +77,22 @@ pub async fn serve(
             requeued.len()
         );
     }
+    let defaults = match &args.job_defaults {
+        Some(p) => Some(super::job::load_defaults(p)?),
+        None => None,
+    };
     let blobs = Blobs::open(&data.join("checkpoints"))
         .map_err(|e| CliError::Other(anyhow::anyhow!("{e}")))?;
     let service = Service::new(
         Arc::new(store),
         Arc::new(blobs),
         Limits::default(),
-        Arc::new(super::job::validate),
+        Arc::new(move |spec: &mut mqmt_proto::v1::JobSpec| {
+            if let Some(d) = &defaults {
+                super::job::with_defaults(spec, d)?;
+            }
+            super::job::validate(spec)
+        }),
     );
     let tls = args.tls.config()?;
     let addr: SocketAddr = listener.local_addr().map_err(anyhow::Error::from)?;
