@@ -361,6 +361,87 @@ fn a_job_survives_its_worker_being_killed() {
     assert!(shown.contains("queued (its worker went away)"), "{shown}");
 }
 
+/// SIGTERM (Kubernetes stopping a pod) drains instead of dying: the
+/// worker asks its learner to stop, the learner uploads a checkpoint of
+/// what it has learned, the job goes back to the queue, and the worker
+/// that replaces it runs the job to the end.
+#[test]
+fn sigterm_drains_a_worker_and_its_learner_checkpoints_first() {
+    let dir = temp_dir("sigterm");
+    let serve = Serve::start(&dir, 1, None);
+    let config = dir.join("job.toml");
+    std::fs::write(&config, SETTINGS).unwrap();
+    let map = format!("{ROOT}/maps/home-21.map");
+    let tasks = format!("{ROOT}/tasks/home-sequential-train.ltl");
+    let out = mqmt(
+        &[
+            "submit",
+            "--server",
+            &serve.url,
+            "--map",
+            &map,
+            "--tasks",
+            &tasks,
+            "--steps",
+            "1500",
+            "--config",
+            config.to_str().unwrap(),
+        ],
+        None,
+    );
+    assert!(out.status.success(), "{}", text(&out));
+    let job = String::from_utf8(out.stdout)
+        .unwrap()
+        .lines()
+        .last()
+        .unwrap()
+        .to_string();
+    // Once the learner is updating, SIGTERM the worker.
+    let start = Instant::now();
+    loop {
+        let out = mqmt(&["jobs", "--server", &serve.url, "--json"], None);
+        let jobs: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        if jobs[0]["updates"].as_u64().unwrap_or(0) > 50 {
+            break;
+        }
+        assert!(start.elapsed() < Duration::from_secs(120), "{jobs}");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let data = dir.join("data").display().to_string();
+    let pids: Vec<String> = std::fs::read_dir("/proc")
+        .unwrap()
+        .flatten()
+        .filter(|e| {
+            std::fs::read(e.path().join("cmdline")).is_ok_and(|c| {
+                let a: Vec<&[u8]> = c.split(|&b| b == 0).collect();
+                a.get(1) == Some(&&b"worker"[..])
+                    && a.iter().any(|x| String::from_utf8_lossy(x).contains(&data))
+            })
+        })
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .collect();
+    assert_eq!(pids.len(), 1, "{pids:?}");
+    let sent = Command::new("kill")
+        .args(["-TERM", &pids[0]])
+        .status()
+        .unwrap();
+    assert!(sent.success());
+    let out = mqmt(&["watch", "--server", &serve.url, &job], None);
+    let shown = text(&out);
+    assert!(out.status.success(), "{shown}");
+    assert!(shown.contains("queued (its worker went away)"), "{shown}");
+    let out = mqmt(&["jobs", "--server", &serve.url, "--json"], None);
+    let jobs: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let checkpoints = jobs[0]["checkpoints"].as_array().unwrap();
+    // The drained learner's checkpoint came first, from before the end;
+    // the rerun's final one after it.
+    assert_eq!(checkpoints.len(), 2, "{jobs}");
+    assert_eq!(checkpoints[0]["phase"], "train");
+    let drained = checkpoints[0]["env_steps"].as_u64().unwrap();
+    assert!(drained > 0 && drained < 1500, "{jobs}");
+    assert_eq!(checkpoints[1]["env_steps"].as_u64(), Some(1500), "{jobs}");
+}
+
 /// Waits for a process whose arguments satisfy `which`, and kills it when
 /// `kill`; returns its arguments.
 fn wait_for_process(which: impl Fn(&[String]) -> bool, kill: bool) -> Vec<String> {

@@ -237,6 +237,7 @@ fn job_json(j: &Job) -> serde_json::Value {
         })).collect::<Vec<_>>(),
         "checkpoints": j.checkpoints.iter().map(|c| serde_json::json!({
             "version": c.version, "sha256": c.sha256, "size": c.size, "phase": c.phase,
+            "env_steps": c.env_steps,
         })).collect::<Vec<_>>(),
     })
 }
