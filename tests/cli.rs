@@ -731,6 +731,24 @@ fn every_command_line_in_the_kubernetes_manifests_is_one_the_binary_takes() {
     seen.dedup();
     // The coordinator, the learner and rollout workers, and the actors.
     assert_eq!(seen, ["actor", "serve", "worker"], "{seen:?}");
+    // Every MQMT_ variable they set is one a role reads.
+    let help: String = seen
+        .iter()
+        .map(|role| String::from_utf8_lossy(&mqmt(&[role, "--help"]).stdout).into_owned())
+        .collect();
+    for entry in std::fs::read_dir(&dir).unwrap().flatten() {
+        let yaml = std::fs::read_to_string(entry.path()).unwrap();
+        for var in yaml
+            .split(|c: char| !(c.is_ascii_alphanumeric() || c == '_'))
+            .filter(|w| w.starts_with("MQMT_"))
+        {
+            assert!(
+                help.contains(&format!("env: {var}")),
+                "{}: {var} is read by no role",
+                entry.path().display()
+            );
+        }
+    }
     // And the check itself can fail.
     let out = mqmt(&["worker", "--role-typo=learner", "--help"]);
     assert!(!out.status.success());

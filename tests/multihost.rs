@@ -41,6 +41,7 @@ impl Net {
     /// Hosts `a`, `b`, `c` at 10.231.0.1–3, on a bridge in a fourth
     /// namespace (nothing touches the machine's own network).
     fn build() -> Net {
+        remove_stale();
         let tag = format!("mqmt{}", std::process::id());
         let mut net = Net {
             tag: tag.clone(),
@@ -97,6 +98,27 @@ impl Net {
 
     fn run(&self, host: &str, args: &[&str]) -> Output {
         self.command(host, args).output().unwrap()
+    }
+}
+
+/// Namespaces left by an earlier run of this test that was killed before
+/// it could clean up (its process is gone).
+fn remove_stale() {
+    let Ok(out) = Command::new("ip").args(["netns", "list"]).output() else {
+        return;
+    };
+    for line in String::from_utf8_lossy(&out.stdout).lines() {
+        let name = line.split_whitespace().next().unwrap_or("");
+        let Some(pid) = name
+            .strip_prefix("mqmt")
+            .and_then(|r| r.split('-').next())
+            .and_then(|p| p.parse::<u32>().ok())
+        else {
+            continue;
+        };
+        if !Path::new(&format!("/proc/{pid}")).exists() {
+            let _ = Command::new("ip").args(["netns", "del", name]).status();
+        }
     }
 }
 

@@ -215,6 +215,7 @@ pub fn run(args: &Args) -> CliResult {
     };
     let (mut applied, mut steps) = (0u64, 0u64);
     let mut wait_start: Option<Instant> = None;
+    let mut acting_since: Option<Instant> = None;
     loop {
         let (bytes, version, published, ended, error) = {
             let mut l = latest.lock().unwrap_or_else(|p| p.into_inner());
@@ -245,6 +246,12 @@ pub fn run(args: &Args) -> CliResult {
             // Training is over, or this actor is asked to stop: what it
             // has gathered goes to the shard first.
             sender.flush().map_err(anyhow::Error::from)?;
+            let secs = acting_since.map_or(0.0, |t| t.elapsed().as_secs_f64());
+            eprintln!(
+                "actor {}: {steps} env steps in {secs:.1} s of acting ({:.0} steps/s, waits on the shard included)",
+                args.index,
+                steps as f64 / secs.max(1e-9)
+            );
             return Ok(());
         }
         if applied == 0 {
@@ -258,6 +265,7 @@ pub fn run(args: &Args) -> CliResult {
             std::thread::sleep(Duration::from_millis(5));
             continue;
         }
+        acting_since.get_or_insert_with(Instant::now);
         // The run's step, as if every actor stepped as often as this one.
         let global = steps * args.actors as u64;
         let eps = apex_epsilon(

@@ -249,6 +249,8 @@ struct Feed {
     /// counts from 0 again).
     inserted: Mutex<BTreeMap<u64, u64>>,
     batches: AtomicU64,
+    /// Bytes of the batches, as encoded on the wire.
+    bytes: AtomicU64,
     connected: AtomicBool,
 }
 
@@ -300,6 +302,7 @@ impl Feeds {
                 client,
                 inserted: Mutex::new(BTreeMap::new()),
                 batches: AtomicU64::new(0),
+                bytes: AtomicU64::new(0),
                 connected: AtomicBool::new(false),
             }));
             list.len() - 1
@@ -328,6 +331,8 @@ impl Feeds {
                             .unwrap_or_else(|p| p.into_inner()) = Instant::now();
                         feed.saw(b.instance, b.inserted);
                         feed.batches.fetch_add(1, Ordering::SeqCst);
+                        feed.bytes
+                            .fetch_add(prost::Message::encoded_len(&b) as u64, Ordering::SeqCst);
                         if feeds.tx.send(b).await.is_err() {
                             return;
                         }
@@ -594,8 +599,9 @@ fn train_loop(
     let secs = start.elapsed().as_secs_f64();
     let (warm_secs, warm_steps) = warm.unwrap_or((secs, inserted));
     let paced = (secs - warm_secs).max(1e-9);
+    let weight_bytes = weights.borrow().as_ref().map_or(0, |w| w.bytes.len());
     eprintln!(
-        "learner: {inserted} env steps, {} updates in {secs:.1} s; filling the replay: {:.0} env steps/s; then {:.1} env steps/s and {:.1} updates/s",
+        "learner: {inserted} env steps, {} updates in {secs:.1} s; filling the replay: {:.0} env steps/s; then {:.1} env steps/s and {:.1} updates/s; {version} weight versions of {weight_bytes} bytes",
         learner.updates(),
         warm_steps as f64 / warm_secs.max(1e-9),
         (inserted - warm_steps) as f64 / paced,
@@ -757,12 +763,18 @@ pub fn run(args: &Args) -> CliResult {
             args.checkpoint_every,
             &mut checkpoint,
         )?;
-        for shard in feeds.progress() {
+        for feed in feeds.feeds() {
+            let (batches, bytes) = (
+                feed.batches.load(Ordering::SeqCst),
+                feed.bytes.load(Ordering::SeqCst),
+            );
             reporter.send(report_request::Kind::Notice(Notice {
                 source: "learner".into(),
                 message: format!(
-                    "sampled {} batches from the replay shard at {} ({} transitions in)",
-                    shard.batches, shard.address, shard.inserted
+                    "sampled {batches} batches from the replay shard at {} ({} transitions in; {:.1} KB a batch on the wire)",
+                    feed.address,
+                    feed.total(),
+                    bytes as f64 / 1e3 / batches.max(1) as f64
                 ),
             }))?;
         }

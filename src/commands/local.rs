@@ -269,11 +269,14 @@ pub fn run(args: &Args) -> CliResult {
         std::fs::create_dir_all(&out)
             .map_err(|e| CliError::Input(format!("{}: cannot create: {e}", out.display())))?;
         let mut written = Vec::new();
-        for c in &done.checkpoints {
-            let name = if c.phase == "adapt" {
-                "adapted.safetensors"
-            } else {
-                "checkpoint.safetensors"
+        // The newest checkpoint of each phase (the periodic ones before
+        // it stay in the service's store).
+        for (phase, name) in [
+            ("train", "checkpoint.safetensors"),
+            ("adapt", "adapted.safetensors"),
+        ] {
+            let Some(c) = done.checkpoints.iter().rev().find(|c| c.phase == phase) else {
+                continue;
             };
             let path = out.join(name);
             download_to(&mut client, &done.id, c.version, &path).await?;

@@ -47,8 +47,9 @@ pub struct Args {
     /// Where job directories go.
     #[arg(long, default_value = "./mqmt-worker")]
     pub work: String,
-    /// This host's name, as the coordinator shows it.
-    #[arg(long, default_value = "")]
+    /// This host's name, as the coordinator shows it (default: the
+    /// machine's hostname).
+    #[arg(long, env = "MQMT_HOST", default_value = "")]
     pub host: String,
     /// Actor processes per job when the job does not say.
     #[arg(long, default_value_t = 2)]

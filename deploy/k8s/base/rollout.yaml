@@ -37,6 +37,10 @@ spec:
         app.kubernetes.io/name: mqmt-rollout
     spec:
       terminationGracePeriodSeconds: 30
+      # One process namespace for the pod: the shard and its actors are
+      # one iceoryx2 deployment, which tells a live process from a dead
+      # one across all of them.
+      shareProcessNamespace: true
       securityContext:
         runAsUser: 10001
         runAsNonRoot: true
