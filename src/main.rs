@@ -36,6 +36,8 @@ enum Command {
     Experiment(commands::experiment::Args),
     /// LPOPL's benchmark protocol on its craft maps: percentile curves and a summary.
     Lpopl(commands::lpopl::Args),
+    /// Every hot path measured on this machine, in one run.
+    Bench(commands::bench::Args),
     /// The coordinator: jobs over gRPC, kept in SQLite, run by workers.
     Serve(commands::serve::Args),
     /// Submit a job to a running `mqmt serve`; prints its id.
@@ -70,6 +72,7 @@ fn main() -> ExitCode {
         Command::Eval(args) => commands::eval::run(&args),
         Command::Experiment(args) => commands::experiment::run(&args),
         Command::Lpopl(args) => commands::lpopl::run(&args),
+        Command::Bench(args) => commands::bench::run(&args),
         Command::Serve(args) => commands::serve::run(&args),
         Command::Submit(args) => commands::client::submit(&args),
         Command::Jobs(args) => commands::client::jobs(&args),

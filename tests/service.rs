@@ -726,6 +726,9 @@ async fn replay_codes(ch: Channel, token: Option<&str>) -> Vec<(&'static str, to
             ..SampleRequest::default()
         })
         .await;
+    let i = c
+        .insert(tokio_stream::iter(Vec::<InsertBatch>::new()))
+        .await;
     vec![
         (
             "Replay.Stats",
@@ -734,6 +737,10 @@ async fn replay_codes(ch: Channel, token: Option<&str>) -> Vec<(&'static str, to
         (
             "Replay.Sample",
             n.map_or_else(|e| e.code(), |_| tonic::Code::Ok),
+        ),
+        (
+            "Replay.Insert",
+            i.map_or_else(|e| e.code(), |_| tonic::Code::Ok),
         ),
     ]
 }

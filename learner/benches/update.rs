@@ -13,8 +13,8 @@ use std::time::Instant;
 use candle_core::{Device, Tensor};
 use criterion::{Criterion, criterion_group, criterion_main};
 use learner::{
-    Dims, Encoding, Head, Learner, LearnerConfig, ModelConfig, MoveValues, QNet, Tables,
-    encoding_dim,
+    Encoding, Head, Learner, LearnerConfig, ModelConfig, MoveValues, QNet, Tables, encoding_dim,
+    flops_per_update,
 };
 use ltl::{Alphabet, Arena, Shaping, Subtasks};
 use replay::{Ring, Transition};
@@ -25,26 +25,6 @@ struct Case {
     moves: Option<MoveValues>,
     tasks: &'static str,
     model: ModelConfig,
-}
-
-fn flops_per_update(dims: Dims, model: &ModelConfig, rows: usize, transitions: usize) -> f64 {
-    let mut width = QNet::input_width(&dims, model);
-    let mut mlp = 0.0;
-    let gated = dims.moves.filter(|_| model.head == Head::Gated);
-    let outputs = gated.map_or(dims.actions, |m| 1 + m.weights());
-    for &h in model.hidden.iter().chain(std::iter::once(&outputs)) {
-        mlp += 2.0 * (width * h) as f64;
-        width = h;
-    }
-    // Online forward+backward on s (3×), online and target forwards on s'.
-    let mut total = mlp * rows as f64 * 5.0;
-    if model.has_context() {
-        let gru =
-            2.0 * 3.0 * ((dims.context_step() + model.context_dim) * model.context_dim) as f64;
-        // Context for s (forward+backward) and s' (online and target).
-        total += gru * (model.context_len * transitions) as f64 * 5.0;
-    }
-    total
 }
 
 fn bench(c: &mut Criterion) {
@@ -119,7 +99,7 @@ fn bench(c: &mut Criterion) {
                 next_cell: 0,
             });
         }
-        let dims = Dims {
+        let dims = learner::Dims {
             obs: case.obs,
             enc: enc.dim(),
             actions: 4,

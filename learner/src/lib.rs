@@ -12,5 +12,6 @@ pub use encoding::{Encoding, encoding_dim};
 pub use model::{ContextShape, Dims, GateInputs, Head, ModelConfig, MoveValues, QNet};
 pub use propensity::{Propensity, PropensityConfig, ess};
 pub use update::{
-    Batch, Extra, Learner, LearnerConfig, Relabel, Tables, context_seq, load_file, save_vars,
+    Batch, Extra, Learner, LearnerConfig, Relabel, Tables, context_seq, flops_per_update,
+    load_file, save_vars,
 };

@@ -19,7 +19,7 @@ use replay::Ring;
 use serde::{Deserialize, Serialize};
 
 use crate::encoding::Encoding;
-use crate::model::{ContextShape, Dims, ModelConfig, QNet, RESIDUAL};
+use crate::model::{ContextShape, Dims, Head, ModelConfig, QNet, RESIDUAL};
 
 /// The update's settings. Every field has a documented default.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -669,6 +669,31 @@ pub fn load_bytes(bytes: &[u8]) -> Result<(HashMap<String, Tensor>, HashMap<Stri
         tensors.insert(name, Tensor::from_vec(values, view.shape(), &Device::Cpu)?);
     }
     Ok((tensors, meta.metadata().clone().unwrap_or_default()))
+}
+
+/// Floating-point operations of one update over `rows` (transition,
+/// sub-task) pairs of `transitions` transitions, from the layer shapes:
+/// forward = 2·rows·in·out per layer, backward twice forward; the online
+/// network's forward and backward on s, the online and target forwards on
+/// s'; the context GRU likewise over its window.
+pub fn flops_per_update(dims: Dims, model: &ModelConfig, rows: usize, transitions: usize) -> f64 {
+    let mut width = QNet::input_width(&dims, model);
+    let mut mlp = 0.0;
+    let gated = dims.moves.filter(|_| model.head == Head::Gated);
+    let outputs = gated.map_or(dims.actions, |m| 1 + m.weights());
+    for &h in model.hidden.iter().chain(std::iter::once(&outputs)) {
+        mlp += 2.0 * (width * h) as f64;
+        width = h;
+    }
+    // Online forward+backward on s (3×), online and target forwards on s'.
+    let mut total = mlp * rows as f64 * 5.0;
+    if model.has_context() {
+        let gru =
+            2.0 * 3.0 * ((dims.context_step() + model.context_dim) * model.context_dim) as f64;
+        // Context for s (forward+backward) and s' (online and target).
+        total += gru * (model.context_len * transitions) as f64 * 5.0;
+    }
+    total
 }
 
 #[cfg(test)]

@@ -3,6 +3,7 @@
 
 pub mod actor;
 pub mod adapt;
+pub mod bench;
 pub mod check;
 pub mod client;
 pub mod eval;

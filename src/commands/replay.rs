@@ -7,7 +7,9 @@ use std::sync::{Arc, Condvar, Mutex};
 use std::time::Duration;
 
 use mqmt_proto::v1::replay_server::{Replay, ReplayServer};
-use mqmt_proto::v1::{ReplayStats, ReplayStatsRequest, SampleBatch, SampleRequest};
+use mqmt_proto::v1::{
+    InsertBatch, InsertResponse, ReplayStats, ReplayStatsRequest, SampleBatch, SampleRequest,
+};
 use replay::Snapshot;
 use replay::shard::{Limiter, Shard, sampler};
 use replay::shm::{Channel, Receiver};
@@ -101,6 +103,66 @@ pub fn from_batch(b: &SampleBatch) -> Result<(Snapshot, Vec<usize>), String> {
     Ok((snap, b.sampled.iter().map(|&r| r as usize).collect()))
 }
 
+/// Transitions in a gRPC batch, checked.
+pub fn unpack(b: &InsertBatch) -> Result<Vec<replay::shard::Sent>, String> {
+    let n = b.seq.len();
+    let lens = [
+        b.episode.len(),
+        b.cell.len(),
+        b.next_cell.len(),
+        b.subtask.len(),
+        b.root.len(),
+        b.reward.len(),
+        b.next_label.len(),
+        b.action.len(),
+        b.flags.len(),
+    ];
+    if lens.iter().any(|&l| l != n) {
+        return Err("an insert batch whose columns disagree".into());
+    }
+    if n > 65_536 {
+        return Err("an insert batch of more than 65,536 transitions".into());
+    }
+    (0..n)
+        .map(|i| {
+            Ok(replay::shard::Sent {
+                seq: b.seq[i],
+                episode: b.episode[i],
+                cell: b.cell[i],
+                next_cell: b.next_cell[i],
+                next_label: u16::try_from(b.next_label[i]).map_err(|_| "next_label over 65,535")?,
+                action: u8::try_from(b.action[i]).map_err(|_| "action over 255")?,
+                reward: b.reward[i],
+                subtask: b.subtask[i],
+                root: b.root[i],
+                terminal: b.flags[i] & 1 != 0,
+                last: b.flags[i] & 2 != 0,
+            })
+        })
+        .collect::<Result<_, &str>>()
+        .map_err(str::to_string)
+}
+
+/// Transitions as a gRPC batch.
+pub fn pack(actor: u32, sent: &[replay::shard::Sent]) -> InsertBatch {
+    InsertBatch {
+        actor,
+        seq: sent.iter().map(|t| t.seq).collect(),
+        episode: sent.iter().map(|t| t.episode).collect(),
+        cell: sent.iter().map(|t| t.cell).collect(),
+        next_cell: sent.iter().map(|t| t.next_cell).collect(),
+        subtask: sent.iter().map(|t| t.subtask).collect(),
+        root: sent.iter().map(|t| t.root).collect(),
+        reward: sent.iter().map(|t| t.reward).collect(),
+        next_label: sent.iter().map(|t| u32::from(t.next_label)).collect(),
+        action: sent.iter().map(|t| u32::from(t.action)).collect(),
+        flags: sent
+            .iter()
+            .map(|t| u32::from(t.terminal) | (u32::from(t.last) << 1))
+            .collect(),
+    }
+}
+
 struct ReplayService {
     shared: Arc<Shared>,
     instance: u64,
@@ -172,6 +234,33 @@ impl Replay for ReplayService {
             }
         });
         Ok(Response::new(ReceiverStream::new(rx)))
+    }
+
+    async fn insert(
+        &self,
+        request: Request<tonic::Streaming<InsertBatch>>,
+    ) -> Result<Response<InsertResponse>, Status> {
+        let mut stream = request.into_inner();
+        while let Some(b) = stream.message().await? {
+            let sent = unpack(&b).map_err(Status::invalid_argument)?;
+            let mut at = 0;
+            while at < sent.len() {
+                {
+                    let mut shard = self.shared.lock();
+                    while at < sent.len() && (shard.full() || shard.may_insert()) {
+                        shard.insert(b.actor, &sent[at]);
+                        at += 1;
+                    }
+                }
+                self.shared.changed.notify_all();
+                if at < sent.len() {
+                    // The learner is behind: wait as an actor would.
+                    tokio::time::sleep(Duration::from_millis(1)).await;
+                }
+            }
+        }
+        let inserted = self.shared.lock().stats().inserted;
+        Ok(Response::new(InsertResponse { inserted }))
     }
 
     async fn stats(
