@@ -660,6 +660,7 @@ async fn coordinator_codes(ch: Channel, token: Option<&str>) -> Vec<(&'static st
                 worker_id: "w-x".into(),
                 kind: "shard".into(),
                 address: "127.0.0.1:1".into(),
+                run: 0,
             })
             .await
             .map(|_| tonic::Code::Ok),
@@ -671,6 +672,7 @@ async fn coordinator_codes(ch: Channel, token: Option<&str>) -> Vec<(&'static st
             c.endpoints(EndpointsRequest {
                 job_id: id.clone(),
                 worker_id: String::new(),
+                run: 0,
             })
             .await
             .map(|_| tonic::Code::Ok),

@@ -65,6 +65,8 @@ struct Worker {
     host: String,
     role: WorkerRole,
     job: Option<Held>,
+    /// The run a rollout host left (it does not rejoin it).
+    left: Option<(String, u64)>,
 }
 
 /// A job a worker runs: as its learner (`host_index` 0) or as one of its
@@ -157,8 +159,10 @@ impl Live {
             let Some(spec) = store.get(&job).ok().and_then(|j| j.spec) else {
                 continue;
             };
-            // A learner-only worker needs rollout hosts to feed it.
-            if role == WorkerRole::Learner && spec.rollout_hosts == 0 {
+            // A learner-only worker needs rollout hosts to feed it; a
+            // job with rollout hosts needs a learner that other hosts can
+            // reach, which a whole-job worker (on loopback) is not.
+            if (role == WorkerRole::Learner) != (spec.rollout_hosts > 0) {
                 continue;
             }
             if !matches!(store.transition(&job, JobState::Running, ""), Ok((_, true))) {
@@ -193,10 +197,14 @@ impl Live {
     /// A rollout host's place in the oldest running job short of hosts.
     fn join_rollout(&mut self, store: &Store, id: &str) -> Option<(Held, WorkerRole)> {
         let running = store.in_state(JobState::Running).ok()?;
+        let left = self.workers.get(id).and_then(|w| w.left.clone());
         for job in running {
             let Some(run) = self.runs.get(&job) else {
                 continue;
             };
+            if left.as_ref() == Some(&(job.clone(), run.run)) {
+                continue;
+            }
             let Some(spec) = store.get(&job).ok().and_then(|j| j.spec) else {
                 continue;
             };
@@ -512,6 +520,7 @@ impl Coordinator for Service {
                 host: req.host,
                 role,
                 job: None,
+                left: None,
             },
         );
         Ok(Response::new(RegisterWorkerResponse {
@@ -561,6 +570,7 @@ impl Coordinator for Service {
                             spec,
                             role: role as i32,
                             host_index: held.host_index,
+                            run: held.run,
                         }))
                         .await;
                     if sent.is_err() {
@@ -607,7 +617,7 @@ impl Coordinator for Service {
                 .workers
                 .get(&req.worker_id)
                 .and_then(|w| w.job.clone())
-                .filter(|h| h.job == req.job_id)
+                .filter(|h| h.job == req.job_id && (req.run == 0 || h.run == req.run))
                 .ok_or_else(|| {
                     Status::failed_precondition(format!(
                         "worker {} does not run job {}",
@@ -625,6 +635,14 @@ impl Coordinator for Service {
                 "learner" => run.learner = req.address,
                 "shard" => {
                     run.shards.insert(req.worker_id, req.address);
+                }
+                "leave" => {
+                    run.shards.remove(&req.worker_id);
+                    let left = (req.job_id.clone(), run.run);
+                    if let Some(w) = l.workers.get_mut(&req.worker_id) {
+                        w.job = None;
+                        w.left = Some(left);
+                    }
                 }
                 other => {
                     return Err(Status::invalid_argument(format!(
@@ -648,11 +666,12 @@ impl Coordinator for Service {
         let running = self.store.get(&req.job_id)?.state() == JobState::Running;
         let l = self.live();
         let run = l.runs.get(&req.job_id);
-        let mine = req.worker_id.is_empty()
+        let mine = (req.worker_id.is_empty()
             || l.workers
                 .get(&req.worker_id)
                 .and_then(|w| w.job.as_ref())
-                .is_some_and(|h| h.job == req.job_id && run.is_some_and(|r| r.run == h.run));
+                .is_some_and(|h| h.job == req.job_id && run.is_some_and(|r| r.run == h.run)))
+            && (req.run == 0 || run.is_some_and(|r| r.run == req.run));
         let Some(run) = run.filter(|_| running && mine) else {
             return Ok(Response::new(EndpointsResponse {
                 finished: true,
@@ -769,5 +788,136 @@ impl Coordinator for Service {
         Ok(Response::new(UploadCheckpointResponse {
             checkpoint: Some(info),
         }))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn service(name: &str) -> Service {
+        let dir = std::env::temp_dir().join(format!("mqmt-roles-{name}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        Service::new(
+            Arc::new(Store::open(&dir.join("jobs.sqlite")).unwrap()),
+            Arc::new(Blobs::open(&dir.join("checkpoints")).unwrap()),
+            Limits::default(),
+            Arc::new(|_: &mut JobSpec| Ok(())),
+        )
+    }
+
+    async fn register(s: &Service, role: WorkerRole) -> String {
+        s.register_worker(Request::new(RegisterWorkerRequest {
+            host: format!("{role:?}"),
+            actor_slots: 2,
+            role: role as i32,
+        }))
+        .await
+        .unwrap()
+        .into_inner()
+        .worker_id
+    }
+
+    /// A worker's assignment stream (one per worker: dropping it is the
+    /// worker going away).
+    async fn stream(s: &Service, worker: &str) -> BoxStream<Assignment> {
+        s.assignments(Request::new(AssignmentsRequest {
+            worker_id: worker.into(),
+        }))
+        .await
+        .unwrap()
+        .into_inner()
+    }
+
+    /// The next assignment on `stream`, or None within half a second.
+    async fn next(stream: &mut BoxStream<Assignment>) -> Option<Assignment> {
+        tokio::time::timeout(Duration::from_millis(500), stream.next())
+            .await
+            .ok()
+            .flatten()
+            .map(|a| a.unwrap())
+    }
+
+    async fn endpoints(s: &Service, job: &str, worker: &str, run: u64) -> EndpointsResponse {
+        s.endpoints(Request::new(EndpointsRequest {
+            job_id: job.into(),
+            worker_id: worker.into(),
+            run,
+        }))
+        .await
+        .unwrap()
+        .into_inner()
+    }
+
+    async fn announce(s: &Service, a: &Assignment, worker: &str, kind: &str, address: &str) {
+        s.announce(Request::new(AnnounceRequest {
+            job_id: a.job_id.clone(),
+            worker_id: worker.into(),
+            kind: kind.into(),
+            address: address.into(),
+            run: a.run,
+        }))
+        .await
+        .unwrap();
+    }
+
+    #[tokio::test]
+    async fn a_multi_host_job_gets_a_learner_and_its_rollout_hosts_and_frees_them() {
+        let s = service("hosts");
+        let job = s
+            .submit_job(Request::new(SubmitJobRequest {
+                spec: Some(JobSpec {
+                    map_text: "A".into(),
+                    tasks_text: "F a".into(),
+                    rollout_hosts: 1,
+                    ..JobSpec::default()
+                }),
+            }))
+            .await
+            .unwrap()
+            .into_inner();
+        // A whole-job worker (on loopback) does not take it.
+        let all = register(&s, WorkerRole::All).await;
+        let mut all_s = stream(&s, &all).await;
+        assert!(next(&mut all_s).await.is_none());
+        // A rollout host has nothing to join before a learner runs it.
+        let r1 = register(&s, WorkerRole::Rollout).await;
+        let mut r1_s = stream(&s, &r1).await;
+        assert!(next(&mut r1_s).await.is_none());
+        let learner = register(&s, WorkerRole::Learner).await;
+        let mut learner_s = stream(&s, &learner).await;
+        let l = next(&mut learner_s).await.unwrap();
+        assert_eq!(
+            (l.role(), l.job_id.as_str()),
+            (WorkerRole::Learner, job.id.as_str())
+        );
+        let h = next(&mut r1_s).await.unwrap();
+        assert_eq!(
+            (h.role(), h.host_index, h.run),
+            (WorkerRole::Rollout, 0, l.run)
+        );
+        // One host wanted: a second rollout worker waits.
+        let r2 = register(&s, WorkerRole::Rollout).await;
+        let mut r2_s = stream(&s, &r2).await;
+        assert!(next(&mut r2_s).await.is_none());
+        announce(&s, &l, &learner, "learner", "10.0.0.1:50052").await;
+        announce(&s, &h, &r1, "shard", "10.0.0.2:50061").await;
+        let e = endpoints(&s, &job.id, &r1, h.run).await;
+        assert_eq!(e.learner, "10.0.0.1:50052");
+        assert_eq!(e.shards, ["10.0.0.2:50061"]);
+        assert!(!e.finished);
+        // Another run of the job is not this one.
+        assert!(endpoints(&s, &job.id, "", h.run + 1).await.finished);
+        // The host leaves: its shard goes, its place is free for another.
+        announce(&s, &h, &r1, "leave", "10.0.0.2:50061").await;
+        assert!(endpoints(&s, &job.id, "", l.run).await.shards.is_empty());
+        let h2 = next(&mut r2_s).await.unwrap();
+        assert_eq!((h2.host_index, h2.run), (0, l.run));
+        // The learner's worker goes: the job is queued again, and the
+        // rollout host's run is over.
+        s.live().lose(&s.store, &learner, "gone");
+        assert_eq!(s.store.get(&job.id).unwrap().state(), JobState::Queued);
+        assert!(endpoints(&s, &job.id, &r2, h2.run).await.finished);
     }
 }

@@ -6,8 +6,9 @@
 //! command (a new generation), a finished job's slot is withdrawn.
 //!
 //! Files, for slot I (each written whole, by rename):
-//! - `actor-I.cmd`: the log file's path on its first line, then one
-//!   argument per line (written by the worker);
+//! - `actor-I.cmd`: the log file's path on its first line, a number used
+//!   once on the second (the same command published twice is two runs),
+//!   then one argument per line (written by the worker);
 //! - `actor-I.state`: the command's hash, then `running` or `exited CODE`
 //!   (written by the follower).
 
@@ -26,9 +27,29 @@ fn hash(text: &str) -> u64 {
 }
 
 fn write_atomic(path: &Path, text: &str) -> std::io::Result<()> {
-    let tmp = path.with_extension("tmp");
+    // Each file its own temporary name: the worker and the follower
+    // write theirs at the same time.
+    let mut name = path.as_os_str().to_owned();
+    name.push(".tmp");
+    let tmp = PathBuf::from(name);
     std::fs::write(&tmp, text)?;
     std::fs::rename(&tmp, path)
+}
+
+/// Asks an actor to stop (SIGTERM: it flushes its last batch), and kills
+/// it if it has not within 5 s.
+fn stop(child: &mut std::process::Child) {
+    let pid = nix::unistd::Pid::from_raw(child.id() as i32);
+    let _ = nix::sys::signal::kill(pid, nix::sys::signal::Signal::SIGTERM);
+    let start = std::time::Instant::now();
+    while start.elapsed() < Duration::from_secs(5) {
+        if let Ok(Some(_)) = child.try_wait() {
+            return;
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let _ = child.kill();
+    let _ = child.wait();
 }
 
 /// The worker's side of one slot.
@@ -44,7 +65,10 @@ impl Slot {
     /// Publishes `args` as slot `i`'s command.
     pub fn publish(dir: &Path, i: u32, log: &Path, args: &[String]) -> std::io::Result<Slot> {
         std::fs::create_dir_all(dir)?;
-        let mut text = format!("{}\n", log.display());
+        let state = dir.join(format!("actor-{i}.state"));
+        // The previous command's outcome is not this one's.
+        let _ = std::fs::remove_file(&state);
+        let mut text = format!("{}\n{:016x}\n", log.display(), rand::random::<u64>());
         for a in args {
             if a.contains('\n') {
                 return Err(std::io::Error::other("an argument with a newline"));
@@ -56,7 +80,7 @@ impl Slot {
         write_atomic(&cmd, &text)?;
         Ok(Slot {
             cmd,
-            state: dir.join(format!("actor-{i}.state")),
+            state,
             hash: hash(&text),
             log: log.to_path_buf(),
         })
@@ -101,8 +125,7 @@ pub fn run(follow: &str, slot: u32) -> CliResult {
         if let Some((h, child)) = current.as_mut()
             && (wanted != Some(*h) || grpc::terminating())
         {
-            let _ = child.kill();
-            let _ = child.wait();
+            stop(child);
             current = None;
         }
         if grpc::terminating() {
@@ -121,6 +144,7 @@ pub fn run(follow: &str, slot: u32) -> CliResult {
         {
             let mut lines = text.lines();
             let log = lines.next().unwrap_or("/dev/null");
+            let _nonce = lines.next();
             let argv: Vec<&str> = lines.collect();
             let spawned = std::fs::File::create(log).and_then(|f| {
                 std::process::Command::new(&exe)

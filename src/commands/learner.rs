@@ -38,6 +38,10 @@ pub struct Args {
     /// The job's id at the coordinator.
     #[arg(long)]
     job: String,
+    /// The run of the job this learner is (0: any): told that its run is
+    /// over (the job was requeued and given to another), it stops.
+    #[arg(long, default_value_t = 0)]
+    run: u64,
     /// The coordinator.
     #[arg(long, default_value = "http://127.0.0.1:50051")]
     server: String,
@@ -275,6 +279,8 @@ struct Feeds {
     token: Option<String>,
     /// When some shard was last connected.
     last_connected: Mutex<Instant>,
+    /// The coordinator says this run of the job is over.
+    finished: AtomicBool,
 }
 
 impl Feeds {
@@ -348,14 +354,29 @@ impl Feeds {
 
     /// Transitions every shard has taken in, asking the connected ones.
     async fn inserted(&self) -> u64 {
+        let mut asks = tokio::task::JoinSet::new();
         for feed in self.feeds() {
-            let mut client = feed.client.clone();
-            let asked =
-                tokio::time::timeout(Duration::from_secs(2), client.stats(ReplayStatsRequest {}))
-                    .await;
-            if let Ok(Ok(s)) = asked {
-                let s = s.into_inner();
-                feed.saw(s.instance, s.inserted);
+            if !feed.connected.load(Ordering::SeqCst) {
+                continue;
+            }
+            asks.spawn(async move {
+                let mut client = feed.client.clone();
+                let asked = tokio::time::timeout(
+                    Duration::from_secs(1),
+                    client.stats(ReplayStatsRequest {}),
+                )
+                .await;
+                if let Ok(Ok(s)) = asked {
+                    let s = s.into_inner();
+                    feed.saw(s.instance, s.inserted);
+                    true
+                } else {
+                    false
+                }
+            });
+        }
+        while let Some(answered) = asks.join_next().await {
+            if answered.unwrap_or(false) {
                 *self
                     .last_connected
                     .lock()
@@ -494,6 +515,10 @@ fn train_loop(
         }
         if learner.updates() >= due && inserted >= cfg.steps && next_eval == 0 {
             break;
+        }
+        if source.feeds.finished.load(Ordering::SeqCst) {
+            // Requeued and given to another learner: stop, quietly.
+            return Err(Cancelled.into());
         }
         if grpc::terminating() {
             // Drain: what has been learned goes to the coordinator.
@@ -672,6 +697,7 @@ pub fn run(args: &Args) -> CliResult {
         },
         token: token.clone(),
         last_connected: Mutex::new(Instant::now()),
+        finished: AtomicBool::new(false),
     });
     for address in args.replay.split(',') {
         feeds.join(address)?;
@@ -679,17 +705,23 @@ pub fn run(args: &Args) -> CliResult {
     if args.discover {
         // The shards the job's rollout hosts announce, as they come.
         let (feeds, mut client) = (feeds.clone(), reporter.client.clone());
-        let job = args.job.clone();
+        let (job, run) = (args.job.clone(), args.run);
         rt.spawn(async move {
             loop {
                 let asked = client
                     .endpoints(EndpointsRequest {
                         job_id: job.clone(),
                         worker_id: String::new(),
+                        run,
                     })
                     .await;
                 if let Ok(e) = asked {
-                    for address in e.into_inner().shards {
+                    let e = e.into_inner();
+                    if e.finished {
+                        feeds.finished.store(true, Ordering::SeqCst);
+                        return;
+                    }
+                    for address in e.shards {
                         if let Err(e) = feeds.join(&address) {
                             eprintln!("learner: shard {address}: {e}");
                         }
@@ -720,7 +752,9 @@ pub fn run(args: &Args) -> CliResult {
             let newest = cfg.checkpoint_replay as u32;
             let mut last = anyhow::anyhow!("no replay shard to take the D_meta sample from");
             let mut got = None;
-            for feed in feeds.feeds() {
+            let mut order = feeds.feeds();
+            order.sort_by_key(|f| !f.connected.load(Ordering::SeqCst));
+            for feed in order {
                 let mut shard = feed.client.clone();
                 let asked = rt.block_on(async move {
                     let mut s = shard

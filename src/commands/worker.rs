@@ -144,6 +144,9 @@ impl Proc {
             .stdout(file.try_clone()?)
             .stderr(file)
             .kill_on_drop(true)
+            // Its own process group: a ^C or a group-wide SIGTERM reaches
+            // the worker, which drains its children in order.
+            .process_group(0)
             .spawn()?;
         Ok(Proc {
             name: name.to_string(),
@@ -239,6 +242,8 @@ impl Actor {
 struct JobCtx<'a> {
     args: &'a Args,
     id: String,
+    /// The run of the job this assignment is.
+    run: u64,
     job: JobDir,
     spec: JobSpec,
     service: String,
@@ -312,6 +317,8 @@ impl JobCtx<'_> {
             self.job.dir.display().to_string(),
             "--job".into(),
             self.id.clone(),
+            "--run".into(),
+            self.run.to_string(),
             "--server".into(),
             self.args.server.clone(),
             "--listen".into(),
@@ -485,6 +492,7 @@ async fn announce(
             worker_id: worker.to_string(),
             kind: kind.to_string(),
             address: grpc::advertised(addr, &ctx.args.advertise),
+            run: ctx.run,
         })
         .await
         .map(|_| ())
@@ -499,6 +507,9 @@ fn learner_outcome(learner: &mut Proc) -> Option<Outcome> {
     Some(match status.code() {
         Some(0) => Outcome::Succeeded,
         Some(c) if c == super::learner::EXIT_CANCELLED as i32 => Outcome::Cancelled,
+        // Asked to stop (a signal to the whole group): the job goes back
+        // to the queue when this worker leaves, not to failed.
+        Some(c) if c == super::learner::EXIT_TERMINATED as i32 => Outcome::Left,
         _ => Outcome::Failed(format!(
             "the learner exited with {status} ({})",
             learner.tail()
@@ -532,6 +543,7 @@ async fn run_job(
     let ctx = JobCtx {
         args,
         id: a.job_id.clone(),
+        run: a.run,
         job,
         actors: if spec.actors > 0 {
             spec.actors
@@ -577,6 +589,12 @@ async fn run_whole(ctx: &JobCtx<'_>, client: &mut CoordinatorClient<Authed>) -> 
     let mut restarts = vec![0u32; procs.len()];
     let outcome = loop {
         tokio::time::sleep(Duration::from_millis(200)).await;
+        if grpc::terminating() {
+            // Drain: the learner checkpoints; the job goes back to the
+            // queue when this worker is gone.
+            learner.terminate(Duration::from_secs(25)).await;
+            break Outcome::Left;
+        }
         if let Some(o) = learner_outcome(&mut learner) {
             break o;
         }
@@ -600,12 +618,6 @@ async fn run_whole(ctx: &JobCtx<'_>, client: &mut CoordinatorClient<Authed>) -> 
         }
         if let Err(reason) = supervised {
             break Outcome::Failed(reason);
-        }
-        if grpc::terminating() {
-            // Drain: the learner checkpoints; the job goes back to the
-            // queue when this worker is gone.
-            learner.terminate(Duration::from_secs(25)).await;
-            break Outcome::Left;
         }
         if cancelled(client, &ctx.id).await {
             break Outcome::Cancelled;
@@ -633,12 +645,12 @@ async fn run_learner(
     }
     let outcome = loop {
         tokio::time::sleep(Duration::from_millis(200)).await;
-        if let Some(o) = learner_outcome(&mut learner) {
-            break o;
-        }
         if grpc::terminating() {
             learner.terminate(Duration::from_secs(25)).await;
             break Outcome::Left;
+        }
+        if let Some(o) = learner_outcome(&mut learner) {
+            break o;
         }
         if cancelled(client, &ctx.id).await {
             break Outcome::Cancelled;
@@ -686,6 +698,7 @@ async fn run_rollout(
         let req = EndpointsRequest {
             job_id: ctx.id.clone(),
             worker_id: worker.to_string(),
+            run: ctx.run,
         };
         async move { client.endpoints(req).await.map(|r| r.into_inner()) }
     };
@@ -783,6 +796,8 @@ async fn run_rollout(
         notice(client, &ctx.id, &source, stats).await;
     }
     replay.stop().await;
+    // Free this host for the job's next run or another job.
+    let _ = announce(client, ctx, worker, "leave", &replay_now).await;
     Outcome::Left
 }
 
@@ -857,11 +872,20 @@ pub async fn serve_jobs(args: Args) -> CliResult {
         tokio::spawn(async move {
             loop {
                 tokio::time::sleep(period).await;
-                let _ = client
+                let beat = client
                     .heartbeat(HeartbeatRequest {
                         worker_id: id.clone(),
                     })
                     .await;
+                if beat.is_err_and(|s| s.code() == tonic::Code::NotFound) {
+                    // The coordinator dropped this worker (it restarted,
+                    // or heard nothing for too long) and has given its job
+                    // to others: stop, and let the supervisor (`mqmt
+                    // serve`, Kubernetes) start a fresh one. Its children
+                    // exit with it.
+                    eprintln!("worker: the coordinator no longer knows this worker; exiting");
+                    std::process::exit(1);
+                }
             }
         });
     }
@@ -884,6 +908,7 @@ pub async fn serve_jobs(args: Args) -> CliResult {
         let a = a.map_err(|s| CliError::Other(anyhow::anyhow!("assignments: {}", s.message())))?;
         let id = a.job_id.clone();
         eprintln!("worker: running job {id}");
+        let role = a.role();
         let outcome = run_job(&args, &mut client, &reg.worker_id, a).await;
         let (state, reason) = match outcome {
             Outcome::Succeeded => (JobState::Succeeded, String::new()),
@@ -894,7 +919,9 @@ pub async fn serve_jobs(args: Args) -> CliResult {
             }
             Outcome::Left => {
                 eprintln!("worker: left job {id}");
-                if grpc::terminating() {
+                // A learner's job goes back to the queue only when its
+                // worker is gone: leave with it.
+                if grpc::terminating() || role != WorkerRole::Rollout {
                     return Ok(());
                 }
                 continue;
