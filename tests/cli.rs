@@ -753,3 +753,33 @@ fn every_command_line_in_the_kubernetes_manifests_is_one_the_binary_takes() {
     let out = mqmt(&["worker", "--role-typo=learner", "--help"]);
     assert!(!out.status.success());
 }
+
+/// `mqmt bench --quick --json` runs every measurement (real processes: a
+/// shard, a publisher, a short train run) and gives exactly its keys, each
+/// a positive number. How fast is for `docs/performance.md`, not a test.
+#[test]
+fn bench_measures_every_path_and_reports_its_keys() {
+    let out = mqmt(&["bench", "--quick", "--json"]);
+    let v = json(&out);
+    let obj = v.as_object().unwrap();
+    let mut keys: Vec<&str> = obj.keys().map(String::as_str).collect();
+    keys.sort();
+    assert_eq!(
+        keys,
+        [
+            "actor_steps_per_sec",
+            "env_steps_per_sec",
+            "grpc_transitions_per_sec",
+            "ipc_transitions_per_sec",
+            "learner_gflops",
+            "learner_updates_per_sec",
+            "sgemm_gflops",
+            "train_env_steps_per_sec",
+            "weight_broadcast_ms",
+        ]
+    );
+    for (k, x) in obj {
+        let x = x.as_f64().unwrap_or(f64::NAN);
+        assert!(x.is_finite() && x > 0.0, "{k} = {x}");
+    }
+}
