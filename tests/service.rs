@@ -875,6 +875,35 @@ fn every_rpc_of_every_server_needs_the_token() {
             all_refused(&rt.block_on(stock_codes(ch.clone(), t)), how);
         }
     }
+    // Every RPC the proto declares was tried: the lists above are checked
+    // against the service descriptors, so a new RPC cannot slip past.
+    let mut tried: Vec<String> = rt
+        .block_on(coordinator_codes(coord.clone(), None))
+        .iter()
+        .map(|(n, _)| format!("Coordinator.{n}"))
+        .chain(
+            rt.block_on(replay_codes(replay_ch.clone(), None))
+                .iter()
+                .chain(rt.block_on(learner_codes(learner_ch.clone(), None)).iter())
+                .map(|(n, _)| n.to_string()),
+        )
+        .collect();
+    tried.sort();
+    let set =
+        <prost_types::FileDescriptorSet as prost::Message>::decode(mqmt_proto::FILE_DESCRIPTOR_SET)
+            .unwrap();
+    let mut declared: Vec<String> = set
+        .file
+        .iter()
+        .flat_map(|f| &f.service)
+        .flat_map(|s| {
+            s.method
+                .iter()
+                .map(move |m| format!("{}.{}", s.name(), m.name()))
+        })
+        .collect();
+    declared.sort();
+    assert_eq!(tried, declared);
     none_refused(&rt.block_on(coordinator_codes(coord.clone(), Some(token))));
     none_refused(&rt.block_on(replay_codes(replay_ch.clone(), Some(token))));
     let learner = rt.block_on(learner_codes(learner_ch.clone(), Some(token)));
