@@ -23,7 +23,7 @@
 pub mod shard;
 pub mod shm;
 
-use std::collections::HashMap;
+use rustc_hash::FxHashMap as HashMap;
 
 use rand::RngExt;
 
@@ -104,7 +104,7 @@ impl Ring {
             next_cell: vec![0; capacity],
             seq: vec![NONE; capacity],
             prev: vec![NONE; capacity],
-            open: HashMap::new(),
+            open: HashMap::default(),
             next_seq: 0,
         }
     }

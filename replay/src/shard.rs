@@ -10,7 +10,7 @@
 //! learner is more than `max_lead` batches behind, so the actors block
 //! (their shared-memory queue fills) rather than run ahead.
 
-use std::collections::HashMap;
+use rustc_hash::FxHashMap as HashMap;
 
 use rand::SeedableRng;
 
@@ -109,7 +109,7 @@ impl Shard {
             ring: Ring::new(capacity, 0),
             limiter,
             stats: Stats::default(),
-            next: HashMap::new(),
+            next: HashMap::default(),
         }
     }
 

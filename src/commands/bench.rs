@@ -186,6 +186,8 @@ fn publish(how: &str, target: &str, count: u64) -> CliResult {
             };
             let mut tx = Sender::new(&channel, 0, Backpressure::Block, Duration::from_secs(60))
                 .map_err(anyhow::Error::from)?;
+            // When sending starts, for the shard's side to time the rest.
+            println!("start_us {}", super::grpc::now_us());
             for i in 0..count {
                 let mut t = transition(i);
                 t.seq = i;
@@ -213,6 +215,7 @@ fn publish(how: &str, target: &str, count: u64) -> CliResult {
                         super::replay::pack(0, &sent)
                     })
                     .collect();
+                println!("start_us {}", super::grpc::now_us());
                 client
                     .insert(tokio_stream::iter(batches))
                     .await
@@ -323,8 +326,9 @@ fn transport_rates(dir: &Path, ipc_count: u64, grpc_count: u64) -> Result<[f64; 
         )?;
         let mut client =
             ReplayClient::new(super::grpc::authed(super::grpc::channel(&addr)?, None)?);
-        let (first, t0, t1) = rt.block_on(async {
-            let mut seen: Option<(u64, Instant)> = None;
+        // From the moment the publisher starts sending (it says when) to
+        // the moment the shard holds the last transition.
+        let done_us = rt.block_on(async {
             let deadline = Instant::now() + Duration::from_secs(300);
             loop {
                 let s = client
@@ -332,24 +336,26 @@ fn transport_rates(dir: &Path, ipc_count: u64, grpc_count: u64) -> Result<[f64; 
                     .await
                     .map_err(|s| CliError::Other(anyhow::anyhow!("stats: {}", s.message())))?
                     .into_inner();
-                let now = Instant::now();
-                if s.inserted > 0 && seen.is_none() {
-                    seen = Some((s.inserted, now));
-                }
                 if s.inserted >= count {
-                    let (first, t0) = seen.unwrap_or((0, now));
-                    return Ok::<_, CliError>((first, t0, now));
+                    return Ok::<_, CliError>(super::grpc::now_us());
                 }
-                if now > deadline {
+                if Instant::now() > deadline {
                     return Err(CliError::Other(anyhow::anyhow!(
                         "the {how} transport moved {} of {count} transitions in 300 s",
                         s.inserted
                     )));
                 }
-                tokio::time::sleep(Duration::from_micros(500)).await;
+                tokio::time::sleep(Duration::from_millis(1)).await;
             }
         })?;
-        out[i] = (count - first) as f64 / (t1 - t0).as_secs_f64().max(1e-6);
+        let log = std::fs::read_to_string(dir.join(format!("publish-{how}.log")))
+            .map_err(anyhow::Error::from)?;
+        let start_us: i64 = log
+            .lines()
+            .find_map(|l| l.strip_prefix("start_us "))
+            .and_then(|n| n.trim().parse().ok())
+            .ok_or_else(|| CliError::Other(anyhow::anyhow!("the {how} publisher never started")))?;
+        out[i] = count as f64 / ((done_us - start_us) as f64 / 1e6).max(1e-6);
         drop(shard);
         replay::shm::remove_shm(&prefix);
     }
@@ -457,8 +463,8 @@ pub fn run(args: &Args) -> CliResult {
     say("transport (iceoryx2, then gRPC)");
     let [ipc, grpc] = transport_rates(
         &dir,
-        if q { 1_000_000 } else { 5_000_000 },
-        if q { 200_000 } else { 1_000_000 },
+        if q { 4_000_000 } else { 20_000_000 },
+        if q { 1_000_000 } else { 4_000_000 },
     )?;
     say("learner");
     let [updates, gflops, sgemm] = learner_rates(&setup, &cfg, if q { 20 } else { 200 })?;
