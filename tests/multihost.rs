@@ -16,6 +16,8 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Output, Stdio};
 use std::time::{Duration, Instant};
 
+mod common;
+
 const BIN: &str = env!("CARGO_BIN_EXE_mqmt");
 const ROOT: &str = env!("CARGO_MANIFEST_DIR");
 
@@ -156,27 +158,6 @@ fn is_root() -> bool {
                 .map(|l| l.split_whitespace().nth(1) == Some("0"))
         })
         .unwrap_or(false)
-}
-
-/// The pids of processes whose arguments satisfy `which`.
-fn processes(which: impl Fn(&[String]) -> bool) -> Vec<i32> {
-    let mut found = Vec::new();
-    for entry in std::fs::read_dir("/proc").unwrap().flatten() {
-        let Ok(pid) = entry.file_name().to_string_lossy().parse::<i32>() else {
-            continue;
-        };
-        let Ok(cmd) = std::fs::read(entry.path().join("cmdline")) else {
-            continue;
-        };
-        let args: Vec<String> = cmd
-            .split(|&b| b == 0)
-            .map(|a| String::from_utf8_lossy(a).into_owned())
-            .collect();
-        if which(&args) {
-            found.push(pid);
-        }
-    }
-    found
 }
 
 fn job_state(net: &Net, server: &str) -> serde_json::Value {
@@ -345,12 +326,12 @@ fn a_job_runs_across_three_hosts_and_survives_a_shard_dying() {
         );
         std::thread::sleep(Duration::from_millis(200));
     }
-    let shard = processes(|a| {
+    let shard = common::processes(|a| {
         a.get(1).map(String::as_str) == Some("replay") && a.iter().any(|x| x.contains(&b_work))
     });
     assert_eq!(shard.len(), 1, "host B's shard: {shard:?}");
     let killed = Command::new("kill")
-        .args(["-9", &shard[0].to_string()])
+        .args(["-9", &shard[0].0.to_string()])
         .status()
         .unwrap();
     assert!(killed.success());

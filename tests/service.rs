@@ -14,6 +14,8 @@ use mqmt_proto::v1::replay_client::ReplayClient;
 use mqmt_proto::v1::*;
 use tonic::transport::Channel;
 
+mod common;
+
 const BIN: &str = env!("CARGO_BIN_EXE_mqmt");
 const ROOT: &str = env!("CARGO_MANIFEST_DIR");
 
@@ -131,6 +133,39 @@ fn text(o: &Output) -> String {
 }
 
 const SETTINGS: &str = "learning_starts = 200\neval_every = 500\n\n[adapt]\neval_every = 50\n";
+
+/// Submits a home-21 training job of `steps` steps with the tests'
+/// settings; returns its id.
+fn submit_home(serve: &Serve, dir: &Path, steps: u64) -> String {
+    let config = dir.join("job.toml");
+    std::fs::write(&config, SETTINGS).unwrap();
+    let map = format!("{ROOT}/maps/home-21.map");
+    let tasks = format!("{ROOT}/tasks/home-sequential-train.ltl");
+    let steps = steps.to_string();
+    let out = mqmt(
+        &[
+            "submit",
+            "--server",
+            &serve.url,
+            "--map",
+            &map,
+            "--tasks",
+            &tasks,
+            "--steps",
+            &steps,
+            "--config",
+            config.to_str().unwrap(),
+        ],
+        None,
+    );
+    assert!(out.status.success(), "{}", text(&out));
+    String::from_utf8(out.stdout)
+        .unwrap()
+        .lines()
+        .last()
+        .unwrap()
+        .to_string()
+}
 
 #[test]
 fn a_job_runs_end_to_end_and_its_checkpoint_evaluates() {
@@ -312,33 +347,7 @@ fn a_job_runs_end_to_end_and_its_checkpoint_evaluates() {
 fn a_job_survives_its_worker_being_killed() {
     let dir = temp_dir("worker");
     let serve = Serve::start(&dir, 1, None);
-    let config = dir.join("job.toml");
-    std::fs::write(&config, SETTINGS).unwrap();
-    let map = format!("{ROOT}/maps/home-21.map");
-    let tasks = format!("{ROOT}/tasks/home-sequential-train.ltl");
-    let out = mqmt(
-        &[
-            "submit",
-            "--server",
-            &serve.url,
-            "--map",
-            &map,
-            "--tasks",
-            &tasks,
-            "--steps",
-            "600",
-            "--config",
-            config.to_str().unwrap(),
-        ],
-        None,
-    );
-    assert!(out.status.success(), "{}", text(&out));
-    let job = String::from_utf8(out.stdout)
-        .unwrap()
-        .lines()
-        .last()
-        .unwrap()
-        .to_string();
+    let job = submit_home(&serve, &dir, 600);
     // Once the job's actors run, kill the worker that started them.
     wait_for_process(
         |args| {
@@ -369,33 +378,7 @@ fn a_job_survives_its_worker_being_killed() {
 fn sigterm_drains_a_worker_and_its_learner_checkpoints_first() {
     let dir = temp_dir("sigterm");
     let serve = Serve::start(&dir, 1, None);
-    let config = dir.join("job.toml");
-    std::fs::write(&config, SETTINGS).unwrap();
-    let map = format!("{ROOT}/maps/home-21.map");
-    let tasks = format!("{ROOT}/tasks/home-sequential-train.ltl");
-    let out = mqmt(
-        &[
-            "submit",
-            "--server",
-            &serve.url,
-            "--map",
-            &map,
-            "--tasks",
-            &tasks,
-            "--steps",
-            "1500",
-            "--config",
-            config.to_str().unwrap(),
-        ],
-        None,
-    );
-    assert!(out.status.success(), "{}", text(&out));
-    let job = String::from_utf8(out.stdout)
-        .unwrap()
-        .lines()
-        .last()
-        .unwrap()
-        .to_string();
+    let job = submit_home(&serve, &dir, 1500);
     // Once the learner is updating, SIGTERM the worker.
     let start = Instant::now();
     loop {
@@ -408,21 +391,15 @@ fn sigterm_drains_a_worker_and_its_learner_checkpoints_first() {
         std::thread::sleep(Duration::from_millis(100));
     }
     let data = dir.join("data").display().to_string();
-    let pids: Vec<String> = std::fs::read_dir("/proc")
-        .unwrap()
-        .flatten()
-        .filter(|e| {
-            std::fs::read(e.path().join("cmdline")).is_ok_and(|c| {
-                let a: Vec<&[u8]> = c.split(|&b| b == 0).collect();
-                a.get(1) == Some(&&b"worker"[..])
-                    && a.iter().any(|x| String::from_utf8_lossy(x).contains(&data))
-            })
-        })
-        .map(|e| e.file_name().to_string_lossy().into_owned())
-        .collect();
+    let pids: Vec<i32> = common::processes(|a| {
+        a.get(1).map(String::as_str) == Some("worker") && a.iter().any(|x| x.contains(&data))
+    })
+    .into_iter()
+    .map(|(pid, _)| pid)
+    .collect();
     assert_eq!(pids.len(), 1, "{pids:?}");
     let sent = Command::new("kill")
-        .args(["-TERM", &pids[0]])
+        .args(["-TERM", &pids[0].to_string()])
         .status()
         .unwrap();
     assert!(sent.success());
@@ -447,27 +424,15 @@ fn sigterm_drains_a_worker_and_its_learner_checkpoints_first() {
 fn wait_for_process(which: impl Fn(&[String]) -> bool, kill: bool) -> Vec<String> {
     let start = Instant::now();
     loop {
-        for entry in std::fs::read_dir("/proc").unwrap().flatten() {
-            let Ok(pid) = entry.file_name().to_string_lossy().parse::<i32>() else {
-                continue;
-            };
-            let Ok(cmd) = std::fs::read(entry.path().join("cmdline")) else {
-                continue;
-            };
-            let args: Vec<String> = cmd
-                .split(|&b| b == 0)
-                .map(|a| String::from_utf8_lossy(a).into_owned())
-                .collect();
-            if which(&args) {
-                if kill {
-                    let killed = Command::new("kill")
-                        .args(["-9", &pid.to_string()])
-                        .status()
-                        .unwrap();
-                    assert!(killed.success());
-                }
-                return args;
+        if let Some((pid, args)) = common::processes(&which).into_iter().next() {
+            if kill {
+                let killed = Command::new("kill")
+                    .args(["-9", &pid.to_string()])
+                    .status()
+                    .unwrap();
+                assert!(killed.success());
             }
+            return args;
         }
         assert!(start.elapsed() < Duration::from_secs(60), "no such process");
         std::thread::sleep(Duration::from_millis(20));

@@ -14,22 +14,6 @@ use replay::shm::{Backpressure, Channel, Receiver, Sender, remove_shm, wire};
 
 const PER_ITER: u64 = 65_536;
 
-fn transition(i: u64) -> Sent {
-    Sent {
-        seq: i,
-        episode: i / 50,
-        cell: (i % 400) as u32,
-        next_cell: ((i + 1) % 400) as u32,
-        next_label: 0,
-        action: (i % 4) as u8,
-        reward: 0.0,
-        subtask: 0,
-        root: 0,
-        terminal: false,
-        last: i % 50 == 49,
-    }
-}
-
 fn ingest(c: &mut Criterion) {
     let prefix = format!("mqmtcrit{}_", std::process::id());
     let channel = Channel {
@@ -56,7 +40,7 @@ fn ingest(c: &mut Criterion) {
             let mut next = 0u64;
             while let Ok(n) = bursts.recv() {
                 for _ in 0..n {
-                    tx.push(wire(&transition(next))).unwrap();
+                    tx.push(wire(&Sent::numbered(next))).unwrap();
                     next += 1;
                 }
                 tx.flush().unwrap();

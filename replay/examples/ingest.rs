@@ -46,20 +46,7 @@ fn main() {
                 let mut tx = Sender::new(&channel, p, Backpressure::Block, Duration::from_secs(60))
                     .expect("a sender");
                 for i in 0..each {
-                    let t = Sent {
-                        seq: 0,
-                        episode: i / 50,
-                        cell: (i % 400) as u32,
-                        next_cell: ((i + 1) % 400) as u32,
-                        next_label: 0,
-                        action: (i % 4) as u8,
-                        reward: 0.0,
-                        subtask: 0,
-                        root: 0,
-                        terminal: false,
-                        last: i % 50 == 49,
-                    };
-                    tx.push(wire(&t)).expect("sending");
+                    tx.push(wire(&Sent::numbered(i))).expect("sending");
                 }
                 tx.flush().expect("flushing");
             })

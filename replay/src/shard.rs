@@ -78,6 +78,27 @@ pub struct Sent {
     pub last: bool,
 }
 
+impl Sent {
+    /// A made-up transition numbered `i` (sequence `i`, episodes of 50
+    /// steps, cells and actions derived from `i`), for measuring and
+    /// testing the transport.
+    pub fn numbered(i: u64) -> Sent {
+        Sent {
+            seq: i,
+            episode: i / 50,
+            cell: (i % 400) as u32,
+            next_cell: ((i + 1) % 400) as u32,
+            next_label: 0,
+            action: (i % 4) as u8,
+            reward: 0.0,
+            subtask: 0,
+            root: 0,
+            terminal: false,
+            last: i % 50 == 49,
+        }
+    }
+}
+
 /// What a shard has seen.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct Stats {

@@ -157,22 +157,6 @@ fn learner_rates(setup: &Setup, cfg: &TrainConfig, updates: usize) -> Result<[f6
     ])
 }
 
-fn transition(i: u64) -> Sent {
-    Sent {
-        seq: 0,
-        episode: i / 50,
-        cell: (i % 400) as u32,
-        next_cell: ((i + 1) % 400) as u32,
-        next_label: 0,
-        action: (i % 4) as u8,
-        reward: 0.0,
-        subtask: 0,
-        root: 0,
-        terminal: false,
-        last: i % 50 == 49,
-    }
-}
-
 /// The actor side of a transport measurement (a process of its own).
 fn publish(how: &str, target: &str, count: u64) -> CliResult {
     match how {
@@ -189,9 +173,8 @@ fn publish(how: &str, target: &str, count: u64) -> CliResult {
             // When sending starts, for the shard's side to time the rest.
             println!("start_us {}", super::grpc::now_us());
             for i in 0..count {
-                let mut t = transition(i);
-                t.seq = i;
-                tx.push(wire(&t)).map_err(anyhow::Error::from)?;
+                tx.push(wire(&Sent::numbered(i)))
+                    .map_err(anyhow::Error::from)?;
             }
             tx.flush().map_err(anyhow::Error::from)?;
             Ok(())
@@ -206,12 +189,7 @@ fn publish(how: &str, target: &str, count: u64) -> CliResult {
                     .step_by(replay::shm::BATCH)
                     .map(|from| {
                         let to = (from + replay::shm::BATCH as u64).min(count);
-                        let sent: Vec<Sent> = (from..to)
-                            .map(|i| Sent {
-                                seq: i,
-                                ..transition(i)
-                            })
-                            .collect();
+                        let sent: Vec<Sent> = (from..to).map(Sent::numbered).collect();
                         super::replay::pack(0, &sent)
                     })
                     .collect();

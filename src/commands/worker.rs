@@ -517,6 +517,17 @@ fn learner_outcome(learner: &mut Proc) -> Option<Outcome> {
     })
 }
 
+/// The job's outcome once its learner is done, or this worker was asked to
+/// stop: then it drains first (the learner checkpoints; the job goes back
+/// to the queue when this worker is gone).
+async fn learner_turn(learner: &mut Proc) -> Option<Outcome> {
+    if grpc::terminating() {
+        learner.terminate(Duration::from_secs(25)).await;
+        return Some(Outcome::Left);
+    }
+    learner_outcome(learner)
+}
+
 /// Runs one job (or this host's part of it) to its end.
 async fn run_job(
     args: &Args,
@@ -589,13 +600,7 @@ async fn run_whole(ctx: &JobCtx<'_>, client: &mut CoordinatorClient<Authed>) -> 
     let mut restarts = vec![0u32; procs.len()];
     let outcome = loop {
         tokio::time::sleep(Duration::from_millis(200)).await;
-        if grpc::terminating() {
-            // Drain: the learner checkpoints; the job goes back to the
-            // queue when this worker is gone.
-            learner.terminate(Duration::from_secs(25)).await;
-            break Outcome::Left;
-        }
-        if let Some(o) = learner_outcome(&mut learner) {
+        if let Some(o) = learner_turn(&mut learner).await {
             break o;
         }
         if !replay.alive() {
@@ -645,11 +650,7 @@ async fn run_learner(
     }
     let outcome = loop {
         tokio::time::sleep(Duration::from_millis(200)).await;
-        if grpc::terminating() {
-            learner.terminate(Duration::from_secs(25)).await;
-            break Outcome::Left;
-        }
-        if let Some(o) = learner_outcome(&mut learner) {
+        if let Some(o) = learner_turn(&mut learner).await {
             break o;
         }
         if cancelled(client, &ctx.id).await {
