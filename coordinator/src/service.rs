@@ -329,6 +329,13 @@ impl Service {
                 spec.actors, self.limits.max_actors
             )));
         }
+        if spec.rollout_hosts > 0 && spec.actors == 0 {
+            // Each host numbers its actors from the job's count: hosts
+            // with different defaults would share indices (and seeds).
+            return Err(Error::Invalid(
+                "a job with rollout_hosts needs actors (per host) set".into(),
+            ));
+        }
         if spec.rollout_hosts > self.limits.max_hosts {
             return Err(Error::Invalid(format!(
                 "rollout_hosts = {}; the limit is {}",
@@ -871,6 +878,7 @@ mod tests {
                     map_text: "A".into(),
                     tasks_text: "F a".into(),
                     rollout_hosts: 1,
+                    actors: 2,
                     ..JobSpec::default()
                 }),
             }))

@@ -84,7 +84,8 @@ pub struct SubmitArgs {
     /// A TOML file of settings (train keys, and an `[adapt]` table).
     #[arg(long)]
     config: Option<String>,
-    /// Actor processes per host (default: the worker's).
+    /// Actor processes per host (default: the worker's; 2 with
+    /// `--rollout-hosts`).
     #[arg(long)]
     actors: Option<u32>,
     /// Run on this many rollout hosts (`mqmt worker --role rollout`), each
@@ -151,7 +152,10 @@ pub fn submit(args: &SubmitArgs) -> CliResult {
     spec.name = args.name.clone();
     spec.steps = args.steps.unwrap_or(0);
     spec.adapt_steps = args.adapt_steps.unwrap_or(0);
-    spec.actors = args.actors.unwrap_or(0);
+    // A multi-host job fixes its actors per host (2 unless given), so
+    // that every host numbers its actors alike.
+    let per_host = if args.rollout_hosts > 0 { 2 } else { 0 };
+    spec.actors = args.actors.unwrap_or(per_host);
     spec.rollout_hosts = args.rollout_hosts;
     spec.seed = args.seed;
     // Checked here too, so a bad file is named before anything is sent.
