@@ -289,7 +289,7 @@ fn transport_rates(dir: &Path, ipc_count: u64, grpc_count: u64) -> Result<[f64; 
             _ => addr.clone(),
         };
         let count_s = count.to_string();
-        let _publisher = spawn(
+        let publisher = spawn(
             &[
                 "bench",
                 "--publish",
@@ -334,6 +334,8 @@ fn transport_rates(dir: &Path, ipc_count: u64, grpc_count: u64) -> Result<[f64; 
             .and_then(|n| n.trim().parse().ok())
             .ok_or_else(|| CliError::Other(anyhow::anyhow!("the {how} publisher never started")))?;
         out[i] = count as f64 / ((done_us - start_us) as f64 / 1e6).max(1e-6);
+        // Both processes gone first, then their shared memory.
+        drop(publisher);
         drop(shard);
         replay::shm::remove_shm(&prefix);
     }
