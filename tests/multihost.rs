@@ -301,12 +301,7 @@ fn a_job_runs_across_three_hosts_and_survives_a_shard_dying() {
         std::thread::sleep(Duration::from_millis(200));
     };
     assert!(out.status.success(), "{}", text(&out));
-    let job = String::from_utf8(out.stdout)
-        .unwrap()
-        .lines()
-        .last()
-        .unwrap()
-        .to_string();
+    let job = common::job_id(&out);
     // A third of the way in, kill host B's shard.
     let b_work = work("b").display().to_string();
     let start = Instant::now();

@@ -159,12 +159,7 @@ fn submit_home(serve: &Serve, dir: &Path, steps: u64) -> String {
         None,
     );
     assert!(out.status.success(), "{}", text(&out));
-    String::from_utf8(out.stdout)
-        .unwrap()
-        .lines()
-        .last()
-        .unwrap()
-        .to_string()
+    common::job_id(&out)
 }
 
 #[test]
@@ -453,12 +448,7 @@ fn a_job_whose_actor_keeps_crashing_fails_with_the_reason() {
         None,
     );
     assert!(out.status.success(), "{}", text(&out));
-    let job = String::from_utf8(out.stdout)
-        .unwrap()
-        .lines()
-        .last()
-        .unwrap()
-        .to_string();
+    let job = common::job_id(&out);
     let killed = kill_an_actor_of(&job);
     let out = mqmt(&["watch", "--server", &serve.url, &job], None);
     let shown = text(&out);

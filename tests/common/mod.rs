@@ -24,3 +24,12 @@ pub fn processes(which: impl Fn(&[String]) -> bool) -> Vec<(i32, Vec<String>)> {
     }
     found
 }
+
+/// The job id `mqmt submit` prints alone on its last line.
+pub fn job_id(out: &std::process::Output) -> String {
+    String::from_utf8_lossy(&out.stdout)
+        .lines()
+        .last()
+        .unwrap_or_default()
+        .to_string()
+}
