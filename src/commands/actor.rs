@@ -56,8 +56,10 @@ pub struct Args {
     /// Ape-X's exponent: actor i of N explores with ε^(1 + α i / (N − 1)).
     #[arg(long, default_value_t = 7.0)]
     apex_alpha: f64,
-    /// Write one line per applied weights version (version, latency in µs)
-    /// here.
+    /// Write one line per applied weights version here: the version, then
+    /// µs from the learner publishing it to this actor holding all of it,
+    /// then to this actor acting with it (later when the actor was
+    /// waiting on a full queue).
     #[arg(long)]
     latency_log: Option<String>,
     #[command(flatten)]
@@ -69,6 +71,7 @@ pub struct Args {
 struct Latest {
     version: u64,
     published_us: i64,
+    received_us: i64,
     bytes: Option<Vec<u8>>,
     ended: bool,
     error: Option<String>,
@@ -177,6 +180,7 @@ pub fn run(args: &Args) -> CliResult {
                         let mut l = latest.lock().unwrap_or_else(|p| p.into_inner());
                         l.version = chunk.version;
                         l.published_us = chunk.published_unix_us;
+                        l.received_us = grpc::now_us();
                         l.bytes = Some(std::mem::take(&mut buf));
                     }
                 }
@@ -217,12 +221,13 @@ pub fn run(args: &Args) -> CliResult {
     let mut wait_start: Option<Instant> = None;
     let mut acting_since: Option<Instant> = None;
     loop {
-        let (bytes, version, published, ended, error) = {
+        let (bytes, version, published, received, ended, error) = {
             let mut l = latest.lock().unwrap_or_else(|p| p.into_inner());
             (
                 l.bytes.take(),
                 l.version,
                 l.published_us,
+                l.received_us,
                 l.ended,
                 l.error.take(),
             )
@@ -238,8 +243,13 @@ pub fn run(args: &Args) -> CliResult {
             applied = version;
             if let Some(f) = latency.as_mut() {
                 use std::io::Write;
-                writeln!(f, "{version},{}", grpc::now_us() - published)
-                    .map_err(anyhow::Error::from)?;
+                writeln!(
+                    f,
+                    "{version},{},{}",
+                    received - published,
+                    grpc::now_us() - published
+                )
+                .map_err(anyhow::Error::from)?;
             }
         }
         if ended || grpc::terminating() {

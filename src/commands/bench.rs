@@ -243,12 +243,9 @@ fn transport_rates(dir: &Path, ipc_count: u64, grpc_count: u64) -> Result<[f64; 
             map_text: super::train::HOME_MAP.into(),
             tasks_text: super::train::HOME_TASKS.into(),
             // No learner: nothing is due, so the shard never holds inserts.
-            config_toml: format!(
-                "steps = {}\nlearning_starts = {}\nreplay_capacity = {}\n",
-                count + 1,
-                count + 1,
-                count.min(1 << 22)
-            ),
+            // The default ring (25,000), as in training: it wraps, as a
+            // running shard's does, rather than fill memory never touched.
+            config_toml: format!("steps = {}\nlearning_starts = {}\n", count + 1, count + 1,),
             ..JobSpec::default()
         };
         JobDir::write(&job_dir, &spec).map_err(CliError::Other)?;
@@ -343,8 +340,8 @@ fn transport_rates(dir: &Path, ipc_count: u64, grpc_count: u64) -> Result<[f64; 
 }
 
 /// A short `mqmt train` with 2 actors: (env steps/s, median weight
-/// broadcast latency in ms).
-fn train_rates(dir: &Path, steps: u64) -> Result<[f64; 2], CliError> {
+/// broadcast latency in ms, the learner's updates/s once learning began).
+fn train_rates(dir: &Path, steps: u64) -> Result<[f64; 3], CliError> {
     let run = dir.join("train");
     std::fs::create_dir_all(&run).map_err(anyhow::Error::from)?;
     let config = run.join("bench.toml");
@@ -407,6 +404,13 @@ fn train_rates(dir: &Path, steps: u64) -> Result<[f64; 2], CliError> {
         .and_then(|r| r.split(' ').next())
         .and_then(|w| w.parse().ok())
         .unwrap_or(f64::NAN);
+    // "... then E env steps/s and U updates/s ..."
+    let paced: f64 = line
+        .split(" env steps/s and ")
+        .nth(1)
+        .and_then(|r| r.split(' ').next())
+        .and_then(|w| w.parse().ok())
+        .unwrap_or(f64::NAN);
     let mut latencies: Vec<f64> = Vec::new();
     for i in 0..2 {
         let text =
@@ -419,7 +423,7 @@ fn train_rates(dir: &Path, steps: u64) -> Result<[f64; 2], CliError> {
         );
     }
     let median = mqmt::lpopl::percentile(&mut latencies, 50.0);
-    Ok([n / t, median])
+    Ok([n / t, median, paced])
 }
 
 pub fn run(args: &Args) -> CliResult {
@@ -449,7 +453,7 @@ pub fn run(args: &Args) -> CliResult {
     say("learner");
     let [updates, gflops, sgemm] = learner_rates(&setup, &cfg, if q { 20 } else { 200 })?;
     say("a short train run with 2 actors");
-    let [train, broadcast] = train_rates(&dir, if q { 600 } else { 3_000 })?;
+    let [train, broadcast, paced] = train_rates(&dir, if q { 2_000 } else { 6_000 })?;
     let _ = std::fs::remove_dir_all(&dir);
     let figures = [
         ("env_steps_per_sec", env),
@@ -474,9 +478,10 @@ pub fn run(args: &Args) -> CliResult {
         table.push_str(&format!("| {k} | {v:.3} |\n"));
     }
     table.push_str(&format!(
-        "\nlearner at {:.0} % of sgemm; iceoryx2 {:.1}× gRPC\n",
+        "\nlearner at {:.0} % of sgemm; iceoryx2 {:.1}× gRPC; in the train run the learner made {paced:.1} updates/s once learning began, {:.0} % of its rate alone\n",
         100.0 * gflops / sgemm,
-        ipc / grpc
+        ipc / grpc,
+        100.0 * paced / updates
     ));
     super::emit(&table)
 }

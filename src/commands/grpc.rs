@@ -130,6 +130,11 @@ pub fn reflection() -> Result<
 /// `https://host:port` address, or a bare `host:port`), trusting `tls`'s
 /// certificate for `https`.
 pub fn channel_tls(url: &str, tls: &ClientTls) -> Result<Channel, super::CliError> {
+    Ok(endpoint(url, tls)?.connect_lazy())
+}
+
+/// [`channel_tls`]'s endpoint, for a caller that sets more.
+pub fn endpoint(url: &str, tls: &ClientTls) -> Result<Endpoint, super::CliError> {
     let url = if url.contains("://") {
         url.to_string()
     } else {
@@ -156,7 +161,7 @@ pub fn channel_tls(url: &str, tls: &ClientTls) -> Result<Channel, super::CliErro
             "--tls-ca given for {url}: use an https:// address"
         )));
     }
-    Ok(endpoint.connect_lazy())
+    Ok(endpoint)
 }
 
 /// A lazily connecting plain channel (the processes of one job on one

@@ -82,6 +82,7 @@ struct Published {
 }
 
 type Weights = tokio::sync::watch::Receiver<Option<Arc<Published>>>;
+type WeightsTx = tokio::sync::watch::Sender<Option<Arc<Published>>>;
 
 struct LearnerService {
     weights: Weights,
@@ -296,8 +297,16 @@ impl Feeds {
         if address.is_empty() || self.feeds().iter().any(|f| f.address == address) {
             return Ok(());
         }
+        // A small receive window: the shard's limiter counts a batch as
+        // taken when it is sent, so what HTTP/2 lets it send ahead is
+        // how far the actors may run ahead of the updates. At gRPC's
+        // defaults that was hundreds of batches; 64 KB is some 18 of the
+        // default config's 3.6 KB.
+        let endpoint = grpc::endpoint(&address, &grpc::ClientTls::default())?
+            .initial_stream_window_size(SAMPLE_WINDOW)
+            .initial_connection_window_size(4 * SAMPLE_WINDOW);
         let client = ReplayClient::new(grpc::authed(
-            grpc::channel(&address)?,
+            endpoint.connect_lazy(),
             self.token.as_deref(),
         )?)
         .max_decoding_message_size(grpc::MAX_MESSAGE);
@@ -422,6 +431,9 @@ impl std::fmt::Display for Terminated {
 
 impl std::error::Error for Terminated {}
 
+/// The HTTP/2 receive window of the learner's `Sample` streams, bytes.
+const SAMPLE_WINDOW: u32 = 64 * 1024;
+
 /// The exit code of a learner that was asked to stop (SIGTERM).
 pub const EXIT_TERMINATED: u8 = 4;
 
@@ -467,7 +479,7 @@ fn train_loop(
     cfg: &TrainConfig,
     learner: &mut Learner,
     source: &mut Source<'_>,
-    weights: &tokio::sync::watch::Sender<Option<Arc<Published>>>,
+    weights: &mut Option<WeightsTx>,
     publish_every: u64,
     reporter: &mut Reporter,
     checkpoint_every: u64,
@@ -482,9 +494,19 @@ fn train_loop(
     let due = limiter.due(cfg.steps);
     let tables = setup.tables();
     let mut version = 0u64;
-    let publish = |learner: &Learner, version: &mut u64| -> anyhow::Result<()> {
+    let mut weight_bytes = 0;
+    // Publishes to the actors while they act (`weights` is `None` after).
+    let publish = |weights: &Option<WeightsTx>,
+                   learner: &Learner,
+                   version: &mut u64,
+                   weight_bytes: &mut usize|
+     -> anyhow::Result<()> {
+        let Some(weights) = weights else {
+            return Ok(());
+        };
         *version += 1;
         let bytes = learner.weights_bytes()?;
+        *weight_bytes = bytes.len();
         weights.send_replace(Some(Arc::new(Published {
             version: *version,
             updates: learner.updates(),
@@ -493,7 +515,7 @@ fn train_loop(
         })));
         Ok(())
     };
-    publish(learner, &mut version)?;
+    publish(weights, learner, &mut version, &mut weight_bytes)?;
     let mut metrics = vec![Metrics::before_any_step(setup, learner, cfg)?];
     if reporter.send(report_request::Kind::Evaluation(evaluation(
         "train",
@@ -509,9 +531,12 @@ fn train_loop(
     let (mut clock, mut updates_at_clock, mut steps_at_clock) = (Instant::now(), 0u64, 0u64);
     let mut last_report = Instant::now();
     let mut warm: Option<(f64, u64)> = None;
+    // Time in greedy tests after learning started, which make no updates.
+    let mut eval_secs = 0.0f64;
     loop {
         if warm.is_none() && inserted >= cfg.learning_starts {
             warm = Some((start.elapsed().as_secs_f64(), inserted));
+            eval_secs = 0.0;
         }
         if learner.updates() >= due && inserted >= cfg.steps && next_eval == 0 {
             break;
@@ -543,12 +568,19 @@ fn train_loop(
         };
         if let Some(batch) = batch {
             inserted = inserted.max(source.feeds.total());
+            if inserted >= cfg.steps {
+                // Every transition of the run is in: the actors' weight
+                // streams end, so that they stop now rather than step
+                // environments for full shards, on the same cores, while
+                // the last updates are made.
+                weights.take();
+            }
             let (ring, rows) = rebuild(setup, &batch)?;
             let b = learner.batch_on(&ring, &rows, &tables);
             loss_sum += learner.step(&b)? as f64;
             loss_n += 1;
             if learner.updates() % publish_every.max(1) == 0 {
-                publish(learner, &mut version)?;
+                publish(weights, learner, &mut version, &mut weight_bytes)?;
             }
             if checkpoint_every > 0
                 && learner.updates() % checkpoint_every == 0
@@ -575,7 +607,12 @@ fn train_loop(
                 },
                 updates: learner.updates(),
                 updates_per_sec: (learner.updates() - updates_at_clock) as f64 / secs,
-                eval: evaluate(setup, learner, cfg.eval_max_steps)?,
+                eval: {
+                    let t = Instant::now();
+                    let eval = evaluate(setup, learner, cfg.eval_max_steps)?;
+                    eval_secs += t.elapsed().as_secs_f64();
+                    eval
+                },
             };
             (loss_sum, loss_n) = (0.0, 0);
             let progress = Progress {
@@ -624,13 +661,13 @@ fn train_loop(
     let secs = start.elapsed().as_secs_f64();
     let (warm_secs, warm_steps) = warm.unwrap_or((secs, inserted));
     let paced = (secs - warm_secs).max(1e-9);
-    let weight_bytes = weights.borrow().as_ref().map_or(0, |w| w.bytes.len());
     eprintln!(
-        "learner: {inserted} env steps, {} updates in {secs:.1} s; filling the replay: {:.0} env steps/s; then {:.1} env steps/s and {:.1} updates/s; {version} weight versions of {weight_bytes} bytes",
+        "learner: {inserted} env steps, {} updates in {secs:.1} s; filling the replay: {:.0} env steps/s; then {:.1} env steps/s and {:.1} updates/s ({:.1} updates/s outside {eval_secs:.1} s of greedy tests); {version} weight versions of {weight_bytes} bytes",
         learner.updates(),
         warm_steps as f64 / warm_secs.max(1e-9),
         (inserted - warm_steps) as f64 / paced,
         learner.updates() as f64 / paced,
+        learner.updates() as f64 / (paced - eval_secs).max(1e-9),
     );
     Ok(metrics)
 }
@@ -645,6 +682,7 @@ pub fn run(args: &Args) -> CliResult {
     let _entered = rt.enter();
     grpc::watch_sigterm();
     let (wtx, wrx) = tokio::sync::watch::channel(None);
+    let mut wtx = Some(wtx);
     let listener = rt.block_on(grpc::bind(&args.listen))?;
     let addr = listener.local_addr().map_err(anyhow::Error::from)?;
     {
@@ -791,12 +829,15 @@ pub fn run(args: &Args) -> CliResult {
             &cfg,
             &mut learner,
             &mut source,
-            &wtx,
+            &mut wtx,
             args.publish_every,
             &mut reporter,
             args.checkpoint_every,
             &mut checkpoint,
         )?;
+        // Training is over (the actors' weight streams ended with the
+        // last transition, or end now).
+        drop(wtx);
         for feed in feeds.feeds() {
             let (batches, bytes) = (
                 feed.batches.load(Ordering::SeqCst),
@@ -826,10 +867,6 @@ pub fn run(args: &Args) -> CliResult {
             &trained.metrics,
         )?;
         reporter.upload(&ck, "train", cfg.steps)?;
-        // Training is over: the actors' weight streams end (given a
-        // moment to close cleanly before this process might exit).
-        drop(wtx);
-        std::thread::sleep(Duration::from_millis(300));
         if spec.adapt_map_text.is_empty() {
             return Ok(());
         }

@@ -4,7 +4,7 @@
 //! at the in-process runner's ratio of updates to environment steps.
 
 use std::sync::{Arc, Condvar, Mutex};
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use mqmt_proto::v1::replay_server::{Replay, ReplayServer};
 use mqmt_proto::v1::{
@@ -282,9 +282,19 @@ impl Replay for ReplayService {
     }
 }
 
+/// How long the shard yields, rather than sleeps, after its actors' queues
+/// last held something.
+const SPIN: Duration = Duration::from_micros(100);
+
 /// Drains the actors' batches into the shard while the limiter allows.
 fn ingest(channel: Channel, shared: Arc<Shared>) -> anyhow::Result<()> {
     let rx = Receiver::new(&channel)?;
+    // When the queues were last found holding something: a shard that
+    // drains faster than its actors send finds them empty between
+    // batches, and sleeping then would stall every actor behind a full
+    // queue of QUEUE batches for the whole sleep. So it yields for a
+    // moment before it sleeps.
+    let mut busy = Instant::now();
     loop {
         let mut shard = shared.lock();
         if shard.full() {
@@ -315,7 +325,10 @@ fn ingest(channel: Channel, shared: Arc<Shared>) -> anyhow::Result<()> {
         })?;
         drop(shard);
         if took > 0 {
+            busy = Instant::now();
             shared.changed.notify_all();
+        } else if busy.elapsed() < SPIN {
+            std::thread::yield_now();
         } else {
             std::thread::sleep(Duration::from_micros(200));
         }
