@@ -11,7 +11,7 @@ use mqmt_proto::v1::{
     job_event::Kind,
 };
 use prost::Message;
-use rusqlite::{Connection, OptionalExtension, params};
+use rusqlite::{Connection, OpenFlags, OptionalExtension, params};
 
 use crate::{Error, Result};
 
@@ -66,8 +66,18 @@ fn now_ms() -> i64 {
 
 /// The job store.
 pub struct Store {
+    /// The one connection that writes (each write is a transaction that
+    /// waits for its fsync).
     db: Mutex<Connection>,
+    /// Connections that only read: in WAL mode a reader sees every
+    /// committed write and never waits for a writer's fsync, so `GetJob`
+    /// and the `WatchJob` streams do not queue behind submissions.
+    readers: Vec<Mutex<Connection>>,
+    next_reader: std::sync::atomic::AtomicUsize,
 }
+
+/// Read connections per store.
+const READERS: usize = 4;
 
 const SCHEMA: &str = "
 PRAGMA journal_mode = WAL;
@@ -112,13 +122,42 @@ impl Store {
             .map_err(|e| Error::Other(format!("{}: cannot open: {e}", path.display())))?;
         db.execute_batch(SCHEMA)
             .map_err(|e| Error::Other(format!("{}: {e}", path.display())))?;
-        Ok(Store { db: Mutex::new(db) })
+        let readers = (0..READERS)
+            .map(|_| {
+                Connection::open_with_flags(
+                    path,
+                    OpenFlags::SQLITE_OPEN_READ_ONLY | OpenFlags::SQLITE_OPEN_NO_MUTEX,
+                )
+                .map(Mutex::new)
+                .map_err(|e| Error::Other(format!("{}: cannot open: {e}", path.display())))
+            })
+            .collect::<Result<Vec<_>>>()?;
+        Ok(Store {
+            db: Mutex::new(db),
+            readers,
+            next_reader: Default::default(),
+        })
     }
 
     fn db(&self) -> std::sync::MutexGuard<'_, Connection> {
         // A panic while holding the lock leaves SQLite consistent (every
         // write is a transaction), so a poisoned lock is still usable.
         self.db.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    /// A read-only connection: a free one if there is one.
+    fn reader(&self) -> std::sync::MutexGuard<'_, Connection> {
+        let start = self
+            .next_reader
+            .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        for i in 0..self.readers.len() {
+            if let Ok(c) = self.readers[(start + i) % self.readers.len()].try_lock() {
+                return c;
+            }
+        }
+        self.readers[start % self.readers.len()]
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
     }
 
     /// Stores a new queued job and its first event; returns it.
@@ -148,7 +187,7 @@ impl Store {
     /// The job `id`, or `NotFound`.
     pub fn get(&self, id: &str) -> Result<Job> {
         valid_job_id(id)?;
-        let db = self.db();
+        let db = self.reader();
         let row = db
             .query_row(
                 "SELECT spec, state, reason, created_ms, updated_ms, progress FROM jobs WHERE id = ?1",
@@ -178,7 +217,7 @@ impl Store {
             progress: progress.map(|p| Progress::decode(&p[..])).transpose()?,
             ..Job::default()
         };
-        let mut stmt = db.prepare(
+        let mut stmt = db.prepare_cached(
             "SELECT version, sha256, size, phase, env_steps FROM checkpoints WHERE job_id = ?1 ORDER BY version",
         )?;
         job.checkpoints = stmt
@@ -192,8 +231,8 @@ impl Store {
                 })
             })?
             .collect::<rusqlite::Result<_>>()?;
-        let mut stmt =
-            db.prepare("SELECT body FROM evaluations WHERE job_id = ?1 ORDER BY phase DESC")?;
+        let mut stmt = db
+            .prepare_cached("SELECT body FROM evaluations WHERE job_id = ?1 ORDER BY phase DESC")?;
         job.evaluations = stmt
             .query_map(params![id], |r| r.get::<_, Vec<u8>>(0))?
             .map(|b| Ok(Evaluation::decode(&b?[..])?))
@@ -204,9 +243,9 @@ impl Store {
     /// The newest `limit` jobs, newest first.
     pub fn list(&self, limit: usize) -> Result<Vec<Job>> {
         let ids: Vec<String> = {
-            let db = self.db();
+            let db = self.reader();
             let mut stmt =
-                db.prepare("SELECT id FROM jobs ORDER BY created_ms DESC, id LIMIT ?1")?;
+                db.prepare_cached("SELECT id FROM jobs ORDER BY created_ms DESC, id LIMIT ?1")?;
             stmt.query_map(params![limit as i64], |r| r.get(0))?
                 .collect::<rusqlite::Result<_>>()?
         };
@@ -215,9 +254,9 @@ impl Store {
 
     /// The jobs in `state`, oldest first.
     pub fn in_state(&self, state: JobState) -> Result<Vec<String>> {
-        let db = self.db();
+        let db = self.reader();
         let mut stmt =
-            db.prepare("SELECT id FROM jobs WHERE state = ?1 ORDER BY created_ms, id")?;
+            db.prepare_cached("SELECT id FROM jobs WHERE state = ?1 ORDER BY created_ms, id")?;
         let ids = stmt
             .query_map(params![state as i32], |r| r.get(0))?
             .collect::<rusqlite::Result<_>>()?;
@@ -226,7 +265,7 @@ impl Store {
 
     /// The oldest queued job, if any.
     pub fn next_queued(&self) -> Result<Option<String>> {
-        let db = self.db();
+        let db = self.reader();
         Ok(db
             .query_row(
                 "SELECT id FROM jobs WHERE state = ?1 ORDER BY created_ms, id LIMIT 1",
@@ -355,8 +394,8 @@ impl Store {
     /// `limit`).
     pub fn events_after(&self, id: &str, after: u64, limit: usize) -> Result<Vec<JobEvent>> {
         valid_job_id(id)?;
-        let db = self.db();
-        let mut stmt = db.prepare(
+        let db = self.reader();
+        let mut stmt = db.prepare_cached(
             "SELECT body FROM events WHERE job_id = ?1 AND seq > ?2 ORDER BY seq LIMIT ?3",
         )?;
         stmt.query_map(params![id, after as i64, limit as i64], |r| {
@@ -371,7 +410,7 @@ impl Store {
     pub fn requeue_running(&self) -> Result<Vec<String>> {
         let ids: Vec<String> = {
             let db = self.db();
-            let mut stmt = db.prepare("SELECT id FROM jobs WHERE state = ?1")?;
+            let mut stmt = db.prepare_cached("SELECT id FROM jobs WHERE state = ?1")?;
             stmt.query_map(params![JobState::Running as i32], |r| r.get(0))?
                 .collect::<rusqlite::Result<_>>()?
         };

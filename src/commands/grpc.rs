@@ -87,6 +87,13 @@ pub fn announce(path: Option<&str>, addr: SocketAddr) -> Result<()> {
     Ok(())
 }
 
+/// A server's accepted connections, with Nagle's algorithm off: a
+/// response written as a headers frame and then a small data frame would
+/// otherwise wait for the client's delayed ACK (40 ms on Linux).
+pub fn incoming(listener: tokio::net::TcpListener) -> tonic::transport::server::TcpIncoming {
+    tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true))
+}
+
 /// Waits for a child to announce its address in `path`.
 pub async fn wait_announced(
     path: &Path,
@@ -272,7 +279,7 @@ impl HealthArgs {
         tokio::spawn(async move {
             let served = tonic::transport::Server::builder()
                 .add_service(health)
-                .serve_with_incoming(tokio_stream::wrappers::TcpListenerStream::new(listener))
+                .serve_with_incoming(incoming(listener))
                 .await;
             if let Err(e) = served {
                 eprintln!("error: health server: {e}");

@@ -705,7 +705,7 @@ pub fn run(args: &Args) -> CliResult {
                 .add_service(health)
                 .add_service(reflection)
                 .add_service(LearnerServer::new(service))
-                .serve_with_incoming(tokio_stream::wrappers::TcpListenerStream::new(listener))
+                .serve_with_incoming(grpc::incoming(listener))
                 .await;
             if let Err(e) = served {
                 eprintln!("error: learner server: {e}");

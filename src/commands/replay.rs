@@ -386,10 +386,7 @@ pub fn run(args: &Args) -> CliResult {
                     .max_decoding_message_size(grpc::MAX_MESSAGE)
                     .max_encoding_message_size(grpc::MAX_MESSAGE),
             )
-            .serve_with_incoming_shutdown(
-                tokio_stream::wrappers::TcpListenerStream::new(listener),
-                grpc::until_terminating(),
-            );
+            .serve_with_incoming_shutdown(grpc::incoming(listener), grpc::until_terminating());
         // Asked to stop: refuse new calls, give open streams a moment.
         tokio::select! {
             r = served => r.map_err(|e| CliError::Other(anyhow::anyhow!("replay server: {e}"))),

@@ -128,10 +128,7 @@ pub async fn serve(
                 .max_decoding_message_size(grpc::MAX_MESSAGE)
                 .max_encoding_message_size(grpc::MAX_MESSAGE),
         )
-        .serve_with_incoming_shutdown(
-            tokio_stream::wrappers::TcpListenerStream::new(listener),
-            shutdown,
-        )
+        .serve_with_incoming_shutdown(grpc::incoming(listener), shutdown)
         .await
         .map_err(|e| CliError::Other(anyhow::anyhow!("coordinator: {e}")))
 }
