@@ -135,6 +135,7 @@ impl TrainConfig {
     /// Refuses settings that cannot run.
     pub fn validate(&self) -> std::result::Result<(), String> {
         let checks = [
+            (self.steps == 0, "steps must be at least 1"),
             (self.envs == 0, "envs must be at least 1"),
             (
                 self.replay_capacity == 0,

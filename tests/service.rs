@@ -78,7 +78,7 @@ impl Serve {
             .args(extra)
             .env_remove("MQMT_TOKEN")
             .stdout(Stdio::null())
-            .stderr(Stdio::null());
+            .stderr(std::fs::File::create(dir.join("serve.log")).unwrap());
         if let Some(f) = token_file {
             cmd.arg("--token-file").arg(f);
         }
@@ -334,6 +334,34 @@ fn a_job_runs_end_to_end_and_its_checkpoint_evaluates() {
     );
     assert_eq!(out.status.code(), Some(2), "{}", text(&out));
     assert!(text(&out).contains("bad.ltl:2:"), "{}", text(&out));
+    // The token is in no log, job file or database of the run (only in
+    // the file that holds it).
+    fn files(dir: &Path, out: &mut Vec<PathBuf>) {
+        for e in std::fs::read_dir(dir).unwrap().flatten() {
+            let p = e.path();
+            if p.is_dir() {
+                files(&p, out);
+            } else {
+                out.push(p);
+            }
+        }
+    }
+    let mut all = Vec::new();
+    files(&dir, &mut all);
+    assert!(
+        all.iter().any(|p| p.ends_with("serve.log")),
+        "no server log"
+    );
+    for p in all.iter().filter(|p| **p != token) {
+        let bytes = std::fs::read(p).unwrap_or_default();
+        assert!(
+            !bytes
+                .windows(b"s3cret-for-the-e2e".len())
+                .any(|w| w == b"s3cret-for-the-e2e"),
+            "the token is in {}",
+            p.display()
+        );
+    }
 }
 
 /// A worker killed mid-job loses nothing: the coordinator puts the job
@@ -363,6 +391,154 @@ fn a_job_survives_its_worker_being_killed() {
     let shown = text(&out);
     assert!(out.status.success(), "{shown}");
     assert!(shown.contains("queued (its worker went away)"), "{shown}");
+}
+
+/// `kill -9` of the coordinator (its local worker and the job's processes
+/// go with it) and a new one on the same data directory: every job and
+/// checkpoint is still listed with the same hash and downloads intact, the
+/// running job goes back to the queue (its events say why) and succeeds,
+/// and a checkpoint corrupted on disk is refused with a clear reason.
+#[test]
+fn a_coordinator_killed_and_restarted_keeps_every_job_and_checkpoint() {
+    let dir = temp_dir("restart");
+    let serve = Serve::start(&dir, 1, None);
+    let done = submit_home(&serve, &dir, 600);
+    let out = mqmt(&["watch", "--server", &serve.url, &done], None);
+    assert!(out.status.success(), "{}", text(&out));
+    let running = submit_home(&serve, &dir, 1500);
+    let start = Instant::now();
+    let before = loop {
+        let out = mqmt(&["jobs", "--server", &serve.url, "--json"], None);
+        let jobs: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        let job = jobs
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|j| j["id"] == running.as_str())
+            .cloned()
+            .unwrap();
+        if job["updates"].as_u64().unwrap_or(0) > 50 {
+            break jobs;
+        }
+        assert!(start.elapsed() < Duration::from_secs(120), "{jobs}");
+        std::thread::sleep(Duration::from_millis(100));
+    };
+    drop(serve); // kill -9, then waits for its children to go
+    std::fs::remove_file(dir.join("addr")).unwrap();
+    let serve = Serve::start(&dir, 1, None);
+    let out = mqmt(&["watch", "--server", &serve.url, &running], None);
+    let shown = text(&out);
+    assert!(out.status.success(), "{shown}");
+    assert!(shown.contains("the coordinator restarted"), "{shown}");
+    let out = mqmt(&["jobs", "--server", &serve.url, "--json"], None);
+    let after: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let find = |jobs: &serde_json::Value, id: &str| {
+        jobs.as_array()
+            .unwrap()
+            .iter()
+            .find(|j| j["id"] == id)
+            .cloned()
+            .unwrap_or_else(|| panic!("{id} is gone: {jobs}"))
+    };
+    assert_eq!(find(&after, &done), find(&before, &done));
+    assert_eq!(find(&after, &running)["state"], "succeeded", "{after}");
+    // The first job's checkpoint downloads intact (its sha256 checked).
+    let ck = dir.join("done.safetensors");
+    let out = mqmt(
+        &[
+            "download",
+            "--server",
+            &serve.url,
+            &done,
+            "--out",
+            ck.to_str().unwrap(),
+        ],
+        None,
+    );
+    assert!(out.status.success(), "{}", text(&out));
+    // Corrupted on disk: refused, with the reason, and the server goes on.
+    let sha = find(&after, &done)["checkpoints"][0]["sha256"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    let blob = dir
+        .join("data/checkpoints")
+        .join(format!("{sha}.safetensors"));
+    let mut bytes = std::fs::read(&blob).unwrap();
+    let mid = bytes.len() / 2;
+    bytes[mid] ^= 0xff;
+    std::fs::write(&blob, &bytes).unwrap();
+    let out = mqmt(
+        &[
+            "download",
+            "--server",
+            &serve.url,
+            &done,
+            "--out",
+            dir.join("bad.safetensors").to_str().unwrap(),
+        ],
+        None,
+    );
+    assert!(!out.status.success(), "{}", text(&out));
+    assert!(text(&out).contains("corrupted on disk"), "{}", text(&out));
+    assert!(!dir.join("bad.safetensors").exists());
+    let out = mqmt(&["jobs", "--server", &serve.url, "--json"], None);
+    assert!(out.status.success(), "{}", text(&out));
+}
+
+/// A full disk fails the job with the reason (the file that could not be
+/// written, "No space left on device") and the coordinator goes on
+/// serving: its data directory on a 2 MB tmpfs, which the job's
+/// checkpoint (5.4 MB) does not fit. Mounting needs root, as CI has;
+/// without it the test fails, saying so, unless `MQMT_SKIP_ROOT=1`.
+#[test]
+fn a_full_disk_fails_the_job_with_the_reason_and_the_coordinator_goes_on() {
+    if !is_root() {
+        if std::env::var("MQMT_SKIP_ROOT").is_ok_and(|v| v == "1") {
+            eprintln!("skipped: not root, and MQMT_SKIP_ROOT=1");
+            return;
+        }
+        panic!("this test mounts a tmpfs and needs root (MQMT_SKIP_ROOT=1 skips it)");
+    }
+    struct Mount(PathBuf);
+    impl Drop for Mount {
+        fn drop(&mut self) {
+            let _ = Command::new("umount").arg("-l").arg(&self.0).status();
+        }
+    }
+    let dir = temp_dir("full");
+    // Where `Serve` keeps its data.
+    let small = dir.join("data");
+    std::fs::create_dir_all(&small).unwrap();
+    let mounted = Command::new("mount")
+        .args(["-t", "tmpfs", "-o", "size=2m", "tmpfs"])
+        .arg(&small)
+        .status()
+        .unwrap();
+    assert!(mounted.success());
+    let _mount = Mount(small.clone());
+    let serve = Serve::start(&dir, 1, None);
+    let job = submit_home(&serve, &dir, 600);
+    let out = mqmt(&["watch", "--server", &serve.url, &job], None);
+    let shown = text(&out);
+    assert!(!out.status.success(), "{shown}");
+    assert!(shown.contains("failed"), "{shown}");
+    assert!(shown.contains("No space left on device"), "{shown}");
+    assert!(shown.contains("safetensors"), "{shown}");
+    // It still serves: the job is listed, failed, and a new one is taken.
+    let out = mqmt(&["jobs", "--server", &serve.url, "--json"], None);
+    let jobs: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(jobs[0]["state"], "failed", "{jobs}");
+    let again = submit_home(&serve, &dir, 600);
+    assert_ne!(again, job);
+    drop(serve);
+}
+
+fn is_root() -> bool {
+    Command::new("id")
+        .arg("-u")
+        .output()
+        .is_ok_and(|o| String::from_utf8_lossy(&o.stdout).trim() == "0")
 }
 
 /// SIGTERM (Kubernetes stopping a pod) drains instead of dying: the

@@ -23,14 +23,49 @@ pub struct Blobs {
     dir: PathBuf,
 }
 
+/// The size of the reserve file: room, once it is removed, to record why
+/// a job failed when the disk is full.
+pub const RESERVE: usize = 1 << 20;
+
 impl Blobs {
-    /// Opens (creating) the directory.
+    /// Opens (creating) the directory, and its reserve file when there is
+    /// room for one.
     pub fn open(dir: &Path) -> Result<Blobs> {
         std::fs::create_dir_all(dir)
             .map_err(|e| Error::Other(format!("{}: cannot create: {e}", dir.display())))?;
-        Ok(Blobs {
+        let blobs = Blobs {
             dir: dir.to_path_buf(),
-        })
+        };
+        let reserve = blobs.reserve();
+        if !reserve.exists() {
+            let tmp = dir.join(".reserve.tmp");
+            let made = std::fs::File::create(&tmp).and_then(|mut f| {
+                f.write_all(&vec![0u8; RESERVE])?;
+                f.sync_all()
+            });
+            match made {
+                Ok(()) => std::fs::rename(&tmp, &reserve)
+                    .map_err(|e| Error::Other(format!("{}: {e}", reserve.display())))?,
+                // A full disk already: it runs without one.
+                Err(e) if crate::is_full(&e) => {
+                    let _ = std::fs::remove_file(&tmp);
+                }
+                Err(e) => {
+                    return Err(Error::Other(format!("{}: {e}", tmp.display())));
+                }
+            }
+        }
+        Ok(blobs)
+    }
+
+    fn reserve(&self) -> PathBuf {
+        self.dir.join(".reserve")
+    }
+
+    /// Removes the reserve file, freeing its room; returns whether there
+    /// was one.
+    pub fn release_reserve(&self) -> bool {
+        std::fs::remove_file(self.reserve()).is_ok()
     }
 
     /// The file of a checkpoint by its hash (which must be 64 hex digits:
@@ -55,12 +90,23 @@ impl Blobs {
         let tmp = self
             .dir
             .join(format!(".{sha}.{}.tmp", rand::random::<u32>()));
-        let io = |e: std::io::Error| Error::Other(format!("{}: {e}", path.display()));
-        let mut f = std::fs::File::create(&tmp).map_err(io)?;
-        f.write_all(bytes).map_err(io)?;
-        f.sync_all().map_err(io)?;
-        drop(f);
-        std::fs::rename(&tmp, &path).map_err(io)?;
+        let written = std::fs::File::create(&tmp).and_then(|mut f| {
+            f.write_all(bytes)?;
+            f.sync_all()
+        });
+        if let Err(e) = written.and_then(|()| std::fs::rename(&tmp, &path)) {
+            // What was written of it goes, so a full disk gets its room back.
+            let _ = std::fs::remove_file(&tmp);
+            let msg = format!("{}: {e}", path.display());
+            return Err(if crate::is_full(&e) {
+                Error::Full(format!(
+                    "the data directory is full: a {}-byte checkpoint could not be stored ({msg})",
+                    bytes.len()
+                ))
+            } else {
+                Error::Other(msg)
+            });
+        }
         if let Ok(d) = std::fs::File::open(&self.dir) {
             let _ = d.sync_all();
         }
@@ -109,8 +155,22 @@ mod tests {
         ));
         std::fs::write(blobs.path(&sha).unwrap(), b"tampered").unwrap();
         assert!(matches!(blobs.get(&sha), Err(Error::Other(_))));
-        // No temporary file is left behind.
-        let names: Vec<_> = std::fs::read_dir(&dir).unwrap().collect();
-        assert_eq!(names.len(), 1);
+        // No temporary file is left behind: the checkpoint and the
+        // reserve, which gives up its room when asked.
+        let mut names: Vec<_> = std::fs::read_dir(&dir)
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .collect();
+        names.sort();
+        assert_eq!(
+            names,
+            [".reserve".to_string(), format!("{sha}.safetensors")]
+        );
+        assert_eq!(
+            std::fs::metadata(dir.join(".reserve")).unwrap().len(),
+            RESERVE as u64
+        );
+        assert!(blobs.release_reserve());
+        assert!(!blobs.release_reserve());
     }
 }

@@ -17,14 +17,27 @@ pub enum Error {
     /// No such job or checkpoint (NOT_FOUND).
     #[error("{0}")]
     NotFound(String),
+    /// The data directory's disk is full (RESOURCE_EXHAUSTED).
+    #[error("{0}")]
+    Full(String),
     /// Anything else (INTERNAL).
     #[error("{0}")]
     Other(String),
 }
 
+/// Whether an I/O error is a full disk (ENOSPC, or EDQUOT: over quota).
+pub fn is_full(e: &std::io::Error) -> bool {
+    matches!(e.raw_os_error(), Some(28 | 122))
+}
+
 impl From<rusqlite::Error> for Error {
     fn from(e: rusqlite::Error) -> Self {
-        Error::Other(format!("job store: {e}"))
+        match e.sqlite_error_code() {
+            Some(rusqlite::ErrorCode::DiskFull) => {
+                Error::Full(format!("job store: the data directory is full ({e})"))
+            }
+            _ => Error::Other(format!("job store: {e}")),
+        }
     }
 }
 
@@ -39,6 +52,7 @@ impl From<Error> for tonic::Status {
         match e {
             Error::Invalid(m) => tonic::Status::invalid_argument(m),
             Error::NotFound(m) => tonic::Status::not_found(m),
+            Error::Full(m) => tonic::Status::resource_exhausted(m),
             Error::Other(m) => tonic::Status::internal(m),
         }
     }

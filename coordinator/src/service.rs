@@ -720,7 +720,14 @@ impl Coordinator for Service {
                     .ok_or_else(|| {
                         Status::invalid_argument("a worker reports only succeeded or failed")
                     })?;
-                self.store.transition(&req.job_id, to, &s.reason)?;
+                // A job's end is recorded even on a full disk: the
+                // reserve's room takes it.
+                match self.store.transition(&req.job_id, to, &s.reason) {
+                    Err(Error::Full(_)) if self.blobs.release_reserve() => {
+                        self.store.transition(&req.job_id, to, &s.reason)?
+                    }
+                    r => r?,
+                };
             }
             None => return Err(Status::invalid_argument("the report is empty")),
         }
@@ -787,7 +794,17 @@ impl Coordinator for Service {
                 "the checkpoint does not match its sha256",
             ));
         }
-        let stored = self.blobs.put(&bytes)?;
+        let stored = match self.blobs.put(&bytes) {
+            Ok(s) => s,
+            Err(Error::Full(why)) => {
+                // The job cannot go on; the reserve's room records why.
+                self.blobs.release_reserve();
+                let _ = self.store.transition(&job, JobState::Failed, &why);
+                self.changed.notify_waiters();
+                return Err(Status::resource_exhausted(why));
+            }
+            Err(e) => return Err(e.into()),
+        };
         let info = self
             .store
             .checkpoint(&job, &stored, bytes.len() as u64, &phase, steps)?;

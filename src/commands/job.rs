@@ -103,6 +103,15 @@ pub fn validate(spec: &JobSpec) -> Result<(), String> {
     let map = GridMap::parse(map_name, &spec.map_text).map_err(|e| e.to_string())?;
     let mut arena = Arena::new();
     let tasks = parse_tasks(&mut arena, tasks_name, &spec.tasks_text)?;
+    for task in &tasks.tasks {
+        for (name, pos) in task.proposition_positions() {
+            if !map.props().contains(&name) {
+                return Err(format!(
+                    "{tasks_name}:{pos}: proposition '{name}' does not appear on the map {map_name}"
+                ));
+            }
+        }
+    }
     let props = layout(&map, &arena, &tasks);
     let setup = Setup::new(arena, tasks, map, &props, &cfg).map_err(|e| format!("{e:#}"))?;
     if let Some(i) = setup.optimal.iter().position(Option::is_none) {

@@ -929,15 +929,28 @@ pub async fn serve_jobs(args: Args) -> CliResult {
             }
         };
         eprintln!("worker: job {id} {}", state.as_str_name());
-        let _ = client
-            .report(ReportRequest {
-                job_id: id,
-                kind: Some(report_request::Kind::State(StateChange {
-                    state: state as i32,
-                    reason,
-                })),
-            })
-            .await;
+        // The job's end must reach the coordinator, or the job would stay
+        // running: try again for a minute (a coordinator restarting, a
+        // disk being freed), then leave it to the coordinator, which
+        // requeues the jobs of a worker it no longer hears from.
+        let report = ReportRequest {
+            job_id: id.clone(),
+            kind: Some(report_request::Kind::State(StateChange {
+                state: state as i32,
+                reason,
+            })),
+        };
+        let start = std::time::Instant::now();
+        while let Err(s) = client.report(report.clone()).await {
+            if s.code() == tonic::Code::NotFound || start.elapsed() > Duration::from_secs(60) {
+                eprintln!(
+                    "worker: job {id}: its end was not recorded: {}",
+                    s.message()
+                );
+                break;
+            }
+            tokio::time::sleep(Duration::from_secs(1)).await;
+        }
     }
     Ok(())
 }
