@@ -12,8 +12,6 @@
 //! the second half of the run grew more than 64 MiB past the first half's
 //! peak (unbounded growth, not a working set).
 
-use std::path::PathBuf;
-use std::process::{Child, Command, Stdio};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, Instant};
@@ -23,20 +21,13 @@ use mqmt_proto::v1::*;
 use tokio::sync::Mutex;
 use tonic::transport::Channel;
 
+#[path = "../tests/common/mod.rs"]
+mod common;
+
 const BIN: &str = env!("CARGO_BIN_EXE_mqmt");
 const ROOT: &str = env!("CARGO_MANIFEST_DIR");
 const WATCHERS: usize = 100;
 const SUBMITS_PER_SEC: u64 = 20;
-
-struct Serve(Child, PathBuf);
-
-impl Drop for Serve {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-        let _ = std::fs::remove_dir_all(&self.1);
-    }
-}
 
 fn rss_mib(pid: u32) -> f64 {
     std::fs::read_to_string(format!("/proc/{pid}/status"))
@@ -82,34 +73,8 @@ fn main() {
         .skip(1)
         .find_map(|a| a.parse().ok())
         .unwrap_or(60);
-    let dir = std::env::temp_dir().join(format!("mqmt-load-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).expect("a scratch folder");
-    let ready = dir.join("addr");
-    let child = Command::new(BIN)
-        .args(["serve", "--listen", "127.0.0.1:0", "--local-workers", "0"])
-        .arg("--data")
-        .arg(dir.join("data"))
-        .arg("--ready-file")
-        .arg(&ready)
-        .env_remove("MQMT_TOKEN")
-        .stdout(Stdio::null())
-        .stderr(std::fs::File::create(dir.join("serve.log")).expect("a log"))
-        .spawn()
-        .expect("mqmt serve starts");
-    let pid = child.id();
-    let serve = Serve(child, dir.clone());
-    let start = Instant::now();
-    let addr = loop {
-        // Written whole (by a rename) once the server listens.
-        if let Ok(a) = std::fs::read_to_string(&ready)
-            && !a.is_empty()
-        {
-            break a.trim().to_string();
-        }
-        assert!(start.elapsed() < Duration::from_secs(30), "no server");
-        std::thread::sleep(Duration::from_millis(20));
-    };
+    let serve = common::BareServe::start(BIN, "load");
+    let (addr, pid) = (serve.url.clone(), serve.pid());
     let rt = tokio::runtime::Runtime::new().expect("a runtime");
     let report = rt.block_on(load(&addr, pid, Duration::from_secs(secs)));
     drop(serve);
@@ -120,7 +85,7 @@ fn main() {
 }
 
 async fn load(addr: &str, pid: u32, length: Duration) -> String {
-    let channel = Channel::from_shared(format!("http://{addr}"))
+    let channel = Channel::from_shared(addr.to_string())
         .expect("an address")
         .connect_lazy();
     let client = CoordinatorClient::new(channel);

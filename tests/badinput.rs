@@ -4,56 +4,15 @@
 //! serving and keeps what it had. `docs/reliability.md` lists the table
 //! this test prints (`cargo test --test badinput -- --nocapture`).
 
-use std::path::PathBuf;
-use std::process::{Child, Command, Stdio};
-use std::time::{Duration, Instant};
-
 use mqmt_proto::v1::coordinator_client::CoordinatorClient;
 use mqmt_proto::v1::*;
 use tonic::Code;
 use tonic::transport::Channel;
 
+mod common;
+
 const BIN: &str = env!("CARGO_BIN_EXE_mqmt");
 const ROOT: &str = env!("CARGO_MANIFEST_DIR");
-
-struct Serve(Child, PathBuf);
-
-impl Drop for Serve {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-        let _ = std::fs::remove_dir_all(&self.1);
-    }
-}
-
-fn serve() -> (Serve, String) {
-    let dir = std::env::temp_dir().join(format!("mqmt-badinput-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    let ready = dir.join("addr");
-    let child = Command::new(BIN)
-        .args(["serve", "--listen", "127.0.0.1:0", "--local-workers", "0"])
-        .arg("--data")
-        .arg(dir.join("data"))
-        .arg("--ready-file")
-        .arg(&ready)
-        .env_remove("MQMT_TOKEN")
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
-    let serve = Serve(child, dir);
-    let start = Instant::now();
-    loop {
-        if let Ok(a) = std::fs::read_to_string(&ready)
-            && !a.is_empty()
-        {
-            return (serve, format!("http://{}", a.trim()));
-        }
-        assert!(start.elapsed() < Duration::from_secs(30), "no server");
-        std::thread::sleep(Duration::from_millis(20));
-    }
-}
 
 fn read(p: &str) -> String {
     std::fs::read_to_string(format!("{ROOT}/{p}")).unwrap()
@@ -339,7 +298,8 @@ async fn answer(c: &mut CoordinatorClient<Channel>, call: &Call, job: &str) -> (
 
 #[test]
 fn every_bad_request_is_refused_with_a_reason_and_nothing_is_lost() {
-    let (_serve, url) = serve();
+    let serve = common::BareServe::start(BIN, "badinput");
+    let url = serve.url.clone();
     let rt = tokio::runtime::Runtime::new().unwrap();
     rt.block_on(async {
         let ch = Channel::from_shared(url).unwrap().connect_lazy();

@@ -1,4 +1,6 @@
-//! What the integration tests share.
+//! What the integration tests share (each uses some of it).
+
+#![allow(dead_code)]
 
 /// The processes running now whose arguments satisfy `which`: each one's
 /// pid and arguments.
@@ -32,4 +34,66 @@ pub fn job_id(out: &std::process::Output) -> String {
         .last()
         .unwrap_or_default()
         .to_string()
+}
+
+/// A `mqmt serve` with no workers (its jobs stay queued) on a free
+/// loopback port, its data in a fresh folder; killed, and the folder
+/// removed, on drop.
+pub struct BareServe {
+    child: std::process::Child,
+    dir: std::path::PathBuf,
+    /// `http://127.0.0.1:PORT`.
+    pub url: String,
+}
+
+impl BareServe {
+    /// Starts one for `bin` (the `mqmt` binary), named `name`.
+    pub fn start(bin: &str, name: &str) -> BareServe {
+        use std::time::{Duration, Instant};
+        let dir = std::env::temp_dir().join(format!("mqmt-{name}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).expect("a scratch folder");
+        let ready = dir.join("addr");
+        let child = std::process::Command::new(bin)
+            .args(["serve", "--listen", "127.0.0.1:0", "--local-workers", "0"])
+            .arg("--data")
+            .arg(dir.join("data"))
+            .arg("--ready-file")
+            .arg(&ready)
+            .env_remove("MQMT_TOKEN")
+            .stdout(std::process::Stdio::null())
+            .stderr(std::fs::File::create(dir.join("serve.log")).expect("a log"))
+            .spawn()
+            .expect("mqmt serve starts");
+        let mut serve = BareServe {
+            child,
+            dir,
+            url: String::new(),
+        };
+        let start = Instant::now();
+        loop {
+            // Written whole (by a rename) once the server listens.
+            if let Ok(a) = std::fs::read_to_string(&ready)
+                && !a.is_empty()
+            {
+                serve.url = format!("http://{}", a.trim());
+                return serve;
+            }
+            assert!(start.elapsed() < Duration::from_secs(30), "no server");
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+
+    /// The server's process id.
+    pub fn pid(&self) -> u32 {
+        self.child.id()
+    }
+}
+
+impl Drop for BareServe {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+        let _ = std::fs::remove_dir_all(&self.dir);
+    }
 }
