@@ -11,6 +11,8 @@
 //! `tests/fuzz.rs` replays it on every test run. At the end the run prints
 //! cases per second, the slowest input, and the process's peak memory.
 
+#[path = "../tests/common/mod.rs"]
+mod common;
 #[path = "../tests/fuzzing/mod.rs"]
 mod fuzzing;
 
@@ -30,17 +32,6 @@ fn file_name(bytes: &[u8], ext: &str) -> String {
         h = (h ^ b as u64).wrapping_mul(0x0100_0000_01b3);
     }
     format!("{h:016x}.{ext}")
-}
-
-fn peak_rss_mib() -> f64 {
-    std::fs::read_to_string("/proc/self/status")
-        .ok()
-        .and_then(|s| {
-            s.lines()
-                .find_map(|l| l.strip_prefix("VmHWM:"))
-                .and_then(|v| v.trim().trim_end_matches("kB").trim().parse::<f64>().ok())
-        })
-        .map_or(f64::NAN, |kb| kb / 1024.0)
 }
 
 fn run(t: &Target, cases: u32) -> bool {
@@ -84,7 +75,7 @@ fn run(t: &Target, cases: u32) -> bool {
         seen.lock().unwrap().len(),
         added.lock().unwrap(),
         slow.as_secs_f64() * 1e3,
-        peak_rss_mib(),
+        common::proc_mib("self", "VmHWM"),
     );
     match result {
         Ok(()) => true,

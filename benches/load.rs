@@ -29,25 +29,6 @@ const ROOT: &str = env!("CARGO_MANIFEST_DIR");
 const WATCHERS: usize = 100;
 const SUBMITS_PER_SEC: u64 = 20;
 
-fn rss_mib(pid: u32) -> f64 {
-    std::fs::read_to_string(format!("/proc/{pid}/status"))
-        .ok()
-        .and_then(|s| {
-            s.lines()
-                .find_map(|l| l.strip_prefix("VmRSS:"))
-                .and_then(|v| v.trim().trim_end_matches("kB").trim().parse::<f64>().ok())
-        })
-        .map_or(f64::NAN, |kb| kb / 1024.0)
-}
-
-fn percentile(v: &mut [f64], p: f64) -> f64 {
-    if v.is_empty() {
-        return f64::NAN;
-    }
-    v.sort_by(f64::total_cmp);
-    v[((p / 100.0) * (v.len() - 1) as f64).round() as usize]
-}
-
 fn spec() -> JobSpec {
     let read = |p: &str| std::fs::read_to_string(format!("{ROOT}/{p}")).expect("a shipped file");
     JobSpec {
@@ -230,10 +211,16 @@ async fn load(addr: &str, pid: u32, length: Duration) -> String {
     let start = Instant::now();
     let mut rss: Vec<(f64, f64)> = Vec::new();
     while Instant::now() < end {
-        rss.push((start.elapsed().as_secs_f64(), rss_mib(pid)));
+        rss.push((
+            start.elapsed().as_secs_f64(),
+            common::proc_mib(&pid.to_string(), "VmRSS"),
+        ));
         tokio::time::sleep(Duration::from_secs(1)).await;
     }
-    rss.push((start.elapsed().as_secs_f64(), rss_mib(pid)));
+    rss.push((
+        start.elapsed().as_secs_f64(),
+        common::proc_mib(&pid.to_string(), "VmRSS"),
+    ));
     while tasks.join_next().await.is_some() {}
     let half = length.as_secs_f64() / 2.0;
     let peak = |from: f64, to: f64| {
@@ -257,12 +244,12 @@ async fn load(addr: &str, pid: u32, length: Duration) -> String {
         counts.streams.load(Ordering::SeqCst),
         counts.events.load(Ordering::SeqCst),
         counts.gets.load(Ordering::SeqCst),
-        percentile(&mut g, 50.0),
-        percentile(&mut g, 99.0),
-        percentile(&mut g, 100.0),
-        percentile(&mut s, 50.0),
-        percentile(&mut s, 99.0),
-        percentile(&mut s, 100.0),
+        mqmt::lpopl::percentile(&mut g, 50.0),
+        mqmt::lpopl::percentile(&mut g, 99.0),
+        mqmt::lpopl::percentile(&mut g, 100.0),
+        mqmt::lpopl::percentile(&mut s, 50.0),
+        mqmt::lpopl::percentile(&mut s, 99.0),
+        mqmt::lpopl::percentile(&mut s, 100.0),
         rss.first().map_or(f64::NAN, |r| r.1),
         rss.last().map_or(f64::NAN, |r| r.1),
     );

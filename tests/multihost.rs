@@ -149,17 +149,6 @@ fn text(o: &Output) -> String {
     )
 }
 
-fn is_root() -> bool {
-    std::fs::read_to_string("/proc/self/status")
-        .ok()
-        .and_then(|s| {
-            s.lines()
-                .find(|l| l.starts_with("Uid:"))
-                .map(|l| l.split_whitespace().nth(1) == Some("0"))
-        })
-        .unwrap_or(false)
-}
-
 fn job_state(net: &Net, server: &str) -> serde_json::Value {
     let out = net.run("a", &["jobs", "--server", server, "--json"]);
     assert!(out.status.success(), "{}", text(&out));
@@ -178,7 +167,7 @@ fn lines(path: &Path) -> Vec<String> {
 
 #[test]
 fn a_job_runs_across_three_hosts_and_survives_a_shard_dying() {
-    if !is_root() {
+    if !common::is_root() {
         if std::env::var("MQMT_SKIP_NETNS").is_ok_and(|v| v == "1") {
             eprintln!("skipped: not root, and MQMT_SKIP_NETNS=1");
             return;

@@ -406,18 +406,19 @@ fn a_coordinator_killed_and_restarted_keeps_every_job_and_checkpoint() {
     let out = mqmt(&["watch", "--server", &serve.url, &done], None);
     assert!(out.status.success(), "{}", text(&out));
     let running = submit_home(&serve, &dir, 1500);
+    let find = |jobs: &serde_json::Value, id: &str| {
+        jobs.as_array()
+            .unwrap()
+            .iter()
+            .find(|j| j["id"] == id)
+            .cloned()
+            .unwrap_or_else(|| panic!("{id} is gone: {jobs}"))
+    };
     let start = Instant::now();
     let before = loop {
         let out = mqmt(&["jobs", "--server", &serve.url, "--json"], None);
         let jobs: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
-        let job = jobs
-            .as_array()
-            .unwrap()
-            .iter()
-            .find(|j| j["id"] == running.as_str())
-            .cloned()
-            .unwrap();
-        if job["updates"].as_u64().unwrap_or(0) > 50 {
+        if find(&jobs, &running)["updates"].as_u64().unwrap_or(0) > 50 {
             break jobs;
         }
         assert!(start.elapsed() < Duration::from_secs(120), "{jobs}");
@@ -432,14 +433,6 @@ fn a_coordinator_killed_and_restarted_keeps_every_job_and_checkpoint() {
     assert!(shown.contains("the coordinator restarted"), "{shown}");
     let out = mqmt(&["jobs", "--server", &serve.url, "--json"], None);
     let after: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
-    let find = |jobs: &serde_json::Value, id: &str| {
-        jobs.as_array()
-            .unwrap()
-            .iter()
-            .find(|j| j["id"] == id)
-            .cloned()
-            .unwrap_or_else(|| panic!("{id} is gone: {jobs}"))
-    };
     assert_eq!(find(&after, &done), find(&before, &done));
     assert_eq!(find(&after, &running)["state"], "succeeded", "{after}");
     // The first job's checkpoint downloads intact (its sha256 checked).
@@ -493,7 +486,7 @@ fn a_coordinator_killed_and_restarted_keeps_every_job_and_checkpoint() {
 /// without it the test fails, saying so, unless `MQMT_SKIP_ROOT=1`.
 #[test]
 fn a_full_disk_fails_the_job_with_the_reason_and_the_coordinator_goes_on() {
-    if !is_root() {
+    if !common::is_root() {
         if std::env::var("MQMT_SKIP_ROOT").is_ok_and(|v| v == "1") {
             eprintln!("skipped: not root, and MQMT_SKIP_ROOT=1");
             return;
@@ -532,13 +525,6 @@ fn a_full_disk_fails_the_job_with_the_reason_and_the_coordinator_goes_on() {
     let again = submit_home(&serve, &dir, 600);
     assert_ne!(again, job);
     drop(serve);
-}
-
-fn is_root() -> bool {
-    Command::new("id")
-        .arg("-u")
-        .output()
-        .is_ok_and(|o| String::from_utf8_lossy(&o.stdout).trim() == "0")
 }
 
 /// SIGTERM (Kubernetes stopping a pod) drains instead of dying: the

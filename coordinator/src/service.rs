@@ -295,6 +295,17 @@ impl Service {
         });
     }
 
+    /// Moves a job to its end state, even on a full disk: the reserve
+    /// file gives up its room for it.
+    fn record_end(&self, job: &str, to: JobState, reason: &str) -> Result<(JobState, bool)> {
+        match self.store.transition(job, to, reason) {
+            Err(Error::Full(_)) if self.blobs.release_reserve() => {
+                self.store.transition(job, to, reason)
+            }
+            r => r,
+        }
+    }
+
     fn check_spec(&self, spec: &mut JobSpec) -> Result<()> {
         let texts = [
             ("map_text", &spec.map_text),
@@ -720,14 +731,7 @@ impl Coordinator for Service {
                     .ok_or_else(|| {
                         Status::invalid_argument("a worker reports only succeeded or failed")
                     })?;
-                // A job's end is recorded even on a full disk: the
-                // reserve's room takes it.
-                match self.store.transition(&req.job_id, to, &s.reason) {
-                    Err(Error::Full(_)) if self.blobs.release_reserve() => {
-                        self.store.transition(&req.job_id, to, &s.reason)?
-                    }
-                    r => r?,
-                };
+                self.record_end(&req.job_id, to, &s.reason)?;
             }
             None => return Err(Status::invalid_argument("the report is empty")),
         }
@@ -797,9 +801,8 @@ impl Coordinator for Service {
         let stored = match self.blobs.put(&bytes) {
             Ok(s) => s,
             Err(Error::Full(why)) => {
-                // The job cannot go on; the reserve's room records why.
-                self.blobs.release_reserve();
-                let _ = self.store.transition(&job, JobState::Failed, &why);
+                // The job cannot go on.
+                let _ = self.record_end(&job, JobState::Failed, &why);
                 self.changed.notify_waiters();
                 return Err(Status::resource_exhausted(why));
             }

@@ -398,19 +398,16 @@ fn train_rates(dir: &Path, steps: u64) -> Result<[f64; 3], CliError> {
         .next()
         .and_then(|w| w.parse().ok())
         .unwrap_or(0.0);
-    let t: f64 = line
-        .split(" updates in ")
-        .nth(1)
-        .and_then(|r| r.split(' ').next())
-        .and_then(|w| w.parse().ok())
-        .unwrap_or(f64::NAN);
+    let after = |marker: &str| -> f64 {
+        line.split(marker)
+            .nth(1)
+            .and_then(|r| r.split(' ').next())
+            .and_then(|w| w.parse().ok())
+            .unwrap_or(f64::NAN)
+    };
+    let t = after(" updates in ");
     // "... then E env steps/s and U updates/s ..."
-    let paced: f64 = line
-        .split(" env steps/s and ")
-        .nth(1)
-        .and_then(|r| r.split(' ').next())
-        .and_then(|w| w.parse().ok())
-        .unwrap_or(f64::NAN);
+    let paced = after(" env steps/s and ");
     let mut latencies: Vec<f64> = Vec::new();
     for i in 0..2 {
         let text =

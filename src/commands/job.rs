@@ -92,6 +92,15 @@ fn or_default<'a>(name: &'a str, fallback: &'a str) -> &'a str {
     if name.is_empty() { fallback } else { name }
 }
 
+/// The first proposition of `tasks` that is not in `known`, and where.
+fn unknown_proposition(tasks: &TaskSet, known: &[String]) -> Option<(String, ltl::Pos)> {
+    tasks
+        .tasks
+        .iter()
+        .flat_map(|t| t.proposition_positions())
+        .find(|(name, _)| !known.contains(name))
+}
+
 /// Checks everything a job needs before it is queued: maps and tasks
 /// parse, every task can be finished, the adaptation map has the training
 /// map's propositions, the settings are valid. `Err` names the file and
@@ -103,14 +112,10 @@ pub fn validate(spec: &JobSpec) -> Result<(), String> {
     let map = GridMap::parse(map_name, &spec.map_text).map_err(|e| e.to_string())?;
     let mut arena = Arena::new();
     let tasks = parse_tasks(&mut arena, tasks_name, &spec.tasks_text)?;
-    for task in &tasks.tasks {
-        for (name, pos) in task.proposition_positions() {
-            if !map.props().contains(&name) {
-                return Err(format!(
-                    "{tasks_name}:{pos}: proposition '{name}' does not appear on the map {map_name}"
-                ));
-            }
-        }
+    if let Some((name, pos)) = unknown_proposition(&tasks, map.props()) {
+        return Err(format!(
+            "{tasks_name}:{pos}: proposition '{name}' does not appear on the map {map_name}"
+        ));
     }
     let props = layout(&map, &arena, &tasks);
     let setup = Setup::new(arena, tasks, map, &props, &cfg).map_err(|e| format!("{e:#}"))?;
@@ -139,14 +144,10 @@ pub fn validate(spec: &JobSpec) -> Result<(), String> {
     }
     let mut arena = Arena::new();
     let tasks = parse_tasks(&mut arena, adapt_tasks_name, &spec.adapt_tasks_text)?;
-    for task in &tasks.tasks {
-        for (name, pos) in task.proposition_positions() {
-            if !props.contains(&name) {
-                return Err(format!(
-                    "{adapt_tasks_name}:{pos}: proposition '{name}' is not on the training map"
-                ));
-            }
-        }
+    if let Some((name, pos)) = unknown_proposition(&tasks, &props) {
+        return Err(format!(
+            "{adapt_tasks_name}:{pos}: proposition '{name}' is not on the training map"
+        ));
     }
     let setup = Setup::new(arena, tasks, map, &props, &cfg).map_err(|e| format!("{e:#}"))?;
     if let Some(i) = setup.optimal.iter().position(Option::is_none) {

@@ -97,3 +97,25 @@ impl Drop for BareServe {
         let _ = std::fs::remove_dir_all(&self.dir);
     }
 }
+
+/// A `/proc/PID/status` field (`pid` a number or `self`): its first
+/// word, e.g. `VmRSS` in kB or `Uid`'s real id.
+pub fn proc_status(pid: &str, key: &str) -> Option<String> {
+    let s = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
+    s.lines()
+        .find_map(|l| l.strip_prefix(key)?.strip_prefix(':'))
+        .and_then(|v| v.split_whitespace().next())
+        .map(str::to_string)
+}
+
+/// A `/proc/PID/status` memory field (`VmRSS`, `VmHWM`) in MiB.
+pub fn proc_mib(pid: &str, key: &str) -> f64 {
+    proc_status(pid, key)
+        .and_then(|kb| kb.parse::<f64>().ok())
+        .map_or(f64::NAN, |kb| kb / 1024.0)
+}
+
+/// Whether this process runs as root.
+pub fn is_root() -> bool {
+    proc_status("self", "Uid").as_deref() == Some("0")
+}
