@@ -89,6 +89,11 @@ pub struct TrainConfig {
     /// Transitions of the replay a checkpoint keeps (the newest), the
     /// D_meta sample that adaptation reweighs. Default 2,000.
     pub checkpoint_replay: usize,
+    /// The service's learner uploads a checkpoint every this many updates
+    /// (0: only at the end); a job whose learner or replay shard dies goes
+    /// on from the newest one, so this bounds the work a crash loses.
+    /// Default 5,000.
+    pub checkpoint_every: u64,
     /// The update and the network.
     pub learner: LearnerConfig,
 }
@@ -119,6 +124,7 @@ impl Default for TrainConfig {
             features: Features::Local,
             window: 2,
             checkpoint_replay: 2_000,
+            checkpoint_every: 5_000,
             learner: LearnerConfig::default(),
         }
     }
@@ -406,7 +412,7 @@ fn argmax(q: &[f32]) -> usize {
 }
 
 /// One task's greedy test result.
-#[derive(Clone, Debug, PartialEq, Serialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct TaskResult {
     /// The task's name.
     pub name: String,
@@ -563,13 +569,15 @@ impl Curriculum {
 }
 
 /// One row of `metrics.csv`.
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Metrics {
     /// Environment steps so far.
     pub step: u64,
     /// ε at this step.
     pub epsilon: f64,
-    /// The mean loss since the previous row.
+    /// The mean loss since the previous row (NaN before any update; JSON
+    /// writes it as null).
+    #[serde(with = "nan_as_null")]
     pub loss: f64,
     /// Updates so far.
     pub updates: u64,
@@ -600,6 +608,23 @@ impl Metrics {
     /// The share of tasks the greedy policy finished.
     pub fn success_rate(&self) -> f64 {
         self.eval.iter().filter(|r| r.success).count() as f64 / self.eval.len().max(1) as f64
+    }
+}
+
+/// A float that may be NaN, as JSON (which has no NaN): null.
+mod nan_as_null {
+    use serde::{Deserialize, Deserializer, Serializer};
+
+    pub fn serialize<S: Serializer>(v: &f64, s: S) -> Result<S::Ok, S::Error> {
+        if v.is_nan() {
+            s.serialize_none()
+        } else {
+            s.serialize_f64(*v)
+        }
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
+        Ok(Option::<f64>::deserialize(d)?.unwrap_or(f64::NAN))
     }
 }
 
@@ -897,11 +922,14 @@ pub fn save_checkpoint(
         steps,
         &trained.learner,
         &trained.replay,
+        None,
     )
 }
 
 /// [`save_checkpoint`] of a learner and a replay sample that a run still
-/// holds (a checkpoint in the middle of training).
+/// holds (a checkpoint in the middle of training); with `resume`, also
+/// everything the run needs to go on from it ([`load_resume`]).
+#[allow(clippy::too_many_arguments)]
 pub fn save_learner(
     path: &Path,
     setup: &Setup,
@@ -910,6 +938,7 @@ pub fn save_learner(
     steps: u64,
     learner: &Learner,
     replay: &Snapshot,
+    resume: Option<&ResumePoint>,
 ) -> Result<()> {
     let mut meta = checkpoint_metadata(setup, cfg, props, steps)?;
     // Labels are alphabet indices of this map: keep their propositions, so
@@ -966,9 +995,170 @@ pub fn save_learner(
             floats(&mut r.root.iter().map(|&c| c as f32)),
         ),
     ];
+    let mut extra = extra;
+    if let Some(point) = resume {
+        let (state, state_meta) = learner.resume_state()?;
+        extra.extend(state);
+        meta.extend(state_meta);
+        extra.extend(resume_columns(&point.replay));
+        meta.insert("resume.inserted".into(), point.inserted.to_string());
+        meta.insert(
+            "resume.metrics".into(),
+            serde_json::to_string(&point.metrics)?,
+        );
+    }
     learner
         .save(path, &extra, meta)
         .with_context(|| format!("writing {}", path.display()))
+}
+
+/// The most transitions of the replay a checkpoint keeps to resume from
+/// (a larger replay goes on from its newest this many): what one sampled
+/// message carries well under gRPC's message limit.
+pub const MAX_RESUME_REPLAY: usize = 1_000_000;
+
+/// The tensors a checkpoint stores the replay to resume from under
+/// (cells, not features: what a replay shard holds).
+const RESUME_TENSORS: [&str; 9] = [
+    "resume.replay.cell",
+    "resume.replay.next_cell",
+    "resume.replay.action",
+    "resume.replay.next_label",
+    "resume.replay.reward",
+    "resume.replay.subtask",
+    "resume.replay.root",
+    "resume.replay.terminal",
+    "resume.replay.prev",
+];
+
+fn resume_columns(r: &Snapshot) -> Vec<learner::Extra> {
+    let n = r.len();
+    let col = |name: &str, v: Vec<f32>| (name.to_string(), vec![n], v);
+    let f = |v: &[u32]| v.iter().map(|&x| x as f32).collect::<Vec<f32>>();
+    vec![
+        col(RESUME_TENSORS[0], f(&r.cell)),
+        col(RESUME_TENSORS[1], f(&r.next_cell)),
+        col(
+            RESUME_TENSORS[2],
+            r.action.iter().map(|&a| a as f32).collect(),
+        ),
+        col(
+            RESUME_TENSORS[3],
+            r.next_label.iter().map(|&l| l as f32).collect(),
+        ),
+        col(RESUME_TENSORS[4], r.reward.clone()),
+        col(RESUME_TENSORS[5], f(&r.subtask)),
+        col(RESUME_TENSORS[6], f(&r.root)),
+        col(
+            RESUME_TENSORS[7],
+            r.terminal.iter().map(|&t| t as u8 as f32).collect(),
+        ),
+        col(
+            RESUME_TENSORS[8],
+            r.prev.iter().map(|&p| p as f32).collect(),
+        ),
+    ]
+}
+
+/// Where a run stood at a checkpoint it can go on from.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct ResumePoint {
+    /// Transitions the run had taken in.
+    pub inserted: u64,
+    /// The replay: cells and episode links, oldest first.
+    pub replay: Snapshot,
+    /// The greedy tests so far.
+    pub metrics: Vec<Metrics>,
+}
+
+/// A checkpoint to go on from: its tensors and metadata (for
+/// [`Learner::resume`]), the updates it had made, and the run's point.
+pub struct Resume {
+    /// Every tensor of the file.
+    pub tensors: HashMap<String, candle_core::Tensor>,
+    /// Its metadata.
+    pub meta: HashMap<String, String>,
+    /// Updates made.
+    pub updates: u64,
+    /// Transitions, replay and tests.
+    pub point: ResumePoint,
+}
+
+/// The (transitions, updates) a checkpoint to resume from stood at,
+/// reading only its header; `None` for a checkpoint that cannot be
+/// resumed from (a final one, or an older format).
+pub fn resume_counts(path: &Path) -> Result<Option<(u64, u64)>> {
+    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    let meta = learner::read_metadata(&bytes)
+        .map_err(|e| anyhow!("{}: not a readable checkpoint: {e}", path.display()))?;
+    let count = |k: &str| meta.get(k).and_then(|v| v.parse::<u64>().ok());
+    Ok(count("resume.inserted").zip(count("resume.updates")))
+}
+
+/// Reads a checkpoint written with a [`ResumePoint`], checked.
+pub fn load_resume(path: &Path) -> Result<Resume> {
+    let (tensors, meta) = learner::load_file(path)
+        .map_err(|e| anyhow!("{}: not a readable checkpoint: {e}", path.display()))?;
+    let bad = |what: &str| anyhow!("{}: cannot resume from it: {what}", path.display());
+    let count = |k: &str| {
+        meta.get(k)
+            .and_then(|v| v.parse::<u64>().ok())
+            .ok_or_else(|| bad(&format!("no '{k}'")))
+    };
+    let (inserted, updates) = (count("resume.inserted")?, count("resume.updates")?);
+    let metrics: Vec<Metrics> = serde_json::from_str(
+        meta.get("resume.metrics")
+            .ok_or_else(|| bad("no 'resume.metrics'"))?,
+    )
+    .map_err(|e| bad(&format!("its tests: {e}")))?;
+    let mut cols = Vec::new();
+    for name in RESUME_TENSORS {
+        let t = tensors
+            .get(name)
+            .ok_or_else(|| bad(&format!("no tensor '{name}'")))?;
+        cols.push(t.flatten_all()?.to_vec1::<f32>()?);
+    }
+    let n = cols[0].len();
+    let whole = |v: f32| v.fract() == 0.0 && (0.0..16_777_216.0).contains(&v);
+    if cols.iter().any(|c| c.len() != n)
+        || !cols[..4]
+            .iter()
+            .chain(&cols[5..8])
+            .flatten()
+            .all(|&v| whole(v))
+        || !cols[2].iter().all(|&a| a < NUM_ACTIONS as f32)
+        || !cols[3].iter().all(|&l| l <= u16::MAX as f32)
+        || !cols[8]
+            .iter()
+            .enumerate()
+            .all(|(i, &p)| p == -1.0 || (whole(p) && (p as usize) < i))
+    {
+        return Err(bad("its replay is malformed"));
+    }
+    let u = |c: &[f32]| c.iter().map(|&v| v as u32).collect::<Vec<u32>>();
+    let replay = Snapshot {
+        obs_dim: 0,
+        cell: u(&cols[0]),
+        next_cell: u(&cols[1]),
+        action: cols[2].iter().map(|&a| a as u8).collect(),
+        next_label: cols[3].iter().map(|&l| l as u16).collect(),
+        reward: cols[4].clone(),
+        subtask: u(&cols[5]),
+        root: u(&cols[6]),
+        terminal: cols[7].iter().map(|&t| t != 0.0).collect(),
+        prev: cols[8].iter().map(|&p| p as i64).collect(),
+        ..Snapshot::default()
+    };
+    Ok(Resume {
+        tensors,
+        meta,
+        updates,
+        point: ResumePoint {
+            inserted,
+            replay,
+            metrics,
+        },
+    })
 }
 
 /// The replay sample a checkpoint carries: transitions whose labels are

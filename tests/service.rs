@@ -137,8 +137,13 @@ const SETTINGS: &str = "learning_starts = 200\neval_every = 500\n\n[adapt]\neval
 /// Submits a home-21 training job of `steps` steps with the tests'
 /// settings; returns its id.
 fn submit_home(serve: &Serve, dir: &Path, steps: u64) -> String {
+    submit_home_with(serve, dir, steps, "")
+}
+
+/// [`submit_home`] with `extra` training settings.
+fn submit_home_with(serve: &Serve, dir: &Path, steps: u64, extra: &str) -> String {
     let config = dir.join("job.toml");
-    std::fs::write(&config, SETTINGS).unwrap();
+    std::fs::write(&config, format!("{extra}{SETTINGS}")).unwrap();
     let map = format!("{ROOT}/maps/home-21.map");
     let tasks = format!("{ROOT}/tasks/home-sequential-train.ltl");
     let steps = steps.to_string();
@@ -405,7 +410,7 @@ fn a_coordinator_killed_and_restarted_keeps_every_job_and_checkpoint() {
     let done = submit_home(&serve, &dir, 600);
     let out = mqmt(&["watch", "--server", &serve.url, &done], None);
     assert!(out.status.success(), "{}", text(&out));
-    let running = submit_home(&serve, &dir, 1500);
+    let running = submit_home_with(&serve, &dir, 1500, "checkpoint_every = 200\n");
     let find = |jobs: &serde_json::Value, id: &str| {
         jobs.as_array()
             .unwrap()
@@ -418,7 +423,9 @@ fn a_coordinator_killed_and_restarted_keeps_every_job_and_checkpoint() {
     let before = loop {
         let out = mqmt(&["jobs", "--server", &serve.url, "--json"], None);
         let jobs: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
-        if find(&jobs, &running)["updates"].as_u64().unwrap_or(0) > 50 {
+        // Past its first checkpoint.
+        let job = find(&jobs, &running);
+        if job["updates"].as_u64().unwrap_or(0) > 250 && job["checkpoints"][0].is_object() {
             break jobs;
         }
         assert!(start.elapsed() < Duration::from_secs(120), "{jobs}");
@@ -431,6 +438,13 @@ fn a_coordinator_killed_and_restarted_keeps_every_job_and_checkpoint() {
     let shown = text(&out);
     assert!(out.status.success(), "{shown}");
     assert!(shown.contains("the coordinator restarted"), "{shown}");
+    // Its next run went on from the checkpoint the first uploaded.
+    let resumed = shown
+        .lines()
+        .find_map(|l| l.split("resumed from the checkpoint at ").nth(1))
+        .unwrap_or_else(|| panic!("never resumed: {shown}"));
+    let at: u64 = resumed.split(' ').next().unwrap().parse().unwrap();
+    assert!((200..1500).contains(&at), "{resumed}");
     let out = mqmt(&["jobs", "--server", &serve.url, "--json"], None);
     let after: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(find(&after, &done), find(&before, &done));
@@ -477,6 +491,153 @@ fn a_coordinator_killed_and_restarted_keeps_every_job_and_checkpoint() {
     assert!(!dir.join("bad.safetensors").exists());
     let out = mqmt(&["jobs", "--server", &serve.url, "--json"], None);
     assert!(out.status.success(), "{}", text(&out));
+}
+
+/// The processes of `role` (`actor`, `replay`, `learner`) of `job`.
+fn role_pids(role: &str, job: &str) -> Vec<i32> {
+    common::processes(|a| {
+        a.get(1).map(String::as_str) == Some(role) && a.iter().any(|x| x.contains(job))
+    })
+    .into_iter()
+    .map(|(pid, _)| pid)
+    .collect()
+}
+
+/// `kill -9` of the job's actors, replay shard and learner, each twice,
+/// in a random order at random moments (the seed is printed): the job
+/// succeeds; each shard or learner death is in its events with the
+/// checkpoint the job went on from, which is never more than one
+/// checkpoint interval behind the updates reported before the kill; each
+/// actor death is in them too; and nothing of the killed processes is
+/// left in shared memory.
+#[test]
+fn a_job_survives_its_actors_shard_and_learner_killed_at_random_moments() {
+    const EVERY: u64 = 250;
+    let dir = temp_dir("chaos");
+    let serve = Serve::start(&dir, 1, None);
+    let job = submit_home_with(&serve, &dir, 3000, &format!("checkpoint_every = {EVERY}\n"));
+    let mut seed = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .unwrap()
+        .as_nanos() as u64
+        | 1;
+    eprintln!("chaos seed {seed}");
+    let mut random = move |n: u64| {
+        seed ^= seed << 13;
+        seed ^= seed >> 7;
+        seed ^= seed << 17;
+        seed % n
+    };
+    let mut kills = vec!["actor", "replay", "learner", "actor", "replay", "learner"];
+    for i in (1..kills.len()).rev() {
+        kills.swap(i, random(i as u64 + 1) as usize);
+    }
+    let updates = || -> u64 {
+        let out = mqmt(&["jobs", "--server", &serve.url, "--json"], None);
+        let jobs: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap_or_default();
+        jobs.as_array()
+            .and_then(|a| a.iter().find(|j| j["id"] == job.as_str()))
+            .and_then(|j| j["updates"].as_u64())
+            .unwrap_or(0)
+    };
+    let mut reported = Vec::new();
+    // Killed already (a process dies a moment after its kill).
+    let mut dead: Vec<i32> = Vec::new();
+    let live = |role: &str, dead: &[i32]| -> Vec<i32> {
+        role_pids(role, &job)
+            .into_iter()
+            .filter(|p| !dead.contains(p))
+            .collect()
+    };
+    for role in &kills {
+        // A moment into the life of the processes now running.
+        let start = Instant::now();
+        while live(role, &dead).is_empty() {
+            assert!(
+                start.elapsed() < Duration::from_secs(90),
+                "no {role} of {job}"
+            );
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        std::thread::sleep(Duration::from_millis(300 + random(2500)));
+        let before = updates();
+        // The one running now (the worker may have replaced it meanwhile).
+        let pid = loop {
+            let pid = live(role, &dead).first().copied();
+            let killed = pid.is_some_and(|pid| {
+                Command::new("kill")
+                    .args(["-9", &pid.to_string()])
+                    .stderr(Stdio::null())
+                    .status()
+                    .unwrap()
+                    .success()
+            });
+            match pid {
+                Some(pid) if killed => break pid,
+                Some(pid) => dead.push(pid),
+                None => {}
+            }
+            assert!(
+                start.elapsed() < Duration::from_secs(90),
+                "no {role} to kill"
+            );
+            std::thread::sleep(Duration::from_millis(50));
+        };
+        dead.push(pid);
+        eprintln!("killed the {role} ({pid}) after {before} updates");
+        if *role != "actor" {
+            reported.push(before);
+        }
+    }
+    let out = mqmt(&["watch", "--server", &serve.url, &job], None);
+    let shown = text(&out);
+    assert!(out.status.success(), "{shown}");
+    let went_on: Vec<&str> = shown
+        .lines()
+        .filter(|l| l.contains("; going on from "))
+        .collect();
+    assert_eq!(went_on.len(), 4, "{shown}");
+    for line in &went_on {
+        eprintln!("{line}");
+    }
+    for (line, before) in went_on.iter().zip(&reported) {
+        let from = line.split("; going on from ").nth(1).unwrap();
+        let at = match from.split(" env steps and ").nth(1) {
+            Some(rest) => rest.split(' ').next().unwrap().parse::<u64>().unwrap(),
+            None => {
+                assert!(from.starts_with("the start"), "{line}");
+                0
+            }
+        };
+        assert!(
+            before.saturating_sub(at) <= EVERY,
+            "lost more than a checkpoint interval: {before} updates reported, went on from {at}: {line}"
+        );
+    }
+    for dead in ["the learner exited with signal: 9", "the replay shard died"] {
+        assert_eq!(
+            went_on.iter().filter(|l| l.contains(dead)).count(),
+            2,
+            "{dead}: {shown}"
+        );
+    }
+    assert!(
+        shown
+            .matches("exited with signal: 9 (SIGKILL); restarting")
+            .count()
+            >= 2,
+        "{shown}"
+    );
+    // The killed processes' nodes are gone from shared memory.
+    let nodes: Vec<_> = std::fs::read_dir("/tmp/iceoryx2/nodes")
+        .map(|d| {
+            d.flatten()
+                .map(|e| e.file_name().to_string_lossy().into_owned())
+                .filter(|n| n.starts_with(&serve.prefix) && n.ends_with(".node_monitor"))
+                .collect()
+        })
+        .unwrap_or_default();
+    assert!(nodes.is_empty(), "left in shared memory: {nodes:?}");
 }
 
 /// A full disk fails the job with the reason (the file that could not be

@@ -3,6 +3,7 @@
 //! [`Encoding`] that lets it act on formulas never seen in training, and
 //! the simultaneous sub-task double-DQN update ([`Learner`]).
 
+pub mod adam;
 pub mod encoding;
 pub mod model;
 pub mod propensity;
@@ -13,5 +14,5 @@ pub use model::{ContextShape, Dims, GateInputs, Head, ModelConfig, MoveValues, Q
 pub use propensity::{Propensity, PropensityConfig, ess};
 pub use update::{
     Batch, Extra, Learner, LearnerConfig, Relabel, Tables, context_seq, flops_per_update,
-    load_file, save_vars,
+    load_file, read_metadata, save_vars,
 };

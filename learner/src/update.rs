@@ -12,12 +12,13 @@ use std::collections::HashMap;
 use std::path::Path;
 
 use candle_core::{DType, Device, Result, Tensor};
-use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarBuilder, VarMap};
+use candle_nn::{ParamsAdamW, VarBuilder, VarMap};
 use ltl::{Shaping, SubtaskId, Subtasks};
 use rand::{Rng, RngExt, SeedableRng};
 use replay::Ring;
 use serde::{Deserialize, Serialize};
 
+use crate::adam::Adam;
 use crate::encoding::Encoding;
 use crate::model::{ContextShape, Dims, Head, ModelConfig, QNet, RESIDUAL};
 
@@ -242,7 +243,7 @@ pub struct Learner {
     online: QNet,
     target_vars: VarMap,
     target: QNet,
-    opt: AdamW,
+    opt: Adam,
     rng: rand::rngs::SmallRng,
     updates: u64,
 }
@@ -306,8 +307,8 @@ impl Learner {
             &cfg.model,
             VarBuilder::from_varmap(&target_vars, DType::F32, &device),
         )?;
-        let opt = AdamW::new(
-            online_vars.all_vars(),
+        let opt = Adam::new(
+            &online_vars,
             ParamsAdamW {
                 lr: cfg.lr,
                 eps: cfg.adam_eps,
@@ -561,6 +562,68 @@ impl Learner {
         vars_bytes(&self.online_vars, &[], HashMap::new())
     }
 
+    /// What training needs, beyond θ, to go on exactly where it stopped:
+    /// θ⁻ (as `target.NAME`) and Adam's moments as tensors, and the update
+    /// and Adam step counts as metadata. [`Learner::resume`] takes it back.
+    pub fn resume_state(&self) -> Result<(Vec<Extra>, HashMap<String, String>)> {
+        let mut extra = Vec::new();
+        let flat = |t: &Tensor| -> Result<(Vec<usize>, Vec<f32>)> {
+            Ok((t.dims().to_vec(), t.flatten_all()?.to_vec1::<f32>()?))
+        };
+        {
+            let target = self.target_vars.data().lock().expect("var map lock");
+            let mut names: Vec<&String> = target.keys().collect();
+            names.sort();
+            for name in names {
+                let (shape, values) = flat(target[name].as_tensor())?;
+                extra.push((format!("{RESUME_TARGET}{name}"), shape, values));
+            }
+        }
+        for (name, t) in self.opt.state() {
+            let (shape, values) = flat(&t)?;
+            extra.push((name, shape, values));
+        }
+        let meta = HashMap::from([
+            ("resume.updates".to_string(), self.updates.to_string()),
+            (
+                "resume.adam_steps".to_string(),
+                self.opt.steps().to_string(),
+            ),
+        ]);
+        Ok((extra, meta))
+    }
+
+    /// Goes on from a checkpoint with θ and [`Learner::resume_state`]: θ,
+    /// θ⁻, Adam's moments and the counts are all the checkpoint's.
+    pub fn resume(
+        &mut self,
+        tensors: &HashMap<String, Tensor>,
+        meta: &HashMap<String, String>,
+    ) -> Result<()> {
+        let count = |k: &str| -> Result<u64> {
+            meta.get(k)
+                .and_then(|v| v.parse().ok())
+                .ok_or_else(|| candle_core::Error::Msg(format!("the checkpoint has no '{k}'")))
+        };
+        let (updates, adam_steps) = (count("resume.updates")?, count("resume.adam_steps")?);
+        self.load_weights(tensors)?;
+        {
+            let target = self.target_vars.data().lock().expect("var map lock");
+            for (name, var) in target.iter() {
+                let key = format!("{RESUME_TARGET}{name}");
+                let Some(t) = tensors.get(&key) else {
+                    candle_core::bail!("the checkpoint has no tensor '{key}'");
+                };
+                var.set(t)?;
+            }
+        }
+        self.opt.restore(tensors, adam_steps)?;
+        self.updates = updates;
+        // The sampling goes on from a stream of its own.
+        self.rng = rand::rngs::SmallRng::seed_from_u64(updates ^ 0x5EED_0000_5EED);
+        Ok(())
+    }
+
     /// Loads θ (and θ⁻) from a file written by [`Learner::save`].
     pub fn load_weights(&mut self, tensors: &HashMap<String, Tensor>) -> Result<()> {
         {
@@ -575,6 +638,10 @@ impl Learner {
         self.sync_target()
     }
 }
+
+/// The prefix of θ⁻'s tensors in a checkpoint that training can resume
+/// from.
+const RESUME_TARGET: &str = "target.";
 
 /// The Huber loss of each entry of `d` with threshold `delta`.
 fn huber(d: &Tensor, delta: f32) -> Result<Tensor> {
@@ -608,7 +675,22 @@ pub fn save_vars(
     metadata: HashMap<String, String>,
 ) -> Result<()> {
     let bytes = vars_bytes(vars, extra, metadata)?;
-    std::fs::write(path, bytes)?;
+    // Whole or not at all: a process killed while writing leaves the old
+    // file (a worker resumes a crashed learner from it).
+    let mut tmp = path.as_os_str().to_owned();
+    tmp.push(".tmp");
+    let tmp = std::path::PathBuf::from(tmp);
+    let written = (|| {
+        use std::io::Write;
+        let mut f = std::fs::File::create(&tmp)?;
+        f.write_all(&bytes)?;
+        f.sync_all()?;
+        std::fs::rename(&tmp, path)
+    })();
+    if written.is_err() {
+        let _ = std::fs::remove_file(&tmp);
+    }
+    written?;
     Ok(())
 }
 
@@ -649,6 +731,13 @@ pub fn vars_bytes(
 /// Reads a safetensors file: its f32 tensors and metadata.
 pub fn load_file(path: &Path) -> Result<(HashMap<String, Tensor>, HashMap<String, String>)> {
     load_bytes(&std::fs::read(path)?)
+}
+
+/// The metadata of a safetensors file, reading only its header.
+pub fn read_metadata(bytes: &[u8]) -> Result<HashMap<String, String>> {
+    let (_, meta) =
+        safetensors::SafeTensors::read_metadata(bytes).map_err(candle_core::Error::wrap)?;
+    Ok(meta.metadata().clone().unwrap_or_default())
 }
 
 /// Reads the bytes of a safetensors file: its f32 tensors and metadata.
@@ -1061,5 +1150,44 @@ mod tests {
             .q_values(&x, 1, &ctx)
             .unwrap();
         assert_eq!(a, b);
+    }
+
+    #[test]
+    fn a_learner_resumed_from_its_state_steps_exactly_as_the_original() {
+        let (mut a, batch) = regression(0.05, &[0.5, -1.0, 2.0]);
+        // Moments, θ⁻ and counts away from their start.
+        let mut cfg = a.cfg.clone();
+        cfg.target_sync = 3;
+        a.cfg = cfg;
+        for _ in 0..7 {
+            a.step(&batch).unwrap();
+        }
+        let (extra, meta) = a.resume_state().unwrap();
+        let bytes = vars_bytes(&a.online_vars, &extra, meta).unwrap();
+        let (tensors, meta) = load_bytes(&bytes).unwrap();
+        let (mut b, _) = regression(0.05, &[0.0]);
+        b.cfg = a.cfg.clone();
+        b.resume(&tensors, &meta).unwrap();
+        assert_eq!(b.updates(), 7);
+        let x = [0.7f32, 0.0];
+        for _ in 0..5 {
+            let (la, lb) = (a.step(&batch).unwrap(), b.step(&batch).unwrap());
+            assert_eq!(la, lb);
+            assert_eq!(
+                a.q_values(&x, 1, &[]).unwrap(),
+                b.q_values(&x, 1, &[]).unwrap()
+            );
+            // θ⁻ too (y reads it).
+            assert_eq!(
+                a.targets(&batch).unwrap().to_vec1::<f32>().unwrap(),
+                b.targets(&batch).unwrap().to_vec1::<f32>().unwrap()
+            );
+        }
+        assert_eq!(b.opt.steps(), a.opt.steps());
+        // A checkpoint without the state is refused, with the reason.
+        let (plain, meta) =
+            load_bytes(&vars_bytes(&a.online_vars, &[], HashMap::new()).unwrap()).unwrap();
+        let err = b.resume(&plain, &meta).unwrap_err().to_string();
+        assert!(err.contains("resume.updates"), "{err}");
     }
 }

@@ -332,6 +332,17 @@ impl Ring {
     /// `keep` picks which to hold (by index), and a history stops at one
     /// left out. Fails on a snapshot whose arrays disagree.
     pub fn from_snapshot(snap: &Snapshot, keep: impl Fn(usize) -> bool) -> Result<Ring, String> {
+        Ring::restore(snap, snap.action.len().max(1), keep)
+    }
+
+    /// [`Ring::from_snapshot`] into a ring of `capacity` (the newest
+    /// transitions when it is smaller than the snapshot): a replay taken
+    /// back from a checkpoint, to go on filling.
+    pub fn restore(
+        snap: &Snapshot,
+        capacity: usize,
+        keep: impl Fn(usize) -> bool,
+    ) -> Result<Ring, String> {
         let n = snap.action.len();
         let d = snap.obs_dim;
         if [
@@ -361,7 +372,7 @@ impl Ring {
             }
         }
         let mut episode = vec![0u64; n];
-        let mut ring = Ring::new(n.max(1), d);
+        let mut ring = Ring::new(capacity.max(1), d);
         let mut next_episode = 0;
         for i in 0..n {
             let p = snap.prev[i];

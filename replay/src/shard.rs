@@ -134,6 +134,38 @@ impl Shard {
         }
     }
 
+    /// A shard that goes on from a checkpoint: `snap` (cells and links,
+    /// oldest first) back in its ring, `inserted` transitions counted as
+    /// taken and `sampled` batches as served, so that the limiter's
+    /// schedule continues where the run stopped.
+    pub fn resume(
+        capacity: usize,
+        limiter: Limiter,
+        snap: &Snapshot,
+        inserted: u64,
+        sampled: u64,
+    ) -> Result<Shard, String> {
+        if snap.cell.len() != snap.len() || snap.obs_dim != 0 {
+            return Err("the replay to resume from has no cells".into());
+        }
+        if (snap.len() as u64) > inserted {
+            return Err(format!(
+                "the replay to resume from holds {} transitions, more than the {inserted} taken",
+                snap.len()
+            ));
+        }
+        Ok(Shard {
+            ring: Ring::restore(snap, capacity, |_| true)?,
+            limiter,
+            stats: Stats {
+                inserted,
+                sampled,
+                ..Stats::default()
+            },
+            next: HashMap::default(),
+        })
+    }
+
     /// The counters.
     pub fn stats(&self) -> Stats {
         self.stats
@@ -282,6 +314,47 @@ mod tests {
                 );
             }
         }
+    }
+
+    #[test]
+    fn a_resumed_shard_holds_the_replay_and_goes_on_with_the_schedule() {
+        let l = Limiter {
+            learning_starts: 10,
+            train_every: 1,
+            max_lead: 3,
+            total: 100,
+        };
+        let mut shard = Shard::new(40, l);
+        for seq in 0..25 {
+            shard.insert(2, &sent(seq));
+        }
+        let snap = shard.newest(40);
+        // 25 in, 12 batches served before the checkpoint.
+        let mut back = Shard::resume(40, l, &snap, 25, 12).unwrap();
+        assert_eq!(back.newest(40), snap, "the same transitions and links");
+        let ring = back.ring();
+        let last = ring.slot_of(24).unwrap();
+        assert_eq!(
+            ring.history(last, 9).count(),
+            4,
+            "an episode's history survives (seq 20..=24)"
+        );
+        // due(25) = 16: four more batches, then inserts wait on the lead.
+        let mut rng = sampler(1);
+        let served = std::iter::from_fn(|| back.sample(&mut rng, 4, 0)).count();
+        assert_eq!(served, 4);
+        assert_eq!(back.stats().inserted, 25);
+        // A restarted actor (new wire id) continues the count.
+        assert!(back.insert(1 << 16 | 2, &sent(0)));
+        assert_eq!(back.stats().inserted, 26);
+        assert_eq!(back.stats().lost, 0);
+        // A snapshot with features but no cells, or more than was taken,
+        // is refused.
+        let mut no_cells = snap.clone();
+        no_cells.cell.clear();
+        no_cells.next_cell.clear();
+        assert!(Shard::resume(40, l, &no_cells, 25, 12).is_err());
+        assert!(Shard::resume(40, l, &snap, 5, 0).is_err());
     }
 
     #[test]

@@ -154,6 +154,9 @@ pub struct Channel {
 }
 
 impl Channel {
+    /// A node of this prefix. Creating it also removes what the prefix's
+    /// dead nodes left (iceoryx2's `cleanup_dead_nodes_on_creation`, on by
+    /// default), so a restarted shard or actor never trips on them.
     fn node(&self) -> Result<Node<Svc>, ShmError> {
         set_log_level_from_env_or(LogLevel::Warn);
         let mut cfg = Config::default();
@@ -320,6 +323,30 @@ impl Receiver {
         }
         Ok(n)
     }
+}
+
+/// Removes what the iceoryx2 processes of `prefix` that died (`kill -9`,
+/// a crash) left behind: their nodes' files, and their ports in the
+/// services they used; a service that no live process holds goes with
+/// them. Returns how many dead nodes were cleaned up. Every actor and
+/// shard does this as it starts (creating its node); a worker does it
+/// once the processes of a job are gone, so nothing of a killed process
+/// outlives its job.
+pub fn cleanup_dead(prefix: &str) -> Result<u64, ShmError> {
+    set_log_level_from_env_or(LogLevel::Warn);
+    let mut cfg = Config::default();
+    cfg.global.prefix = FileName::new(prefix.as_bytes()).map_err(ipc)?;
+    let mut dead = 0;
+    Node::<Svc>::list(&cfg, |state| {
+        if let NodeState::Dead(node) = state {
+            if node.try_remove_stale_resources().is_ok() {
+                dead += 1;
+            }
+        }
+        CallbackProgression::Continue
+    })
+    .map_err(ipc)?;
+    Ok(dead)
 }
 
 /// Removes what iceoryx2 left in `/dev/shm` under `prefix` (its

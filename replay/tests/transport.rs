@@ -12,7 +12,7 @@ use std::process::Command;
 use std::time::{Duration, Instant};
 
 use replay::shard::{Limiter, Sent, Shard};
-use replay::shm::{Backpressure, Channel, Receiver, Sender, remove_shm, wire};
+use replay::shm::{Backpressure, Channel, Receiver, Sender, cleanup_dead, remove_shm, wire};
 
 const N: u64 = 20_000;
 
@@ -56,6 +56,113 @@ fn publisher_child() {
         tx.push(wire(&sent(i, actor))).unwrap();
     }
     tx.flush().unwrap();
+}
+
+/// Holds a shard's receiver and an actor's sender until killed (for
+/// [`a_killed_process_leaves_nothing_once_cleaned_up`]).
+#[test]
+fn holder_child() {
+    let Ok(prefix) = std::env::var("MQMT_TEST_HOLD") else {
+        return;
+    };
+    let channel = Channel {
+        prefix,
+        service: "test/killed".into(),
+    };
+    let _rx = Receiver::new(&channel).unwrap();
+    let mut tx = Sender::new(&channel, 0, Backpressure::Drop, Duration::from_secs(1)).unwrap();
+    tx.push(wire(&sent(0, 0))).unwrap();
+    tx.flush().unwrap();
+    println!("holding");
+    std::thread::sleep(Duration::from_secs(120));
+}
+
+/// Files of iceoryx2 under `prefix`, in `/dev/shm` and under its root
+/// directory.
+fn files_of(prefix: &str) -> Vec<String> {
+    fn walk(dir: &std::path::Path, prefix: &str, out: &mut Vec<String>) {
+        let Ok(entries) = std::fs::read_dir(dir) else {
+            return;
+        };
+        for e in entries.flatten() {
+            let path = e.path();
+            if path.is_dir() {
+                walk(&path, prefix, out);
+            } else if e.file_name().to_string_lossy().starts_with(prefix) {
+                out.push(path.display().to_string());
+            }
+        }
+    }
+    let mut out = Vec::new();
+    walk(std::path::Path::new("/dev/shm"), prefix, &mut out);
+    walk(std::path::Path::new("/tmp/iceoryx2"), prefix, &mut out);
+    out.sort();
+    out
+}
+
+/// A process holding both ends of a service, `kill -9`ed, leaves its
+/// node and the service behind; cleaning up the dead removes them, and a
+/// new shard and actor meet on the same service name.
+#[test]
+fn a_killed_process_leaves_nothing_once_cleaned_up() {
+    use std::io::BufRead;
+    let prefix = format!("mqmtkill{}_", std::process::id());
+    let exe = std::env::current_exe().unwrap();
+    let mut child = Command::new(&exe)
+        .args([
+            "--exact",
+            "holder_child",
+            "--nocapture",
+            "--test-threads",
+            "1",
+        ])
+        .env("MQMT_TEST_HOLD", &prefix)
+        .stdout(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut lines = std::io::BufReader::new(child.stdout.take().unwrap()).lines();
+    assert!(
+        lines.any(|l| l.is_ok_and(|l| l.contains("holding"))),
+        "the child never held the service"
+    );
+    child.kill().unwrap();
+    child.wait().unwrap();
+    let left = files_of(&prefix);
+    assert!(
+        left.iter().any(|f| f.contains("node")) && left.iter().any(|f| f.contains("service")),
+        "a killed process leaves its node and service: {left:?}"
+    );
+    // The shard's node and the actor's.
+    assert_eq!(cleanup_dead(&prefix).unwrap(), 2, "{left:?}");
+    let after = files_of(&prefix);
+    assert!(
+        after
+            .iter()
+            .all(|f| !f.contains("node_monitor") && !f.contains(".service")),
+        "left after cleaning up: {after:?} (before: {left:?})"
+    );
+    // The same service again, from scratch.
+    let channel = Channel {
+        prefix: prefix.clone(),
+        service: "test/killed".into(),
+    };
+    let rx = Receiver::new(&channel).unwrap();
+    let mut tx = Sender::new(&channel, 1, Backpressure::Block, Duration::from_secs(5)).unwrap();
+    tx.push(wire(&sent(1, 1))).unwrap();
+    tx.flush().unwrap();
+    let mut got = 0;
+    let start = Instant::now();
+    while got == 0 && start.elapsed() < Duration::from_secs(5) {
+        got = rx.drain(|_| {}).unwrap();
+    }
+    assert_eq!(got, 1);
+    drop((tx, rx));
+    assert_eq!(
+        cleanup_dead(&prefix).unwrap(),
+        0,
+        "nothing dead once closed"
+    );
+    remove_shm(&prefix);
 }
 
 #[test]

@@ -50,6 +50,10 @@ pub struct Args {
     /// How many actors the job runs.
     #[arg(long, default_value_t = 1)]
     actors: u32,
+    /// The run's environment steps before this actor starts (a job going
+    /// on from a checkpoint): where its ε schedule begins.
+    #[arg(long, default_value_t = 0)]
+    start_step: u64,
     /// When the shard's queue is full: `block` (wait for it) or `drop`.
     #[arg(long, default_value = "block")]
     backpressure: String,
@@ -202,7 +206,9 @@ pub fn run(args: &Args) -> CliResult {
     // last resort for an actor left alone.
     let mut sender = Sender::new(&channel, wire_id, policy, Duration::from_secs(600))
         .map_err(anyhow::Error::from)?;
-    let mut acting = Acting::new(&setup, &cfg, cfg.seed, args.index as u64 + 1);
+    // A run going on from a checkpoint draws fresh episodes.
+    let seed = cfg.seed ^ args.start_step.wrapping_mul(0x9E37_79B9_7F4A_7C15);
+    let mut acting = Acting::new(&setup, &cfg, seed, args.index as u64 + 1);
     // Enough for the context of every environment's current episode.
     let context = cfg.learner.model.context_len + 1;
     let mut ring = Ring::new((cfg.envs * context * 4).max(64), setup.world.obs_dim());
@@ -277,7 +283,7 @@ pub fn run(args: &Args) -> CliResult {
         }
         acting_since.get_or_insert_with(Instant::now);
         // The run's step, as if every actor stepped as often as this one.
-        let global = steps * args.actors as u64;
+        let global = args.start_step + steps * args.actors as u64;
         let eps = apex_epsilon(
             cfg.epsilon(global),
             args.index,

@@ -13,7 +13,9 @@ use std::time::{Duration, Instant};
 
 use learner::Learner;
 use mqmt::adapt::adapt;
-use mqmt::train::{Metrics, Setup, TrainConfig, Trained, evaluate, save_checkpoint, save_learner};
+use mqmt::train::{
+    Metrics, ResumePoint, Setup, TrainConfig, Trained, evaluate, save_checkpoint, save_learner,
+};
 use mqmt_proto::v1::coordinator_client::CoordinatorClient;
 use mqmt_proto::v1::learner_server::{Learner as LearnerRpc, LearnerServer};
 use mqmt_proto::v1::replay_client::ReplayClient;
@@ -64,9 +66,11 @@ pub struct Args {
     /// Broadcast the weights every this many updates.
     #[arg(long, default_value_t = 25)]
     publish_every: u64,
-    /// Upload a checkpoint every this many updates (0: only at the end).
-    #[arg(long, default_value_t = 5000)]
-    checkpoint_every: u64,
+    /// Go on from this checkpoint (one written in the middle of training,
+    /// which carries the optimiser, the counts, the tests and the replay),
+    /// rather than from a fresh network.
+    #[arg(long)]
+    resume: Option<String>,
     #[command(flatten)]
     token: grpc::TokenArgs,
     #[command(flatten)]
@@ -437,6 +441,11 @@ const SAMPLE_WINDOW: u32 = 64 * 1024;
 /// The exit code of a learner that was asked to stop (SIGTERM).
 pub const EXIT_TERMINATED: u8 = 4;
 
+/// Writes and uploads a checkpoint in the middle of training: the learner,
+/// the transitions taken in, the tests so far.
+type Checkpointer<'a> =
+    dyn FnMut(&Learner, &mut Reporter, u64, &[Metrics]) -> anyhow::Result<()> + 'a;
+
 /// Where the training loop gets its batches and the shards' counts.
 struct Source<'a> {
     rt: &'a tokio::runtime::Handle,
@@ -482,9 +491,10 @@ fn train_loop(
     weights: &mut Option<WeightsTx>,
     publish_every: u64,
     reporter: &mut Reporter,
-    checkpoint_every: u64,
-    checkpoint: &mut dyn FnMut(&Learner, &mut Reporter, u64) -> anyhow::Result<()>,
+    resumed: Option<ResumePoint>,
+    checkpoint: &mut Checkpointer<'_>,
 ) -> anyhow::Result<Vec<Metrics>> {
+    let checkpoint_every = cfg.checkpoint_every;
     let limiter = replay::shard::Limiter {
         learning_starts: cfg.learning_starts,
         train_every: cfg.train_every,
@@ -516,16 +526,31 @@ fn train_loop(
         Ok(())
     };
     publish(weights, learner, &mut version, &mut weight_bytes)?;
-    let mut metrics = vec![Metrics::before_any_step(setup, learner, cfg)?];
-    if reporter.send(report_request::Kind::Evaluation(evaluation(
-        "train",
-        &metrics[0],
-    )))? {
-        return Err(Cancelled.into());
-    }
     // Greedy tests at every `eval_every` steps and at the end, once the
     // updates due by then are made: where the in-process runner tests.
-    let (mut inserted, mut next_eval) = (0u64, cfg.eval_every.min(cfg.steps));
+    let after = |step: u64| {
+        if step >= cfg.steps {
+            0
+        } else {
+            (step + cfg.eval_every).min(cfg.steps)
+        }
+    };
+    let (mut metrics, mut inserted, mut next_eval) = match resumed {
+        // Going on from a checkpoint: its tests are this run's so far.
+        Some(p) if !p.metrics.is_empty() => {
+            let next = after(p.metrics.last().map_or(0, |m| m.step));
+            (p.metrics, p.inserted, next)
+        }
+        _ => {
+            let first = Metrics::before_any_step(setup, learner, cfg)?;
+            if reporter.send(report_request::Kind::Evaluation(evaluation(
+                "train", &first,
+            )))? {
+                return Err(Cancelled.into());
+            }
+            (vec![first], 0u64, after(0))
+        }
+    };
     let (mut loss_sum, mut loss_n) = (0.0f64, 0u64);
     let start = Instant::now();
     let (mut clock, mut updates_at_clock, mut steps_at_clock) = (Instant::now(), 0u64, 0u64);
@@ -547,7 +572,7 @@ fn train_loop(
         }
         if grpc::terminating() {
             // Drain: what has been learned goes to the coordinator.
-            checkpoint(learner, reporter, inserted)?;
+            checkpoint(learner, reporter, inserted, &metrics)?;
             return Err(Terminated.into());
         }
         // When no batch is due (before learning starts, or after the last
@@ -586,16 +611,12 @@ fn train_loop(
                 && learner.updates() % checkpoint_every == 0
                 && learner.updates() < due
             {
-                checkpoint(learner, reporter, inserted)?;
+                checkpoint(learner, reporter, inserted, &metrics)?;
             }
         }
         if next_eval > 0 && inserted >= next_eval && learner.updates() >= limiter.due(next_eval) {
             let step = next_eval;
-            next_eval = if step >= cfg.steps {
-                0
-            } else {
-                (step + cfg.eval_every).min(cfg.steps)
-            };
+            next_eval = after(step);
             let secs = clock.elapsed().as_secs_f64().max(1e-9);
             let m = Metrics {
                 step,
@@ -781,13 +802,32 @@ pub fn run(args: &Args) -> CliResult {
     };
     let mut learner =
         Learner::new(setup.dims(), cfg.learner.clone(), cfg.seed).map_err(anyhow::Error::from)?;
+    let resumed = match &args.resume {
+        Some(path) => {
+            let r = mqmt::train::load_resume(Path::new(path))?;
+            learner
+                .resume(&r.tensors, &r.meta)
+                .map_err(|e| anyhow::anyhow!("{path}: cannot resume from it: {e}"))?;
+            let line = format!(
+                "resumed from the checkpoint at {} env steps and {} updates",
+                r.point.inserted, r.updates
+            );
+            eprintln!("learner: {line}");
+            reporter.send(report_request::Kind::Notice(Notice {
+                source: "learner".into(),
+                message: line,
+            }))?;
+            Some(r.point)
+        }
+        None => None,
+    };
     let out = dir.dir.join("out");
     std::fs::create_dir_all(&out).map_err(anyhow::Error::from)?;
     let result = (|| -> anyhow::Result<()> {
-        // The D_meta sample: the newest transitions of the first shard
-        // that answers.
-        let meta_sample = || -> anyhow::Result<replay::Snapshot> {
-            let newest = cfg.checkpoint_replay as u32;
+        // The newest `newest` transitions (cells) of the first shard that
+        // answers, and what it had taken in.
+        let newest_of = |newest: usize| -> anyhow::Result<(replay::Snapshot, u64)> {
+            let newest = newest as u32;
             let mut last = anyhow::anyhow!("no replay shard to take the D_meta sample from");
             let mut got = None;
             let mut order = feeds.feeds();
@@ -814,16 +854,50 @@ pub fn run(args: &Args) -> CliResult {
                 }
             }
             let batch = got.ok_or(last)?;
-            let (mut snap, _) =
-                super::replay::from_batch(&batch).map_err(|e| anyhow::anyhow!(e))?;
+            let (snap, _) = super::replay::from_batch(&batch).map_err(|e| anyhow::anyhow!(e))?;
+            Ok((snap, batch.inserted))
+        };
+        // The D_meta sample, with features, of the newest transitions.
+        let with_features = |cells: &replay::Snapshot| -> anyhow::Result<replay::Snapshot> {
+            let mut snap = if cells.len() > cfg.checkpoint_replay {
+                Ring::from_snapshot(cells, |_| true)
+                    .map_err(|e| anyhow::anyhow!(e))?
+                    .snapshot(cfg.checkpoint_replay)
+            } else {
+                cells.clone()
+            };
             snap.fill_obs(setup.world.obs_dim(), |c| setup.world.obs(c));
             Ok(snap)
         };
-        let mut checkpoint = |l: &Learner, r: &mut Reporter, steps: u64| -> anyhow::Result<()> {
-            let path = out.join("train-partial.safetensors");
-            save_learner(&path, &setup, &cfg, &props, steps, l, &meta_sample()?)?;
-            r.upload(&path, "train", steps)
+        let meta_sample = || -> anyhow::Result<replay::Snapshot> {
+            with_features(&newest_of(cfg.checkpoint_replay)?.0)
         };
+        // A checkpoint in the middle of training carries the whole replay
+        // (cells), so that a job whose learner or shard dies goes on from
+        // it.
+        let mut checkpoint =
+            |l: &Learner, r: &mut Reporter, _: u64, metrics: &[Metrics]| -> anyhow::Result<()> {
+                let path = out.join("train-partial.safetensors");
+                let keep = cfg.replay_capacity.min(mqmt::train::MAX_RESUME_REPLAY);
+                let (cells, inserted) = newest_of(keep)?;
+                let point = ResumePoint {
+                    inserted,
+                    replay: cells,
+                    metrics: metrics.to_vec(),
+                };
+                let sample = with_features(&point.replay)?;
+                save_learner(
+                    &path,
+                    &setup,
+                    &cfg,
+                    &props,
+                    inserted,
+                    l,
+                    &sample,
+                    Some(&point),
+                )?;
+                r.upload(&path, "train", inserted)
+            };
         let metrics = train_loop(
             &setup,
             &cfg,
@@ -832,7 +906,7 @@ pub fn run(args: &Args) -> CliResult {
             &mut wtx,
             args.publish_every,
             &mut reporter,
-            args.checkpoint_every,
+            resumed,
             &mut checkpoint,
         )?;
         // Training is over (the actors' weight streams ended with the

@@ -33,6 +33,10 @@ pub struct Args {
     /// Batches the learner may fall behind before the actors wait.
     #[arg(long, default_value_t = 32)]
     max_lead: u64,
+    /// Go on from this checkpoint (one written in the middle of training):
+    /// its replay back in the ring, its transitions and updates counted.
+    #[arg(long)]
+    resume: Option<String>,
     #[command(flatten)]
     token: grpc::TokenArgs,
 }
@@ -349,8 +353,29 @@ pub fn run(args: &Args) -> CliResult {
         max_lead: args.max_lead.max(1),
         total: cfg.steps,
     };
+    let shard = match &args.resume {
+        Some(path) => {
+            let r = mqmt::train::load_resume(std::path::Path::new(path))?;
+            let shard = Shard::resume(
+                cfg.replay_capacity,
+                limiter,
+                &r.point.replay,
+                r.point.inserted,
+                r.updates,
+            )
+            .map_err(|e| CliError::Input(format!("{path}: cannot resume from it: {e}")))?;
+            eprintln!(
+                "replay: resumed from {path}: {} transitions held, {} taken in, {} batches served",
+                r.point.replay.len(),
+                r.point.inserted,
+                r.updates
+            );
+            shard
+        }
+        None => Shard::new(cfg.replay_capacity, limiter),
+    };
     let shared = Arc::new(Shared {
-        shard: Mutex::new(Shard::new(cfg.replay_capacity, limiter)),
+        shard: Mutex::new(shard),
         changed: Condvar::new(),
     });
     let channel = args.host.channel();

@@ -1,8 +1,11 @@
 //! `mqmt worker`: registers with the coordinator, takes assignments, and
 //! runs each job as child processes of this binary: one replay shard, one
 //! learner and N actors. It supervises them: a crashed actor is restarted
-//! (its shard told to expect a new sequence), and a job fails with the
-//! reason after repeated crashes or when the shard or learner dies.
+//! (its shard told to expect a new sequence); a learner or replay shard
+//! that dies takes the job's processes with it, and they start again from
+//! the job's newest checkpoint (a requeued job, too, goes on from the
+//! checkpoint its last run uploaded). A job fails with the reason after
+//! repeated crashes.
 
 use std::path::{Path, PathBuf};
 use std::process::Stdio;
@@ -66,7 +69,8 @@ pub struct Args {
     /// --slot I`), which must see `--work` and `/dev/shm` too.
     #[arg(long, env = "MQMT_EXTERNAL_ACTORS")]
     pub external_actors: Option<String>,
-    /// Restarts of one actor before its job fails.
+    /// Restarts of one actor, or of a job's learner or replay shard, before
+    /// the job fails.
     #[arg(long, default_value_t = 3)]
     pub max_restarts: u32,
     #[command(flatten)]
@@ -110,6 +114,9 @@ impl Args {
 enum Outcome {
     Succeeded,
     Failed(String),
+    /// It died (a signal, a panic, an error that may pass): worth going on
+    /// from the newest checkpoint.
+    Crashed(String),
     Cancelled,
     /// This worker's part is over, but not the job (a rollout host, or a
     /// worker asked to stop): the coordinator decides what happens next.
@@ -249,6 +256,10 @@ struct JobCtx<'a> {
     service: String,
     actors: u32,
     token_args: Vec<String>,
+    /// The checkpoint the job's processes go on from, if any.
+    resume: Option<PathBuf>,
+    /// The run's environment steps at that checkpoint.
+    start_step: u64,
 }
 
 impl JobCtx<'_> {
@@ -282,6 +293,14 @@ impl JobCtx<'_> {
         format!("{host}:{port}")
     }
 
+    /// `--resume FILE` when the job goes on from a checkpoint.
+    fn resume_flags(&self) -> Vec<String> {
+        match &self.resume {
+            Some(p) => vec!["--resume".into(), p.display().to_string()],
+            None => vec![],
+        }
+    }
+
     /// Starts the replay shard on `port`; returns it and its address.
     async fn shard(&self, port: u16, log: &Path) -> Result<(Proc, String), String> {
         let _ = std::fs::remove_file(self.ready("replay"));
@@ -293,6 +312,7 @@ impl JobCtx<'_> {
             "--ready-file".into(),
             self.ready("replay").display().to_string(),
         ]);
+        a.extend(self.resume_flags());
         a.extend(self.token_args.clone());
         let mut p = Proc::spawn("replay shard", &a, log)
             .map_err(|e| format!("starting the replay shard: {e:#}"))?;
@@ -310,7 +330,8 @@ impl JobCtx<'_> {
 
     /// Starts the learner, sampling `replay` or (empty) the shards the
     /// coordinator names; returns it and its address.
-    async fn learner(&self, replay: &str) -> Result<(Proc, String), String> {
+    async fn learner(&self, replay: &str, log: &Path) -> Result<(Proc, String), String> {
+        let _ = std::fs::remove_file(self.ready("learner"));
         let mut a: Vec<String> = vec![
             "learner".into(),
             "--job-dir".into(),
@@ -332,11 +353,12 @@ impl JobCtx<'_> {
             a.extend(["--replay".into(), replay.to_string()]);
         }
         a.extend(self.token_args.clone());
+        a.extend(self.resume_flags());
         if let Some(ca) = &self.args.tls.tls_ca {
             a.extend(["--tls-ca".to_string(), ca.clone()]);
         }
-        let mut p = Proc::spawn("learner", &a, &self.log("learner"))
-            .map_err(|e| format!("starting the learner: {e:#}"))?;
+        let mut p =
+            Proc::spawn("learner", &a, log).map_err(|e| format!("starting the learner: {e:#}"))?;
         match p
             .announced(&self.ready("learner"), Duration::from_secs(60))
             .await
@@ -369,6 +391,8 @@ impl JobCtx<'_> {
             total.to_string(),
             "--generation".into(),
             generation.to_string(),
+            "--start-step".into(),
+            self.start_step.to_string(),
             "--latency-log".into(),
             self.job
                 .dir
@@ -510,7 +534,12 @@ fn learner_outcome(learner: &mut Proc) -> Option<Outcome> {
         // Asked to stop (a signal to the whole group): the job goes back
         // to the queue when this worker leaves, not to failed.
         Some(c) if c == super::learner::EXIT_TERMINATED as i32 => Outcome::Left,
-        _ => Outcome::Failed(format!(
+        // Bad input: the same again would fail the same way.
+        Some(2) => Outcome::Failed(format!(
+            "the learner exited with {status} ({})",
+            learner.tail()
+        )),
+        _ => Outcome::Crashed(format!(
             "the learner exited with {status} ({})",
             learner.tail()
         )),
@@ -567,55 +596,214 @@ async fn run_job(
             Some(f) => vec!["--token-file".into(), f.clone()],
             None => vec![],
         },
+        resume: None,
+        start_step: 0,
     };
+    let mut ctx = ctx;
+    if role == WorkerRole::All {
+        // A job run before (requeued: its worker or the coordinator went
+        // away) goes on from the newest checkpoint it uploaded.
+        if let Some((path, steps)) = uploaded_resume_point(client, &ctx).await {
+            ctx.resume = Some(path);
+            ctx.start_step = steps;
+        }
+    }
     match role {
-        WorkerRole::All => run_whole(&ctx, client).await,
-        WorkerRole::Learner => run_learner(&ctx, client, worker).await,
+        WorkerRole::All => run_whole(&mut ctx, client).await,
+        WorkerRole::Learner => match run_learner(&ctx, client, worker).await {
+            Outcome::Crashed(reason) => Outcome::Failed(reason),
+            o => o,
+        },
         WorkerRole::Rollout => run_rollout(&ctx, client, worker, a.host_index).await,
     }
 }
 
-/// The whole job on this host: shard, learner and actors.
-async fn run_whole(ctx: &JobCtx<'_>, client: &mut CoordinatorClient<Authed>) -> Outcome {
-    let (mut replay, replay_addr) = match ctx.shard(0, &ctx.log("replay")).await {
-        Ok(r) => r,
+/// The newest checkpoint of the job at the coordinator that training can
+/// go on from, downloaded into the job's directory, and its step.
+async fn uploaded_resume_point(
+    client: &mut CoordinatorClient<Authed>,
+    ctx: &JobCtx<'_>,
+) -> Option<(PathBuf, u64)> {
+    let job = client
+        .get_job(mqmt_proto::v1::GetJobRequest {
+            job_id: ctx.id.clone(),
+        })
+        .await
+        .ok()?
+        .into_inner();
+    let mut train: Vec<_> = job
+        .checkpoints
+        .iter()
+        .filter(|c| c.phase == "train")
+        .collect();
+    train.sort_by_key(|c| std::cmp::Reverse(c.version));
+    let path = ctx.job.dir.join("resume.safetensors");
+    for c in train {
+        if super::client::download_to(client, &ctx.id, c.version, &path)
+            .await
+            .is_err()
+        {
+            continue;
+        }
+        if let Ok(Some((inserted, _))) = mqmt::train::resume_counts(&path) {
+            return Some((path, inserted));
+        }
+    }
+    let _ = std::fs::remove_file(&path);
+    None
+}
+
+/// The newest checkpoint the job's learner wrote here that training can go
+/// on from, copied aside (the next learner writes over it), and its
+/// (transitions, updates).
+fn local_resume_point(ctx: &JobCtx<'_>, lives: u32) -> Option<(PathBuf, u64, u64)> {
+    let written = ctx.job.dir.join("out").join("train-partial.safetensors");
+    let (inserted, updates) = mqmt::train::resume_counts(&written).ok()??;
+    let path = ctx.job.dir.join(format!("resume-{lives}.safetensors"));
+    std::fs::copy(&written, &path).ok()?;
+    Some((path, inserted, updates))
+}
+
+/// The processes of a whole job on one host.
+struct Whole {
+    replay: Proc,
+    learner: Proc,
+    learner_addr: String,
+    actors: Vec<Actor>,
+}
+
+impl Whole {
+    /// Starts the shard, the learner, then the actors; `life` numbers the
+    /// logs of a restart.
+    async fn start(ctx: &JobCtx<'_>, life: u32, restarts: &[u32]) -> Result<Whole, String> {
+        let log = |name: &str| match life {
+            0 => ctx.log(name),
+            l => ctx.job.dir.join(format!("{name}.r{l}.log")),
+        };
+        let (mut replay, replay_addr) = ctx.shard(0, &log("replay")).await?;
+        let (mut learner, learner_addr) = match ctx.learner(&replay_addr, &log("learner")).await {
+            Ok(l) => l,
+            Err(reason) => {
+                replay.stop().await;
+                return Err(reason);
+            }
+        };
+        let mut actors = Vec::new();
+        for i in 0..ctx.actors {
+            match ctx.actor(i, 0, ctx.actors, restarts[i as usize], &learner_addr) {
+                Ok(a) => actors.push(a),
+                Err(e) => {
+                    stop_all(&mut actors).await;
+                    learner.stop().await;
+                    replay.stop().await;
+                    return Err(format!("starting actor {i}: {e:#}"));
+                }
+            }
+        }
+        Ok(Whole {
+            replay,
+            learner,
+            learner_addr,
+            actors,
+        })
+    }
+
+    async fn stop(&mut self, ctx: &JobCtx<'_>) {
+        stop_all(&mut self.actors).await;
+        self.learner.stop().await;
+        self.replay.stop().await;
+        clean_shm(ctx);
+    }
+}
+
+/// Removes what this host's killed processes left in shared memory.
+fn clean_shm(ctx: &JobCtx<'_>) {
+    match replay::shm::cleanup_dead(&ctx.args.prefix) {
+        Ok(0) => {}
+        Ok(n) => eprintln!(
+            "worker: job {}: removed the shared memory of {n} dead processes",
+            ctx.id
+        ),
+        Err(e) => eprintln!("worker: job {}: cleaning up shared memory: {e}", ctx.id),
+    }
+}
+
+/// The whole job on this host: shard, learner and actors. An actor that
+/// dies is started again; a learner or shard that dies takes the others
+/// with it, and all start again from the newest checkpoint.
+async fn run_whole(ctx: &mut JobCtx<'_>, client: &mut CoordinatorClient<Authed>) -> Outcome {
+    let span = (0, ctx.actors);
+    let mut restarts = vec![0u32; ctx.actors as usize];
+    // Deaths of the learner and of the shard.
+    let (mut learner_deaths, mut shard_deaths, mut life) = (0u32, 0u32, 0u32);
+    let mut starts_failed = 0u32;
+    let mut whole = match Whole::start(ctx, 0, &restarts).await {
+        Ok(w) => w,
         Err(reason) => return Outcome::Failed(reason),
     };
-    let (mut learner, learner_addr) = match ctx.learner(&replay_addr).await {
-        Ok(l) => l,
-        Err(reason) => {
-            replay.stop().await;
-            return Outcome::Failed(reason);
-        }
-    };
-    let span = (0, ctx.actors);
-    let mut procs = match ctx.actors(span.0, span.1, &learner_addr) {
-        Ok(p) => p,
-        Err(reason) => {
-            learner.stop().await;
-            replay.stop().await;
-            return Outcome::Failed(reason);
-        }
-    };
-    let mut restarts = vec![0u32; procs.len()];
     let outcome = loop {
         tokio::time::sleep(Duration::from_millis(200)).await;
-        if let Some(o) = learner_turn(&mut learner).await {
-            break o;
-        }
-        if !replay.alive() {
-            break Outcome::Failed(format!(
-                "the replay shard died ({}); its transitions are lost",
-                replay.tail()
-            ));
+        let died = match learner_turn(&mut whole.learner).await {
+            Some(Outcome::Crashed(reason)) => {
+                learner_deaths += 1;
+                Some((reason, learner_deaths))
+            }
+            Some(o) => break o,
+            None if !whole.replay.alive() => {
+                shard_deaths += 1;
+                Some((
+                    format!("the replay shard died ({})", whole.replay.tail()),
+                    shard_deaths,
+                ))
+            }
+            None => None,
+        };
+        if let Some((mut reason, mut deaths)) = died {
+            let max = ctx.args.max_restarts;
+            whole.stop(ctx).await;
+            // Start again from the newest checkpoint; a start that fails
+            // (a process killed before it listened) counts as a death.
+            let started = loop {
+                if deaths > max {
+                    break Err(format!("{reason}; it died {deaths} times"));
+                }
+                life += 1;
+                let from = match local_resume_point(ctx, life) {
+                    Some((path, inserted, updates)) => {
+                        ctx.resume = Some(path);
+                        ctx.start_step = inserted;
+                        format!("the checkpoint at {inserted} env steps and {updates} updates")
+                    }
+                    None if ctx.resume.is_some() => format!(
+                        "the checkpoint at {} env steps it started from",
+                        ctx.start_step
+                    ),
+                    None => "the start: no checkpoint yet".to_string(),
+                };
+                let line = format!("{reason}; going on from {from} ({deaths}/{max})");
+                eprintln!("worker: job {}: {line}", ctx.id);
+                notice(client, &ctx.id, "worker", line).await;
+                match Whole::start(ctx, life, &restarts).await {
+                    Ok(w) => break Ok(w),
+                    Err(why) => {
+                        starts_failed += 1;
+                        (reason, deaths) = (why, starts_failed);
+                    }
+                }
+            };
+            match started {
+                Ok(w) => whole = w,
+                Err(reason) => return Outcome::Failed(reason),
+            }
+            continue;
         }
         let mut notices = Vec::new();
         let supervised = supervise_actors(
             ctx,
-            &mut procs,
+            &mut whole.actors,
             &mut restarts,
             span,
-            &learner_addr,
+            &whole.learner_addr,
             &mut notices,
         );
         for n in notices {
@@ -628,9 +816,7 @@ async fn run_whole(ctx: &JobCtx<'_>, client: &mut CoordinatorClient<Authed>) -> 
             break Outcome::Cancelled;
         }
     };
-    stop_all(&mut procs).await;
-    learner.stop().await;
-    replay.stop().await;
+    whole.stop(ctx).await;
     outcome
 }
 
@@ -640,7 +826,7 @@ async fn run_learner(
     client: &mut CoordinatorClient<Authed>,
     worker: &str,
 ) -> Outcome {
-    let (mut learner, addr) = match ctx.learner("").await {
+    let (mut learner, addr) = match ctx.learner("", &ctx.log("learner")).await {
         Ok(l) => l,
         Err(reason) => return Outcome::Failed(reason),
     };
@@ -797,6 +983,7 @@ async fn run_rollout(
         notice(client, &ctx.id, &source, stats).await;
     }
     replay.stop().await;
+    clean_shm(ctx);
     // Free this host for the job's next run or another job.
     let _ = announce(client, ctx, worker, "leave", &replay_now).await;
     Outcome::Left
@@ -913,7 +1100,7 @@ pub async fn serve_jobs(args: Args) -> CliResult {
         let outcome = run_job(&args, &mut client, &reg.worker_id, a).await;
         let (state, reason) = match outcome {
             Outcome::Succeeded => (JobState::Succeeded, String::new()),
-            Outcome::Failed(r) => (JobState::Failed, r),
+            Outcome::Failed(r) | Outcome::Crashed(r) => (JobState::Failed, r),
             Outcome::Cancelled => {
                 eprintln!("worker: job {id} cancelled");
                 continue;
