@@ -1002,6 +1002,11 @@ pub fn save_learner(
         meta.extend(state_meta);
         extra.extend(resume_columns(&point.replay));
         meta.insert("resume.inserted".into(), point.inserted.to_string());
+        meta.insert("resume.instance".into(), point.instance.to_string());
+        meta.insert(
+            "resume.shards".into(),
+            serde_json::to_string(&point.shards)?,
+        );
         meta.insert(
             "resume.metrics".into(),
             serde_json::to_string(&point.metrics)?,
@@ -1067,8 +1072,23 @@ pub struct ResumePoint {
     pub inserted: u64,
     /// The replay: cells and episode links, oldest first.
     pub replay: Snapshot,
+    /// The run of the shard the replay is from (0: unknown).
+    pub instance: u64,
+    /// What the learner had of every run of every shard.
+    pub shards: Vec<ShardRecord>,
     /// The greedy tests so far.
     pub metrics: Vec<Metrics>,
+}
+
+/// What a learner had of one run of a replay shard at a checkpoint.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ShardRecord {
+    /// The shard's run.
+    pub instance: u64,
+    /// Transitions it had taken in.
+    pub inserted: u64,
+    /// Batches from it the learner had used.
+    pub taken: u64,
 }
 
 /// A checkpoint to go on from: its tensors and metadata (for
@@ -1111,6 +1131,11 @@ pub fn load_resume(path: &Path) -> Result<Resume> {
             .ok_or_else(|| bad("no 'resume.metrics'"))?,
     )
     .map_err(|e| bad(&format!("its tests: {e}")))?;
+    let instance = count("resume.instance").unwrap_or(0);
+    let shards: Vec<ShardRecord> = match meta.get("resume.shards") {
+        Some(text) => serde_json::from_str(text).map_err(|e| bad(&format!("its shards: {e}")))?,
+        None => Vec::new(),
+    };
     let mut cols = Vec::new();
     for name in RESUME_TENSORS {
         let t = tensors
@@ -1156,6 +1181,8 @@ pub fn load_resume(path: &Path) -> Result<Resume> {
         point: ResumePoint {
             inserted,
             replay,
+            instance,
+            shards,
             metrics,
         },
     })

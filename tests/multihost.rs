@@ -258,7 +258,7 @@ fn a_job_runs_across_three_hosts_and_survives_a_shard_dying() {
     // One update per 4 steps keeps the test short on CI's two cores.
     std::fs::write(
         &config,
-        "learning_starts = 400\ntrain_every = 4\neval_every = 1000\n",
+        "learning_starts = 400\ntrain_every = 4\neval_every = 1000\ncheckpoint_every = 100\n",
     )
     .unwrap();
     let map = format!("{ROOT}/maps/home-21.map");
@@ -291,31 +291,47 @@ fn a_job_runs_across_three_hosts_and_survives_a_shard_dying() {
     };
     assert!(out.status.success(), "{}", text(&out));
     let job = common::job_id(&out);
+    // Waits until the job has taken `steps` transitions in.
+    let reach = |steps: u64, what: &str| {
+        let start = Instant::now();
+        loop {
+            let j = job_state(&net, server);
+            assert!(
+                j["state"] == "running" || j["state"] == "queued",
+                "the job ended before {what}: {j}"
+            );
+            if j["env_steps"].as_u64().unwrap_or(0) >= steps {
+                return j;
+            }
+            assert!(
+                start.elapsed() < Duration::from_secs(300),
+                "the job is not progressing: {j}"
+            );
+            std::thread::sleep(Duration::from_millis(200));
+        }
+    };
     // A third of the way in, kill host B's shard.
     let b_work = work("b").display().to_string();
-    let start = Instant::now();
-    loop {
-        let j = job_state(&net, server);
-        let steps = j["env_steps"].as_u64().unwrap_or(0);
-        assert!(
-            j["state"] == "running" || j["state"] == "queued",
-            "the job ended before the shard was killed: {j}"
-        );
-        if steps >= 1500 {
-            break;
-        }
-        assert!(
-            start.elapsed() < Duration::from_secs(300),
-            "the job is not progressing: {j}"
-        );
-        std::thread::sleep(Duration::from_millis(200));
-    }
+    reach(1500, "the shard was killed");
     let shard = common::processes(|a| {
         a.get(1).map(String::as_str) == Some("replay") && a.iter().any(|x| x.contains(&b_work))
     });
     assert_eq!(shard.len(), 1, "host B's shard: {shard:?}");
     let killed = Command::new("kill")
         .args(["-9", &shard[0].0.to_string()])
+        .status()
+        .unwrap();
+    assert!(killed.success());
+    // Two thirds of the way in, kill the learner on host A.
+    let before = reach(2700, "the learner was killed")["updates"]
+        .as_u64()
+        .unwrap_or(0);
+    let learner = common::processes(|a| {
+        a.get(1).map(String::as_str) == Some("learner") && a.iter().any(|x| x.contains(&job))
+    });
+    assert_eq!(learner.len(), 1, "the learner: {learner:?}");
+    let killed = Command::new("kill")
+        .args(["-9", &learner[0].0.to_string()])
         .status()
         .unwrap();
     assert!(killed.success());
@@ -346,6 +362,34 @@ fn a_job_runs_across_three_hosts_and_survives_a_shard_dying() {
     );
     let b_job = work("b").join(&job);
     assert!(b_job.join("replay.1.log").exists(), "no second shard on B");
+    // A's worker started the learner again from its newest checkpoint, at
+    // most one checkpoint interval (100 updates) behind, on the same port:
+    // the actors' weight streams found it, and the shards gave back the
+    // batches it had not used.
+    let went_on = shown
+        .lines()
+        .find(|l| l.contains("the learner exited with signal: 9"))
+        .unwrap_or_else(|| panic!("no learner death in the events: {shown}"));
+    let at: u64 = went_on
+        .split(" env steps and ")
+        .nth(1)
+        .and_then(|r| r.split(' ').next())
+        .and_then(|n| n.parse().ok())
+        .unwrap_or_else(|| panic!("not from a checkpoint: {went_on}"));
+    assert!(
+        before.saturating_sub(at) <= 100,
+        "{before} updates, went on from {at}: {went_on}"
+    );
+    assert!(
+        shown.contains("learner: resumed from the checkpoint at"),
+        "{shown}"
+    );
+    for line in shown
+        .lines()
+        .filter(|l| l.contains("learner") || l.contains("died"))
+    {
+        eprintln!("{line}");
+    }
     // The rollout hosts report their shards' counts as they leave the
     // finished job: read the history again until B's is there.
     let start = Instant::now();

@@ -688,6 +688,67 @@ fn a_full_disk_fails_the_job_with_the_reason_and_the_coordinator_goes_on() {
     drop(serve);
 }
 
+/// A data directory whose checkpoint folder cannot be written (mounted
+/// read-only under a running coordinator; needs root, as the full-disk
+/// test) fails the job with the reason, and the coordinator goes on
+/// serving.
+#[test]
+fn an_unwritable_data_directory_fails_the_job_with_the_reason_and_the_coordinator_goes_on() {
+    if !common::is_root() {
+        if std::env::var("MQMT_SKIP_ROOT").is_ok_and(|v| v == "1") {
+            eprintln!("skipped: not root, and MQMT_SKIP_ROOT=1");
+            return;
+        }
+        panic!("this test mounts a folder read-only and needs root (MQMT_SKIP_ROOT=1 skips it)");
+    }
+    struct Mount(PathBuf);
+    impl Drop for Mount {
+        fn drop(&mut self) {
+            let _ = Command::new("umount").arg("-l").arg(&self.0).status();
+        }
+    }
+    let dir = temp_dir("readonly");
+    let serve = Serve::start(&dir, 1, None);
+    let folder = dir.join("data/checkpoints");
+    assert!(folder.is_dir());
+    let bound = Command::new("mount")
+        .arg("--bind")
+        .arg(&folder)
+        .arg(&folder)
+        .status()
+        .unwrap();
+    assert!(bound.success());
+    let _mount = Mount(folder.clone());
+    let ro = Command::new("mount")
+        .args(["-o", "remount,bind,ro"])
+        .arg(&folder)
+        .status()
+        .unwrap();
+    assert!(ro.success());
+    let job = submit_home(&serve, &dir, 600);
+    let out = mqmt(&["watch", "--server", &serve.url, &job], None);
+    let shown = text(&out);
+    assert!(!out.status.success(), "{shown}");
+    assert!(shown.contains("failed"), "{shown}");
+    assert!(shown.contains("Read-only file system"), "{shown}");
+    eprintln!(
+        "{}",
+        shown
+            .lines()
+            .filter(|l| l.contains("Read-only"))
+            .collect::<Vec<_>>()
+            .join("\n")
+    );
+    // Not started again and again: the coordinator ended it.
+    assert!(!shown.contains("going on from"), "{shown}");
+    let out = mqmt(&["jobs", "--server", &serve.url, "--json"], None);
+    let jobs: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(jobs[0]["state"], "failed", "{jobs}");
+    let again = submit_home(&serve, &dir, 600);
+    assert_ne!(again, job);
+    drop(serve);
+}
+
 /// SIGTERM (Kubernetes stopping a pod) drains instead of dying: the
 /// worker asks its learner to stop, the learner uploads a checkpoint of
 /// what it has learned, the job goes back to the queue, and the worker

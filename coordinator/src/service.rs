@@ -800,11 +800,16 @@ impl Coordinator for Service {
         }
         let stored = match self.blobs.put(&bytes) {
             Ok(s) => s,
-            Err(Error::Full(why)) => {
-                // The job cannot go on.
+            Err(e @ (Error::Full(_) | Error::Other(_))) => {
+                // Its checkpoints cannot be kept (a full disk, a data
+                // directory that cannot be written): the job cannot go on.
+                let why = match &e {
+                    Error::Full(m) | Error::Other(m) => m.clone(),
+                    _ => String::new(),
+                };
                 let _ = self.record_end(&job, JobState::Failed, &why);
                 self.changed.notify_waiters();
-                return Err(Status::resource_exhausted(why));
+                return Err(e.into());
             }
             Err(e) => return Err(e.into()),
         };

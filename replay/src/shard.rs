@@ -166,6 +166,21 @@ impl Shard {
         })
     }
 
+    /// A learner says it has used only `used` of the batches served (it
+    /// went on from a checkpoint, or its stream broke with batches in
+    /// flight): they count as not served, so that many are due again.
+    /// Never counts more as served; returns how many were given back.
+    pub fn rewind(&mut self, used: u64) -> u64 {
+        let back = self.stats.sampled.saturating_sub(used);
+        self.stats.sampled -= back;
+        back
+    }
+
+    /// Batches due for what has been taken in.
+    pub fn due(&self) -> u64 {
+        self.limiter.due(self.stats.inserted)
+    }
+
     /// The counters.
     pub fn stats(&self) -> Stats {
         self.stats
@@ -344,6 +359,16 @@ mod tests {
         let served = std::iter::from_fn(|| back.sample(&mut rng, 4, 0)).count();
         assert_eq!(served, 4);
         assert_eq!(back.stats().inserted, 25);
+        // A learner that used only 14 gets the other 2 again, and never
+        // more than were served.
+        assert_eq!(back.rewind(14), 2);
+        assert_eq!(back.rewind(20), 0);
+        assert_eq!(back.stats().sampled, 14);
+        assert_eq!(back.due(), 16);
+        assert_eq!(
+            std::iter::from_fn(|| back.sample(&mut rng, 4, 0)).count(),
+            2
+        );
         // A restarted actor (new wire id) continues the count.
         assert!(back.insert(1 << 16 | 2, &sent(0)));
         assert_eq!(back.stats().inserted, 26);

@@ -14,14 +14,15 @@ use std::time::{Duration, Instant};
 use learner::Learner;
 use mqmt::adapt::adapt;
 use mqmt::train::{
-    Metrics, ResumePoint, Setup, TrainConfig, Trained, evaluate, save_checkpoint, save_learner,
+    Metrics, ResumePoint, Setup, ShardRecord, TrainConfig, Trained, evaluate, save_checkpoint,
+    save_learner,
 };
 use mqmt_proto::v1::coordinator_client::CoordinatorClient;
 use mqmt_proto::v1::learner_server::{Learner as LearnerRpc, LearnerServer};
 use mqmt_proto::v1::replay_client::ReplayClient;
 use mqmt_proto::v1::{
     EndpointsRequest, Evaluation, FileChunk, Notice, Progress, ReplayStatsRequest, ReportRequest,
-    SampleBatch, SampleRequest, ShardProgress, TaskScore, UploadCheckpointRequest,
+    SampleBatch, SampleRequest, ShardCount, ShardProgress, TaskScore, UploadCheckpointRequest,
     WatchWeightsRequest, WeightsChunk, report_request,
 };
 use replay::Ring;
@@ -110,9 +111,15 @@ impl LearnerRpc for LearnerService {
         let (tx, out) = tokio::sync::mpsc::channel(4);
         tokio::spawn(async move {
             let mut sent = after;
+            // A stream that asks for what follows a version this learner
+            // never had (its predecessor's: the learner was restarted)
+            // gets the current weights first.
+            let mut first = true;
             loop {
                 let current = rx.borrow_and_update().clone();
-                if let Some(w) = current.filter(|w| w.version > sent) {
+                let fresh = |w: &Arc<Published>| w.version > sent || (first && w.version != after);
+                if let Some(w) = current.filter(fresh) {
+                    first = false;
                     sent = w.version;
                     let total = w.bytes.len() as u64;
                     for (i, data) in w.bytes.chunks(CHUNK).enumerate() {
@@ -286,6 +293,13 @@ struct Feeds {
     last_connected: Mutex<Instant>,
     /// The coordinator says this run of the job is over.
     finished: AtomicBool,
+    /// Per run of a shard: what a checkpoint this learner went on from
+    /// had of it (inserted, used); runs gone since still count.
+    history: BTreeMap<u64, (u64, u64)>,
+    /// Per run of a shard: batches received from it (what a reconnecting
+    /// stream tells the shard it has, so that batches lost in flight are
+    /// served again) and batches used in updates.
+    counts: Mutex<BTreeMap<u64, (u64, u64)>>,
 }
 
 impl Feeds {
@@ -337,7 +351,8 @@ impl Feeds {
                     seed: feeds.request.seed
                         ^ (index as u64 + 1).wrapping_mul(0x9E37_79B9)
                         ^ (attempt - 1).wrapping_mul(0x85EB_CA6B),
-                    ..feeds.request
+                    taken: feeds.received(),
+                    ..feeds.request.clone()
                 };
                 let mut client = feed.client.clone();
                 if let Ok(stream) = client.sample(req).await {
@@ -349,6 +364,7 @@ impl Feeds {
                             .lock()
                             .unwrap_or_else(|p| p.into_inner()) = Instant::now();
                         feed.saw(b.instance, b.inserted);
+                        feeds.count(b.instance, 1, 0);
                         feed.batches.fetch_add(1, Ordering::SeqCst);
                         feed.bytes
                             .fetch_add(prost::Message::encoded_len(&b) as u64, Ordering::SeqCst);
@@ -399,8 +415,81 @@ impl Feeds {
         self.total()
     }
 
+    /// Transitions every run of every shard has taken in (with the runs a
+    /// checkpoint this learner went on from knew of).
     fn total(&self) -> u64 {
-        self.feeds().iter().map(|f| f.total()).sum()
+        self.inserted_by_run().values().sum()
+    }
+
+    fn inserted_by_run(&self) -> BTreeMap<u64, u64> {
+        let mut all: BTreeMap<u64, u64> = self.history.iter().map(|(&i, &(n, _))| (i, n)).collect();
+        for feed in self.feeds() {
+            let m = feed.inserted.lock().unwrap_or_else(|p| p.into_inner());
+            for (&i, &n) in m.iter() {
+                let e = all.entry(i).or_insert(0);
+                *e = (*e).max(n);
+            }
+        }
+        all
+    }
+
+    /// Counts `received` and `used` more batches of shard run `instance`.
+    fn count(&self, instance: u64, received: u64, used: u64) {
+        let mut c = self.counts.lock().unwrap_or_else(|p| p.into_inner());
+        let e = c.entry(instance).or_insert_with(|| {
+            let (_, had) = self.history.get(&instance).copied().unwrap_or_default();
+            (had, had)
+        });
+        e.0 += received;
+        e.1 += used;
+    }
+
+    /// Batches received per run of a shard, for a `SampleRequest`.
+    fn received(&self) -> Vec<ShardCount> {
+        let c = self.counts.lock().unwrap_or_else(|p| p.into_inner());
+        let mut all: BTreeMap<u64, u64> = self.history.iter().map(|(&i, &(_, u))| (i, u)).collect();
+        for (&i, &(received, _)) in c.iter() {
+            all.insert(i, received);
+        }
+        all.into_iter()
+            .map(|(instance, count)| ShardCount { instance, count })
+            .collect()
+    }
+
+    /// What a checkpoint keeps of every run of every shard.
+    fn records(&self) -> Vec<ShardRecord> {
+        let c = self.counts.lock().unwrap_or_else(|p| p.into_inner());
+        self.inserted_by_run()
+            .into_iter()
+            .map(|(instance, inserted)| ShardRecord {
+                instance,
+                inserted,
+                taken: c.get(&instance).map_or_else(
+                    || self.history.get(&instance).map_or(0, |h| h.1),
+                    |&(_, used)| used,
+                ),
+            })
+            .collect()
+    }
+
+    /// Whether every shard connected has served all the batches it will
+    /// (the run's transitions are in): none has more to give.
+    async fn exhausted(&self) -> bool {
+        let mut any = false;
+        for feed in self.feeds() {
+            if !feed.connected.load(Ordering::SeqCst) {
+                continue;
+            }
+            let mut client = feed.client.clone();
+            let asked =
+                tokio::time::timeout(Duration::from_secs(1), client.stats(ReplayStatsRequest {}))
+                    .await;
+            match asked {
+                Ok(Ok(s)) if s.get_ref().sampled_batches >= s.get_ref().due => any = true,
+                _ => return false,
+            }
+        }
+        any
     }
 
     fn progress(&self) -> Vec<ShardProgress> {
@@ -501,7 +590,10 @@ fn train_loop(
         max_lead: 0,
         total: cfg.steps,
     };
-    let due = limiter.due(cfg.steps);
+    // The updates of the run; fewer when the shards end up with no more
+    // to serve (shards restarted in a job of several hosts warm up again).
+    let mut due = limiter.due(cfg.steps);
+    let mut idle_since: Option<Instant> = None;
     let tables = setup.tables();
     let mut version = 0u64;
     let mut weight_bytes = 0;
@@ -587,11 +679,30 @@ fn train_loop(
                     }
                     None
                 } else {
-                    source.next()?
+                    let got = source.next()?;
+                    if got.is_some() || inserted < cfg.steps {
+                        idle_since = None;
+                    } else if idle_since.get_or_insert_with(Instant::now).elapsed()
+                        > Duration::from_secs(2)
+                        && source.rt.block_on(source.feeds.exhausted())
+                    {
+                        // Every transition is in and no shard has another
+                        // batch: end with the updates made.
+                        reporter.send(report_request::Kind::Notice(Notice {
+                            source: "learner".into(),
+                            message: format!(
+                                "the replay shards have no more batches to serve: ending training after {} of the {due} updates planned",
+                                learner.updates()
+                            ),
+                        }))?;
+                        due = learner.updates();
+                    }
+                    got
                 }
             }
         };
         if let Some(batch) = batch {
+            source.feeds.count(batch.instance, 0, 1);
             inserted = inserted.max(source.feeds.total());
             if inserted >= cfg.steps {
                 // Every transition of the run is in: the actors' weight
@@ -614,7 +725,10 @@ fn train_loop(
                 checkpoint(learner, reporter, inserted, &metrics)?;
             }
         }
-        if next_eval > 0 && inserted >= next_eval && learner.updates() >= limiter.due(next_eval) {
+        if next_eval > 0
+            && inserted >= next_eval
+            && learner.updates() >= limiter.due(next_eval).min(due)
+        {
             let step = next_eval;
             next_eval = after(step);
             let secs = clock.elapsed().as_secs_f64().max(1e-9);
@@ -743,6 +857,10 @@ pub fn run(args: &Args) -> CliResult {
         client: CoordinatorClient::new(coordinator),
         job: args.job.clone(),
     };
+    let resume = match &args.resume {
+        Some(path) => Some(mqmt::train::load_resume(Path::new(path))?),
+        None => None,
+    };
     // Every shard streams batches into one queue.
     let (btx, brx) = tokio::sync::mpsc::channel(4);
     let feeds = Arc::new(Feeds {
@@ -753,10 +871,19 @@ pub fn run(args: &Args) -> CliResult {
             history: cfg.learner.model.context_len as u32,
             seed: cfg.seed,
             newest: 0,
+            taken: Vec::new(),
         },
         token: token.clone(),
         last_connected: Mutex::new(Instant::now()),
         finished: AtomicBool::new(false),
+        history: resume.as_ref().map_or_else(BTreeMap::new, |r| {
+            r.point
+                .shards
+                .iter()
+                .map(|s| (s.instance, (s.inserted, s.taken)))
+                .collect()
+        }),
+        counts: Mutex::new(BTreeMap::new()),
     });
     for address in args.replay.split(',') {
         feeds.join(address)?;
@@ -802,9 +929,8 @@ pub fn run(args: &Args) -> CliResult {
     };
     let mut learner =
         Learner::new(setup.dims(), cfg.learner.clone(), cfg.seed).map_err(anyhow::Error::from)?;
-    let resumed = match &args.resume {
-        Some(path) => {
-            let r = mqmt::train::load_resume(Path::new(path))?;
+    let resumed = match (&args.resume, resume) {
+        (Some(path), Some(r)) => {
             learner
                 .resume(&r.tensors, &r.meta)
                 .map_err(|e| anyhow::anyhow!("{path}: cannot resume from it: {e}"))?;
@@ -819,14 +945,14 @@ pub fn run(args: &Args) -> CliResult {
             }))?;
             Some(r.point)
         }
-        None => None,
+        _ => None,
     };
     let out = dir.dir.join("out");
     std::fs::create_dir_all(&out).map_err(anyhow::Error::from)?;
     let result = (|| -> anyhow::Result<()> {
         // The newest `newest` transitions (cells) of the first shard that
         // answers, and what it had taken in.
-        let newest_of = |newest: usize| -> anyhow::Result<(replay::Snapshot, u64)> {
+        let newest_of = |newest: usize| -> anyhow::Result<(replay::Snapshot, u64, u64)> {
             let newest = newest as u32;
             let mut last = anyhow::anyhow!("no replay shard to take the D_meta sample from");
             let mut got = None;
@@ -855,7 +981,7 @@ pub fn run(args: &Args) -> CliResult {
             }
             let batch = got.ok_or(last)?;
             let (snap, _) = super::replay::from_batch(&batch).map_err(|e| anyhow::anyhow!(e))?;
-            Ok((snap, batch.inserted))
+            Ok((snap, batch.inserted, batch.instance))
         };
         // The D_meta sample, with features, of the newest transitions.
         let with_features = |cells: &replay::Snapshot| -> anyhow::Result<replay::Snapshot> {
@@ -879,10 +1005,15 @@ pub fn run(args: &Args) -> CliResult {
             |l: &Learner, r: &mut Reporter, _: u64, metrics: &[Metrics]| -> anyhow::Result<()> {
                 let path = out.join("train-partial.safetensors");
                 let keep = cfg.replay_capacity.min(mqmt::train::MAX_RESUME_REPLAY);
-                let (cells, inserted) = newest_of(keep)?;
+                let (cells, inserted, instance) = newest_of(keep)?;
+                // What this learner has of every shard: in a job of
+                // several hosts, the count of the runs that one replay is
+                // not from.
                 let point = ResumePoint {
-                    inserted,
+                    inserted: inserted.max(feeds.total()),
                     replay: cells,
+                    instance,
+                    shards: feeds.records(),
                     metrics: metrics.to_vec(),
                 };
                 let sample = with_features(&point.replay)?;
@@ -891,12 +1022,12 @@ pub fn run(args: &Args) -> CliResult {
                     &setup,
                     &cfg,
                     &props,
-                    inserted,
+                    point.inserted,
                     l,
                     &sample,
                     Some(&point),
                 )?;
-                r.upload(&path, "train", inserted)
+                r.upload(&path, "train", point.inserted)
             };
         let metrics = train_loop(
             &setup,

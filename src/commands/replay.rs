@@ -197,6 +197,16 @@ impl Replay for ReplayService {
             let _ = tx.send(Ok(batch)).await;
             return Ok(Response::new(ReceiverStream::new(rx)));
         }
+        if let Some(t) = req.taken.iter().find(|t| t.instance == self.instance) {
+            let back = shared.lock().rewind(t.count);
+            if back > 0 {
+                eprintln!(
+                    "replay: the learner used {} batches; {back} are due again",
+                    t.count
+                );
+                shared.changed.notify_all();
+            }
+        }
         let n = match req.batch_size {
             0 => self.batch_size,
             b if b as usize > 65_536 => {
@@ -282,6 +292,7 @@ impl Replay for ReplayService {
             lost: s.lost,
             finished: shard.finished(),
             instance: self.instance,
+            due: shard.due(),
         }))
     }
 }
@@ -353,22 +364,37 @@ pub fn run(args: &Args) -> CliResult {
         max_lead: args.max_lead.max(1),
         total: cfg.steps,
     };
+    // This run of the shard; one going on from a checkpoint is the run it
+    // was taken from, so that the learner's counts of it still hold.
+    let mut instance = rand::random::<u64>() | 1;
     let shard = match &args.resume {
         Some(path) => {
             let r = mqmt::train::load_resume(std::path::Path::new(path))?;
+            let used = match r
+                .point
+                .shards
+                .iter()
+                .find(|s| s.instance == r.point.instance)
+            {
+                Some(s) => s.taken,
+                None => r.updates,
+            };
+            if r.point.instance != 0 {
+                instance = r.point.instance;
+            }
             let shard = Shard::resume(
                 cfg.replay_capacity,
                 limiter,
                 &r.point.replay,
                 r.point.inserted,
-                r.updates,
+                used,
             )
             .map_err(|e| CliError::Input(format!("{path}: cannot resume from it: {e}")))?;
             eprintln!(
                 "replay: resumed from {path}: {} transitions held, {} taken in, {} batches served",
                 r.point.replay.len(),
                 r.point.inserted,
-                r.updates
+                used
             );
             shard
         }
@@ -390,7 +416,7 @@ pub fn run(args: &Args) -> CliResult {
     }
     let service = ReplayService {
         shared,
-        instance: rand::random::<u64>() | 1,
+        instance,
         batch_size: cfg.learner.batch_size,
         history: cfg.learner.model.context_len,
     };

@@ -330,7 +330,12 @@ impl JobCtx<'_> {
 
     /// Starts the learner, sampling `replay` or (empty) the shards the
     /// coordinator names; returns it and its address.
-    async fn learner(&self, replay: &str, log: &Path) -> Result<(Proc, String), String> {
+    async fn learner(
+        &self,
+        replay: &str,
+        log: &Path,
+        port: Option<u16>,
+    ) -> Result<(Proc, String), String> {
         let _ = std::fs::remove_file(self.ready("learner"));
         let mut a: Vec<String> = vec![
             "learner".into(),
@@ -343,7 +348,7 @@ impl JobCtx<'_> {
             "--server".into(),
             self.args.server.clone(),
             "--listen".into(),
-            self.listen(self.args.learner_port),
+            self.listen(port.unwrap_or(self.args.learner_port)),
             "--ready-file".into(),
             self.ready("learner").display().to_string(),
         ];
@@ -478,15 +483,21 @@ async fn stop_all(procs: &mut [Actor]) {
     }
 }
 
-/// Whether the coordinator has cancelled the job (a job still starting
-/// up might not report for a while, so the worker asks).
+/// Whether the coordinator has ended the job: cancelled, or failed (it
+/// could not keep the job's checkpoint). A job still starting up might
+/// not report for a while, so the worker asks.
 async fn cancelled(client: &mut CoordinatorClient<Authed>, id: &str) -> bool {
     client
         .get_job(mqmt_proto::v1::GetJobRequest {
             job_id: id.to_string(),
         })
         .await
-        .is_ok_and(|j| j.into_inner().state() == JobState::Cancelled)
+        .is_ok_and(|j| {
+            matches!(
+                j.into_inner().state(),
+                JobState::Cancelled | JobState::Failed
+            )
+        })
 }
 
 /// Reports what happened to the job's processes, for its event log.
@@ -600,7 +611,7 @@ async fn run_job(
         start_step: 0,
     };
     let mut ctx = ctx;
-    if role == WorkerRole::All {
+    if role != WorkerRole::Rollout {
         // A job run before (requeued: its worker or the coordinator went
         // away) goes on from the newest checkpoint it uploaded.
         if let Some((path, steps)) = uploaded_resume_point(client, &ctx).await {
@@ -610,7 +621,7 @@ async fn run_job(
     }
     match role {
         WorkerRole::All => run_whole(&mut ctx, client).await,
-        WorkerRole::Learner => match run_learner(&ctx, client, worker).await {
+        WorkerRole::Learner => match run_learner(&mut ctx, client, worker).await {
             Outcome::Crashed(reason) => Outcome::Failed(reason),
             o => o,
         },
@@ -681,13 +692,14 @@ impl Whole {
             l => ctx.job.dir.join(format!("{name}.r{l}.log")),
         };
         let (mut replay, replay_addr) = ctx.shard(0, &log("replay")).await?;
-        let (mut learner, learner_addr) = match ctx.learner(&replay_addr, &log("learner")).await {
-            Ok(l) => l,
-            Err(reason) => {
-                replay.stop().await;
-                return Err(reason);
-            }
-        };
+        let (mut learner, learner_addr) =
+            match ctx.learner(&replay_addr, &log("learner"), None).await {
+                Ok(l) => l,
+                Err(reason) => {
+                    replay.stop().await;
+                    return Err(reason);
+                }
+            };
         let mut actors = Vec::new();
         for i in 0..ctx.actors {
             match ctx.actor(i, 0, ctx.actors, restarts[i as usize], &learner_addr) {
@@ -759,6 +771,10 @@ async fn run_whole(ctx: &mut JobCtx<'_>, client: &mut CoordinatorClient<Authed>)
             None => None,
         };
         if let Some((mut reason, mut deaths)) = died {
+            if cancelled(client, &ctx.id).await {
+                // The coordinator ended it (it could not keep a checkpoint).
+                break Outcome::Cancelled;
+            }
             let max = ctx.args.max_restarts;
             whole.stop(ctx).await;
             // Start again from the newest checkpoint; a start that fails
@@ -820,13 +836,16 @@ async fn run_whole(ctx: &mut JobCtx<'_>, client: &mut CoordinatorClient<Authed>)
     outcome
 }
 
-/// Only the learner: the job's rollout hosts run its shards and actors.
+/// Only the learner: the job's rollout hosts run its shards and actors. A
+/// learner that dies is started again on the same port (the actors'
+/// weight streams reconnect to it) from its newest checkpoint; it tells
+/// the shards, which outlive it, how many of their batches it had used.
 async fn run_learner(
-    ctx: &JobCtx<'_>,
+    ctx: &mut JobCtx<'_>,
     client: &mut CoordinatorClient<Authed>,
     worker: &str,
 ) -> Outcome {
-    let (mut learner, addr) = match ctx.learner("", &ctx.log("learner")).await {
+    let (mut learner, addr) = match ctx.learner("", &ctx.log("learner"), None).await {
         Ok(l) => l,
         Err(reason) => return Outcome::Failed(reason),
     };
@@ -834,10 +853,51 @@ async fn run_learner(
         learner.stop().await;
         return Outcome::Failed(reason);
     }
+    let port = addr.rsplit(':').next().and_then(|p| p.parse().ok());
+    let (mut deaths, max) = (0u32, ctx.args.max_restarts);
     let outcome = loop {
         tokio::time::sleep(Duration::from_millis(200)).await;
-        if let Some(o) = learner_turn(&mut learner).await {
-            break o;
+        match learner_turn(&mut learner).await {
+            Some(Outcome::Crashed(_)) if cancelled(client, &ctx.id).await => {
+                break Outcome::Cancelled;
+            }
+            Some(Outcome::Crashed(mut reason)) => {
+                // Started again until it stays up, or has died too often.
+                loop {
+                    deaths += 1;
+                    if deaths > max {
+                        break;
+                    }
+                    let from = match local_resume_point(ctx, deaths) {
+                        Some((path, inserted, updates)) => {
+                            ctx.resume = Some(path);
+                            ctx.start_step = inserted;
+                            format!("the checkpoint at {inserted} env steps and {updates} updates")
+                        }
+                        None if ctx.resume.is_some() => format!(
+                            "the checkpoint at {} env steps it started from",
+                            ctx.start_step
+                        ),
+                        None => "the start: no checkpoint yet".to_string(),
+                    };
+                    let line = format!("{reason}; going on from {from} ({deaths}/{max})");
+                    eprintln!("worker: job {}: {line}", ctx.id);
+                    notice(client, &ctx.id, "worker", line).await;
+                    let log = ctx.job.dir.join(format!("learner.r{deaths}.log"));
+                    match ctx.learner("", &log, port).await {
+                        Ok((l, _)) => {
+                            learner = l;
+                            break;
+                        }
+                        Err(why) => reason = why,
+                    }
+                }
+                if deaths > max {
+                    break Outcome::Failed(format!("{reason}; it died {deaths} times"));
+                }
+            }
+            Some(o) => break o,
+            None => {}
         }
         if cancelled(client, &ctx.id).await {
             break Outcome::Cancelled;
@@ -1102,7 +1162,7 @@ pub async fn serve_jobs(args: Args) -> CliResult {
             Outcome::Succeeded => (JobState::Succeeded, String::new()),
             Outcome::Failed(r) | Outcome::Crashed(r) => (JobState::Failed, r),
             Outcome::Cancelled => {
-                eprintln!("worker: job {id} cancelled");
+                eprintln!("worker: job {id} ended by the coordinator");
                 continue;
             }
             Outcome::Left => {
