@@ -640,6 +640,96 @@ fn a_job_survives_its_actors_shard_and_learner_killed_at_random_moments() {
     assert!(nodes.is_empty(), "left in shared memory: {nodes:?}");
 }
 
+/// `kill -9` of the learner in the adaptation phase: the worker starts the
+/// job again from its trained checkpoint, and the new learner goes
+/// straight to adapting (no training again); the job succeeds with both
+/// checkpoints.
+#[test]
+fn a_learner_killed_while_adapting_goes_on_from_the_trained_checkpoint() {
+    let dir = temp_dir("adaptkill");
+    let serve = Serve::start(&dir, 1, None);
+    let config = dir.join("job.toml");
+    std::fs::write(&config, SETTINGS).unwrap();
+    let path = |p: &str| format!("{ROOT}/{p}");
+    let out = mqmt(
+        &[
+            "submit",
+            "--server",
+            &serve.url,
+            "--map",
+            &path("maps/home-21.map"),
+            "--tasks",
+            &path("tasks/home-sequential-train.ltl"),
+            "--steps",
+            "600",
+            "--adapt-map",
+            &path("maps/home-25.map"),
+            "--adapt-tasks",
+            &path("tasks/home-sequential-unseen.ltl"),
+            "--adapt-steps",
+            "800",
+            "--config",
+            config.to_str().unwrap(),
+        ],
+        None,
+    );
+    assert!(out.status.success(), "{}", text(&out));
+    let job = common::job_id(&out);
+    // Once the trained checkpoint is in, the learner is adapting.
+    let start = Instant::now();
+    loop {
+        let out = mqmt(&["jobs", "--server", &serve.url, "--json"], None);
+        let jobs: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap_or_default();
+        let trained = jobs.as_array().is_some_and(|a| {
+            a.iter().any(|j| {
+                j["id"] == job.as_str()
+                    && j["checkpoints"]
+                        .as_array()
+                        .is_some_and(|c| c.iter().any(|c| c["env_steps"] == 600))
+            })
+        });
+        if trained {
+            break;
+        }
+        assert!(
+            start.elapsed() < Duration::from_secs(120),
+            "never trained: {jobs}"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let pids = role_pids("learner", &job);
+    assert_eq!(pids.len(), 1, "{pids:?}");
+    let killed = Command::new("kill")
+        .args(["-9", &pids[0].to_string()])
+        .status()
+        .unwrap();
+    assert!(killed.success());
+    let out = mqmt(&["watch", "--server", &serve.url, &job], None);
+    let shown = text(&out);
+    assert!(out.status.success(), "{shown}");
+    assert!(
+        shown.contains("going on from the trained checkpoint: training was over"),
+        "{shown}"
+    );
+    assert!(
+        shown.contains("training was over: going on with the adaptation phase"),
+        "{shown}"
+    );
+    let out = mqmt(&["jobs", "--server", &serve.url, "--json"], None);
+    let jobs: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let phases: Vec<&str> = jobs[0]["checkpoints"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|c| c["phase"].as_str().unwrap())
+        .collect();
+    assert_eq!(
+        phases,
+        ["train", "adapt"],
+        "trained once, adapted once: {jobs}"
+    );
+}
+
 /// A full disk fails the job with the reason (the file that could not be
 /// written, "No space left on device") and the coordinator goes on
 /// serving: its data directory on a 2 MB tmpfs, which the job's

@@ -69,7 +69,8 @@ pub struct Args {
     publish_every: u64,
     /// Go on from this checkpoint (one written in the middle of training,
     /// which carries the optimiser, the counts, the tests and the replay),
-    /// rather than from a fresh network.
+    /// rather than from a fresh network; given the job's trained
+    /// checkpoint, go straight to the adaptation phase.
     #[arg(long)]
     resume: Option<String>,
     #[command(flatten)]
@@ -530,6 +531,10 @@ const SAMPLE_WINDOW: u32 = 64 * 1024;
 /// The exit code of a learner that was asked to stop (SIGTERM).
 pub const EXIT_TERMINATED: u8 = 4;
 
+/// Written in the job's `out/` once `train.safetensors` is uploaded:
+/// training is over, and a learner started again adapts from it.
+pub const TRAINED_MARK: &str = "train.uploaded";
+
 /// Writes and uploads a checkpoint in the middle of training: the learner,
 /// the transitions taken in, the tests so far.
 type Checkpointer<'a> =
@@ -857,6 +862,35 @@ pub fn run(args: &Args) -> CliResult {
         client: CoordinatorClient::new(coordinator),
         job: args.job.clone(),
     };
+    // The job's trained checkpoint (training was over): only the
+    // adaptation phase is left.
+    let trained = match &args.resume {
+        Some(path) if mqmt::train::resume_counts(Path::new(path))?.is_none() => {
+            let ck = mqmt::train::load_checkpoint(Path::new(path))?;
+            if ck.training_steps < cfg.steps {
+                return Err(CliError::Input(format!(
+                    "{path}: trained for {} of the job's {} steps, and cannot be resumed from",
+                    ck.training_steps, cfg.steps
+                )));
+            }
+            Some(PathBuf::from(path))
+        }
+        _ => None,
+    };
+    if let Some(ck) = trained {
+        drop(wtx);
+        reporter.send(report_request::Kind::Notice(Notice {
+            source: "learner".into(),
+            message: "training was over: going on with the adaptation phase".into(),
+        }))?;
+        if spec.adapt_map_text.is_empty() {
+            return Ok(());
+        }
+        let out = dir.dir.join("out");
+        std::fs::create_dir_all(&out).map_err(anyhow::Error::from)?;
+        return adapt_phase(&dir, &ck, &out, &adapt_cfg, cfg.steps, &mut reporter)
+            .map_err(CliError::Other);
+    }
     let resume = match &args.resume {
         Some(path) => Some(mqmt::train::load_resume(Path::new(path))?),
         None => None,
@@ -1072,6 +1106,8 @@ pub fn run(args: &Args) -> CliResult {
             &trained.metrics,
         )?;
         reporter.upload(&ck, "train", cfg.steps)?;
+        // What a learner started again after this goes on from.
+        std::fs::write(out.join(TRAINED_MARK), b"")?;
         if spec.adapt_map_text.is_empty() {
             return Ok(());
         }

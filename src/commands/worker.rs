@@ -656,23 +656,44 @@ async fn uploaded_resume_point(
         {
             continue;
         }
-        if let Ok(Some((inserted, _))) = mqmt::train::resume_counts(&path) {
-            return Some((path, inserted));
+        match mqmt::train::resume_counts(&path) {
+            Ok(Some((inserted, _))) => return Some((path, inserted)),
+            // The trained checkpoint: only the adaptation phase is left.
+            Ok(None) if c.env_steps >= job.spec.as_ref().map_or(u64::MAX, |s| s.steps) => {
+                return Some((path, c.env_steps));
+            }
+            _ => {}
         }
     }
     let _ = std::fs::remove_file(&path);
     None
 }
 
-/// The newest checkpoint the job's learner wrote here that training can go
-/// on from, copied aside (the next learner writes over it), and its
-/// (transitions, updates).
-fn local_resume_point(ctx: &JobCtx<'_>, lives: u32) -> Option<(PathBuf, u64, u64)> {
-    let written = ctx.job.dir.join("out").join("train-partial.safetensors");
-    let (inserted, updates) = mqmt::train::resume_counts(&written).ok()??;
+/// The newest checkpoint the job's learner wrote here that the job can go
+/// on from, copied aside (the next learner writes over it), its step, and
+/// what it is for the job's events: the trained checkpoint once training
+/// is over (the adaptation phase is left), else the newest written in the
+/// middle of training.
+fn local_resume_point(ctx: &JobCtx<'_>, lives: u32) -> Option<(PathBuf, u64, String)> {
+    let out = ctx.job.dir.join("out");
     let path = ctx.job.dir.join(format!("resume-{lives}.safetensors"));
+    if out.join(super::learner::TRAINED_MARK).exists() {
+        std::fs::copy(out.join("train.safetensors"), &path).ok()?;
+        let steps = mqmt::train::load_checkpoint(&path).ok()?.training_steps;
+        return Some((
+            path,
+            steps,
+            "the trained checkpoint: training was over".into(),
+        ));
+    }
+    let written = out.join("train-partial.safetensors");
+    let (inserted, updates) = mqmt::train::resume_counts(&written).ok()??;
     std::fs::copy(&written, &path).ok()?;
-    Some((path, inserted, updates))
+    Some((
+        path,
+        inserted,
+        format!("the checkpoint at {inserted} env steps and {updates} updates"),
+    ))
 }
 
 /// The processes of a whole job on one host.
@@ -785,10 +806,10 @@ async fn run_whole(ctx: &mut JobCtx<'_>, client: &mut CoordinatorClient<Authed>)
                 }
                 life += 1;
                 let from = match local_resume_point(ctx, life) {
-                    Some((path, inserted, updates)) => {
+                    Some((path, inserted, what)) => {
                         ctx.resume = Some(path);
                         ctx.start_step = inserted;
-                        format!("the checkpoint at {inserted} env steps and {updates} updates")
+                        what
                     }
                     None if ctx.resume.is_some() => format!(
                         "the checkpoint at {} env steps it started from",
@@ -869,10 +890,10 @@ async fn run_learner(
                         break;
                     }
                     let from = match local_resume_point(ctx, deaths) {
-                        Some((path, inserted, updates)) => {
+                        Some((path, inserted, what)) => {
                             ctx.resume = Some(path);
                             ctx.start_step = inserted;
-                            format!("the checkpoint at {inserted} env steps and {updates} updates")
+                            what
                         }
                         None if ctx.resume.is_some() => format!(
                             "the checkpoint at {} env steps it started from",
