@@ -56,9 +56,7 @@ fn ingest(c: &mut Criterion) {
             while shard.stats().inserted < target {
                 let took = rx
                     .drain(|batch| {
-                        for t in batch.transitions() {
-                            shard.insert(batch.actor, &t);
-                        }
+                        shard.insert_all(batch.actor, batch.transitions());
                     })
                     .unwrap();
                 if took == 0 {

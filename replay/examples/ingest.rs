@@ -55,9 +55,7 @@ fn main() {
     while shard.stats().inserted < total {
         let took = rx
             .drain(|b| {
-                for t in b.transitions() {
-                    shard.insert(b.actor, &t);
-                }
+                shard.insert_all(b.actor, b.transitions());
             })
             .expect("draining");
         if took == 0 {

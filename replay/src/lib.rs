@@ -80,8 +80,13 @@ pub struct Ring {
     seq: Vec<u64>,
     /// The sequence number of the same episode's previous transition.
     prev: Vec<u64>,
-    /// Episodes still being written: their last sequence number.
+    /// Episodes still being written: their last sequence number (but for
+    /// `hot`'s).
     open: HashMap<u64, u64>,
+    /// The episode written last and its last sequence number, if it is
+    /// still open: an actor's batch continues one episode for many
+    /// transitions, so most pushes touch no map.
+    hot: Option<(u64, u64)>,
     next_seq: u64,
 }
 
@@ -105,6 +110,7 @@ impl Ring {
             seq: vec![NONE; capacity],
             prev: vec![NONE; capacity],
             open: HashMap::default(),
+            hot: None,
             next_seq: 0,
         }
     }
@@ -154,11 +160,16 @@ impl Ring {
         self.cell[slot] = t.cell;
         self.next_cell[slot] = t.next_cell;
         self.seq[slot] = seq;
-        self.prev[slot] = if t.last {
-            self.open.remove(&t.episode).unwrap_or(NONE)
-        } else {
-            self.open.insert(t.episode, seq).unwrap_or(NONE)
+        self.prev[slot] = match self.hot {
+            Some((episode, last)) if episode == t.episode => last,
+            _ => {
+                if let Some((episode, last)) = self.hot.take() {
+                    self.open.insert(episode, last);
+                }
+                self.open.remove(&t.episode).unwrap_or(NONE)
+            }
         };
+        self.hot = (!t.last).then_some((t.episode, seq));
         seq
     }
 

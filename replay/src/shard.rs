@@ -217,39 +217,50 @@ impl Shard {
 
     /// Stores `t` from `actor`. A transition seen before (a repeat, or
     /// older than the newest from its actor; a restarted actor sends under
-    /// a new id) is a duplicate, one
-    /// past the run's length is dropped, and a gap in an actor's numbers
-    /// (batches it dropped) is counted as lost; returns whether it was
-    /// stored.
+    /// a new id) is a duplicate, one past the run's length is dropped, and
+    /// a gap in an actor's numbers (batches it dropped) is counted as lost;
+    /// returns whether it was stored.
     pub fn insert(&mut self, actor: u32, t: &Sent) -> bool {
+        self.insert_all(actor, std::iter::once(*t)) == 1
+    }
+
+    /// [`Shard::insert`] for each of `actor`'s transitions `ts`, in order,
+    /// looking the actor up once; returns how many were stored.
+    pub fn insert_all(&mut self, actor: u32, ts: impl IntoIterator<Item = Sent>) -> usize {
         let next = self.next.entry(actor).or_insert(0);
-        if t.seq < *next {
-            self.stats.duplicates += 1;
-            return false;
+        let mut expect = *next;
+        let mut stored = 0;
+        for t in ts {
+            if t.seq < expect {
+                self.stats.duplicates += 1;
+                continue;
+            }
+            if self.stats.inserted >= self.limiter.total {
+                self.stats.dropped += 1;
+                continue;
+            }
+            self.stats.lost += t.seq - expect;
+            expect = t.seq + 1;
+            self.ring.push(&Transition {
+                obs: &[],
+                action: t.action,
+                next_obs: &[],
+                next_label: t.next_label,
+                reward: t.reward,
+                subtask: t.subtask,
+                root: t.root,
+                terminal: t.terminal,
+                // Episodes are numbered per actor.
+                episode: ((actor as u64) << 40) | (t.episode & ((1 << 40) - 1)),
+                last: t.last,
+                cell: t.cell,
+                next_cell: t.next_cell,
+            });
+            self.stats.inserted += 1;
+            stored += 1;
         }
-        if self.stats.inserted >= self.limiter.total {
-            self.stats.dropped += 1;
-            return false;
-        }
-        self.stats.lost += t.seq - *next;
-        *next = t.seq + 1;
-        self.ring.push(&Transition {
-            obs: &[],
-            action: t.action,
-            next_obs: &[],
-            next_label: t.next_label,
-            reward: t.reward,
-            subtask: t.subtask,
-            root: t.root,
-            terminal: t.terminal,
-            // Episodes are numbered per actor.
-            episode: ((actor as u64) << 40) | (t.episode & ((1 << 40) - 1)),
-            last: t.last,
-            cell: t.cell,
-            next_cell: t.next_cell,
-        });
-        self.stats.inserted += 1;
-        true
+        *next = expect;
+        stored
     }
 
     /// Samples a batch of `n` transitions with `history` steps of context

@@ -316,9 +316,7 @@ fn ingest(channel: Channel, shared: Arc<Shared>) -> anyhow::Result<()> {
             // The run has its steps: take and drop the rest, so that no
             // actor waits on a queue that will never drain.
             rx.drain(|b| {
-                for t in b.transitions() {
-                    shard.insert(b.actor, &t);
-                }
+                shard.insert_all(b.actor, b.transitions());
             })?;
             drop(shard);
             std::thread::sleep(Duration::from_millis(1));
@@ -334,9 +332,7 @@ fn ingest(channel: Channel, shared: Arc<Shared>) -> anyhow::Result<()> {
         }
         // Everything waiting, from every actor: fair to all of them.
         let took = rx.drain(|b| {
-            for t in b.transitions() {
-                shard.insert(b.actor, &t);
-            }
+            shard.insert_all(b.actor, b.transitions());
         })?;
         drop(shard);
         if took > 0 {
@@ -367,7 +363,16 @@ pub fn run(args: &Args) -> CliResult {
     // This run of the shard; one going on from a checkpoint is the run it
     // was taken from, so that the learner's counts of it still hold.
     let mut instance = rand::random::<u64>() | 1;
-    let shard = match &args.resume {
+    // The job's trained checkpoint has no replay to go on from: training
+    // is over, and this shard only stands by.
+    let resume = match &args.resume {
+        Some(path) if mqmt::train::resume_counts(std::path::Path::new(path))?.is_none() => {
+            eprintln!("replay: {path} is a trained checkpoint: training is over");
+            None
+        }
+        other => other.clone(),
+    };
+    let shard = match &resume {
         Some(path) => {
             let r = mqmt::train::load_resume(std::path::Path::new(path))?;
             let used = match r
