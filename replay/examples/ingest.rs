@@ -6,7 +6,7 @@
 //!     cargo run --release -p replay --example ingest -- [P] [M]
 //!
 //! Prints transitions per second into the shard and the bytes per second
-//! that is on the wire (40 bytes a transition). The figure in
+//! that is on the wire (28 bytes a transition). The figure in
 //! docs/scaling.md comes from here.
 
 use std::time::{Duration, Instant};
@@ -71,8 +71,8 @@ fn main() {
     assert_eq!(s.duplicates + s.lost, 0, "{s:?}");
     let rate = total as f64 / secs;
     println!(
-        "{publishers} publishers x {each}: {total} transitions in {secs:.2} s: {rate:.0} transitions/s into one shard ({:.1} MB/s of 40-byte transitions)",
-        rate * 40.0 / 1e6
+        "{publishers} publishers x {each}: {total} transitions in {secs:.2} s: {rate:.0} transitions/s into one shard ({:.1} MB/s of 28-byte transitions)",
+        rate * 28.0 / 1e6
     );
     remove_shm(&prefix);
 }

@@ -88,6 +88,9 @@ pub struct Ring {
     /// transitions, so most pushes touch no map.
     hot: Option<(u64, u64)>,
     next_seq: u64,
+    /// The slot `next_seq` goes to (`next_seq % capacity`, kept rather
+    /// than divided for on every push).
+    next_slot: usize,
 }
 
 impl Ring {
@@ -112,6 +115,7 @@ impl Ring {
             open: HashMap::default(),
             hot: None,
             next_seq: 0,
+            next_slot: 0,
         }
     }
 
@@ -142,15 +146,24 @@ impl Ring {
 
     /// Stores a transition, overwriting the oldest when full; returns its
     /// sequence number.
+    #[inline]
     pub fn push(&mut self, t: &Transition<'_>) -> u64 {
         assert_eq!(t.obs.len(), self.obs_dim, "observation length");
         assert_eq!(t.next_obs.len(), self.obs_dim, "next observation length");
         let seq = self.next_seq;
         self.next_seq += 1;
-        let slot = (seq % self.capacity as u64) as usize;
+        let slot = self.next_slot;
+        self.next_slot = if slot + 1 == self.capacity {
+            0
+        } else {
+            slot + 1
+        };
         let d = self.obs_dim;
-        self.obs[slot * d..(slot + 1) * d].copy_from_slice(t.obs);
-        self.next_obs[slot * d..(slot + 1) * d].copy_from_slice(t.next_obs);
+        // A shard's ring holds cells only: no features to copy.
+        if d > 0 {
+            self.obs[slot * d..(slot + 1) * d].copy_from_slice(t.obs);
+            self.next_obs[slot * d..(slot + 1) * d].copy_from_slice(t.next_obs);
+        }
         self.action[slot] = t.action;
         self.next_label[slot] = t.next_label;
         self.reward[slot] = t.reward;

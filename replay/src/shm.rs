@@ -31,14 +31,16 @@ pub const QUEUE: usize = 4;
 /// The most actors one shard serves.
 pub const MAX_ACTORS: usize = 256;
 
-/// One transition on the wire: cells, not features (40 bytes).
+/// One transition on the wire: cells, not features (28 bytes; its
+/// sequence number is its batch's first plus its place in the batch).
+/// Small, because moving it is what bounds a shard's intake: on the
+/// development machine a shard that only reads its actors' batches takes
+/// in 1.8 GB/s, which was 45 M transitions/s at 40 bytes.
 #[derive(Debug, Clone, Copy, ZeroCopySend)]
 #[repr(C)]
 pub struct WireTransition {
-    /// The actor's sequence number.
-    pub seq: u64,
-    /// The actor's episode.
-    pub episode: u64,
+    /// The actor's episode (the low 32 bits of its count).
+    pub episode: u32,
     /// Cell of s.
     pub cell: u32,
     /// Cell of s'.
@@ -58,7 +60,6 @@ pub struct WireTransition {
 }
 
 const EMPTY: WireTransition = WireTransition {
-    seq: 0,
     episode: 0,
     cell: 0,
     next_cell: 0,
@@ -73,12 +74,14 @@ const EMPTY: WireTransition = WireTransition {
 /// A batch of up to [`BATCH`] transitions from one actor.
 #[derive(Debug, Clone, Copy, ZeroCopySend)]
 #[repr(C)]
-#[type_name("mqmt::TransitionBatch/v1")]
+#[type_name("mqmt::TransitionBatch/v2")]
 pub struct WireBatch {
     /// The sending actor.
     pub actor: u32,
     /// How many of `items` are filled.
     pub len: u32,
+    /// The sequence number of `items[0]`; the others follow it.
+    pub first_seq: u64,
     /// The transitions.
     pub items: [WireTransition; BATCH],
 }
@@ -89,17 +92,20 @@ impl WireBatch {
         WireBatch {
             actor,
             len: 0,
+            first_seq: 0,
             items: [EMPTY; BATCH],
         }
     }
 
     /// The filled transitions.
     pub fn transitions(&self) -> impl Iterator<Item = Sent> + '_ {
+        let first = self.first_seq;
         self.items[..(self.len as usize).min(BATCH)]
             .iter()
-            .map(|w| Sent {
-                seq: w.seq,
-                episode: w.episode,
+            .zip(first..)
+            .map(|(w, seq)| Sent {
+                seq,
+                episode: u64::from(w.episode),
                 cell: w.cell,
                 next_cell: w.next_cell,
                 next_label: w.next_label,
@@ -241,8 +247,10 @@ impl Sender {
 
     /// Queues one transition (its `seq` is assigned here, counting from
     /// 0), sending the batch when it is full.
-    pub fn push(&mut self, mut t: WireTransition) -> Result<(), ShmError> {
-        t.seq = self.next_seq;
+    pub fn push(&mut self, t: WireTransition) -> Result<(), ShmError> {
+        if self.batch.len == 0 {
+            self.batch.first_seq = self.next_seq;
+        }
         self.next_seq += 1;
         let i = self.batch.len as usize;
         self.batch.items[i] = t;
@@ -258,7 +266,9 @@ impl Sender {
         if self.batch.len == 0 {
             return Ok(());
         }
-        let start = Instant::now();
+        // Timed only once a send is not delivered (a clock read per batch
+        // was some 3 % of an actor's sending).
+        let mut start: Option<Instant> = None;
         let mut pause = Duration::from_micros(50);
         loop {
             let sample = self.publisher.loan_uninit().map_err(ipc)?;
@@ -281,7 +291,7 @@ impl Sender {
             }
             // Not delivered: no subscriber yet, or its connection to this
             // publisher not made yet. Send the same batch again.
-            if start.elapsed() > self.timeout {
+            if start.get_or_insert_with(Instant::now).elapsed() > self.timeout {
                 return Err(ShmError::Stalled(self.timeout));
             }
             std::thread::sleep(pause);
@@ -368,8 +378,7 @@ pub fn remove_shm(prefix: &str) {
 /// A transition for the wire.
 pub fn wire(t: &Sent) -> WireTransition {
     WireTransition {
-        seq: t.seq,
-        episode: t.episode,
+        episode: t.episode as u32,
         cell: t.cell,
         next_cell: t.next_cell,
         subtask: t.subtask,

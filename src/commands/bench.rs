@@ -184,15 +184,14 @@ fn publish(how: &str, target: &str, count: u64) -> CliResult {
             rt.block_on(async {
                 let mut client =
                     ReplayClient::new(super::grpc::authed(super::grpc::channel(target)?, None)?);
-                // Batches of 64, as iceoryx2 carries them.
-                let batches: Vec<_> = (0..count)
-                    .step_by(replay::shm::BATCH)
-                    .map(|from| {
-                        let to = (from + replay::shm::BATCH as u64).min(count);
-                        let sent: Vec<Sent> = (from..to).map(Sent::numbered).collect();
-                        super::replay::pack(0, &sent)
-                    })
-                    .collect();
+                // Batches of 64, as iceoryx2 carries them, each made as it
+                // is sent: the iceoryx2 side's time also includes making
+                // its batches.
+                let batches = (0..count).step_by(replay::shm::BATCH).map(move |from| {
+                    let to = (from + replay::shm::BATCH as u64).min(count);
+                    let sent: Vec<Sent> = (from..to).map(Sent::numbered).collect();
+                    super::replay::pack(0, &sent)
+                });
                 println!("start_us {}", super::grpc::now_us());
                 client
                     .insert(tokio_stream::iter(batches))
