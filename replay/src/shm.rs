@@ -328,11 +328,29 @@ impl Receiver {
         self.subscriber.update_connections().map_err(ipc)?;
         let mut n = 0;
         while let Some(sample) = self.subscriber.receive().map_err(ipc)? {
-            f(sample.payload());
+            let batch = sample.payload();
+            touch(batch);
+            f(batch);
             n += 1;
         }
         Ok(n)
     }
+}
+
+/// Reads one byte of every cache line of `batch`'s filled part, each read
+/// independent of the others, so that the processor fetches the lines the
+/// actor just wrote (from its core) all at once rather than one miss after
+/// another as the shard walks the batch.
+#[inline]
+fn touch(batch: &WireBatch) {
+    // 28-byte transitions: every second one starts in a new 64-byte line
+    // or close to it.
+    let filled = &batch.items[..(batch.len as usize).min(BATCH)];
+    let mut any = 0u8;
+    for t in filled.iter().step_by(2) {
+        any ^= t.flags;
+    }
+    std::hint::black_box(any);
 }
 
 /// Removes what the iceoryx2 processes of `prefix` that died (`kill -9`,

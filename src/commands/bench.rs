@@ -35,6 +35,11 @@ pub struct Args {
     /// One JSON object with the figures, instead of the table.
     #[arg(long)]
     json: bool,
+    /// Only these measurements (comma-separated: env, actor, transport,
+    /// learner, train), and only their figures (what `cargo bench --bench
+    /// service` repeats for its statistics).
+    #[arg(long, value_delimiter = ',')]
+    only: Vec<String>,
     /// (internal) Be the actor-side process of a transport measurement:
     /// `ipc` or `grpc`.
     #[arg(long, hide = true)]
@@ -202,6 +207,18 @@ fn publish(how: &str, target: &str, count: u64) -> CliResult {
         }
         other => Err(CliError::Input(format!("--publish {other}: ipc or grpc"))),
     }
+}
+
+/// Whether figure `key` comes from a measurement `runs` says to make.
+fn measured(key: &str, runs: &dyn Fn(&str) -> bool) -> bool {
+    let part = match key {
+        "env_steps_per_sec" => "env",
+        "actor_steps_per_sec" => "actor",
+        "ipc_transitions_per_sec" | "grpc_transitions_per_sec" => "transport",
+        "learner_updates_per_sec" | "learner_gflops" | "sgemm_gflops" => "learner",
+        _ => "train",
+    };
+    runs(part)
 }
 
 /// A child process of this binary, killed on drop.
@@ -430,26 +447,55 @@ pub fn run(args: &Args) -> CliResult {
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).map_err(anyhow::Error::from)?;
     let q = args.quick;
+    const PARTS: [&str; 5] = ["env", "actor", "transport", "learner", "train"];
+    if let Some(bad) = args.only.iter().find(|p| !PARTS.contains(&p.as_str())) {
+        return Err(CliError::Input(format!(
+            "--only {bad}: use {}",
+            PARTS.join(", ")
+        )));
+    }
+    let runs = |part: &str| args.only.is_empty() || args.only.iter().any(|p| p == part);
     let (setup, cfg) = home()?;
     let say = |what: &str| {
         if !args.json {
             eprintln!("bench: {what}");
         }
     };
-    say("environments");
-    let env = env_rate(&setup, if q { 5_000_000 } else { 50_000_000 });
-    say("acting");
-    let actor = actor_rate(&setup, &cfg, if q { 2_000 } else { 10_000 })?;
-    say("transport (iceoryx2, then gRPC)");
-    let [ipc, grpc] = transport_rates(
-        &dir,
-        if q { 4_000_000 } else { 20_000_000 },
-        if q { 1_000_000 } else { 4_000_000 },
-    )?;
-    say("learner");
-    let [updates, gflops, sgemm] = learner_rates(&setup, &cfg, if q { 20 } else { 200 })?;
-    say("a short train run with 2 actors");
-    let [train, broadcast, paced] = train_rates(&dir, if q { 2_000 } else { 6_000 })?;
+    let nan = f64::NAN;
+    let env = if runs("env") {
+        say("environments");
+        env_rate(&setup, if q { 5_000_000 } else { 50_000_000 })
+    } else {
+        nan
+    };
+    let actor = if runs("actor") {
+        say("acting");
+        actor_rate(&setup, &cfg, if q { 2_000 } else { 10_000 })?
+    } else {
+        nan
+    };
+    let [ipc, grpc] = if runs("transport") {
+        say("transport (iceoryx2, then gRPC)");
+        transport_rates(
+            &dir,
+            if q { 4_000_000 } else { 20_000_000 },
+            if q { 1_000_000 } else { 4_000_000 },
+        )?
+    } else {
+        [nan; 2]
+    };
+    let [updates, gflops, sgemm] = if runs("learner") {
+        say("learner");
+        learner_rates(&setup, &cfg, if q { 20 } else { 200 })?
+    } else {
+        [nan; 3]
+    };
+    let [train, broadcast, paced] = if runs("train") {
+        say("a short train run with 2 actors");
+        train_rates(&dir, if q { 2_000 } else { 6_000 })?
+    } else {
+        [nan; 3]
+    };
     let _ = std::fs::remove_dir_all(&dir);
     let figures = [
         ("env_steps_per_sec", env),
@@ -462,6 +508,11 @@ pub fn run(args: &Args) -> CliResult {
         ("train_env_steps_per_sec", train),
         ("weight_broadcast_ms", broadcast),
     ];
+    // With --only, what was measured.
+    let figures: Vec<(&str, f64)> = figures
+        .into_iter()
+        .filter(|(k, _)| args.only.is_empty() || measured(k, &runs))
+        .collect();
     if args.json {
         let map: serde_json::Map<String, serde_json::Value> = figures
             .iter()
@@ -472,6 +523,9 @@ pub fn run(args: &Args) -> CliResult {
     let mut table = String::from("| measurement | value |\n| --- | --- |\n");
     for (k, v) in figures {
         table.push_str(&format!("| {k} | {v:.3} |\n"));
+    }
+    if !args.only.is_empty() {
+        return super::emit(&table);
     }
     table.push_str(&format!(
         "\nlearner at {:.0} % of sgemm; iceoryx2 {:.1}× gRPC; in the train run the learner made {paced:.1} updates/s once learning began, {:.0} % of its rate alone\n",
