@@ -468,11 +468,21 @@ pub fn run(args: &Args) -> CliResult {
     } else {
         nan
     };
-    let actor = if runs("actor") {
+    // One environment (the default), and 8 stepped together: one forward
+    // pass a step for all of them (not a JSON key).
+    let (actor, actor8) = if runs("actor") {
         say("acting");
-        actor_rate(&setup, &cfg, if q { 2_000 } else { 10_000 })?
+        let acts = if q { 2_000 } else { 10_000 };
+        let eight = TrainConfig {
+            envs: 8,
+            ..cfg.clone()
+        };
+        (
+            actor_rate(&setup, &cfg, acts)?,
+            actor_rate(&setup, &eight, acts / 8)?,
+        )
     } else {
-        nan
+        (nan, nan)
     };
     let [ipc, grpc] = if runs("transport") {
         say("transport (iceoryx2, then gRPC)");
@@ -528,10 +538,11 @@ pub fn run(args: &Args) -> CliResult {
         return super::emit(&table);
     }
     table.push_str(&format!(
-        "\nlearner at {:.0} % of sgemm; iceoryx2 {:.1}× gRPC; in the train run the learner made {paced:.1} updates/s once learning began, {:.0} % of its rate alone\n",
+        "\nlearner at {:.0} % of sgemm; iceoryx2 {:.1}× gRPC; in the train run the learner made {paced:.1} updates/s once learning began, {:.0} % of its rate alone; an actor with 8 environments (one forward pass a step for all) made {actor8:.0} env steps/s, {:.1}× one\n",
         100.0 * gflops / sgemm,
         ipc / grpc,
-        100.0 * paced / updates
+        100.0 * paced / updates,
+        actor8 / actor
     ));
     super::emit(&table)
 }
