@@ -370,11 +370,8 @@ fn a_job_runs_across_three_hosts_and_survives_a_shard_dying() {
         .lines()
         .find(|l| l.contains("the learner exited with signal: 9"))
         .unwrap_or_else(|| panic!("no learner death in the events: {shown}"));
-    let at: u64 = went_on
-        .split(" env steps and ")
-        .nth(1)
-        .and_then(|r| r.split(' ').next())
-        .and_then(|n| n.parse().ok())
+    let at = common::went_on_from(went_on)
+        .filter(|&u| u > 0)
         .unwrap_or_else(|| panic!("not from a checkpoint: {went_on}"));
     assert!(
         before.saturating_sub(at) <= 100,

@@ -601,14 +601,7 @@ fn a_job_survives_its_actors_shard_and_learner_killed_at_random_moments() {
         eprintln!("{line}");
     }
     for (line, before) in went_on.iter().zip(&reported) {
-        let from = line.split("; going on from ").nth(1).unwrap();
-        let at = match from.split(" env steps and ").nth(1) {
-            Some(rest) => rest.split(' ').next().unwrap().parse::<u64>().unwrap(),
-            None => {
-                assert!(from.starts_with("the start"), "{line}");
-                0
-            }
-        };
+        let at = common::went_on_from(line).unwrap_or_else(|| panic!("from where? {line}"));
         assert!(
             before.saturating_sub(at) <= EVERY,
             "lost more than a checkpoint interval: {before} updates reported, went on from {at}: {line}"
@@ -730,6 +723,45 @@ fn a_learner_killed_while_adapting_goes_on_from_the_trained_checkpoint() {
     );
 }
 
+/// Whether this test may mount (root), else `false` to skip it when
+/// `MQMT_SKIP_ROOT=1` says so; a panic otherwise, saying why.
+fn root_or_skip(what: &str) -> bool {
+    if common::is_root() {
+        return true;
+    }
+    if std::env::var("MQMT_SKIP_ROOT").is_ok_and(|v| v == "1") {
+        eprintln!("skipped: not root, and MQMT_SKIP_ROOT=1");
+        return false;
+    }
+    panic!("this test {what} and needs root (MQMT_SKIP_ROOT=1 skips it)");
+}
+
+/// A mount, undone on drop.
+struct Mount(PathBuf);
+
+impl Drop for Mount {
+    fn drop(&mut self) {
+        let _ = Command::new("umount").arg("-l").arg(&self.0).status();
+    }
+}
+
+/// Watches `job` fail with `reason`, then checks that the coordinator
+/// still serves: the job is listed, failed, and a new one is taken.
+/// Returns what `watch` showed.
+fn fails_and_serving_goes_on(serve: &Serve, dir: &Path, job: &str, reason: &str) -> String {
+    let out = mqmt(&["watch", "--server", &serve.url, job], None);
+    let shown = text(&out);
+    assert!(!out.status.success(), "{shown}");
+    assert!(shown.contains("failed"), "{shown}");
+    assert!(shown.contains(reason), "{shown}");
+    let out = mqmt(&["jobs", "--server", &serve.url, "--json"], None);
+    let jobs: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(jobs[0]["state"], "failed", "{jobs}");
+    let again = submit_home(serve, dir, 600);
+    assert_ne!(again, job);
+    shown
+}
+
 /// A full disk fails the job with the reason (the file that could not be
 /// written, "No space left on device") and the coordinator goes on
 /// serving: its data directory on a 2 MB tmpfs, which the job's
@@ -737,18 +769,8 @@ fn a_learner_killed_while_adapting_goes_on_from_the_trained_checkpoint() {
 /// without it the test fails, saying so, unless `MQMT_SKIP_ROOT=1`.
 #[test]
 fn a_full_disk_fails_the_job_with_the_reason_and_the_coordinator_goes_on() {
-    if !common::is_root() {
-        if std::env::var("MQMT_SKIP_ROOT").is_ok_and(|v| v == "1") {
-            eprintln!("skipped: not root, and MQMT_SKIP_ROOT=1");
-            return;
-        }
-        panic!("this test mounts a tmpfs and needs root (MQMT_SKIP_ROOT=1 skips it)");
-    }
-    struct Mount(PathBuf);
-    impl Drop for Mount {
-        fn drop(&mut self) {
-            let _ = Command::new("umount").arg("-l").arg(&self.0).status();
-        }
+    if !root_or_skip("mounts a tmpfs") {
+        return;
     }
     let dir = temp_dir("full");
     // Where `Serve` keeps its data.
@@ -763,18 +785,8 @@ fn a_full_disk_fails_the_job_with_the_reason_and_the_coordinator_goes_on() {
     let _mount = Mount(small.clone());
     let serve = Serve::start(&dir, 1, None);
     let job = submit_home(&serve, &dir, 600);
-    let out = mqmt(&["watch", "--server", &serve.url, &job], None);
-    let shown = text(&out);
-    assert!(!out.status.success(), "{shown}");
-    assert!(shown.contains("failed"), "{shown}");
-    assert!(shown.contains("No space left on device"), "{shown}");
+    let shown = fails_and_serving_goes_on(&serve, &dir, &job, "No space left on device");
     assert!(shown.contains("safetensors"), "{shown}");
-    // It still serves: the job is listed, failed, and a new one is taken.
-    let out = mqmt(&["jobs", "--server", &serve.url, "--json"], None);
-    let jobs: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
-    assert_eq!(jobs[0]["state"], "failed", "{jobs}");
-    let again = submit_home(&serve, &dir, 600);
-    assert_ne!(again, job);
     drop(serve);
 }
 
@@ -784,18 +796,8 @@ fn a_full_disk_fails_the_job_with_the_reason_and_the_coordinator_goes_on() {
 /// serving.
 #[test]
 fn an_unwritable_data_directory_fails_the_job_with_the_reason_and_the_coordinator_goes_on() {
-    if !common::is_root() {
-        if std::env::var("MQMT_SKIP_ROOT").is_ok_and(|v| v == "1") {
-            eprintln!("skipped: not root, and MQMT_SKIP_ROOT=1");
-            return;
-        }
-        panic!("this test mounts a folder read-only and needs root (MQMT_SKIP_ROOT=1 skips it)");
-    }
-    struct Mount(PathBuf);
-    impl Drop for Mount {
-        fn drop(&mut self) {
-            let _ = Command::new("umount").arg("-l").arg(&self.0).status();
-        }
+    if !root_or_skip("mounts a folder read-only") {
+        return;
     }
     let dir = temp_dir("readonly");
     let serve = Serve::start(&dir, 1, None);
@@ -816,11 +818,7 @@ fn an_unwritable_data_directory_fails_the_job_with_the_reason_and_the_coordinato
         .unwrap();
     assert!(ro.success());
     let job = submit_home(&serve, &dir, 600);
-    let out = mqmt(&["watch", "--server", &serve.url, &job], None);
-    let shown = text(&out);
-    assert!(!out.status.success(), "{shown}");
-    assert!(shown.contains("failed"), "{shown}");
-    assert!(shown.contains("Read-only file system"), "{shown}");
+    let shown = fails_and_serving_goes_on(&serve, &dir, &job, "Read-only file system");
     eprintln!(
         "{}",
         shown
@@ -831,11 +829,6 @@ fn an_unwritable_data_directory_fails_the_job_with_the_reason_and_the_coordinato
     );
     // Not started again and again: the coordinator ended it.
     assert!(!shown.contains("going on from"), "{shown}");
-    let out = mqmt(&["jobs", "--server", &serve.url, "--json"], None);
-    let jobs: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
-    assert_eq!(jobs[0]["state"], "failed", "{jobs}");
-    let again = submit_home(&serve, &dir, 600);
-    assert_ne!(again, job);
     drop(serve);
 }
 

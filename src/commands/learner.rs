@@ -171,6 +171,14 @@ impl Reporter {
         Ok(resp.into_inner().cancelled)
     }
 
+    /// Tells the job's events something, as the learner.
+    fn notice(&mut self, message: impl Into<String>) -> anyhow::Result<bool> {
+        self.send(report_request::Kind::Notice(Notice {
+            source: "learner".into(),
+            message: message.into(),
+        }))
+    }
+
     fn upload(&mut self, path: &Path, phase: &str, env_steps: u64) -> anyhow::Result<()> {
         let bytes = std::fs::read(path)?;
         let sha = coordinator::blobs::sha256_hex(&bytes);
@@ -693,13 +701,10 @@ fn train_loop(
                     {
                         // Every transition is in and no shard has another
                         // batch: end with the updates made.
-                        reporter.send(report_request::Kind::Notice(Notice {
-                            source: "learner".into(),
-                            message: format!(
+                        reporter.notice(format!(
                                 "the replay shards have no more batches to serve: ending training after {} of the {due} updates planned",
                                 learner.updates()
-                            ),
-                        }))?;
+                            ))?;
                         due = learner.updates();
                     }
                     got
@@ -879,10 +884,7 @@ pub fn run(args: &Args) -> CliResult {
     };
     if let Some(ck) = trained {
         drop(wtx);
-        reporter.send(report_request::Kind::Notice(Notice {
-            source: "learner".into(),
-            message: "training was over: going on with the adaptation phase".into(),
-        }))?;
+        reporter.notice("training was over: going on with the adaptation phase")?;
         if spec.adapt_map_text.is_empty() {
             return Ok(());
         }
@@ -973,10 +975,7 @@ pub fn run(args: &Args) -> CliResult {
                 r.point.inserted, r.updates
             );
             eprintln!("learner: {line}");
-            reporter.send(report_request::Kind::Notice(Notice {
-                source: "learner".into(),
-                message: line,
-            }))?;
+            reporter.notice(line)?;
             Some(r.point)
         }
         _ => None,
@@ -1082,15 +1081,12 @@ pub fn run(args: &Args) -> CliResult {
                 feed.batches.load(Ordering::SeqCst),
                 feed.bytes.load(Ordering::SeqCst),
             );
-            reporter.send(report_request::Kind::Notice(Notice {
-                source: "learner".into(),
-                message: format!(
+            reporter.notice(format!(
                     "sampled {batches} batches from the replay shard at {} ({} transitions in; {:.1} KB a batch on the wire)",
                     feed.address,
                     feed.total(),
                     bytes as f64 / 1e3 / batches.max(1) as f64
-                ),
-            }))?;
+                ))?;
         }
         let snap = meta_sample()?;
         let trained = Trained {

@@ -696,6 +696,33 @@ fn local_resume_point(ctx: &JobCtx<'_>, lives: u32) -> Option<(PathBuf, u64, Str
     ))
 }
 
+/// Points the job's next processes at the newest checkpoint it can go on
+/// from, and tells the job's events why and from where ("…; going on from
+/// the checkpoint at N env steps and U updates (deaths/max)").
+async fn going_on(
+    ctx: &mut JobCtx<'_>,
+    client: &mut CoordinatorClient<Authed>,
+    reason: &str,
+    (deaths, max): (u32, u32),
+    life: u32,
+) {
+    let from = match local_resume_point(ctx, life) {
+        Some((path, inserted, what)) => {
+            ctx.resume = Some(path);
+            ctx.start_step = inserted;
+            what
+        }
+        None if ctx.resume.is_some() => format!(
+            "the checkpoint at {} env steps it started from",
+            ctx.start_step
+        ),
+        None => "the start: no checkpoint yet".to_string(),
+    };
+    let line = format!("{reason}; going on from {from} ({deaths}/{max})");
+    eprintln!("worker: job {}: {line}", ctx.id);
+    notice(client, &ctx.id, "worker", line).await;
+}
+
 /// The processes of a whole job on one host.
 struct Whole {
     replay: Proc,
@@ -805,21 +832,7 @@ async fn run_whole(ctx: &mut JobCtx<'_>, client: &mut CoordinatorClient<Authed>)
                     break Err(format!("{reason}; it died {deaths} times"));
                 }
                 life += 1;
-                let from = match local_resume_point(ctx, life) {
-                    Some((path, inserted, what)) => {
-                        ctx.resume = Some(path);
-                        ctx.start_step = inserted;
-                        what
-                    }
-                    None if ctx.resume.is_some() => format!(
-                        "the checkpoint at {} env steps it started from",
-                        ctx.start_step
-                    ),
-                    None => "the start: no checkpoint yet".to_string(),
-                };
-                let line = format!("{reason}; going on from {from} ({deaths}/{max})");
-                eprintln!("worker: job {}: {line}", ctx.id);
-                notice(client, &ctx.id, "worker", line).await;
+                going_on(ctx, client, &reason, (deaths, max), life).await;
                 match Whole::start(ctx, life, &restarts).await {
                     Ok(w) => break Ok(w),
                     Err(why) => {
@@ -889,21 +902,7 @@ async fn run_learner(
                     if deaths > max {
                         break;
                     }
-                    let from = match local_resume_point(ctx, deaths) {
-                        Some((path, inserted, what)) => {
-                            ctx.resume = Some(path);
-                            ctx.start_step = inserted;
-                            what
-                        }
-                        None if ctx.resume.is_some() => format!(
-                            "the checkpoint at {} env steps it started from",
-                            ctx.start_step
-                        ),
-                        None => "the start: no checkpoint yet".to_string(),
-                    };
-                    let line = format!("{reason}; going on from {from} ({deaths}/{max})");
-                    eprintln!("worker: job {}: {line}", ctx.id);
-                    notice(client, &ctx.id, "worker", line).await;
+                    going_on(ctx, client, &reason, (deaths, max), deaths).await;
                     let log = ctx.job.dir.join(format!("learner.r{deaths}.log"));
                     match ctx.learner("", &log, port).await {
                         Ok((l, _)) => {

@@ -119,3 +119,20 @@ pub fn proc_mib(pid: &str, key: &str) -> f64 {
 pub fn is_root() -> bool {
     proc_status("self", "Uid").as_deref() == Some("0")
 }
+
+/// The updates of the checkpoint a worker's event line says the job went
+/// on from ("…; going on from the checkpoint at N env steps and U updates
+/// (d/m)"): `Some(U)`, `Some(0)` for "the start", `None` for anything
+/// else.
+pub fn went_on_from(line: &str) -> Option<u64> {
+    let from = line.split("; going on from ").nth(1)?;
+    if from.starts_with("the start") {
+        return Some(0);
+    }
+    from.split(" env steps and ")
+        .nth(1)?
+        .split(' ')
+        .next()?
+        .parse()
+        .ok()
+}
