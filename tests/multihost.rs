@@ -7,7 +7,11 @@
 //! with C, B's worker starts the shard again on the same port, B's actors'
 //! publishers find it, and the learner reconnects. C's actors run as a
 //! pod's actor containers would: processes of their own following the
-//! slots C's worker publishes (`mqmt actor --follow`).
+//! slots C's worker publishes (`mqmt actor --follow`). Two thirds in, the
+//! learner is killed: its worker starts it again from its newest
+//! checkpoint. A second job's learner worker is then killed: the job is
+//! requeued, and its next run, on a second learner worker with new shards,
+//! goes on from the checkpoint the first run uploaded.
 //!
 //! Needs root (`ip netns`), as CI has. Without it the test fails, saying so,
 //! unless `MQMT_SKIP_NETNS=1` asks to skip it.
@@ -166,7 +170,7 @@ fn lines(path: &Path) -> Vec<String> {
 }
 
 #[test]
-fn a_job_runs_across_three_hosts_and_survives_a_shard_dying() {
+fn a_job_runs_across_three_hosts_and_survives_its_shard_learner_and_worker_dying() {
     if !common::is_root() {
         if std::env::var("MQMT_SKIP_NETNS").is_ok_and(|v| v == "1") {
             eprintln!("skipped: not root, and MQMT_SKIP_NETNS=1");
@@ -420,6 +424,92 @@ fn a_job_runs_across_three_hosts_and_survives_a_shard_dying() {
             );
         }
     }
+    let j = job_state(&net, server);
+    assert_eq!(j["state"], "succeeded", "{j}");
+    assert!(j["env_steps"].as_u64().unwrap_or(0) >= 4000, "{j}");
+    // A second job, whose learner's worker is killed once it has uploaded
+    // a checkpoint: the coordinator requeues the job, a second learner
+    // worker takes its next run, which goes on from that checkpoint with
+    // the rollout hosts' new shards, and the job succeeds.
+    net.spawn(
+        "a",
+        &[
+            "worker",
+            "--role",
+            "learner",
+            "--server",
+            server,
+            "--advertise",
+            "10.231.0.1",
+            "--learner-port",
+            "50071",
+            "--work",
+            &work("a2").display().to_string(),
+            "--host",
+            "host-a2",
+        ],
+        &dir.join("worker-a2.log"),
+    );
+    let out = net.run(
+        "a",
+        &[
+            "submit",
+            "--server",
+            server,
+            "--map",
+            &map,
+            "--tasks",
+            &tasks,
+            "--steps",
+            "4000",
+            "--rollout-hosts",
+            "2",
+            "--config",
+            config.to_str().unwrap(),
+        ],
+    );
+    assert!(out.status.success(), "{}", text(&out));
+    let second = common::job_id(&out);
+    let start = Instant::now();
+    loop {
+        let j = job_state(&net, server);
+        assert_eq!(j["id"], second.as_str(), "{j}");
+        assert_eq!(j["state"], "running", "{j}");
+        if j["env_steps"].as_u64().unwrap_or(0) >= 2000 && j["checkpoints"][0].is_object() {
+            break;
+        }
+        assert!(start.elapsed() < Duration::from_secs(300), "{j}");
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    let learner = common::processes(|a| {
+        a.get(1).map(String::as_str) == Some("learner") && a.iter().any(|x| x.contains(&second))
+    });
+    assert_eq!(learner.len(), 1, "the learner: {learner:?}");
+    let stat = std::fs::read_to_string(format!("/proc/{}/stat", learner[0].0)).unwrap();
+    let worker = stat
+        .rsplit(')')
+        .next()
+        .and_then(|r| r.split_whitespace().nth(1))
+        .unwrap()
+        .to_string();
+    let killed = Command::new("kill").args(["-9", &worker]).status().unwrap();
+    assert!(killed.success());
+    let out = net.run("a", &["watch", "--server", server, &second]);
+    let shown = text(&out);
+    assert!(out.status.success(), "{shown}");
+    for line in shown
+        .lines()
+        .filter(|l| l.contains("queued") || l.contains("learner:"))
+    {
+        eprintln!("{line}");
+    }
+    // Its assignment stream broke ("went away"), or its heartbeats
+    // stopped ("was lost"), whichever the coordinator saw first.
+    assert!(shown.contains("queued (its worker w"), "{shown}");
+    assert!(
+        shown.contains("learner: resumed from the checkpoint at"),
+        "{shown}"
+    );
     let j = job_state(&net, server);
     assert_eq!(j["state"], "succeeded", "{j}");
     assert!(j["env_steps"].as_u64().unwrap_or(0) >= 4000, "{j}");
