@@ -268,26 +268,24 @@ fn a_job_runs_across_three_hosts_and_survives_its_shard_learner_and_worker_dying
     let map = format!("{ROOT}/maps/home-21.map");
     let tasks = format!("{ROOT}/tasks/home-sequential-train.ltl");
     // The coordinator may still be starting.
+    let submit = [
+        "submit",
+        "--server",
+        server,
+        "--map",
+        &map,
+        "--tasks",
+        &tasks,
+        "--steps",
+        "4000",
+        "--rollout-hosts",
+        "2",
+        "--config",
+        config.to_str().unwrap(),
+    ];
     let start = Instant::now();
     let out = loop {
-        let out = net.run(
-            "a",
-            &[
-                "submit",
-                "--server",
-                server,
-                "--map",
-                &map,
-                "--tasks",
-                &tasks,
-                "--steps",
-                "4000",
-                "--rollout-hosts",
-                "2",
-                "--config",
-                config.to_str().unwrap(),
-            ],
-        );
+        let out = net.run("a", &submit);
         if out.status.success() || start.elapsed() > Duration::from_secs(30) {
             break out;
         }
@@ -321,11 +319,7 @@ fn a_job_runs_across_three_hosts_and_survives_its_shard_learner_and_worker_dying
         a.get(1).map(String::as_str) == Some("replay") && a.iter().any(|x| x.contains(&b_work))
     });
     assert_eq!(shard.len(), 1, "host B's shard: {shard:?}");
-    let killed = Command::new("kill")
-        .args(["-9", &shard[0].0.to_string()])
-        .status()
-        .unwrap();
-    assert!(killed.success());
+    assert!(common::signal(shard[0].0, "-9"));
     // Two thirds of the way in, kill the learner on host A.
     let before = reach(2700, "the learner was killed")["updates"]
         .as_u64()
@@ -334,11 +328,7 @@ fn a_job_runs_across_three_hosts_and_survives_its_shard_learner_and_worker_dying
         a.get(1).map(String::as_str) == Some("learner") && a.iter().any(|x| x.contains(&job))
     });
     assert_eq!(learner.len(), 1, "the learner: {learner:?}");
-    let killed = Command::new("kill")
-        .args(["-9", &learner[0].0.to_string()])
-        .status()
-        .unwrap();
-    assert!(killed.success());
+    assert!(common::signal(learner[0].0, "-9"));
     let out = net.run("a", &["watch", "--server", server, &job]);
     let shown = text(&out);
     assert!(out.status.success(), "{shown}");
@@ -450,24 +440,7 @@ fn a_job_runs_across_three_hosts_and_survives_its_shard_learner_and_worker_dying
         ],
         &dir.join("worker-a2.log"),
     );
-    let out = net.run(
-        "a",
-        &[
-            "submit",
-            "--server",
-            server,
-            "--map",
-            &map,
-            "--tasks",
-            &tasks,
-            "--steps",
-            "4000",
-            "--rollout-hosts",
-            "2",
-            "--config",
-            config.to_str().unwrap(),
-        ],
-    );
+    let out = net.run("a", &submit);
     assert!(out.status.success(), "{}", text(&out));
     let second = common::job_id(&out);
     let start = Instant::now();
@@ -492,8 +465,7 @@ fn a_job_runs_across_three_hosts_and_survives_its_shard_learner_and_worker_dying
         .and_then(|r| r.split_whitespace().nth(1))
         .unwrap()
         .to_string();
-    let killed = Command::new("kill").args(["-9", &worker]).status().unwrap();
-    assert!(killed.success());
+    assert!(common::signal(&worker, "-9"));
     let out = net.run("a", &["watch", "--server", server, &second]);
     let shown = text(&out);
     assert!(out.status.success(), "{shown}");

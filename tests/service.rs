@@ -564,14 +564,7 @@ fn a_job_survives_its_actors_shard_and_learner_killed_at_random_moments() {
         // The one running now (the worker may have replaced it meanwhile).
         let pid = loop {
             let pid = live(role, &dead).first().copied();
-            let killed = pid.is_some_and(|pid| {
-                Command::new("kill")
-                    .args(["-9", &pid.to_string()])
-                    .stderr(Stdio::null())
-                    .status()
-                    .unwrap()
-                    .success()
-            });
+            let killed = pid.is_some_and(|pid| common::signal(pid, "-9"));
             match pid {
                 Some(pid) if killed => break pid,
                 Some(pid) => dead.push(pid),
@@ -692,11 +685,7 @@ fn a_learner_killed_while_adapting_goes_on_from_the_trained_checkpoint() {
     }
     let pids = role_pids("learner", &job);
     assert_eq!(pids.len(), 1, "{pids:?}");
-    let killed = Command::new("kill")
-        .args(["-9", &pids[0].to_string()])
-        .status()
-        .unwrap();
-    assert!(killed.success());
+    assert!(common::signal(pids[0], "-9"));
     let out = mqmt(&["watch", "--server", &serve.url, &job], None);
     let shown = text(&out);
     assert!(out.status.success(), "{shown}");
@@ -860,11 +849,7 @@ fn sigterm_drains_a_worker_and_its_learner_checkpoints_first() {
     .map(|(pid, _)| pid)
     .collect();
     assert_eq!(pids.len(), 1, "{pids:?}");
-    let sent = Command::new("kill")
-        .args(["-TERM", &pids[0].to_string()])
-        .status()
-        .unwrap();
-    assert!(sent.success());
+    assert!(common::signal(pids[0], "-TERM"));
     let out = mqmt(&["watch", "--server", &serve.url, &job], None);
     let shown = text(&out);
     assert!(out.status.success(), "{shown}");
@@ -888,11 +873,7 @@ fn wait_for_process(which: impl Fn(&[String]) -> bool, kill: bool) -> Vec<String
     loop {
         if let Some((pid, args)) = common::processes(&which).into_iter().next() {
             if kill {
-                let killed = Command::new("kill")
-                    .args(["-9", &pid.to_string()])
-                    .status()
-                    .unwrap();
-                assert!(killed.success());
+                assert!(common::signal(pid, "-9"));
             }
             return args;
         }

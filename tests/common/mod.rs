@@ -136,3 +136,13 @@ pub fn went_on_from(line: &str) -> Option<u64> {
         .parse()
         .ok()
 }
+
+/// Sends `signal` (`-9`, `-TERM`) to process `pid` with `kill`; whether it
+/// was delivered (the process may have gone already).
+pub fn signal(pid: impl std::fmt::Display, signal: &str) -> bool {
+    std::process::Command::new("kill")
+        .args([signal, &pid.to_string()])
+        .stderr(std::process::Stdio::null())
+        .status()
+        .is_ok_and(|s| s.success())
+}
