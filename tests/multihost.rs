@@ -198,23 +198,31 @@ fn a_job_runs_across_three_hosts_and_survives_its_shard_learner_and_worker_dying
         ],
         &dir.join("serve.log"),
     );
-    net.spawn(
-        "a",
-        &[
-            "worker",
-            "--role",
-            "learner",
-            "--server",
-            server,
-            "--advertise",
-            "10.231.0.1",
-            "--work",
-            &work("a").display().to_string(),
-            "--host",
-            "host-a",
-        ],
-        &dir.join("worker-a.log"),
-    );
+    // A learner worker on host A, as `name`, its learner on `port`.
+    let learner_worker = |net: &mut Net, name: &str, port: &str| {
+        let work = work(name).display().to_string();
+        let host = format!("host-{name}");
+        net.spawn(
+            "a",
+            &[
+                "worker",
+                "--role",
+                "learner",
+                "--server",
+                server,
+                "--advertise",
+                "10.231.0.1",
+                "--learner-port",
+                port,
+                "--work",
+                &work,
+                "--host",
+                &host,
+            ],
+            &dir.join(format!("worker-{name}.log")),
+        );
+    };
+    learner_worker(&mut net, "a", "0");
     // Host C's actors run as containers of a pod would: processes of their
     // own that follow the slots its worker publishes.
     let slots = dir.join("slots-c").display().to_string();
@@ -421,25 +429,7 @@ fn a_job_runs_across_three_hosts_and_survives_its_shard_learner_and_worker_dying
     // a checkpoint: the coordinator requeues the job, a second learner
     // worker takes its next run, which goes on from that checkpoint with
     // the rollout hosts' new shards, and the job succeeds.
-    net.spawn(
-        "a",
-        &[
-            "worker",
-            "--role",
-            "learner",
-            "--server",
-            server,
-            "--advertise",
-            "10.231.0.1",
-            "--learner-port",
-            "50071",
-            "--work",
-            &work("a2").display().to_string(),
-            "--host",
-            "host-a2",
-        ],
-        &dir.join("worker-a2.log"),
-    );
+    learner_worker(&mut net, "a2", "50071");
     let out = net.run("a", &submit);
     assert!(out.status.success(), "{}", text(&out));
     let second = common::job_id(&out);
