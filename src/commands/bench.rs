@@ -261,7 +261,9 @@ fn transport_rates(dir: &Path, ipc_count: u64, grpc_count: u64) -> Result<[f64; 
             // No learner: nothing is due, so the shard never holds inserts.
             // The default ring (25,000), as in training: it wraps, as a
             // running shard's does, rather than fill memory never touched.
-            config_toml: format!("steps = {}\nlearning_starts = {}\n", count + 1, count + 1,),
+            // The run's length is the count: the shard notes when the
+            // last one went in.
+            config_toml: format!("steps = {count}\nlearning_starts = {}\n", count + 1),
             ..JobSpec::default()
         };
         JobDir::write(&job_dir, &spec).map_err(CliError::Other)?;
@@ -327,8 +329,8 @@ fn transport_rates(dir: &Path, ipc_count: u64, grpc_count: u64) -> Result<[f64; 
                     .await
                     .map_err(|s| CliError::Other(anyhow::anyhow!("stats: {}", s.message())))?
                     .into_inner();
-                if s.inserted >= count {
-                    return Ok::<_, CliError>(super::grpc::now_us());
+                if s.inserted >= count && s.full_at_unix_us > 0 {
+                    return Ok::<_, CliError>(s.full_at_unix_us);
                 }
                 if Instant::now() > deadline {
                     return Err(CliError::Other(anyhow::anyhow!(
@@ -336,7 +338,9 @@ fn transport_rates(dir: &Path, ipc_count: u64, grpc_count: u64) -> Result<[f64; 
                         s.inserted
                     )));
                 }
-                tokio::time::sleep(Duration::from_millis(1)).await;
+                // Seldom: the shard times itself, and asking it often
+                // would take the CPU the measurement runs on.
+                tokio::time::sleep(Duration::from_millis(20)).await;
             }
         })?;
         let log = std::fs::read_to_string(dir.join(format!("publish-{how}.log")))

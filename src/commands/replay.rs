@@ -45,9 +45,23 @@ pub struct Args {
 struct Shared {
     shard: Mutex<Shard>,
     changed: Condvar,
+    /// When the run's last transition went in (µs since the epoch; 0
+    /// before): what `mqmt bench` times a transport by, without polling
+    /// the shard hard while it measures.
+    full_at_us: std::sync::atomic::AtomicI64,
 }
 
 impl Shared {
+    /// Notes the moment the shard became full, the first time it is.
+    fn mark_full(&self) {
+        let _ = self.full_at_us.compare_exchange(
+            0,
+            grpc::now_us(),
+            std::sync::atomic::Ordering::SeqCst,
+            std::sync::atomic::Ordering::SeqCst,
+        );
+    }
+
     fn lock(&self) -> std::sync::MutexGuard<'_, Shard> {
         self.shard.lock().unwrap_or_else(|p| p.into_inner())
     }
@@ -265,6 +279,9 @@ impl Replay for ReplayService {
                         shard.insert(b.actor, &sent[at]);
                         at += 1;
                     }
+                    if shard.full() {
+                        self.shared.mark_full();
+                    }
                 }
                 self.shared.changed.notify_all();
                 if at < sent.len() {
@@ -293,6 +310,10 @@ impl Replay for ReplayService {
             finished: shard.finished(),
             instance: self.instance,
             due: shard.due(),
+            full_at_unix_us: self
+                .shared
+                .full_at_us
+                .load(std::sync::atomic::Ordering::SeqCst),
         }))
     }
 }
@@ -334,6 +355,9 @@ fn ingest(channel: Channel, shared: Arc<Shared>) -> anyhow::Result<()> {
         let took = rx.drain(|b| {
             shard.insert_all(b.actor, b.transitions());
         })?;
+        if shard.full() {
+            shared.mark_full();
+        }
         drop(shard);
         if took > 0 {
             busy = Instant::now();
@@ -408,6 +432,7 @@ pub fn run(args: &Args) -> CliResult {
     let shared = Arc::new(Shared {
         shard: Mutex::new(shard),
         changed: Condvar::new(),
+        full_at_us: std::sync::atomic::AtomicI64::new(0),
     });
     let channel = args.host.channel();
     {
