@@ -142,27 +142,31 @@ fn submit_home(serve: &Serve, dir: &Path, steps: u64) -> String {
 
 /// [`submit_home`] with `extra` training settings.
 fn submit_home_with(serve: &Serve, dir: &Path, steps: u64, extra: &str) -> String {
+    submit_home_then(serve, dir, steps, extra, &[])
+}
+
+/// [`submit_home_with`], and `more` arguments to `mqmt submit`.
+fn submit_home_then(serve: &Serve, dir: &Path, steps: u64, extra: &str, more: &[&str]) -> String {
     let config = dir.join("job.toml");
     std::fs::write(&config, format!("{extra}{SETTINGS}")).unwrap();
     let map = format!("{ROOT}/maps/home-21.map");
     let tasks = format!("{ROOT}/tasks/home-sequential-train.ltl");
     let steps = steps.to_string();
-    let out = mqmt(
-        &[
-            "submit",
-            "--server",
-            &serve.url,
-            "--map",
-            &map,
-            "--tasks",
-            &tasks,
-            "--steps",
-            &steps,
-            "--config",
-            config.to_str().unwrap(),
-        ],
-        None,
-    );
+    let mut args = vec![
+        "submit",
+        "--server",
+        &serve.url,
+        "--map",
+        &map,
+        "--tasks",
+        &tasks,
+        "--steps",
+        &steps,
+        "--config",
+        config.to_str().unwrap(),
+    ];
+    args.extend(more);
+    let out = mqmt(&args, None);
     assert!(out.status.success(), "{}", text(&out));
     common::job_id(&out)
 }
@@ -634,33 +638,24 @@ fn a_job_survives_its_actors_shard_and_learner_killed_at_random_moments() {
 fn a_learner_killed_while_adapting_goes_on_from_the_trained_checkpoint() {
     let dir = temp_dir("adaptkill");
     let serve = Serve::start(&dir, 1, None);
-    let config = dir.join("job.toml");
-    std::fs::write(&config, SETTINGS).unwrap();
-    let path = |p: &str| format!("{ROOT}/{p}");
-    let out = mqmt(
+    let (adapt_map, adapt_tasks) = (
+        format!("{ROOT}/maps/home-25.map"),
+        format!("{ROOT}/tasks/home-sequential-unseen.ltl"),
+    );
+    let job = submit_home_then(
+        &serve,
+        &dir,
+        600,
+        "",
         &[
-            "submit",
-            "--server",
-            &serve.url,
-            "--map",
-            &path("maps/home-21.map"),
-            "--tasks",
-            &path("tasks/home-sequential-train.ltl"),
-            "--steps",
-            "600",
             "--adapt-map",
-            &path("maps/home-25.map"),
+            &adapt_map,
             "--adapt-tasks",
-            &path("tasks/home-sequential-unseen.ltl"),
+            &adapt_tasks,
             "--adapt-steps",
             "800",
-            "--config",
-            config.to_str().unwrap(),
         ],
-        None,
     );
-    assert!(out.status.success(), "{}", text(&out));
-    let job = common::job_id(&out);
     // Once the trained checkpoint is in, the learner is adapting.
     let start = Instant::now();
     loop {
