@@ -543,10 +543,9 @@ pub const EXIT_TERMINATED: u8 = 4;
 /// training is over, and a learner started again adapts from it.
 pub const TRAINED_MARK: &str = "train.uploaded";
 
-/// Writes and uploads a checkpoint in the middle of training: the learner,
-/// the transitions taken in, the tests so far.
-type Checkpointer<'a> =
-    dyn FnMut(&Learner, &mut Reporter, u64, &[Metrics]) -> anyhow::Result<()> + 'a;
+/// Writes and uploads a checkpoint in the middle of training: the learner
+/// and the tests so far (the shard says what it has taken in).
+type Checkpointer<'a> = dyn FnMut(&Learner, &mut Reporter, &[Metrics]) -> anyhow::Result<()> + 'a;
 
 /// Where the training loop gets its batches and the shards' counts.
 struct Source<'a> {
@@ -677,7 +676,7 @@ fn train_loop(
         }
         if grpc::terminating() {
             // Drain: what has been learned goes to the coordinator.
-            checkpoint(learner, reporter, inserted, &metrics)?;
+            checkpoint(learner, reporter, &metrics)?;
             return Err(Terminated.into());
         }
         // When no batch is due (before learning starts, or after the last
@@ -732,7 +731,7 @@ fn train_loop(
                 && learner.updates() % checkpoint_every == 0
                 && learner.updates() < due
             {
-                checkpoint(learner, reporter, inserted, &metrics)?;
+                checkpoint(learner, reporter, &metrics)?;
             }
         }
         if next_eval > 0
@@ -1035,7 +1034,7 @@ pub fn run(args: &Args) -> CliResult {
         // (cells), so that a job whose learner or shard dies goes on from
         // it.
         let mut checkpoint =
-            |l: &Learner, r: &mut Reporter, _: u64, metrics: &[Metrics]| -> anyhow::Result<()> {
+            |l: &Learner, r: &mut Reporter, metrics: &[Metrics]| -> anyhow::Result<()> {
                 let path = out.join("train-partial.safetensors");
                 let keep = cfg.replay_capacity.min(mqmt::train::MAX_RESUME_REPLAY);
                 let (cells, inserted, instance) = newest_of(keep)?;

@@ -486,7 +486,7 @@ async fn stop_all(procs: &mut [Actor]) {
 /// Whether the coordinator has ended the job: cancelled, or failed (it
 /// could not keep the job's checkpoint). A job still starting up might
 /// not report for a while, so the worker asks.
-async fn cancelled(client: &mut CoordinatorClient<Authed>, id: &str) -> bool {
+async fn ended_at_coordinator(client: &mut CoordinatorClient<Authed>, id: &str) -> bool {
     client
         .get_job(mqmt_proto::v1::GetJobRequest {
             job_id: id.to_string(),
@@ -819,7 +819,7 @@ async fn run_whole(ctx: &mut JobCtx<'_>, client: &mut CoordinatorClient<Authed>)
             None => None,
         };
         if let Some((mut reason, mut deaths)) = died {
-            if cancelled(client, &ctx.id).await {
+            if ended_at_coordinator(client, &ctx.id).await {
                 // The coordinator ended it (it could not keep a checkpoint).
                 break Outcome::Cancelled;
             }
@@ -862,7 +862,7 @@ async fn run_whole(ctx: &mut JobCtx<'_>, client: &mut CoordinatorClient<Authed>)
         if let Err(reason) = supervised {
             break Outcome::Failed(reason);
         }
-        if cancelled(client, &ctx.id).await {
+        if ended_at_coordinator(client, &ctx.id).await {
             break Outcome::Cancelled;
         }
     };
@@ -892,7 +892,7 @@ async fn run_learner(
     let outcome = loop {
         tokio::time::sleep(Duration::from_millis(200)).await;
         match learner_turn(&mut learner).await {
-            Some(Outcome::Crashed(_)) if cancelled(client, &ctx.id).await => {
+            Some(Outcome::Crashed(_)) if ended_at_coordinator(client, &ctx.id).await => {
                 break Outcome::Cancelled;
             }
             Some(Outcome::Crashed(mut reason)) => {
@@ -919,7 +919,7 @@ async fn run_learner(
             Some(o) => break o,
             None => {}
         }
-        if cancelled(client, &ctx.id).await {
+        if ended_at_coordinator(client, &ctx.id).await {
             break Outcome::Cancelled;
         }
     };
