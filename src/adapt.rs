@@ -15,7 +15,9 @@ use std::collections::HashMap;
 
 use anyhow::{Result, anyhow};
 use candle_core::Tensor;
-use learner::{Encoding, Learner, Propensity, PropensityConfig, Relabel, Tables, context_seq, ess};
+use learner::{
+    ChainValues, Encoding, Learner, Propensity, PropensityConfig, Relabel, Tables, context_seq, ess,
+};
 use ltl::{Label, Shaping, SubtaskId, Subtasks};
 use rand::SeedableRng;
 use replay::Ring;
@@ -160,6 +162,7 @@ impl OwnedTables {
             subtasks: &self.subtasks,
             shaping: &self.shaping,
             encoding: &self.encoding,
+            chains: None,
         }
     }
 }
@@ -264,6 +267,8 @@ pub struct Adapter {
     /// The old tasks' tables, for updates that learn only from the
     /// acted-on sub-task; `None`: D_meta is relabelled against Φ̃_new.
     meta_tables: Option<OwnedTables>,
+    /// Empty chain slots for D_meta's rows, when the network reads chains.
+    blank_chains: Option<ChainValues>,
     anchor: HashMap<String, Tensor>,
     propensity: Option<Propensity>,
     state: Reweighing,
@@ -286,6 +291,11 @@ impl Adapter {
             cfg: cfg.clone(),
             meta,
             meta_tables,
+            blank_chains: {
+                let dims = learner.dims();
+                (dims.chain_slots() > 0)
+                    .then(|| ChainValues::blank(dims.chain_slots(), dims.actions))
+            },
             anchor: learner.weights()?,
             propensity: None,
             // Until the first fit, nothing is known about the shift: no
@@ -402,6 +412,12 @@ impl Adapter {
                     let (relabel, source) = match &self.meta_tables {
                         Some(t) => (learner.config().relabel, t.tables()),
                         None => (Relabel::All, *tables),
+                    };
+                    // D_meta's cells are the training map's, whose chain
+                    // values this map does not know: its slots are empty.
+                    let source = Tables {
+                        chains: self.blank_chains.as_ref(),
+                        ..source
                     };
                     let all: Vec<SubtaskId> = source.subtasks.ids().collect();
                     let batch = learner::Batch::laid_out(

@@ -12,7 +12,9 @@ use actor::{
     optimum,
 };
 use anyhow::{Context, Result, anyhow};
-use learner::{Dims, Encoding, Learner, LearnerConfig, MoveValues, Relabel, Tables, context_seq};
+use learner::{
+    ChainValues, Dims, Encoding, Learner, LearnerConfig, MoveValues, Relabel, Tables, context_seq,
+};
 use ltl::{Arena, SubtaskId, TaskSet};
 use rand::{RngExt, SeedableRng};
 use replay::{Ring, Snapshot, Transition};
@@ -78,6 +80,15 @@ pub struct TrainConfig {
     /// worth for reaching q through p, for every pair); `false` is the
     /// nearest-goal ablation. Default true.
     pub routes: bool,
+    /// Slots of three-goal chain values per sub-task and cell (the move's
+    /// worth for reaching r through p then q, for each chain of goals
+    /// that each move the sub-task; a class with more chains than slots
+    /// gets none). Where a row has them, the gated head values it by them
+    /// in place of the proposition and route terms (the best chain per
+    /// action, `learner.model.chain_max`): the third goal decides which
+    /// first one is best where two-goal routes pick a nearer first goal.
+    /// 0 turns them off. Needs `routes`. Default 0.
+    pub chains: usize,
     /// How the network is told the sub-task: `gains` (the structured
     /// encoding, for formulas never seen too) or `onehot` (the class, for
     /// the DQN baseline; no gated head). Default `gains`.
@@ -120,6 +131,7 @@ impl Default for TrainConfig {
             eval_max_steps: 100,
             shaping: true,
             routes: true,
+            chains: 0,
             encoding: EncodingKind::Gains,
             features: Features::Local,
             window: 2,
@@ -143,6 +155,11 @@ impl TrainConfig {
         let checks = [
             (self.steps == 0, "steps must be at least 1"),
             (self.envs == 0, "envs must be at least 1"),
+            (self.chains > 64, "chains may be at most 64"),
+            (
+                self.chains > 0 && !self.routes,
+                "chains needs routes (the chain values replace the route terms)",
+            ),
             (
                 self.replay_capacity == 0,
                 "replay_capacity must be at least 1",
@@ -247,6 +264,9 @@ pub struct Setup {
     pub kind: EncodingKind,
     /// The fewest steps for each task from `A` (`None`: impossible).
     pub optimal: Vec<Option<usize>>,
+    /// The three-goal chain values of every class and cell, when the
+    /// network reads them (`TrainConfig::chains`).
+    pub chains: Option<ChainValues>,
 }
 
 impl Setup {
@@ -278,6 +298,16 @@ impl Setup {
         let optimal = (0..formulas.len())
             .map(|i| optimum(&world, i, world.start()).map(|o| o.steps))
             .collect();
+        let chained =
+            cfg.chains > 0 && cfg.encoding == EncodingKind::Gains && world.route_values().is_some();
+        let chains = chained.then(|| {
+            let labels = learner::encoding::prop_labels(world.subtasks(), &arena, props);
+            let found = learner::chains(world.subtasks(), world.shaping(), &labels);
+            let gamma = cfg.learner.gamma as f32;
+            ChainValues::new(&found, cfg.chains, world.num_cells(), NUM_ACTIONS, |c| {
+                world.chain_values(c, gamma)
+            })
+        });
         Ok(Setup {
             arena,
             tasks,
@@ -286,6 +316,7 @@ impl Setup {
             encoding,
             kind: cfg.encoding,
             optimal,
+            chains,
         })
     }
 
@@ -295,17 +326,21 @@ impl Setup {
             subtasks: self.world.subtasks(),
             shaping: self.world.shaping(),
             encoding: &self.encoding,
+            chains: self.chains.as_ref(),
         }
     }
 
     /// The network's input sizes.
     pub fn dims(&self) -> Dims {
+        let chains = self.chains.as_ref().map_or(0, ChainValues::slots);
         Dims {
             obs: self.world.obs_dim(),
             enc: self.encoding.dim(),
             actions: NUM_ACTIONS,
             // The gated head reads the gains' columns.
-            moves: move_values(&self.world).filter(|_| self.kind == EncodingKind::Gains),
+            moves: move_values(&self.world)
+                .filter(|_| self.kind == EncodingKind::Gains)
+                .map(|m| MoveValues { chains, ..m }),
         }
     }
 }
@@ -332,6 +367,7 @@ pub fn move_values(world: &World) -> Option<MoveValues> {
         // The encoding follows the observation: [g(φ)] then the gains.
         gains: world.obs_dim() + 1,
         routes: world.route_values(),
+        chains: 0,
     })
 }
 
@@ -368,6 +404,9 @@ impl Inputs {
             };
             self.x.extend_from_slice(setup.world.obs(c));
             self.x.extend_from_slice(setup.encoding.row(shown));
+            if let Some(chains) = &setup.chains {
+                self.x.extend_from_slice(chains.row(shown, c));
+            }
             if context_len > 0 {
                 match last.and_then(|seq| ring.slot_of(seq)) {
                     Some(slot) => context_seq(ring, slot, shape, true, &mut self.ctx),
@@ -1282,8 +1321,11 @@ pub fn load_checkpoint(path: &Path) -> Result<Checkpoint> {
         ));
     }
     let props: Vec<String> = serde_json::from_str(field("propositions")?)?;
-    let config: TrainConfig = serde_json::from_str(field("train_config")?)?;
+    let mut config: TrainConfig = serde_json::from_str(field("train_config")?)?;
     let dims: Dims = serde_json::from_str(field("dims")?)?;
+    // The network's shape decides, whatever a setting's default was when
+    // the checkpoint was written (one from before chains has none).
+    config.chains = dims.chain_slots();
     let training_steps = field("training_steps")?.parse()?;
     let mut learner = Learner::new(dims, config.learner.clone(), 0)?;
     learner

@@ -516,6 +516,55 @@ fn train_writes_a_checkpoint_that_eval_and_adapt_read() {
 }
 
 #[test]
+fn a_model_with_chains_follows_the_third_goal_on_a_map_it_never_saw() {
+    let dir = std::env::temp_dir().join(format!("mqmt-chains-{}", std::process::id()));
+    let train_map = scratch(
+        "chains-train.map",
+        b"XXXXXXXX\nXaA.b.cX\nXc.b..aX\nXXXXXXXX\n",
+    );
+    let tasks = scratch("chains.ltl", b"abc: F(a & F(b & F c))\n");
+    let cfg = scratch("chains.toml", b"chains = 4\nlearning_starts = 100\n");
+    let run = mqmt(&[
+        "train",
+        "--inprocess",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--map",
+        train_map.to_str().unwrap(),
+        "--tasks",
+        tasks.to_str().unwrap(),
+        "--steps",
+        "400",
+        "--out",
+        dir.to_str().unwrap(),
+    ]);
+    assert!(
+        run.status.success(),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    // Through the nearer a the nearest b is left of it, but c lies right:
+    // a, b, c at 2 + 2 + 1 steps to the right, against 1 + 1 + 7 by the
+    // two-goal route through the nearer a.
+    let unseen = scratch("chains-unseen.map", b"XXXXXXXXXX\nXbaA.a.bcX\nXXXXXXXXXX\n");
+    let report = json(&mqmt(&[
+        "eval",
+        "--checkpoint",
+        dir.join("checkpoint.safetensors").to_str().unwrap(),
+        "--map",
+        unseen.to_str().unwrap(),
+        "--tasks",
+        tasks.to_str().unwrap(),
+        "--json",
+    ]));
+    let row = &report["tasks"][0];
+    assert_eq!(row["optimal_steps"], 5, "{report}");
+    // Whatever the (positive) weight a chain gets, its route orders the
+    // moves, so the greedy policy is optimal.
+    assert_eq!(row["steps"], 5, "{report}");
+}
+
+#[test]
 fn train_refuses_bad_settings() {
     for (file, text, reason) in [
         (
@@ -529,6 +578,11 @@ fn train_refuses_bad_settings() {
             "hidden may have",
         ),
         ("typo.toml", b"stepz = 10\n", "stepz"),
+        (
+            "chains.toml",
+            b"chains = 100000\n",
+            "chains may be at most 64",
+        ),
     ] {
         let cfg = scratch(file, text);
         let out = mqmt(&[

@@ -37,6 +37,7 @@ fn q_values_on_a_corridor_match_the_closed_form() {
         subtasks,
         shaping: world.shaping(),
         encoding: &encoding,
+        chains: None,
     };
 
     // Every (cell, action) transition, each its own one-step episode.

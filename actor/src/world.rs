@@ -141,6 +141,8 @@ pub struct World {
     move_offset: Option<usize>,
     /// Where the two-goal route values start, when they are on.
     route_offset: Option<usize>,
+    /// The cells carrying each feature proposition (for [`Features::Local`]).
+    carriers: Vec<Vec<u32>>,
 }
 
 impl World {
@@ -223,6 +225,7 @@ impl World {
             dim: 0,
             move_offset: None,
             route_offset: None,
+            carriers: Vec::new(),
         };
         world.compute_features(map, cfg);
         Ok(world)
@@ -286,6 +289,7 @@ impl World {
                         );
                     }
                 }
+                self.carriers = carriers.clone();
                 if cfg.routes {
                     for (k, via) in carriers.iter().enumerate() {
                         for (j, to) in dists.iter().enumerate() {
@@ -374,6 +378,35 @@ impl World {
             }
         }
         d
+    }
+
+    /// For each cell and action, `γ^t'` where `t'` is the shortest route
+    /// from the cell the action leads to through some cell carrying
+    /// proposition `chain[0]`, then one carrying `chain[1]`, then the
+    /// nearest carrying `chain[2]` (0 where there is no such route):
+    /// cell-major, `num_cells() × NUM_ACTIONS`. All zeros for features
+    /// other than [`Features::Local`].
+    pub fn chain_values(&self, chain: [usize; 3], gamma: f32) -> Vec<f32> {
+        let n = self.pos.len();
+        let mut out = vec![0.0; n * NUM_ACTIONS];
+        let Some(cells) = chain
+            .iter()
+            .map(|&k| self.carriers.get(k))
+            .collect::<Option<Vec<_>>>()
+        else {
+            return out;
+        };
+        let last = self.distances(|c| cells[2].binary_search(&c).is_ok());
+        let on = self.route_distances(cells[0], &self.route_distances(cells[1], &last));
+        for c in 0..n {
+            write_moves(
+                &self.moves[c],
+                &on,
+                gamma,
+                &mut out[c * NUM_ACTIONS..(c + 1) * NUM_ACTIONS],
+            );
+        }
+        out
     }
 
     fn rc(&self, c: u32) -> (isize, isize) {
@@ -560,6 +593,41 @@ mod tests {
         // Through c on to the nearest a from c (the right one, 2 away).
         let r_ca = &f[routes + (kc * props.len() + ka) * 4..][..4];
         assert!(close(r_ca, [g(7), g(6), g(7), g(8)]), "{r_ca:?}");
+    }
+
+    #[test]
+    fn chain_values_take_the_first_goal_the_third_one_favours() {
+        // b a A . a . b c: through the nearer a the nearest b is on the
+        // left, but the way on to c is right.
+        let (_, w) = world(
+            "baA.a.bc\n",
+            &["F(a & F(b & F c))"],
+            &WorldConfig::default(),
+        );
+        let k = |name: &str| w.props().iter().position(|p| p == name).unwrap();
+        let g = |d: i32| 0.9f32.powi(d);
+        let close =
+            |got: &[f32], want: [f32; 4]| got.iter().zip(want).all(|(x, y)| (x - y).abs() < 1e-6);
+        let start = w.start() as usize;
+        // Up and down stay put: a, b, c at 2 + 2 + 1; right 1 + 2 + 1;
+        // left 0 + 5 + 1 (or 3 + 2 + 1).
+        let chain = w.chain_values([k("a"), k("b"), k("c")], 0.9);
+        assert_eq!(chain.len(), w.num_cells() * NUM_ACTIONS);
+        let here = &chain[start * NUM_ACTIONS..][..NUM_ACTIONS];
+        assert!(close(here, [g(5), g(4), g(5), g(6)]), "{here:?}");
+        // The two-goal route a → b favours left (1 move) over right (3).
+        let (offset, stride) = w.move_values().unwrap();
+        let routes = w.route_values().unwrap();
+        assert_eq!(routes, offset + stride * w.props().len());
+        let r_ab = &w.obs(w.start())[routes + (k("a") * w.props().len() + k("b")) * 4..][..4];
+        assert!(close(r_ab, [g(2), g(3), g(2), g(1)]), "{r_ab:?}");
+        // No route through a proposition outside the layout.
+        let missing = w.props().len();
+        assert!(
+            w.chain_values([k("a"), k("b"), missing], 0.9)
+                .iter()
+                .all(|&v| v == 0.0)
+        );
     }
 
     #[test]

@@ -41,6 +41,7 @@ fn bench(c: &mut Criterion) {
                 lead: 1,
                 gains: 321,
                 routes: Some(64),
+                chains: 0,
             }),
             tasks: include_str!("../../tasks/home-sequential-train.ltl"),
             model: ModelConfig::default(),
@@ -58,6 +59,7 @@ fn bench(c: &mut Criterion) {
                 residual: false,
                 gate_inputs: Default::default(),
                 signed: false,
+                chain_max: true,
             },
         },
     ];
@@ -78,6 +80,7 @@ fn bench(c: &mut Criterion) {
             subtasks: &st,
             shaping: &sh,
             encoding: &enc,
+            chains: None,
         };
         let mut ring = Ring::new(4096, case.obs);
         for i in 0..4096u64 {

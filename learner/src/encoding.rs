@@ -35,6 +35,123 @@ pub fn encoding_dim(props: usize) -> usize {
     1 + props + props * props
 }
 
+/// Progression gains over the feature layout's propositions: what the
+/// encoding and the [three-goal chains](chains) are computed from.
+struct Gains<'a> {
+    subtasks: &'a Subtasks,
+    shaping: &'a Shaping,
+    prop_labels: &'a [Option<LabelId>],
+}
+
+impl Gains<'_> {
+    /// g(φ): 1 for true, 0 for false, γ·v*(φ) for a live φ.
+    fn g(&self, s: SubtaskId) -> f32 {
+        match s {
+            SubtaskId::TRUE => 1.0,
+            SubtaskId::FALSE => 0.0,
+            s => (self.shaping.gamma() * self.shaping.value(s)) as f32,
+        }
+    }
+
+    /// Progression steps left: 0 for true, d where v* = γ^(d−1).
+    fn left(&self, s: SubtaskId) -> Option<f64> {
+        match s {
+            SubtaskId::TRUE => Some(0.0),
+            SubtaskId::FALSE => None,
+            s => Some((self.shaping.value(s).ln() / self.shaping.gamma().ln()).round() + 1.0),
+        }
+    }
+
+    /// The steps going from `from` to `to` saves, clamped; −1 for a step
+    /// to false.
+    fn gain(&self, from: SubtaskId, to: SubtaskId) -> f32 {
+        match (self.left(from), self.left(to)) {
+            (Some(a), Some(b)) => (a - b).clamp(-1.0, MAX_GAIN) as f32,
+            (Some(_), None) => -1.0,
+            (None, _) => 0.0,
+        }
+    }
+
+    /// φ progressed by the label where only the k-th proposition holds (φ
+    /// itself where the map has no such label).
+    fn step(&self, s: SubtaskId, k: usize) -> SubtaskId {
+        self.prop_labels[k].map_or(s, |l| self.subtasks.step(s, l))
+    }
+}
+
+/// Three goals in a row that each move a sub-task: propositions (p, q, r)
+/// of the feature layout where p moves φ, q moves what p leaves and r what
+/// q leaves then, and the sign of their gains' product (negative when one
+/// of them fails the task).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Chain {
+    /// The goals, as indices of the feature layout's propositions.
+    pub props: [usize; 3],
+    /// +1 or −1.
+    pub sign: i8,
+}
+
+/// For every class of `subtasks`, its three-goal [`Chain`]s in (p, q, r)
+/// order: the routes the gated head's chain term weighs (what two-goal
+/// routes miss when the third goal decides which first one is best).
+/// `prop_labels` as for [`Encoding::new`].
+pub fn chains(
+    subtasks: &Subtasks,
+    shaping: &Shaping,
+    prop_labels: &[Option<LabelId>],
+) -> Vec<Vec<Chain>> {
+    let gains = Gains {
+        subtasks,
+        shaping,
+        prop_labels,
+    };
+    let n = prop_labels.len();
+    (0..subtasks.num_classes() as u32)
+        .map(SubtaskId)
+        .map(|s| {
+            let mut out = Vec::new();
+            for p in 0..n {
+                let s1 = gains.step(s, p);
+                let g1 = gains.gain(s, s1);
+                if g1 == 0.0 || s1.is_terminal() {
+                    continue;
+                }
+                for q in 0..n {
+                    let s2 = gains.step(s1, q);
+                    let g2 = gains.gain(s1, s2);
+                    if g2 == 0.0 || s2.is_terminal() {
+                        continue;
+                    }
+                    for r in 0..n {
+                        let g3 = gains.gain(s2, gains.step(s2, r));
+                        if g3 != 0.0 {
+                            let sign = (g1.signum() * g2.signum() * g3.signum()) as i8;
+                            out.push(Chain {
+                                props: [p, q, r],
+                                sign,
+                            });
+                        }
+                    }
+                }
+            }
+            out
+        })
+        .collect()
+}
+
+/// Prop labels for the feature layout's proposition `names`: the label of
+/// `subtasks`' alphabet where exactly that proposition holds, if any.
+pub fn prop_labels(subtasks: &Subtasks, arena: &Arena, names: &[String]) -> Vec<Option<LabelId>> {
+    names
+        .iter()
+        .map(|p| {
+            arena
+                .find_prop(p)
+                .and_then(|q| subtasks.alphabet().id_of(Label::single(q)))
+        })
+        .collect()
+}
+
 impl Encoding {
     /// Encodes every class of `subtasks`. `prop_labels[k]` is the alphabet
     /// label where exactly the k-th feature proposition holds, if the map
@@ -44,42 +161,23 @@ impl Encoding {
         shaping: &Shaping,
         prop_labels: &[Option<LabelId>],
     ) -> Encoding {
-        let gamma = shaping.gamma();
-        let g = |s: SubtaskId| -> f32 {
-            match s {
-                SubtaskId::TRUE => 1.0,
-                SubtaskId::FALSE => 0.0,
-                s => (gamma * shaping.value(s)) as f32,
-            }
+        let gains = Gains {
+            subtasks,
+            shaping,
+            prop_labels,
         };
-        // Progression steps left: 0 for true, d where v* = γ^(d−1).
-        let left = |s: SubtaskId| -> Option<f64> {
-            match s {
-                SubtaskId::TRUE => Some(0.0),
-                SubtaskId::FALSE => None,
-                s => Some((shaping.value(s).ln() / gamma.ln()).round() + 1.0),
-            }
-        };
-        let gain = |from: SubtaskId, to: SubtaskId| -> f32 {
-            match (left(from), left(to)) {
-                (Some(a), Some(b)) => (a - b).clamp(-1.0, MAX_GAIN) as f32,
-                (Some(_), None) => -1.0,
-                (None, _) => 0.0,
-            }
-        };
-        let step = |s: SubtaskId, k: usize| prop_labels[k].map_or(s, |l| subtasks.step(s, l));
         let p = prop_labels.len();
         let dim = encoding_dim(p);
         let mut rows = Vec::with_capacity(subtasks.num_classes() * dim);
         for s in (0..subtasks.num_classes() as u32).map(SubtaskId) {
-            rows.push(g(s));
+            rows.push(gains.g(s));
             for a in 0..p {
-                rows.push(gain(s, step(s, a)));
+                rows.push(gains.gain(s, gains.step(s, a)));
             }
             for a in 0..p {
-                let after = step(s, a);
+                let after = gains.step(s, a);
                 for b in 0..p {
-                    rows.push(gain(after, step(after, b)));
+                    rows.push(gains.gain(after, gains.step(after, b)));
                 }
             }
         }
@@ -95,15 +193,7 @@ impl Encoding {
         arena: &Arena,
         names: &[String],
     ) -> Encoding {
-        let labels: Vec<Option<LabelId>> = names
-            .iter()
-            .map(|p| {
-                arena
-                    .find_prop(p)
-                    .and_then(|q| subtasks.alphabet().id_of(Label::single(q)))
-            })
-            .collect();
-        Encoding::new(subtasks, shaping, &labels)
+        Encoding::new(subtasks, shaping, &prop_labels(subtasks, arena, names))
     }
 
     /// One-hot rows, one entry per class: the automaton state as a plain
@@ -129,26 +219,144 @@ impl Encoding {
     }
 }
 
+/// The gated head's chain block of every (class, cell): `slots` slots of
+/// [sign, then per action `γ^t'`], where `t'` is the shortest route from
+/// the cell the action leads to through the slot's chain of three goals
+/// (0 where none exists); an empty slot is all zeros. A row of the
+/// network's input carries it after the encoding.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ChainValues {
+    slots: usize,
+    cells: usize,
+    width: usize,
+    rows: Vec<f32>,
+    left_out: usize,
+}
+
+impl ChainValues {
+    /// Lays out each class's `chains` over `cells` cells; `route(chain)`
+    /// gives a chain's per-move values, cell-major (`cells × actions`),
+    /// and is asked once per chain. A class with more chains than `slots`
+    /// gets none (the network weighs its nearer goals instead), so a
+    /// chain is never weighed without its alternatives.
+    pub fn new(
+        chains: &[Vec<Chain>],
+        slots: usize,
+        cells: usize,
+        actions: usize,
+        mut route: impl FnMut([usize; 3]) -> Vec<f32>,
+    ) -> ChainValues {
+        let width = slots * (1 + actions);
+        let mut rows = vec![0.0; chains.len() * cells * width];
+        let mut known: std::collections::HashMap<[usize; 3], Vec<f32>> = Default::default();
+        let mut left_out = 0;
+        for (class, list) in chains.iter().enumerate() {
+            if list.len() > slots {
+                left_out += 1;
+                continue;
+            }
+            for (k, chain) in list.iter().enumerate() {
+                let values = known
+                    .entry(chain.props)
+                    .or_insert_with(|| route(chain.props));
+                for c in 0..cells {
+                    let at = (class * cells + c) * width + k * (1 + actions);
+                    rows[at] = chain.sign as f32;
+                    rows[at + 1..at + 1 + actions]
+                        .copy_from_slice(&values[c * actions..(c + 1) * actions]);
+                }
+            }
+        }
+        ChainValues {
+            slots,
+            cells,
+            width,
+            rows,
+            left_out,
+        }
+    }
+
+    /// A block of empty slots for every cell: for transitions from a map
+    /// whose routes are not known (D_meta, read on a new map).
+    pub fn blank(slots: usize, actions: usize) -> ChainValues {
+        let width = slots * (1 + actions);
+        ChainValues {
+            slots,
+            cells: 0,
+            width,
+            rows: vec![0.0; width],
+            left_out: 0,
+        }
+    }
+
+    /// Classes left without chains because they have more than fit.
+    pub fn left_out(&self) -> usize {
+        self.left_out
+    }
+
+    /// Slots per row.
+    pub fn slots(&self) -> usize {
+        self.slots
+    }
+
+    /// Floats per row.
+    pub fn width(&self) -> usize {
+        self.width
+    }
+
+    /// The block of class `s` at `cell`.
+    #[inline]
+    pub fn row(&self, s: SubtaskId, cell: u32) -> &[f32] {
+        let at = (s.index() * self.cells + cell as usize) * self.width;
+        // A cell or class it does not know (a blank block) has empty slots.
+        self.rows
+            .get(at..at + self.width)
+            .filter(|_| (cell as usize) < self.cells)
+            .unwrap_or(&self.rows[..self.width])
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use ltl::{Alphabet, PropId};
 
-    /// The encoding of one task over one proposition per step, with the
-    /// task's root class and the propositions in layout order.
-    fn encode(task: &str) -> (Arena, Encoding, SubtaskId, Vec<PropId>) {
+    /// One task's sub-tasks over one proposition per step.
+    struct Task {
+        ar: Arena,
+        st: Subtasks,
+        sh: Shaping,
+        /// The propositions in layout order, and their labels.
+        props: Vec<PropId>,
+        labels: Vec<Option<LabelId>>,
+    }
+
+    fn task(text: &str) -> Task {
         let mut ar = Arena::new();
-        let f = ltl::parse(&mut ar, task).unwrap();
+        let f = ltl::parse(&mut ar, text).unwrap();
         let props: Vec<_> = ar.props().collect();
         let alphabet = Alphabet::singletons(props.clone());
         let st = Subtasks::build(&mut ar, &[f], &alphabet, 100).unwrap();
         let sh = Shaping::new(&st, 0.9);
-        let labels: Vec<_> = props
+        let labels = props
             .iter()
             .map(|&p| alphabet.id_of(Label::single(p)))
             .collect();
-        let root = st.roots()[0];
-        (ar, Encoding::new(&st, &sh, &labels), root, props)
+        Task {
+            ar,
+            st,
+            sh,
+            props,
+            labels,
+        }
+    }
+
+    /// The encoding of one task, with the task's root class and the
+    /// propositions in layout order.
+    fn encode(text: &str) -> (Arena, Encoding, SubtaskId, Vec<PropId>) {
+        let t = task(text);
+        let enc = Encoding::new(&t.st, &t.sh, &t.labels);
+        (t.ar, enc, t.st.roots()[0], t.props)
     }
 
     #[test]
@@ -163,6 +371,39 @@ mod tests {
         assert_eq!(&row[4..7], &[0.0, 1.0, 0.0]);
         assert_eq!(enc.row(SubtaskId::TRUE)[0], 1.0);
         assert_eq!(enc.row(SubtaskId::FALSE)[0], 0.0);
+    }
+
+    /// The chains of a task's root, as proposition names.
+    fn root_chains(text: &str) -> Vec<(String, i8)> {
+        let t = task(text);
+        chains(&t.st, &t.sh, &t.labels)[t.st.roots()[0].index()]
+            .iter()
+            .map(|c| {
+                let name: String = c
+                    .props
+                    .iter()
+                    .map(|&k| t.ar.prop_name(t.props[k]))
+                    .collect();
+                (name, c.sign)
+            })
+            .collect()
+    }
+
+    #[test]
+    fn a_chain_is_three_goals_that_each_move_the_sub_task() {
+        assert_eq!(root_chains("F(a & F(b & F(c & F d)))"), [("abc".into(), 1)]);
+        assert_eq!(root_chains("F(a & F(b & F c))"), [("abc".into(), 1)]);
+        // Two goals: no chain.
+        assert!(root_chains("F(a & F b)").is_empty());
+        // Either order of two sequences' first goals.
+        let both = root_chains("F(a & F b) & F(c & F d)");
+        for want in ["abc", "acb", "acd", "cab", "cad", "cda"] {
+            assert!(both.contains(&(want.into(), 1)), "{want} in {both:?}");
+        }
+        // A goal after which the task fails ends a chain with sign −1.
+        let guarded = root_chains("!d U (a & (!d U (b & (!d U c))))");
+        assert!(guarded.contains(&("abc".into(), 1)), "{guarded:?}");
+        assert!(guarded.contains(&("abd".into(), -1)), "{guarded:?}");
     }
 
     #[test]

@@ -9,7 +9,7 @@ pub mod model;
 pub mod propensity;
 pub mod update;
 
-pub use encoding::{Encoding, encoding_dim};
+pub use encoding::{Chain, ChainValues, Encoding, chains, encoding_dim};
 pub use model::{ContextShape, Dims, GateInputs, Head, ModelConfig, MoveValues, QNet};
 pub use propensity::{Propensity, PropensityConfig, ess};
 pub use update::{

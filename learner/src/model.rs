@@ -37,6 +37,13 @@ pub struct ModelConfig {
     /// the task on can only make nearing it better, one that fails the
     /// task only worse. Default true.
     pub signed: bool,
+    /// Whether the gated head takes, of a row's chains that move the task
+    /// on, the best one's term (with signed weights) rather than their
+    /// sum: summed, two orders of a conjunction's goals pull towards
+    /// different goals and can leave a cell in between the best (an
+    /// untrained network stalled there on the home world's `dishes`, which
+    /// the maximum finishes optimally). Default true.
+    pub chain_max: bool,
 }
 
 /// What the MLP under the gated head reads.
@@ -88,6 +95,7 @@ impl Default for ModelConfig {
             residual: false,
             gate_inputs: GateInputs::Task,
             signed: true,
+            chain_max: true,
         }
     }
 }
@@ -138,6 +146,12 @@ pub struct MoveValues {
     /// props + q) · actions + a`; `None` without them.
     #[serde(default)]
     pub routes: Option<usize>,
+    /// Slots of three-goal chain values each row carries after the
+    /// encoding ([`ChainValues`](crate::ChainValues)): slot k's sign at
+    /// `obs + enc + k · (1 + actions)`, then its value per action. 0:
+    /// none.
+    #[serde(default)]
+    pub chains: usize,
 }
 
 impl MoveValues {
@@ -145,6 +159,18 @@ impl MoveValues {
     /// when the observation has route values.
     pub fn weights(&self) -> usize {
         self.props + self.routes.map_or(0, |_| self.props * self.props)
+    }
+}
+
+impl Dims {
+    /// The chain slots a row carries after the encoding (0 without).
+    pub fn chain_slots(&self) -> usize {
+        self.moves.map_or(0, |m| m.chains)
+    }
+
+    /// One input row's length: observation, encoding, chain values.
+    pub fn width(&self) -> usize {
+        self.obs + self.enc + self.chain_slots() * (1 + self.actions)
     }
 }
 
@@ -225,7 +251,7 @@ impl QNet {
             // A baseline and one weight per proposition; the per-action
             // residual is its own layer, zero at the start.
             Some(m) => (
-                1 + m.weights(),
+                1 + m.weights() + m.chains,
                 cfg.residual
                     .then(|| candle_nn::linear(width, dims.actions, vb.pp(RESIDUAL)))
                     .transpose()?,
@@ -308,7 +334,7 @@ impl QNet {
                 x.narrow(1, self.dims.obs, self.dims.enc)?,
             ]
         } else {
-            vec![x.clone()]
+            vec![x.narrow(1, 0, self.dims.obs + self.dims.enc)?]
         };
         parts.extend(z.cloned());
         let mut h = if parts.len() == 1 {
@@ -417,6 +443,38 @@ impl QNet {
                 gated = (gated + values.broadcast_mul(&weights)?.sum(1)?)?;
             }
         }
+        if m.chains > 0 {
+            // Each slot: [sign, value per action]; an empty slot's sign is
+            // 0, so it adds nothing whatever its weight.
+            let block = x
+                .narrow(1, self.dims.obs + self.dims.enc, m.chains * (1 + actions))?
+                .reshape((rows, m.chains, 1 + actions))?;
+            let sign = block.narrow(2, 0, 1)?;
+            let sign = if self.cfg.signed { sign } else { sign.abs()? };
+            let values = block.narrow(2, 1, actions)?;
+            // A row with chains weighs them alone: the nearer goals' terms
+            // would pull towards the first goal nearest in one or two
+            // steps, which is what the third goal overrules. (Adding the
+            // chains to those terms left the greedy policy where it was on
+            // craft maps 5 and 6; replacing them lifted map 5 from 0.943
+            // to 1.000 after 20,000 steps.)
+            let shallow = (1.0 - sign.abs()?.sum(1)?.clamp(0f32, 1f32)?)?;
+            gated = gated.broadcast_mul(&shallow)?;
+            let weights = raw(h.narrow(1, 1 + m.weights(), m.chains)?)?
+                .unsqueeze(2)?
+                .broadcast_mul(&sign)?;
+            let terms = values.broadcast_mul(&weights)?;
+            gated = if self.cfg.chain_max && self.cfg.signed {
+                // Chains that move the task on are alternative orders of
+                // its goals: a move is worth what the best one makes of
+                // it. Those that fail it are penalties, and add up.
+                let best = terms.relu()?.max(1)?;
+                let penalties = terms.minimum(0f32)?.sum(1)?;
+                ((gated + best)? + penalties)?
+            } else {
+                (gated + terms.sum(1)?)?
+            };
+        }
         let q = gated.broadcast_add(&h.narrow(1, 0, 1)?)?;
         match residual {
             Some(r) => q + r.forward(&features)?,
@@ -446,6 +504,7 @@ mod tests {
                 lead: 1,
                 gains: 11,
                 routes: None,
+                chains: 0,
             }),
         };
         let cfg = ModelConfig {
@@ -456,6 +515,7 @@ mod tests {
             residual: false,
             gate_inputs: GateInputs::Full,
             signed: false,
+            chain_max: true,
         };
         let mut vars = VarMap::new();
         let dev = Device::Cpu;
@@ -511,6 +571,7 @@ mod tests {
                 lead: 1,
                 gains: 27,
                 routes: Some(10),
+                chains: 0,
             }),
         };
         let cfg = ModelConfig {
@@ -521,6 +582,7 @@ mod tests {
             residual: false,
             gate_inputs: GateInputs::Full,
             signed: false,
+            chain_max: true,
         };
         let mut vars = VarMap::new();
         let dev = Device::Cpu;
@@ -591,6 +653,7 @@ mod tests {
                 lead: 1,
                 gains: 7,
                 routes: None,
+                chains: 0,
             }),
         };
         let q = |gate_inputs, rows: [[f32; 8]; 2]| {
@@ -602,6 +665,7 @@ mod tests {
                 residual: false,
                 gate_inputs,
                 signed: false,
+                chain_max: true,
             };
             let vars = VarMap::new();
             let dev = Device::Cpu;
@@ -620,6 +684,96 @@ mod tests {
     }
 
     #[test]
+    fn chain_slots_weigh_the_best_chain_and_empty_ones_nothing() {
+        // One proposition's block of 5, encoding [g, gain], then two chain
+        // slots of [sign, value per action].
+        let dims = Dims {
+            obs: 5,
+            enc: 2,
+            actions: 4,
+            moves: Some(MoveValues {
+                offset: 0,
+                props: 1,
+                stride: 5,
+                lead: 1,
+                gains: 6,
+                routes: None,
+                chains: 2,
+            }),
+        };
+        assert_eq!(dims.width(), 17);
+        let q = |signed: bool, slots: [f32; 10]| {
+            let cfg = ModelConfig {
+                hidden: vec![],
+                context_len: 0,
+                context_dim: 0,
+                head: Head::Gated,
+                residual: false,
+                gate_inputs: GateInputs::Task,
+                signed,
+                chain_max: true,
+            };
+            let mut vars = VarMap::new();
+            let dev = Device::Cpu;
+            let net =
+                QNet::new(dims, &cfg, VarBuilder::from_varmap(&vars, DType::F32, &dev)).unwrap();
+            // Baseline 0.5, the proposition's weight 0, the slots' 2 and 3.
+            vars.set_one(
+                "q_out.weight",
+                Tensor::zeros((4, 2), DType::F32, &dev).unwrap(),
+            )
+            .unwrap();
+            vars.set_one(
+                "q_out.bias",
+                Tensor::new(&[0.5f32, 0.0, 2.0, 3.0], &dev).unwrap(),
+            )
+            .unwrap();
+            let mut x = vec![0.9, 0.1, 0.2, 0.3, 0.4, 0.9, 1.0];
+            x.extend(slots);
+            let x = Tensor::from_vec(x, (1, 17), &dev).unwrap();
+            net.q(&x, None)
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap()
+        };
+        let close = |a: &[f32], b: &[f32]| a.iter().zip(b).all(|(x, y)| (x - y).abs() < 1e-5);
+        let c = [0.9f32, 0.8, 0.7, 0.6];
+        // Slot 0 holds a chain, which replaces the proposition's term;
+        // slot 1 is empty (sign 0) whatever it holds.
+        let mut slots = [0.0; 10];
+        slots[0] = 1.0;
+        slots[1..5].copy_from_slice(&c);
+        slots[6..10].copy_from_slice(&[5.0; 4]);
+        let want: Vec<f32> = c.iter().map(|v| 0.5 + 2.0 * v).collect();
+        assert!(close(&q(false, slots), &want));
+        // Signed: softplus of the weight, times the chain's sign.
+        let softplus = |v: f32| (1.0 + v.exp()).ln();
+        slots[0] = -1.0;
+        let m = [0.1f32, 0.2, 0.3, 0.4];
+        let want: Vec<f32> = c.iter().map(|v| 0.5 - softplus(2.0) * v).collect();
+        assert!(close(&q(true, slots), &want), "{:?}", q(true, slots));
+        // No chain in the row: the proposition's term alone.
+        let want: Vec<f32> = m.iter().map(|m| 0.5 + softplus(0.0) * m).collect();
+        assert!(close(&q(true, [0.0; 10]), &want));
+        // Two chains that move the task on: the better one per action, not
+        // their sum.
+        let d = [0.5f32, 0.95, 0.1, 0.7];
+        let mut slots = [0.0; 10];
+        slots[0] = 1.0;
+        slots[1..5].copy_from_slice(&c);
+        slots[5] = 1.0;
+        slots[6..10].copy_from_slice(&d);
+        let want: Vec<f32> = c
+            .iter()
+            .zip(d)
+            .map(|(a, b)| 0.5 + (softplus(2.0) * a).max(softplus(3.0) * b))
+            .collect();
+        assert!(close(&q(true, slots), &want), "{:?}", q(true, slots));
+    }
+
+    #[test]
     fn signed_weights_follow_the_gains_whatever_the_network_says() {
         // Two propositions' blocks of 5; encoding [g, gain(p0), gain(p1)].
         let dims = Dims {
@@ -633,6 +787,7 @@ mod tests {
                 lead: 1,
                 gains: 11,
                 routes: None,
+                chains: 0,
             }),
         };
         let cfg = ModelConfig {
@@ -643,6 +798,7 @@ mod tests {
             residual: false,
             gate_inputs: GateInputs::Task,
             signed: true,
+            chain_max: true,
         };
         let mut vars = VarMap::new();
         let dev = Device::Cpu;

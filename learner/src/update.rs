@@ -19,7 +19,7 @@ use replay::Ring;
 use serde::{Deserialize, Serialize};
 
 use crate::adam::Adam;
-use crate::encoding::Encoding;
+use crate::encoding::{ChainValues, Encoding};
 use crate::model::{ContextShape, Dims, Head, ModelConfig, QNet, RESIDUAL};
 
 /// The update's settings. Every field has a documented default.
@@ -78,6 +78,9 @@ pub struct Tables<'a> {
     pub shaping: &'a Shaping,
     /// The network's view of each class.
     pub encoding: &'a Encoding,
+    /// The gated head's three-goal chain values, when the network reads
+    /// them (they follow the encoding in each row).
+    pub chains: Option<&'a ChainValues>,
 }
 
 /// One batch of (transition, sub-task) rows, laid out for the network.
@@ -163,7 +166,7 @@ impl Batch {
             Relabel::Acting | Relabel::Whole => 1,
         };
         let rows = slots.len() * per_slot;
-        let width = ring.obs_dim() + tables.encoding.dim();
+        let width = ring.obs_dim() + tables.encoding.dim() + tables.chains.map_or(0, |c| c.width());
         let mut b = Batch {
             rows,
             transitions: slots.len(),
@@ -195,6 +198,11 @@ impl Batch {
                 b.x.extend_from_slice(tables.encoding.row(shown));
                 b.next_x.extend_from_slice(ring.next_obs(slot));
                 b.next_x.extend_from_slice(tables.encoding.row(shown2));
+                if let Some(chains) = tables.chains {
+                    b.x.extend_from_slice(chains.row(shown, ring.cell(slot)));
+                    b.next_x
+                        .extend_from_slice(chains.row(shown2, ring.next_cell(slot)));
+                }
                 b.action.push(ring.action(slot) as u32);
                 let base = Shaping::base_reward(s, s2) as f32;
                 let shaped = base + gamma * tables.shaping.potential(s2) as f32
@@ -392,7 +400,7 @@ impl Learner {
 
     /// The double-DQN targets y of a batch (no gradient).
     pub fn targets(&self, b: &Batch) -> Result<Tensor> {
-        let width = self.dims.obs + self.dims.enc;
+        let width = self.dims.width();
         let next_x = self.tensor(&b.next_x, (b.rows, width))?;
         let rows = Tensor::from_slice(&b.transition, b.rows, &self.device)?;
         let expand = |z: Option<Tensor>| -> Result<Option<Tensor>> {
@@ -417,7 +425,7 @@ impl Learner {
     /// The Huber TD loss of every row of a batch (with gradient).
     fn row_losses(&self, b: &Batch) -> Result<Tensor> {
         let y = self.targets(b)?;
-        let width = self.dims.obs + self.dims.enc;
+        let width = self.dims.width();
         let x = self.tensor(&b.x, (b.rows, width))?;
         let rows = Tensor::from_slice(&b.transition, b.rows, &self.device)?;
         let z = self
@@ -536,7 +544,7 @@ impl Learner {
     /// of observation ⊕ encoding, with a context sequence per row when the
     /// network has one.
     pub fn q_values(&self, x: &[f32], rows: usize, context: &[f32]) -> Result<Vec<f32>> {
-        let width = self.dims.obs + self.dims.enc;
+        let width = self.dims.width();
         let x = self.tensor(x, (rows, width))?;
         let z = self.contexts(&self.online, context, rows)?;
         self.online
@@ -802,6 +810,7 @@ mod tests {
                 residual: false,
                 gate_inputs: Default::default(),
                 signed: false,
+                chain_max: true,
             },
             ..LearnerConfig::default()
         };
@@ -967,6 +976,7 @@ mod tests {
             subtasks: &st,
             shaping: &sh,
             encoding: &enc,
+            chains: None,
         };
         let mut ring = Ring::new(4, 1);
         let lb = alphabet.id_of(Label::single(b)).unwrap().0;
@@ -1013,6 +1023,7 @@ mod tests {
             subtasks: &st,
             shaping: &sh,
             encoding: &enc,
+            chains: None,
         };
         let root = st.roots()[0];
         let fb = st.step(root, alphabet.id_of(Label::single(a)).unwrap());
