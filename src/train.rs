@@ -85,7 +85,9 @@ pub struct TrainConfig {
     /// that each move the sub-task; a class with more chains than slots
     /// gets none). Where a row has them, the gated head values it by them
     /// in place of the proposition and route terms (the best chain per
-    /// action, `learner.model.chain_max`): the third goal decides which
+    /// action, `learner.model.chain_max`, with one weight for the chains
+    /// that move the task on, `learner.model.chain_weights`): the third
+    /// goal decides which
     /// first one is best where two-goal routes pick a nearer first goal.
     /// 0 turns them off. Needs `routes`. Default 0.
     pub chains: usize,

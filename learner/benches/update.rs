@@ -60,6 +60,7 @@ fn bench(c: &mut Criterion) {
                 gate_inputs: Default::default(),
                 signed: false,
                 chain_max: true,
+                chain_weights: learner::ChainWeights::Shared,
             },
         },
     ];

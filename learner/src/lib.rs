@@ -10,7 +10,9 @@ pub mod propensity;
 pub mod update;
 
 pub use encoding::{Chain, ChainValues, Encoding, chains, encoding_dim};
-pub use model::{ContextShape, Dims, GateInputs, Head, ModelConfig, MoveValues, QNet};
+pub use model::{
+    ChainWeights, ContextShape, Dims, GateInputs, Head, ModelConfig, MoveValues, QNet,
+};
 pub use propensity::{Propensity, PropensityConfig, ess};
 pub use update::{
     Batch, Extra, Learner, LearnerConfig, Relabel, Tables, context_seq, flops_per_update,

@@ -44,6 +44,23 @@ pub struct ModelConfig {
     /// untrained network stalled there on the home world's `dishes`, which
     /// the maximum finishes optimally). Default true.
     pub chain_max: bool,
+    /// How the chain slots are weighed. Default `shared`.
+    pub chain_weights: ChainWeights,
+}
+
+/// How the gated head weighs a row's three-goal chains.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ChainWeights {
+    /// Two weights for all of a row's chains: one for those that move the
+    /// task on, one for those that fail it. A slot's place says nothing
+    /// about its chain (slots follow the chains' order in the proposition
+    /// list, which differs from class to class), so with one weight each
+    /// the maximum picks the chain whose route is best.
+    #[default]
+    Shared,
+    /// One weight per slot.
+    Slot,
 }
 
 /// What the MLP under the gated head reads.
@@ -96,6 +113,7 @@ impl Default for ModelConfig {
             gate_inputs: GateInputs::Task,
             signed: true,
             chain_max: true,
+            chain_weights: ChainWeights::Shared,
         }
     }
 }
@@ -104,6 +122,15 @@ impl ModelConfig {
     /// Whether the network reads a context.
     pub fn has_context(&self) -> bool {
         self.context_len > 0 && self.context_dim > 0
+    }
+
+    /// The gated head's outputs for `chains` chain slots.
+    fn chain_outputs(&self, chains: usize) -> usize {
+        match (chains, self.chain_weights) {
+            (0, _) => 0,
+            (_, ChainWeights::Shared) => 2,
+            (n, ChainWeights::Slot) => n,
+        }
     }
 }
 
@@ -251,7 +278,7 @@ impl QNet {
             // A baseline and one weight per proposition; the per-action
             // residual is its own layer, zero at the start.
             Some(m) => (
-                1 + m.weights() + m.chains,
+                1 + m.weights() + cfg.chain_outputs(m.chains),
                 cfg.residual
                     .then(|| candle_nn::linear(width, dims.actions, vb.pp(RESIDUAL)))
                     .transpose()?,
@@ -460,9 +487,21 @@ impl QNet {
             // to 1.000 after 20,000 steps.)
             let shallow = (1.0 - sign.abs()?.sum(1)?.clamp(0f32, 1f32)?)?;
             gated = gated.broadcast_mul(&shallow)?;
-            let weights = raw(h.narrow(1, 1 + m.weights(), m.chains)?)?
-                .unsqueeze(2)?
-                .broadcast_mul(&sign)?;
+            let at = 1 + m.weights();
+            let weights = match self.cfg.chain_weights {
+                ChainWeights::Slot => raw(h.narrow(1, at, m.chains)?)?
+                    .unsqueeze(2)?
+                    .broadcast_mul(&sign)?,
+                ChainWeights::Shared => {
+                    // rows × 1 × 1 each: the weight of the chains that
+                    // move the task on (sign +1), and of those that fail
+                    // it (−1).
+                    let w = raw(h.narrow(1, at, 2)?)?.unsqueeze(2)?;
+                    let on = sign.relu()?.broadcast_mul(&w.narrow(1, 0, 1)?)?;
+                    let fail = sign.neg()?.relu()?.broadcast_mul(&w.narrow(1, 1, 1)?)?;
+                    (on - fail)?
+                }
+            };
             let terms = values.broadcast_mul(&weights)?;
             gated = if self.cfg.chain_max && self.cfg.signed {
                 // Chains that move the task on are alternative orders of
@@ -516,6 +555,7 @@ mod tests {
             gate_inputs: GateInputs::Full,
             signed: false,
             chain_max: true,
+            chain_weights: ChainWeights::Shared,
         };
         let mut vars = VarMap::new();
         let dev = Device::Cpu;
@@ -583,6 +623,7 @@ mod tests {
             gate_inputs: GateInputs::Full,
             signed: false,
             chain_max: true,
+            chain_weights: ChainWeights::Shared,
         };
         let mut vars = VarMap::new();
         let dev = Device::Cpu;
@@ -666,6 +707,7 @@ mod tests {
                 gate_inputs,
                 signed: false,
                 chain_max: true,
+                chain_weights: ChainWeights::Shared,
             };
             let vars = VarMap::new();
             let dev = Device::Cpu;
@@ -702,7 +744,7 @@ mod tests {
             }),
         };
         assert_eq!(dims.width(), 17);
-        let q = |signed: bool, slots: [f32; 10]| {
+        let q = |signed: bool, chain_weights: ChainWeights, slots: [f32; 10]| {
             let cfg = ModelConfig {
                 hidden: vec![],
                 context_len: 0,
@@ -712,12 +754,15 @@ mod tests {
                 gate_inputs: GateInputs::Task,
                 signed,
                 chain_max: true,
+                chain_weights,
             };
             let mut vars = VarMap::new();
             let dev = Device::Cpu;
             let net =
                 QNet::new(dims, &cfg, VarBuilder::from_varmap(&vars, DType::F32, &dev)).unwrap();
-            // Baseline 0.5, the proposition's weight 0, the slots' 2 and 3.
+            // Baseline 0.5, the proposition's weight 0, then 2 and 3: the
+            // slots' weights, or the shared ones (moving the task on,
+            // failing it).
             vars.set_one(
                 "q_out.weight",
                 Tensor::zeros((4, 2), DType::F32, &dev).unwrap(),
@@ -747,18 +792,24 @@ mod tests {
         slots[1..5].copy_from_slice(&c);
         slots[6..10].copy_from_slice(&[5.0; 4]);
         let want: Vec<f32> = c.iter().map(|v| 0.5 + 2.0 * v).collect();
-        assert!(close(&q(false, slots), &want));
-        // Signed: softplus of the weight, times the chain's sign.
+        for w in [ChainWeights::Slot, ChainWeights::Shared] {
+            assert!(close(&q(false, w, slots), &want));
+        }
+        // Signed: softplus of the weight, times the chain's sign; a chain
+        // that fails the task takes slot 0's weight, or the shared weight
+        // of failing chains.
         let softplus = |v: f32| (1.0 + v.exp()).ln();
         slots[0] = -1.0;
         let m = [0.1f32, 0.2, 0.3, 0.4];
-        let want: Vec<f32> = c.iter().map(|v| 0.5 - softplus(2.0) * v).collect();
-        assert!(close(&q(true, slots), &want), "{:?}", q(true, slots));
-        // No chain in the row: the proposition's term alone.
-        let want: Vec<f32> = m.iter().map(|m| 0.5 + softplus(0.0) * m).collect();
-        assert!(close(&q(true, [0.0; 10]), &want));
+        for (w, fail) in [(ChainWeights::Slot, 2.0), (ChainWeights::Shared, 3.0)] {
+            let want: Vec<f32> = c.iter().map(|v| 0.5 - softplus(fail) * v).collect();
+            assert!(close(&q(true, w, slots), &want), "{:?}", q(true, w, slots));
+            // No chain in the row: the proposition's term alone.
+            let want: Vec<f32> = m.iter().map(|m| 0.5 + softplus(0.0) * m).collect();
+            assert!(close(&q(true, w, [0.0; 10]), &want));
+        }
         // Two chains that move the task on: the better one per action, not
-        // their sum.
+        // their sum; with shared weights, the one whose route is better.
         let d = [0.5f32, 0.95, 0.1, 0.7];
         let mut slots = [0.0; 10];
         slots[0] = 1.0;
@@ -770,7 +821,15 @@ mod tests {
             .zip(d)
             .map(|(a, b)| 0.5 + (softplus(2.0) * a).max(softplus(3.0) * b))
             .collect();
-        assert!(close(&q(true, slots), &want), "{:?}", q(true, slots));
+        let got = q(true, ChainWeights::Slot, slots);
+        assert!(close(&got, &want), "{got:?}");
+        let want: Vec<f32> = c
+            .iter()
+            .zip(d)
+            .map(|(a, b)| 0.5 + softplus(2.0) * a.max(b))
+            .collect();
+        let got = q(true, ChainWeights::Shared, slots);
+        assert!(close(&got, &want), "{got:?}");
     }
 
     #[test]
@@ -799,6 +858,7 @@ mod tests {
             gate_inputs: GateInputs::Task,
             signed: true,
             chain_max: true,
+            chain_weights: ChainWeights::Shared,
         };
         let mut vars = VarMap::new();
         let dev = Device::Cpu;

@@ -811,6 +811,7 @@ mod tests {
                 gate_inputs: Default::default(),
                 signed: false,
                 chain_max: true,
+                chain_weights: crate::model::ChainWeights::Shared,
             },
             ..LearnerConfig::default()
         };
