@@ -82,6 +82,8 @@ const READERS: usize = 4;
 const SCHEMA: &str = "
 PRAGMA journal_mode = WAL;
 PRAGMA synchronous = FULL;
+PRAGMA wal_autocheckpoint = 64;
+PRAGMA journal_size_limit = 262144;
 CREATE TABLE IF NOT EXISTS jobs (
     id TEXT PRIMARY KEY,
     spec BLOB NOT NULL,
@@ -160,8 +162,36 @@ impl Store {
             .unwrap_or_else(|p| p.into_inner())
     }
 
+    /// Runs `write`, and once more after [`Store::reclaim`] when it found
+    /// the disk full.
+    fn reclaiming<T>(&self, write: impl Fn() -> Result<T>) -> Result<T> {
+        match write() {
+            Err(Error::Full(_)) if self.reclaim() => write(),
+            r => r,
+        }
+    }
+
+    /// Moves the write-ahead log into the database and truncates it,
+    /// giving its room back to the disk; returns whether it did. The log
+    /// holds every write since the last checkpoint (the job's progress,
+    /// its events), and on a nearly full disk it can take the room a new
+    /// job needs (on a 2 MB data directory a 600-step job's log grew to
+    /// 960 KB before `wal_autocheckpoint` and `journal_size_limit` bound
+    /// it).
+    pub fn reclaim(&self) -> bool {
+        self.db()
+            .query_row("PRAGMA wal_checkpoint(TRUNCATE)", [], |r| {
+                r.get::<_, i64>(0)
+            })
+            .is_ok_and(|busy| busy == 0)
+    }
+
     /// Stores a new queued job and its first event; returns it.
     pub fn create(&self, spec: &JobSpec) -> Result<Job> {
+        self.reclaiming(|| self.create_once(spec))
+    }
+
+    fn create_once(&self, spec: &JobSpec) -> Result<Job> {
         let id = format!("j-{:016x}", rand::random::<u64>());
         let now = now_ms();
         let mut db = self.db();
@@ -279,6 +309,10 @@ impl Store {
     /// it, recording the event; returns the job's state afterwards and
     /// whether it moved.
     pub fn transition(&self, id: &str, to: JobState, reason: &str) -> Result<(JobState, bool)> {
+        self.reclaiming(|| self.transition_once(id, to, reason))
+    }
+
+    fn transition_once(&self, id: &str, to: JobState, reason: &str) -> Result<(JobState, bool)> {
         valid_job_id(id)?;
         let mut db = self.db();
         let tx = db.transaction()?;
@@ -460,6 +494,39 @@ mod tests {
         let _ = std::fs::remove_dir_all(&dir);
         std::fs::create_dir_all(&dir).unwrap();
         dir.join("jobs.sqlite")
+    }
+
+    /// A long job's progress does not grow the write-ahead log without
+    /// bound (with SQLite's default checkpoint every 1,000 pages it grew
+    /// to 960 KB in a 600-step job and filled a small data directory),
+    /// and reclaiming truncates it.
+    #[test]
+    fn the_write_ahead_log_stays_small_and_reclaiming_empties_it() {
+        let path = temp("wal");
+        let store = Store::open(&path).unwrap();
+        let job = store.create(&JobSpec::default()).unwrap();
+        assert!(store.transition(&job.id, JobState::Running, "").unwrap().1);
+        let wal = path.with_extension("sqlite-wal");
+        let mut largest = 0;
+        for step in 0..2_000 {
+            let p = Progress {
+                phase: "train".into(),
+                env_steps: step,
+                total_steps: 2_000,
+                ..Progress::default()
+            };
+            store.progress(&job.id, &p).unwrap();
+            largest = largest.max(std::fs::metadata(&wal).unwrap().len());
+        }
+        // 64 pages of 4 KB between checkpoints, and the log cut back to
+        // 256 KB after each.
+        assert!(largest < 400_000, "the log grew to {largest} bytes");
+        assert!(store.reclaim());
+        assert_eq!(std::fs::metadata(&wal).unwrap().len(), 0);
+        assert_eq!(
+            store.get(&job.id).unwrap().progress.unwrap().env_steps,
+            1_999
+        );
     }
 
     #[test]
