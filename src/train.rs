@@ -13,7 +13,8 @@ use actor::{
 };
 use anyhow::{Context, Result, anyhow};
 use learner::{
-    ChainValues, Dims, Encoding, Learner, LearnerConfig, MoveValues, Relabel, Tables, context_seq,
+    ChainValues, Dims, Encoding, Head, Learner, LearnerConfig, MoveValues, Relabel, Tables,
+    context_seq,
 };
 use ltl::{Arena, SubtaskId, TaskSet};
 use rand::{RngExt, SeedableRng};
@@ -89,7 +90,9 @@ pub struct TrainConfig {
     /// that move the task on, `learner.model.chain_weights`): the third
     /// goal decides which
     /// first one is best where two-goal routes pick a nearer first goal.
-    /// 0 turns them off. Needs `routes`. Default 0.
+    /// 0 turns them off; there are none without `routes` or under a plain
+    /// head. Default 8 (every chain of the home world's three-sequence
+    /// tasks: 6 for `dishes`).
     pub chains: usize,
     /// How the network is told the sub-task: `gains` (the structured
     /// encoding, for formulas never seen too) or `onehot` (the class, for
@@ -133,7 +136,7 @@ impl Default for TrainConfig {
             eval_max_steps: 100,
             shaping: true,
             routes: true,
-            chains: 0,
+            chains: 8,
             encoding: EncodingKind::Gains,
             features: Features::Local,
             window: 2,
@@ -158,10 +161,6 @@ impl TrainConfig {
             (self.steps == 0, "steps must be at least 1"),
             (self.envs == 0, "envs must be at least 1"),
             (self.chains > 64, "chains may be at most 64"),
-            (
-                self.chains > 0 && !self.routes,
-                "chains needs routes (the chain values replace the route terms)",
-            ),
             (
                 self.replay_capacity == 0,
                 "replay_capacity must be at least 1",
@@ -300,8 +299,10 @@ impl Setup {
         let optimal = (0..formulas.len())
             .map(|i| optimum(&world, i, world.start()).map(|o| o.steps))
             .collect();
-        let chained =
-            cfg.chains > 0 && cfg.encoding == EncodingKind::Gains && world.route_values().is_some();
+        let chained = cfg.chains > 0
+            && cfg.encoding == EncodingKind::Gains
+            && cfg.learner.model.head == Head::Gated
+            && world.route_values().is_some();
         let chains = chained.then(|| {
             let labels = learner::encoding::prop_labels(world.subtasks(), &arena, props);
             let found = learner::chains(world.subtasks(), world.shaping(), &labels);
