@@ -528,6 +528,18 @@ mod tests {
     use candle_core::{DType, Device};
     use candle_nn::VarMap;
 
+    /// The Q-values of one input row, without a context.
+    fn q_of(net: &QNet, x: Vec<f32>) -> Vec<f32> {
+        let width = x.len();
+        let x = Tensor::from_vec(x, (1, width), &Device::Cpu).unwrap();
+        net.q(&x, None)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap()
+    }
+
     #[test]
     fn the_gated_head_follows_the_moves_of_the_propositions_that_matter() {
         // Observation: two propositions' blocks [γ^d, m(up), m(right),
@@ -579,13 +591,7 @@ mod tests {
             x.push(0.4);
             x.extend(m1);
             x.extend([0.9, gains[0], gains[1]]);
-            let x = Tensor::from_vec(x, (1, 13), &dev).unwrap();
-            net.q(&x, None)
-                .unwrap()
-                .flatten_all()
-                .unwrap()
-                .to_vec1::<f32>()
-                .unwrap()
+            q_of(&net, x)
         };
         let close = |a: &[f32], b: &[f32]| a.iter().zip(b).all(|(x, y)| (x - y).abs() < 1e-6);
         // Only p0 moves the sub-task: Q = 0.5 + m0, p1's distances ignored.
@@ -652,13 +658,7 @@ mod tests {
             x.push(0.9);
             x.extend(first);
             x.extend(second);
-            let x = Tensor::from_vec(x, (1, 33), &dev).unwrap();
-            net.q(&x, None)
-                .unwrap()
-                .flatten_all()
-                .unwrap()
-                .to_vec1::<f32>()
-                .unwrap()
+            q_of(&net, x)
         };
         let close = |a: &[f32], b: [f32; 4]| a.iter().zip(b).all(|(x, y)| (x - y).abs() < 1e-5);
         // p0 then p1: p0's distance and pair (0, 1) count, not (1, 0)
@@ -749,12 +749,9 @@ mod tests {
                 hidden: vec![],
                 context_len: 0,
                 context_dim: 0,
-                head: Head::Gated,
-                residual: false,
-                gate_inputs: GateInputs::Task,
                 signed,
-                chain_max: true,
                 chain_weights,
+                ..ModelConfig::default()
             };
             let mut vars = VarMap::new();
             let dev = Device::Cpu;
@@ -775,13 +772,7 @@ mod tests {
             .unwrap();
             let mut x = vec![0.9, 0.1, 0.2, 0.3, 0.4, 0.9, 1.0];
             x.extend(slots);
-            let x = Tensor::from_vec(x, (1, 17), &dev).unwrap();
-            net.q(&x, None)
-                .unwrap()
-                .flatten_all()
-                .unwrap()
-                .to_vec1::<f32>()
-                .unwrap()
+            q_of(&net, x)
         };
         let close = |a: &[f32], b: &[f32]| a.iter().zip(b).all(|(x, y)| (x - y).abs() < 1e-5);
         let c = [0.9f32, 0.8, 0.7, 0.6];
@@ -853,12 +844,7 @@ mod tests {
             hidden: vec![],
             context_len: 0,
             context_dim: 0,
-            head: Head::Gated,
-            residual: false,
-            gate_inputs: GateInputs::Task,
-            signed: true,
-            chain_max: true,
-            chain_weights: ChainWeights::Shared,
+            ..ModelConfig::default()
         };
         let mut vars = VarMap::new();
         let dev = Device::Cpu;
@@ -882,13 +868,7 @@ mod tests {
             x.push(0.4);
             x.extend(m1);
             x.extend([0.9, gains[0], gains[1]]);
-            let x = Tensor::from_vec(x, (1, 13), &dev).unwrap();
-            net.q(&x, None)
-                .unwrap()
-                .flatten_all()
-                .unwrap()
-                .to_vec1::<f32>()
-                .unwrap()
+            q_of(&net, x)
         };
         let softplus = |v: f32| (1.0 + v.exp()).ln();
         let close = |a: &[f32], b: &[f32]| a.iter().zip(b).all(|(x, y)| (x - y).abs() < 1e-5);
