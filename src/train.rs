@@ -88,8 +88,8 @@ pub struct TrainConfig {
     /// in place of the proposition and route terms (the best chain per
     /// action, `learner.model.chain_max`, with one weight for the chains
     /// that move the task on, `learner.model.chain_weights`): the third
-    /// goal decides which
-    /// first one is best where two-goal routes pick a nearer first goal.
+    /// goal decides which first one is best where two-goal routes pick a
+    /// nearer first goal.
     /// 0 turns them off; there are none without `routes` or under a plain
     /// head. Default 8 (every chain of the home world's three-sequence
     /// tasks: 6 for `dishes`).
