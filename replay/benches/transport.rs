@@ -56,7 +56,7 @@ fn ingest(c: &mut Criterion) {
             while shard.stats().inserted < target {
                 let took = rx
                     .drain(|batch| {
-                        shard.insert_all(batch.actor, batch.transitions());
+                        shard.insert_wire(batch);
                     })
                     .unwrap();
                 if took == 0 {

@@ -55,7 +55,7 @@ fn main() {
     while shard.stats().inserted < total {
         let took = rx
             .drain(|b| {
-                shard.insert_all(b.actor, b.transitions());
+                shard.insert_wire(b);
             })
             .expect("draining");
         if took == 0 {

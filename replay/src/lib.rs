@@ -173,17 +173,63 @@ impl Ring {
         self.cell[slot] = t.cell;
         self.next_cell[slot] = t.next_cell;
         self.seq[slot] = seq;
-        self.prev[slot] = match self.hot {
-            Some((episode, last)) if episode == t.episode => last,
+        self.prev[slot] = self.link(t.episode, t.last, seq);
+        seq
+    }
+
+    /// The sequence number before `seq` in its `episode` (or [`NONE`]),
+    /// noting `seq` as the episode's newest unless it is the `last`.
+    #[inline]
+    fn link(&mut self, episode: u64, last: bool, seq: u64) -> u64 {
+        let prev = match self.hot {
+            Some((hot, newest)) if hot == episode => newest,
             _ => {
-                if let Some((episode, last)) = self.hot.take() {
-                    self.open.insert(episode, last);
+                if let Some((hot, newest)) = self.hot.take() {
+                    self.open.insert(hot, newest);
                 }
-                self.open.remove(&t.episode).unwrap_or(NONE)
+                self.open.remove(&episode).unwrap_or(NONE)
             }
         };
-        self.hot = (!t.last).then_some((t.episode, seq));
-        seq
+        self.hot = (!last).then_some((episode, seq));
+        prev
+    }
+
+    /// [`Ring::push`] for each of a cells-only ring's transitions `ts`
+    /// from the wire, episodes numbered `episode_base | t.episode`, column
+    /// by column over each stretch of slots that does not wrap: one
+    /// transition at a time through `push` was half of a shard's intake.
+    pub fn push_wire(&mut self, ts: &[shm::WireTransition], episode_base: u64) {
+        assert_eq!(
+            self.obs_dim, 0,
+            "a ring of observations takes transitions by push"
+        );
+        let mut ts = ts;
+        while !ts.is_empty() {
+            let from = self.next_slot;
+            let n = ts.len().min(self.capacity - from);
+            let (run, rest) = ts.split_at(n);
+            let to = from + n;
+            let seq0 = self.next_seq;
+            for (i, t) in run.iter().enumerate() {
+                self.action[from + i] = t.action;
+                self.next_label[from + i] = t.next_label;
+                self.reward[from + i] = t.reward;
+                self.subtask[from + i] = t.subtask;
+                self.root[from + i] = t.root;
+                self.terminal[from + i] = t.flags & 1 != 0;
+                self.cell[from + i] = t.cell;
+                self.next_cell[from + i] = t.next_cell;
+            }
+            for (i, t) in run.iter().enumerate() {
+                let seq = seq0 + i as u64;
+                self.seq[from + i] = seq;
+                let episode = episode_base | u64::from(t.episode);
+                self.prev[from + i] = self.link(episode, t.flags & 2 != 0, seq);
+            }
+            self.next_seq += n as u64;
+            self.next_slot = if to == self.capacity { 0 } else { to };
+            ts = rest;
+        }
     }
 
     /// The slot holding sequence number `seq`, if it is still stored.

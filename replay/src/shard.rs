@@ -263,6 +263,32 @@ impl Shard {
         stored
     }
 
+    /// [`Shard::insert_all`] for a batch from the wire, in one stretch:
+    /// its numbers follow one another, so what repeats, what is lost and
+    /// what is past the run's length are counted once for the batch.
+    pub fn insert_wire(&mut self, b: &crate::shm::WireBatch) -> usize {
+        let items = &b.items[..(b.len as usize).min(crate::shm::BATCH)];
+        let next = self.next.entry(b.actor).or_insert(0);
+        let expect = *next;
+        // Repeats: numbers below the one expected next.
+        let repeats = expect.saturating_sub(b.first_seq).min(items.len() as u64) as usize;
+        let fresh = &items[repeats..];
+        let room = self.limiter.total.saturating_sub(self.stats.inserted);
+        let stored = fresh.len().min(usize::try_from(room).unwrap_or(usize::MAX));
+        self.stats.duplicates += repeats as u64;
+        self.stats.dropped += (fresh.len() - stored) as u64;
+        if stored > 0 {
+            let first = b.first_seq + repeats as u64;
+            self.stats.lost += first - expect;
+            *next = first + stored as u64;
+            // Episodes are numbered per actor.
+            self.ring
+                .push_wire(&fresh[..stored], u64::from(b.actor) << 40);
+            self.stats.inserted += stored as u64;
+        }
+        stored
+    }
+
     /// Samples a batch of `n` transitions with `history` steps of context
     /// each (see [`Ring::gather`]); `None` when no batch is due.
     pub fn sample(
@@ -295,6 +321,55 @@ pub fn sampler(seed: u64) -> rand::rngs::SmallRng {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::shm::{BATCH, WireBatch, wire};
+    use proptest::prelude::*;
+
+    proptest! {
+        /// A batch from the wire goes in as its transitions one by one
+        /// would: the same ring (fields, numbers and episode links, across
+        /// its wrap), the same counts of repeats, gaps and transitions
+        /// past the run's length.
+        #[test]
+        fn a_wire_batch_goes_in_as_its_transitions_would(
+            capacity in 1usize..40,
+            total in 0u64..200,
+            batches in prop::collection::vec((0u32..2, 0u64..5, 1usize..=BATCH, any::<u64>()), 0..12),
+        ) {
+            let limiter = Limiter { learning_starts: u64::MAX / 2, train_every: 1, max_lead: 1, total };
+            let (mut by_one, mut by_batch) = (Shard::new(capacity, limiter), Shard::new(capacity, limiter));
+            let mut sent = [0u64; 2];
+            for (actor, back, len, bits) in batches {
+                // Start up to 4 before where the actor got to (repeats)
+                // or up to 4 after it (a gap).
+                let first = (sent[actor as usize] + (bits % 5)).saturating_sub(back);
+                let mut b = WireBatch::empty(actor);
+                b.first_seq = first;
+                b.len = len as u32;
+                for (i, w) in b.items[..len].iter_mut().enumerate() {
+                    let seq = first + i as u64;
+                    *w = wire(&Sent {
+                        seq,
+                        episode: seq / 7,
+                        cell: seq as u32,
+                        next_cell: (bits >> (i % 60)) as u32 & 0xff,
+                        next_label: (bits >> 3) as u16,
+                        action: (seq % 4) as u8,
+                        reward: seq as f32 * 0.5,
+                        subtask: actor,
+                        root: (bits & 3) as u32,
+                        terminal: bits >> (i % 64) & 1 == 1,
+                        last: seq % 7 == 6,
+                    });
+                }
+                sent[actor as usize] = sent[actor as usize].max(first + len as u64);
+                let one = by_one.insert_all(actor, b.transitions());
+                prop_assert_eq!(by_batch.insert_wire(&b), one);
+            }
+            prop_assert_eq!(by_batch.stats(), by_one.stats());
+            prop_assert_eq!(by_batch.ring().pushed(), by_one.ring().pushed());
+            prop_assert_eq!(by_batch.newest(capacity), by_one.newest(capacity));
+        }
+    }
 
     fn sent(seq: u64) -> Sent {
         Sent {

@@ -247,6 +247,12 @@ impl Sender {
 
     /// Queues one transition (its `seq` is assigned here, counting from
     /// 0), sending the batch when it is full.
+    ///
+    /// Inlined, so that the caller builds `t` in the batch: called across
+    /// crates, the caller wrote `t` field by field on its stack and this
+    /// read it back 16 bytes at a time, a store-forwarding stall that was
+    /// 70 % of the push and a third of an actor's sending.
+    #[inline]
     pub fn push(&mut self, t: WireTransition) -> Result<(), ShmError> {
         if self.batch.len == 0 {
             self.batch.first_seq = self.next_seq;
@@ -394,6 +400,7 @@ pub fn remove_shm(prefix: &str) {
 }
 
 /// A transition for the wire.
+#[inline]
 pub fn wire(t: &Sent) -> WireTransition {
     WireTransition {
         episode: t.episode as u32,

@@ -337,7 +337,7 @@ fn ingest(channel: Channel, shared: Arc<Shared>) -> anyhow::Result<()> {
             // The run has its steps: take and drop the rest, so that no
             // actor waits on a queue that will never drain.
             rx.drain(|b| {
-                shard.insert_all(b.actor, b.transitions());
+                shard.insert_wire(b);
             })?;
             drop(shard);
             std::thread::sleep(Duration::from_millis(1));
@@ -353,7 +353,7 @@ fn ingest(channel: Channel, shared: Arc<Shared>) -> anyhow::Result<()> {
         }
         // Everything waiting, from every actor: fair to all of them.
         let took = rx.drain(|b| {
-            shard.insert_all(b.actor, b.transitions());
+            shard.insert_wire(b);
         })?;
         if shard.full() {
             shared.mark_full();
