@@ -216,7 +216,7 @@ impl Ring {
                 self.reward[from + i] = t.reward;
                 self.subtask[from + i] = t.subtask;
                 self.root[from + i] = t.root;
-                self.terminal[from + i] = t.flags & 1 != 0;
+                self.terminal[from + i] = t.terminal();
                 self.cell[from + i] = t.cell;
                 self.next_cell[from + i] = t.next_cell;
             }
@@ -224,7 +224,7 @@ impl Ring {
                 let seq = seq0 + i as u64;
                 self.seq[from + i] = seq;
                 let episode = episode_base | u64::from(t.episode);
-                self.prev[from + i] = self.link(episode, t.flags & 2 != 0, seq);
+                self.prev[from + i] = self.link(episode, t.last(), seq);
             }
             self.next_seq += n as u64;
             self.next_slot = if to == self.capacity { 0 } else { to };

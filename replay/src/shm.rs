@@ -59,6 +59,20 @@ pub struct WireTransition {
     pub flags: u8,
 }
 
+impl WireTransition {
+    /// Whether s' is a dead end (flag bit 0).
+    #[inline]
+    pub fn terminal(&self) -> bool {
+        self.flags & 1 != 0
+    }
+
+    /// Whether the episode ends here (flag bit 1).
+    #[inline]
+    pub fn last(&self) -> bool {
+        self.flags & 2 != 0
+    }
+}
+
 const EMPTY: WireTransition = WireTransition {
     episode: 0,
     cell: 0,
@@ -113,8 +127,8 @@ impl WireBatch {
                 reward: w.reward,
                 subtask: w.subtask,
                 root: w.root,
-                terminal: w.flags & 1 != 0,
-                last: w.flags & 2 != 0,
+                terminal: w.terminal(),
+                last: w.last(),
             })
     }
 }
