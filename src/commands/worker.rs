@@ -614,7 +614,7 @@ async fn run_job(
     if role != WorkerRole::Rollout {
         // A job run before (requeued: its worker or the coordinator went
         // away) goes on from the newest checkpoint it uploaded.
-        if let Some((path, steps)) = uploaded_resume_point(client, &ctx).await {
+        if let Some((path, steps)) = uploaded_resume_point(client, &ctx, "resume").await {
             ctx.resume = Some(path);
             ctx.start_step = steps;
         }
@@ -630,10 +630,12 @@ async fn run_job(
 }
 
 /// The newest checkpoint of the job at the coordinator that training can
-/// go on from, downloaded into the job's directory, and its step.
+/// go on from, downloaded into the job's directory as `NAME.safetensors`,
+/// and its step.
 async fn uploaded_resume_point(
     client: &mut CoordinatorClient<Authed>,
     ctx: &JobCtx<'_>,
+    name: &str,
 ) -> Option<(PathBuf, u64)> {
     let job = client
         .get_job(mqmt_proto::v1::GetJobRequest {
@@ -648,7 +650,7 @@ async fn uploaded_resume_point(
         .filter(|c| c.phase == "train")
         .collect();
     train.sort_by_key(|c| std::cmp::Reverse(c.version));
-    let path = ctx.job.dir.join("resume.safetensors");
+    let path = ctx.job.dir.join(format!("{name}.safetensors"));
     for c in train {
         if super::client::download_to(client, &ctx.id, c.version, &path)
             .await
@@ -706,7 +708,24 @@ async fn going_on(
     (deaths, max): (u32, u32),
     life: u32,
 ) {
-    let from = match local_resume_point(ctx, life) {
+    let mut local = local_resume_point(ctx, life);
+    if local
+        .as_ref()
+        .is_none_or(|(_, steps, _)| *steps < ctx.spec.steps)
+    {
+        // A learner killed after uploading the trained checkpoint and before
+        // marking it here: the coordinator has it, so training is over.
+        let name = format!("resume-{life}-uploaded");
+        if let Some((path, steps)) = uploaded_resume_point(client, ctx, &name).await {
+            if steps >= ctx.spec.steps && local.as_ref().is_none_or(|(_, s, _)| *s < steps) {
+                let what = "the trained checkpoint: training was over".to_string();
+                local = Some((path, steps, what));
+            } else {
+                let _ = std::fs::remove_file(path);
+            }
+        }
+    }
+    let from = match local {
         Some((path, inserted, what)) => {
             ctx.resume = Some(path);
             ctx.start_step = inserted;
