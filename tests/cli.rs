@@ -3,6 +3,8 @@
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
+mod common;
+
 fn mqmt(args: &[&str]) -> Output {
     Command::new(env!("CARGO_BIN_EXE_mqmt"))
         .args(args)
@@ -312,7 +314,7 @@ fn optimal_reports_steps_and_returns() {
 
 #[test]
 fn train_writes_a_checkpoint_that_eval_and_adapt_read() {
-    let dir = std::env::temp_dir().join(format!("mqmt-train-{}", std::process::id()));
+    let dir = common::Scratch::new("train");
     let map = scratch("room.map", b"XXXXXXX\nXa....X\nX..A..X\nX....bX\nXXXXXXX\n");
     let tasks = scratch("room.ltl", b"ab: F(a & F b)\nb: F b\n");
     let run = mqmt(&[
@@ -517,7 +519,7 @@ fn train_writes_a_checkpoint_that_eval_and_adapt_read() {
 
 #[test]
 fn a_model_with_chains_follows_the_third_goal_on_a_map_it_never_saw() {
-    let dir = std::env::temp_dir().join(format!("mqmt-chains-{}", std::process::id()));
+    let dir = common::Scratch::new("chains");
     let train_map = scratch(
         "chains-train.map",
         b"XXXXXXXX\nXaA.b.cX\nXc.b..aX\nXXXXXXXX\n",
@@ -603,7 +605,7 @@ fn train_refuses_bad_settings() {
 
 #[test]
 fn the_lpopl_protocol_writes_percentile_curves() {
-    let dir = std::env::temp_dir().join(format!("mqmt-lpopl-{}", std::process::id()));
+    let dir = common::Scratch::new("lpopl");
     let out = mqmt(&[
         "lpopl",
         "--suite",
@@ -646,8 +648,7 @@ fn the_lpopl_protocol_writes_percentile_curves() {
 
 #[test]
 fn an_experiment_writes_its_report_and_a_rerun_skips_finished_cells() {
-    let dir = std::env::temp_dir().join(format!("mqmt-experiment-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
+    let dir = common::Scratch::new("experiment");
     let args = [
         "experiment",
         "--suite",

@@ -19,11 +19,8 @@ mod common;
 const BIN: &str = env!("CARGO_BIN_EXE_mqmt");
 const ROOT: &str = env!("CARGO_MANIFEST_DIR");
 
-fn temp_dir(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("mqmt-svc-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
+fn temp_dir(name: &str) -> common::Scratch {
+    common::Scratch::new(&format!("svc-{name}"))
 }
 
 /// A process killed (with its children, which exit with it) on drop.

@@ -45,6 +45,16 @@ pub struct LearnerConfig {
     pub target_sync: u64,
     /// The Huber loss's threshold. Default 1.0.
     pub huber: f32,
+    /// Clamp each target y into the range every policy's value of the
+    /// row's sub-task φ̃ lies in, known in closed form: the base reward
+    /// is 1 at most once, so the unshaped value is in [0, 1], and eq. 2's
+    /// potentials add v*(φ̃) and take off at most γᵀv* ≤ 1 where an
+    /// episode ends inside a sub-task: [v*(φ̃) − 1, 1 + v*(φ̃)] with them,
+    /// [0, 1] without. Default true: the bootstrap cannot then feed on
+    /// values no policy has. Without it, LPOPL's sequence suite on craft
+    /// map 0 with seed 2 diverged after 70,000 steps (the loss from 1e-4
+    /// to 28 at 100,000, the greedy test from 1.000 to 0.855).
+    pub bound_targets: bool,
     /// Which sub-tasks a transition updates. Default `all` (eq. 4); the
     /// others are the baselines'.
     pub relabel: Relabel,
@@ -62,6 +72,7 @@ impl Default for LearnerConfig {
             subtasks_per_batch: 0,
             target_sync: 100,
             huber: 1.0,
+            bound_targets: true,
             relabel: Relabel::All,
             model: ModelConfig::default(),
         }
@@ -100,6 +111,11 @@ pub struct Batch {
     pub reward: Vec<f32>,
     /// 0 where the target is R̃ alone, else 1.
     pub bootstrap: Vec<f32>,
+    /// The least and the greatest value any policy has for the row's
+    /// sub-task (see [`LearnerConfig::bound_targets`]); empty: unbounded.
+    pub low: Vec<f32>,
+    /// See [`Batch::low`].
+    pub high: Vec<f32>,
     /// The transition each row belongs to.
     pub transition: Vec<u32>,
     /// Context sequences for s, per transition (context_len steps).
@@ -175,6 +191,8 @@ impl Batch {
             action: Vec::with_capacity(rows),
             reward: Vec::with_capacity(rows),
             bootstrap: Vec::with_capacity(rows),
+            low: Vec::with_capacity(rows),
+            high: Vec::with_capacity(rows),
             transition: Vec::with_capacity(rows),
             ..Batch::default()
         };
@@ -208,6 +226,10 @@ impl Batch {
                 let shaped = base + gamma * tables.shaping.potential(s2) as f32
                     - tables.shaping.potential(s) as f32;
                 b.reward.push(shaped);
+                let v = -tables.shaping.potential(s) as f32;
+                let shaped_by = if tables.shaping.is_shaped() { 1.0 } else { 0.0 };
+                b.low.push(v - shaped_by);
+                b.high.push(1.0 + v);
                 b.bootstrap
                     .push(if s2.is_terminal() || ring.terminal(slot) {
                         0.0
@@ -419,7 +441,13 @@ impl Learner {
             .squeeze(1)?;
         let reward = Tensor::from_slice(&b.reward, b.rows, &self.device)?;
         let bootstrap = Tensor::from_slice(&b.bootstrap, b.rows, &self.device)?;
-        Ok((reward + (q_next * bootstrap)?.affine(self.cfg.gamma, 0.0)?)?.detach())
+        let y = (reward + (q_next * bootstrap)?.affine(self.cfg.gamma, 0.0)?)?;
+        if !self.cfg.bound_targets || b.low.is_empty() {
+            return Ok(y.detach());
+        }
+        let low = Tensor::from_slice(&b.low, b.rows, &self.device)?;
+        let high = Tensor::from_slice(&b.high, b.rows, &self.device)?;
+        Ok(y.maximum(&low)?.minimum(&high)?.detach())
     }
 
     /// The Huber TD loss of every row of a batch (with gradient).
@@ -862,6 +890,23 @@ mod tests {
         assert!((y[0] - 1.0).abs() < 1e-6, "{y:?}");
         // Row 1: no bootstrap (φ̃' terminal): y = R̃.
         assert!((y[1] - 2.0).abs() < 1e-6, "{y:?}");
+        // Bounded: row 0's 1.0 clamped down to 0.7, row 1's 2.0 up to 2.5.
+        let bounded = Batch {
+            low: vec![0.0, 2.5],
+            high: vec![0.7, 3.0],
+            ..batch.clone()
+        };
+        let y = l.targets(&bounded).unwrap().to_vec1::<f32>().unwrap();
+        assert!(
+            (y[0] - 0.7).abs() < 1e-6 && (y[1] - 2.5).abs() < 1e-6,
+            "{y:?}"
+        );
+        l.cfg.bound_targets = false;
+        let y = l.targets(&bounded).unwrap().to_vec1::<f32>().unwrap();
+        assert!(
+            (y[0] - 1.0).abs() < 1e-6 && (y[1] - 2.0).abs() < 1e-6,
+            "{y:?}"
+        );
     }
 
     /// A linear learner with learning rate `lr` and a one-row regression
@@ -1011,6 +1056,10 @@ mod tests {
         // … and finishes F b: 1 + γ·0 − (−1) = 2, no bootstrap.
         assert!((batch.reward[1] - 2.0).abs() < 1e-6);
         assert_eq!(batch.bootstrap[1], 0.0);
+        // Values lie in [v* − 1, 1 + v*]: v* = 0.9 for the root, 1 for F b.
+        let close = |a: &[f32], b: &[f32]| a.iter().zip(b).all(|(a, b)| (a - b).abs() < 1e-6);
+        assert!(close(&batch.low, &[-0.1, 0.0]), "{:?}", batch.low);
+        assert!(close(&batch.high, &[1.9, 2.0]), "{:?}", batch.high);
         let width = 1 + enc.dim();
         assert_eq!(&batch.x[..1], &[0.5]);
         assert_eq!(&batch.x[1..width], enc.row(root));

@@ -2,6 +2,46 @@
 
 #![allow(dead_code)]
 
+/// A fresh scratch folder for one test, removed when the test passes and
+/// kept (its path printed) when it fails, for a look at its logs. A test
+/// declares it before the processes that write in it, so that they are
+/// dropped, and stopped, first.
+pub struct Scratch(std::path::PathBuf);
+
+impl Scratch {
+    /// `$TMPDIR/mqmt-NAME-PID`, emptied.
+    pub fn new(name: &str) -> Scratch {
+        let dir = std::env::temp_dir().join(format!("mqmt-{name}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).expect("a scratch folder");
+        Scratch(dir)
+    }
+}
+
+impl std::ops::Deref for Scratch {
+    type Target = std::path::Path;
+
+    fn deref(&self) -> &std::path::Path {
+        &self.0
+    }
+}
+
+impl AsRef<std::path::Path> for Scratch {
+    fn as_ref(&self) -> &std::path::Path {
+        &self.0
+    }
+}
+
+impl Drop for Scratch {
+    fn drop(&mut self) {
+        if std::thread::panicking() {
+            eprintln!("kept for a look: {}", self.0.display());
+        } else {
+            let _ = std::fs::remove_dir_all(&self.0);
+        }
+    }
+}
+
 /// The processes running now whose arguments satisfy `which`: each one's
 /// pid and arguments.
 pub fn processes(which: impl Fn(&[String]) -> bool) -> Vec<(i32, Vec<String>)> {
