@@ -614,7 +614,7 @@ async fn run_job(
     if role != WorkerRole::Rollout {
         // A job run before (requeued: its worker or the coordinator went
         // away) goes on from the newest checkpoint it uploaded.
-        if let Some((path, steps)) = uploaded_resume_point(client, &ctx, "resume").await {
+        if let Some((path, steps)) = uploaded_resume_point(client, &ctx, "resume", false).await {
             ctx.resume = Some(path);
             ctx.start_step = steps;
         }
@@ -630,12 +630,14 @@ async fn run_job(
 }
 
 /// The newest checkpoint of the job at the coordinator that training can
-/// go on from, downloaded into the job's directory as `NAME.safetensors`,
-/// and its step.
+/// go on from (with `trained_only`, only the trained one: none written in
+/// the middle of training is downloaded), downloaded into the job's
+/// directory as `NAME.safetensors`, and its step.
 async fn uploaded_resume_point(
     client: &mut CoordinatorClient<Authed>,
     ctx: &JobCtx<'_>,
     name: &str,
+    trained_only: bool,
 ) -> Option<(PathBuf, u64)> {
     let job = client
         .get_job(mqmt_proto::v1::GetJobRequest {
@@ -644,10 +646,11 @@ async fn uploaded_resume_point(
         .await
         .ok()?
         .into_inner();
+    let steps = job.spec.as_ref().map_or(u64::MAX, |s| s.steps);
     let mut train: Vec<_> = job
         .checkpoints
         .iter()
-        .filter(|c| c.phase == "train")
+        .filter(|c| c.phase == "train" && (!trained_only || c.env_steps >= steps))
         .collect();
     train.sort_by_key(|c| std::cmp::Reverse(c.version));
     let path = ctx.job.dir.join(format!("{name}.safetensors"));
@@ -661,7 +664,7 @@ async fn uploaded_resume_point(
         match mqmt::train::resume_counts(&path) {
             Ok(Some((inserted, _))) => return Some((path, inserted)),
             // The trained checkpoint: only the adaptation phase is left.
-            Ok(None) if c.env_steps >= job.spec.as_ref().map_or(u64::MAX, |s| s.steps) => {
+            Ok(None) if c.env_steps >= steps => {
                 return Some((path, c.env_steps));
             }
             _ => {}
@@ -716,7 +719,7 @@ async fn going_on(
         // A learner killed after uploading the trained checkpoint and before
         // marking it here: the coordinator has it, so training is over.
         let name = format!("resume-{life}-uploaded");
-        if let Some((path, steps)) = uploaded_resume_point(client, ctx, &name).await {
+        if let Some((path, steps)) = uploaded_resume_point(client, ctx, &name, true).await {
             if steps >= ctx.spec.steps && local.as_ref().is_none_or(|(_, s, _)| *s < steps) {
                 let what = "the trained checkpoint: training was over".to_string();
                 local = Some((path, steps, what));
