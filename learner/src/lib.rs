@@ -6,6 +6,7 @@
 pub mod adam;
 pub mod encoding;
 pub mod model;
+pub mod ops;
 pub mod propensity;
 pub mod update;
 

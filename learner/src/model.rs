@@ -3,8 +3,9 @@
 //! and the context z.
 
 use candle_core::{D, Module, Result, Tensor};
-use candle_nn::rnn::{GRU, GRUConfig, RNN};
-use candle_nn::{Linear, VarBuilder};
+use candle_nn::VarBuilder;
+
+use crate::ops::{Gru, Linear, linear, sum_mid};
 use serde::{Deserialize, Serialize};
 
 /// The name of the gated head's residual layer, which starts at zero.
@@ -251,7 +252,7 @@ pub struct QNet {
     moves: Option<MoveValues>,
     /// The gated head's per-action residual.
     residual: Option<Linear>,
-    gru: Option<GRU>,
+    gru: Option<Gru>,
     cfg: ModelConfig,
     dims: Dims,
 }
@@ -271,7 +272,7 @@ impl QNet {
         let mut width = QNet::input_width(&dims, cfg);
         let mut layers = Vec::new();
         for (i, &h) in cfg.hidden.iter().enumerate() {
-            layers.push(candle_nn::linear(width, h, vb.pp(format!("q{i}")))?);
+            layers.push(linear(width, h, vb.pp(format!("q{i}")))?);
             width = h;
         }
         let (outputs, residual) = match moves {
@@ -280,17 +281,16 @@ impl QNet {
             Some(m) => (
                 1 + m.weights() + cfg.chain_outputs(m.chains),
                 cfg.residual
-                    .then(|| candle_nn::linear(width, dims.actions, vb.pp(RESIDUAL)))
+                    .then(|| linear(width, dims.actions, vb.pp(RESIDUAL)))
                     .transpose()?,
             ),
             None => (dims.actions, None),
         };
-        layers.push(candle_nn::linear(width, outputs, vb.pp("q_out"))?);
+        layers.push(linear(width, outputs, vb.pp("q_out"))?);
         let gru = if cfg.has_context() {
-            Some(candle_nn::rnn::gru(
+            Some(Gru::new(
                 dims.context_step(),
                 cfg.context_dim,
-                GRUConfig::default(),
                 vb.pp("context"),
             )?)
         } else {
@@ -341,11 +341,11 @@ impl QNet {
             return Ok(None);
         };
         let (batch, steps, _) = seq.dims3()?;
-        let mut state = gru.zero_state(batch)?;
+        let mut h = gru.zero_state(batch)?;
         for t in 0..steps {
-            state = gru.step(&seq.narrow(1, t, 1)?.squeeze(1)?, &state)?;
+            h = gru.step(&seq.narrow(1, t, 1)?.squeeze(1)?, &h)?;
         }
-        Ok(Some(state.h().clone()))
+        Ok(Some(h))
     }
 
     /// Q-values (rows × actions) for rows of [observation ⊕ encoding] and,
@@ -413,7 +413,7 @@ impl QNet {
             mask
         };
         let weights = (raw(h.narrow(1, 1, m.props)?)? * &mask)?.unsqueeze(2)?;
-        let mut gated = values.broadcast_mul(&weights)?.sum(1)?;
+        let mut gated = sum_mid(&values.broadcast_mul(&weights)?)?;
         if let Some(routes) = m.routes {
             // Pair (p, q) matters when p moves the sub-task and q moves
             // what p leaves: a handful of the P² pairs per row. Gather
@@ -467,7 +467,7 @@ impl QNet {
                     .gather(&pair_idx, 1)?)?
                     * valid)?
                     .unsqueeze(2)?;
-                gated = (gated + values.broadcast_mul(&weights)?.sum(1)?)?;
+                gated = (gated + sum_mid(&values.broadcast_mul(&weights)?)?)?;
             }
         }
         if m.chains > 0 {
@@ -485,7 +485,7 @@ impl QNet {
             // chains to those terms left the greedy policy where it was on
             // craft maps 5 and 6; replacing them lifted map 5 from 0.943
             // to 1.000 after 20,000 steps.)
-            let shallow = (1.0 - sign.abs()?.sum(1)?.clamp(0f32, 1f32)?)?;
+            let shallow = (1.0 - sum_mid(&sign.abs()?)?.clamp(0f32, 1f32)?)?;
             gated = gated.broadcast_mul(&shallow)?;
             let at = 1 + m.weights();
             let weights = match self.cfg.chain_weights {
@@ -508,10 +508,10 @@ impl QNet {
                 // its goals: a move is worth what the best one makes of
                 // it. Those that fail it are penalties, and add up.
                 let best = terms.relu()?.max(1)?;
-                let penalties = terms.minimum(0f32)?.sum(1)?;
+                let penalties = sum_mid(&terms.minimum(0f32)?)?;
                 ((gated + best)? + penalties)?
             } else {
-                (gated + terms.sum(1)?)?
+                (gated + sum_mid(&terms)?)?
             };
         }
         let q = gated.broadcast_add(&h.narrow(1, 0, 1)?)?;
