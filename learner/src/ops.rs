@@ -216,6 +216,16 @@ mod tests {
             .collect()
     }
 
+    /// The gradients of Σ t ⊙ w.
+    fn weighted_grads(t: &Tensor, w: &Var) -> candle_core::backprop::GradStore {
+        (t * w.as_tensor())
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap()
+    }
+
     /// The value and both gradients are candle's to the last bit, on a
     /// sum of many rows where the order of the additions shows.
     #[test]
@@ -225,18 +235,8 @@ mod tests {
         let ours = bias_add(x.as_tensor(), b.as_tensor()).unwrap();
         let theirs = x.broadcast_add(b.as_tensor()).unwrap();
         assert_eq!(bits(&ours), bits(&theirs));
-        let g1 = (ours * w.as_tensor())
-            .unwrap()
-            .sum_all()
-            .unwrap()
-            .backward()
-            .unwrap();
-        let g2 = (theirs * w.as_tensor())
-            .unwrap()
-            .sum_all()
-            .unwrap()
-            .backward()
-            .unwrap();
+        let g1 = weighted_grads(&ours, &w);
+        let g2 = weighted_grads(&theirs, &w);
         for v in [&x, &b] {
             assert_eq!(bits(g1.get(v).unwrap()), bits(g2.get(v).unwrap()));
         }
@@ -268,18 +268,8 @@ mod tests {
             let theirs = x.sum(1).unwrap();
             assert_eq!(ours.dims(), theirs.dims());
             assert_eq!(bits(&ours), bits(&theirs));
-            let g1 = (ours * w.as_tensor())
-                .unwrap()
-                .sum_all()
-                .unwrap()
-                .backward()
-                .unwrap();
-            let g2 = (theirs * w.as_tensor())
-                .unwrap()
-                .sum_all()
-                .unwrap()
-                .backward()
-                .unwrap();
+            let g1 = weighted_grads(&ours, &w);
+            let g2 = weighted_grads(&theirs, &w);
             if shape[1] > 0 {
                 assert_eq!(bits(g1.get(&x).unwrap()), bits(g2.get(&x).unwrap()));
             }
