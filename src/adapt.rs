@@ -43,7 +43,8 @@ pub struct AdaptConfig {
     pub epsilon_steps: u64,
     /// Steps of D_new gathered before the first update. Default 32.
     pub learning_starts: u64,
-    /// Adam's learning rate while adapting; unset, the checkpoint's.
+    /// Adam's learning rate while adapting, constant; unset, the
+    /// checkpoint's `learner.lr` (not where its `lr_decay` left it).
     pub lr: Option<f64>,
     /// The curriculum's success threshold (the paper's 0.95 in
     /// adaptation).

@@ -36,6 +36,16 @@ pub struct LearnerConfig {
     /// noise, and the values drift and diverge after a few tens of
     /// thousands of updates.
     pub adam_eps: f64,
+    /// Updates over which the training step size halves: update t uses
+    /// lr / (1 + t / lr_decay), the Robbins–Monro schedule, which depends
+    /// on the update's number and not on the run's length. 0 keeps lr
+    /// constant. Default 10,000: with a constant 1e-4, LPOPL's
+    /// interleaving suite on craft map 6 (seed 0) held 0.909 to 80,000
+    /// steps while the loss grew a thousandfold from 35,000, then fell to
+    /// 0.378; with the decay its loss falls to the end and it holds 0.909
+    /// from 6,000 steps, as early as before (a constant 3e-5 also holds,
+    /// but from 11,000). Adaptation keeps its own constant rate.
+    pub lr_decay: u64,
     /// Transitions per update. Default 32 (LPOPL's).
     pub batch_size: usize,
     /// Sub-tasks updated per transition: 0 means all of Φ̃, otherwise a
@@ -68,6 +78,7 @@ impl Default for LearnerConfig {
             gamma: 0.9,
             lr: 1e-4,
             adam_eps: 1.5e-4,
+            lr_decay: 10_000,
             batch_size: 32,
             subtasks_per_batch: 0,
             target_sync: 100,
@@ -481,6 +492,10 @@ impl Learner {
 
     /// One gradient step on a batch; returns the loss.
     pub fn step(&mut self, b: &Batch) -> Result<f32> {
+        if self.cfg.lr_decay > 0 {
+            let t = self.updates as f64 / self.cfg.lr_decay as f64;
+            self.opt.set_learning_rate(self.cfg.lr / (1.0 + t));
+        }
         let loss = self.row_losses(b)?.mean_all()?;
         self.descend(&loss)
     }
@@ -494,6 +509,8 @@ impl Learner {
         meta: Option<(&Batch, &[f32])>,
         anchor: Option<(&HashMap<String, Tensor>, f64)>,
     ) -> Result<f32> {
+        // A constant rate, whatever training's schedule left Adam at.
+        self.opt.set_learning_rate(self.cfg.lr);
         let mut loss = self.row_losses(new)?.mean_all()?;
         if let Some((b, betas)) = meta {
             let per_row: Vec<f32> = b.transition.iter().map(|&t| betas[t as usize]).collect();
@@ -913,7 +930,8 @@ mod tests {
     /// batch per x in `xs` (target 2x + 1 for action 0, no bootstrap).
     fn regression(lr: f64, xs: &[f32]) -> (Learner, Batch) {
         let mut l = linear_learner(2);
-        l.opt.set_learning_rate(lr);
+        l.set_learning_rate(lr);
+        l.cfg.lr_decay = 0;
         let batch = Batch {
             rows: xs.len(),
             transitions: xs.len(),
@@ -942,6 +960,43 @@ mod tests {
             })
             .sum::<f32>()
             .sqrt()
+    }
+
+    #[test]
+    fn a_decaying_step_size_moves_the_weights_by_its_closed_form_sum() {
+        // Targets 100 away: every update's Huber gradient on the bias is
+        // the same constant, so Adam's step is lr_t times one constant and
+        // the bias moves by that constant times the sum of the rates.
+        let bias = |l: &Learner| l.weights().unwrap()["q_out.bias"].to_vec1::<f32>().unwrap()[0];
+        let moved = |decay: u64| {
+            let (mut l, mut batch) = regression(1e-2, &[0.0, 0.0]);
+            l.cfg.lr_decay = decay;
+            batch.reward = vec![100.0; 2];
+            let start = bias(&l);
+            for _ in 0..50 {
+                l.step(&batch).unwrap();
+            }
+            let trained = bias(&l);
+            // Adaptation steps at the constant lr, wherever training's
+            // schedule left Adam.
+            l.adapt_step(&batch, None, None).unwrap();
+            ((trained - start) as f64, (bias(&l) - trained) as f64)
+        };
+        let ((decayed, adapt_decayed), (constant, adapt_constant)) = (moved(10), moved(0));
+        // Update t (from 0) uses lr / (1 + t / 10).
+        let expected = (0..50).map(|t| 1.0 / (1.0 + t as f64 / 10.0)).sum::<f64>() / 50.0;
+        let ratio = decayed / constant;
+        assert!(
+            (ratio - expected).abs() < 1e-4,
+            "{ratio} against {expected}"
+        );
+        for adapt in [adapt_decayed, adapt_constant] {
+            let ratio = adapt / (constant / 50.0);
+            assert!(
+                (ratio - 1.0).abs() < 1e-3,
+                "an adaptation step of {ratio} lr"
+            );
+        }
     }
 
     #[test]
