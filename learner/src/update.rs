@@ -302,7 +302,7 @@ fn seed_vars(vars: &VarMap, seed: u64) -> Result<()> {
         let dims = var.dims().to_vec();
         let fan_in = if name.starts_with("context") {
             // GRU: ±1/√hidden for every weight and bias.
-            data.get("context.weight_hh")
+            data.get("context.weight_hh_l0")
                 .map_or(dims[dims.len() - 1], |w| w.dims()[1])
         } else if dims.len() == 2 {
             dims[1]
@@ -1266,6 +1266,38 @@ mod tests {
             .q_values(&x, 1, &ctx)
             .unwrap();
         assert_eq!(a, b);
+    }
+
+    #[test]
+    fn the_context_gru_starts_uniform_in_one_over_root_hidden() {
+        // PyTorch's GRU default: every weight and bias ±1/√hidden.
+        let dims = Dims {
+            obs: 4,
+            enc: 2,
+            actions: 4,
+            moves: None,
+        };
+        let l = Learner::new(dims, LearnerConfig::default(), 3).unwrap();
+        let bound = 1.0 / (l.config().model.context_dim as f32).sqrt();
+        let mut seen = 0;
+        for (name, t) in l.weights().unwrap() {
+            if !name.starts_with("context") {
+                continue;
+            }
+            let max = t
+                .abs()
+                .unwrap()
+                .max_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
+            assert!(
+                max <= bound && max > 0.9 * bound,
+                "{name}: max {max}, bound {bound}"
+            );
+            seen += 1;
+        }
+        assert_eq!(seen, 4, "the GRU's two weights and two biases");
     }
 
     #[test]
