@@ -291,8 +291,9 @@ pub struct Learner {
 
 /// Initialises every variable from a seeded generator (PyTorch's default
 /// uniform ±1/√fan_in), so the same seed gives the same network; candle's
-/// CPU initialiser cannot be seeded.
-fn seed_vars(vars: &VarMap, seed: u64) -> Result<()> {
+/// CPU initialiser cannot be seeded. `context_dim` is the context GRU's
+/// hidden size.
+fn seed_vars(vars: &VarMap, context_dim: usize, seed: u64) -> Result<()> {
     let data = vars.data().lock().expect("var map lock");
     let mut names: Vec<&String> = data.keys().collect();
     names.sort();
@@ -302,8 +303,7 @@ fn seed_vars(vars: &VarMap, seed: u64) -> Result<()> {
         let dims = var.dims().to_vec();
         let fan_in = if name.starts_with("context") {
             // GRU: ±1/√hidden for every weight and bias.
-            data.get("context.weight_hh_l0")
-                .map_or(dims[dims.len() - 1], |w| w.dims()[1])
+            context_dim
         } else if dims.len() == 2 {
             dims[1]
         } else {
@@ -341,7 +341,7 @@ impl Learner {
             &cfg.model,
             VarBuilder::from_varmap(&online_vars, DType::F32, &device),
         )?;
-        seed_vars(&online_vars, seed)?;
+        seed_vars(&online_vars, cfg.model.context_dim, seed)?;
         let target_vars = VarMap::new();
         let target = QNet::new(
             dims,
