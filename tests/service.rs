@@ -1369,9 +1369,14 @@ print(job.id)
 
 /// The last greedy test's mean normalised reward in a `metrics.csv`.
 fn final_score(csv: &Path) -> f64 {
+    last_value(csv, "mean_normalized")
+}
+
+/// The last row's value in `column` of a metrics CSV.
+fn last_value(csv: &Path, column: &str) -> f64 {
     let text = std::fs::read_to_string(csv).unwrap();
     let header: Vec<&str> = text.lines().next().unwrap().split(',').collect();
-    let col = header.iter().position(|h| *h == "mean_normalized").unwrap();
+    let col = header.iter().position(|h| *h == column).unwrap();
     let last = text.lines().last().unwrap();
     last.split(',').nth(col).unwrap().parse().unwrap()
 }
@@ -1435,4 +1440,22 @@ fn the_service_and_the_in_process_runner_reach_comparable_scores() {
     );
     assert!(a - zero > 0.5, "in process: {zero} untrained → {a}");
     assert!((a - b).abs() <= 0.05, "in process {a}, service {b}");
+    // The service's tests carry where training stood, as the in-process
+    // runner's do: 1,300 updates after 200 steps of warm-up, a finite
+    // loss, ε at its end value, a rate.
+    let (updates, loss, epsilon, rate) = (
+        last_value(&service.join("metrics.csv"), "updates"),
+        last_value(&service.join("metrics.csv"), "loss"),
+        last_value(&service.join("metrics.csv"), "epsilon"),
+        last_value(&service.join("metrics.csv"), "updates_per_sec"),
+    );
+    assert!(
+        updates >= 1000.0,
+        "{updates} updates in the service's metrics"
+    );
+    assert!(loss.is_finite() && loss >= 0.0, "loss {loss}");
+    assert!((0.0..1.0).contains(&epsilon), "ε {epsilon}");
+    assert!(rate > 0.0, "{rate} updates/s");
+    let report = std::fs::read_to_string(service.join("report.md")).unwrap();
+    assert!(!report.contains("NaN"), "{report}");
 }

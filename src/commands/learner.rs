@@ -227,6 +227,10 @@ pub fn evaluation(phase: &str, m: &Metrics) -> Evaluation {
             .collect(),
         mean_normalized: m.mean_normalized(),
         success_rate: m.success_rate(),
+        epsilon: Some(m.epsilon),
+        loss: Some(m.loss),
+        updates: Some(m.updates),
+        updates_per_sec: Some(m.updates_per_sec),
     }
 }
 

@@ -72,10 +72,10 @@ fn rows(events: &[Evaluation], phase: &str) -> Vec<Metrics> {
         .filter(|e| e.phase == phase)
         .map(|e| Metrics {
             step: e.env_steps,
-            epsilon: f64::NAN,
-            loss: f64::NAN,
-            updates: 0,
-            updates_per_sec: f64::NAN,
+            epsilon: e.epsilon.unwrap_or(f64::NAN),
+            loss: e.loss.unwrap_or(f64::NAN),
+            updates: e.updates.unwrap_or(0),
+            updates_per_sec: e.updates_per_sec.unwrap_or(f64::NAN),
             eval: e
                 .tasks
                 .iter()
