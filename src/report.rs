@@ -112,18 +112,21 @@ pub fn first_reaching(rows: &[Metrics], level: f64) -> Option<u64> {
         .map(|m| m.step)
 }
 
-/// Writes `report.md`: the run, the final greedy test per task, and when
-/// the mean first passed 0.9 and 0.95.
+/// Writes `report.md`: the run (`what`: "training" or "adaptation"), the
+/// final greedy test per task, when the mean first passed 0.9 and 0.95,
+/// and a link to its learning curve (`curve`, a file beside it).
 pub fn write_report(
     path: &Path,
+    what: &str,
     source: &str,
     cfg: &TrainConfig,
     setup: &Setup,
     rows: &[Metrics],
+    curve: &str,
 ) -> Result<()> {
     let mut f =
         std::fs::File::create(path).with_context(|| format!("creating {}", path.display()))?;
-    writeln!(f, "# MQMT training run\n")?;
+    writeln!(f, "# MQMT {what} run\n")?;
     writeln!(f, "- world: {source}")?;
     writeln!(
         f,
@@ -171,6 +174,6 @@ pub fn write_report(
             )?;
         }
     }
-    writeln!(f, "\n![learning curve](curve.png)")?;
+    writeln!(f, "\n![learning curve]({curve})")?;
     Ok(())
 }

@@ -1424,12 +1424,22 @@ fn the_service_and_the_in_process_runner_reach_comparable_scores() {
     );
     train(&["--inprocess"], "250", &untrained, &before);
     train(&["--inprocess"], "1500", &config, &inproc);
-    train(&["--actors", "2"], "1500", &config, &service);
+    let adapt = ["--adapt-map", m, "--adapt-tasks", t, "--adapt-steps", "200"];
+    train(
+        &[&["--actors", "2"], &adapt[..]].concat(),
+        "1500",
+        &config,
+        &service,
+    );
     for f in [
         "checkpoint.safetensors",
         "metrics.csv",
         "curve.png",
         "report.md",
+        "adapted.safetensors",
+        "adapt-metrics.csv",
+        "adapt-curve.png",
+        "adapt-report.md",
     ] {
         assert!(service.join(f).exists(), "{f}");
     }
@@ -1458,4 +1468,16 @@ fn the_service_and_the_in_process_runner_reach_comparable_scores() {
     assert!(rate > 0.0, "{rate} updates/s");
     let report = std::fs::read_to_string(service.join("report.md")).unwrap();
     assert!(!report.contains("NaN"), "{report}");
+    assert!(report.starts_with("# MQMT training run"), "{report}");
+    assert!(report.contains("](curve.png)"), "{report}");
+    // The adaptation's report is its own, with its own curve.
+    let report = std::fs::read_to_string(service.join("adapt-report.md")).unwrap();
+    assert!(report.starts_with("# MQMT adaptation run"), "{report}");
+    assert!(report.contains("](adapt-curve.png)"), "{report}");
+    // Adaptation counts its own updates, one per step after its warm-up.
+    let adapt_updates = last_value(&service.join("adapt-metrics.csv"), "updates");
+    assert!(
+        (50.0..=200.0).contains(&adapt_updates),
+        "{adapt_updates} adaptation updates in 200 steps"
+    );
 }

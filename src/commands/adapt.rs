@@ -106,7 +106,15 @@ pub fn run(args: &Args) -> CliResult {
     let curve = out.join("curve.png");
     mqmt::report::learning_curve(metrics, &curve, &format!("MQMT adaptation on {source}"))?;
     let report = out.join("report.md");
-    mqmt::report::write_report(&report, &source, &run_cfg, &setup, metrics)?;
+    mqmt::report::write_report(
+        &report,
+        "adaptation",
+        &source,
+        &run_cfg,
+        &setup,
+        metrics,
+        "curve.png",
+    )?;
     let zero = metrics.first().map_or(0.0, |m| m.mean_normalized());
     let last = metrics.last();
     let ess = adapted

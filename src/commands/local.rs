@@ -141,7 +141,7 @@ fn write_outputs(
         let source = format!("{} with {}", spec.map_name, spec.tasks_name);
         mqmt::train::write_metrics(&out.join(csv), &names(&train), &r)?;
         mqmt::report::learning_curve(&r, &out.join(png), &format!("MQMT training on {source}"))?;
-        mqmt::report::write_report(&out.join(md), &source, &cfg, &train, &r)?;
+        mqmt::report::write_report(&out.join(md), "training", &source, &cfg, &train, &r, png)?;
         written.extend([out.join(csv), out.join(png), out.join(md)]);
     }
     if !spec.adapt_map_text.is_empty() {
@@ -163,7 +163,15 @@ fn write_outputs(
             &out.join("adapt-curve.png"),
             &format!("MQMT adaptation on {source}"),
         )?;
-        mqmt::report::write_report(&out.join("adapt-report.md"), &source, &run_cfg, &setup, &r)?;
+        mqmt::report::write_report(
+            &out.join("adapt-report.md"),
+            "adaptation",
+            &source,
+            &run_cfg,
+            &setup,
+            &r,
+            "adapt-curve.png",
+        )?;
         written.extend([
             out.join("adapt-metrics.csv"),
             out.join("adapt-curve.png"),

@@ -150,7 +150,15 @@ pub fn run(args: &Args) -> CliResult {
         &format!("MQMT training on {source}"),
     )?;
     let report = out.join("report.md");
-    mqmt::report::write_report(&report, &source, &cfg, &setup, &trained.metrics)?;
+    mqmt::report::write_report(
+        &report,
+        "training",
+        &source,
+        &cfg,
+        &setup,
+        &trained.metrics,
+        "curve.png",
+    )?;
     let last = trained.metrics.last();
     eprintln!(
         "done: mean normalised reward {:.3}, success {:.0}%; wrote {}, {}, {} and {}",
