@@ -46,8 +46,11 @@ pub fn step_chart(out: &Path, title: &str, y_desc: &str, series: &[Series]) -> R
         .label_style(("sans-serif", 14))
         .draw()
         .map_err(|e| err(&e))?;
-    for s in series {
+    for (i, s) in series.iter().enumerate() {
         let color = s.color;
+        // Each line is drawn wider than the ones after it, so that lines
+        // that coincide (a run at 1.0 throughout) all stay in sight.
+        let width = 2 + 2 * (series.len() - 1 - i) as u32;
         if !s.band.is_empty() {
             let outline: Vec<(u64, f64)> = s
                 .band
@@ -63,12 +66,23 @@ pub fn step_chart(out: &Path, title: &str, y_desc: &str, series: &[Series]) -> R
                 .map_err(|e| err(&e))?;
         }
         chart
-            .draw_series(LineSeries::new(s.points.clone(), color.stroke_width(2)))
+            .draw_series(LineSeries::new(s.points.clone(), color.stroke_width(width)))
             .map_err(|e| err(&e))?
             .label(s.name.clone())
             .legend(move |(x, y)| {
-                PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2))
+                PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(width))
             });
+        if let [point] = s.points[..] {
+            // One test (a run shorter than the test interval): no line to
+            // draw, so a dot.
+            chart
+                .draw_series(std::iter::once(Circle::new(
+                    point,
+                    width + 2,
+                    color.filled(),
+                )))
+                .map_err(|e| err(&e))?;
+        }
     }
     chart
         .configure_series_labels()
@@ -176,4 +190,50 @@ pub fn write_report(
     }
     writeln!(f, "\n![learning curve]({curve})")?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn series(name: &str, color: RGBColor, points: Vec<(u64, f64)>) -> Series {
+        Series {
+            name: name.into(),
+            color,
+            points,
+            band: Vec::new(),
+        }
+    }
+
+    /// Whether the chart at `path` has a pixel of exactly `color` outside
+    /// the legend (lower right), which shows every colour anyway.
+    fn shows(path: &Path, color: RGBColor) -> bool {
+        let img = image::open(path).unwrap().to_rgb8();
+        img.enumerate_pixels()
+            .any(|(x, y, p)| !(x >= 660 && y >= 380) && p.0 == [color.0, color.1, color.2])
+    }
+
+    #[test]
+    fn coinciding_lines_and_a_single_test_stay_in_sight() {
+        let dir = std::env::temp_dir().join(format!("mqmt-report-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let (red, blue) = (RGBColor(200, 40, 40), RGBColor(40, 90, 200));
+        let flat: Vec<(u64, f64)> = (0..=20).map(|i| (i * 1000, 1.0)).collect();
+        let both = dir.join("both.png");
+        step_chart(
+            &both,
+            "t",
+            "y",
+            &[
+                series("a", red, flat.clone()),
+                series("b", blue, flat.clone()),
+            ],
+        )
+        .unwrap();
+        assert!(shows(&both, red) && shows(&both, blue));
+        let one = dir.join("one.png");
+        step_chart(&one, "t", "y", &[series("a", red, vec![(1000, 0.5)])]).unwrap();
+        assert!(shows(&one, red));
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 }
