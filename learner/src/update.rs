@@ -46,6 +46,10 @@ pub struct LearnerConfig {
     /// from 6,000 steps, as early as before (a constant 3e-5 also holds,
     /// but from 11,000). Adaptation keeps its own constant rate.
     pub lr_decay: u64,
+    /// Updates made at the full lr before `lr_decay` starts: update t
+    /// uses lr / (1 + max(0, t − lr_decay_after) / lr_decay). Default 0
+    /// (the decay starts at once).
+    pub lr_decay_after: u64,
     /// Transitions per update. Default 32 (LPOPL's).
     pub batch_size: usize,
     /// Sub-tasks updated per transition: 0 means all of Φ̃, otherwise a
@@ -79,6 +83,7 @@ impl Default for LearnerConfig {
             lr: 1e-4,
             adam_eps: 1.5e-4,
             lr_decay: 10_000,
+            lr_decay_after: 0,
             batch_size: 32,
             subtasks_per_batch: 0,
             target_sync: 100,
@@ -493,7 +498,8 @@ impl Learner {
     /// One gradient step on a batch; returns the loss.
     pub fn step(&mut self, b: &Batch) -> Result<f32> {
         if self.cfg.lr_decay > 0 {
-            let t = self.updates as f64 / self.cfg.lr_decay as f64;
+            let t = self.updates.saturating_sub(self.cfg.lr_decay_after) as f64
+                / self.cfg.lr_decay as f64;
             self.opt.set_learning_rate(self.cfg.lr / (1.0 + t));
         }
         let loss = self.row_losses(b)?.mean_all()?;
@@ -968,9 +974,10 @@ mod tests {
         // the same constant, so Adam's step is lr_t times one constant and
         // the bias moves by that constant times the sum of the rates.
         let bias = |l: &Learner| l.weights().unwrap()["q_out.bias"].to_vec1::<f32>().unwrap()[0];
-        let moved = |decay: u64| {
+        let moved = |decay: u64, after: u64| {
             let (mut l, mut batch) = regression(1e-2, &[0.0, 0.0]);
             l.cfg.lr_decay = decay;
+            l.cfg.lr_decay_after = after;
             batch.reward = vec![100.0; 2];
             let start = bias(&l);
             for _ in 0..50 {
@@ -982,15 +989,23 @@ mod tests {
             l.adapt_step(&batch, None, None).unwrap();
             ((trained - start) as f64, (bias(&l) - trained) as f64)
         };
-        let ((decayed, adapt_decayed), (constant, adapt_constant)) = (moved(10), moved(0));
-        // Update t (from 0) uses lr / (1 + t / 10).
-        let expected = (0..50).map(|t| 1.0 / (1.0 + t as f64 / 10.0)).sum::<f64>() / 50.0;
-        let ratio = decayed / constant;
-        assert!(
-            (ratio - expected).abs() < 1e-4,
-            "{ratio} against {expected}"
-        );
-        for adapt in [adapt_decayed, adapt_constant] {
+        let ((decayed, adapt_decayed), (constant, adapt_constant)) = (moved(10, 0), moved(0, 0));
+        let (late, adapt_late) = moved(10, 20);
+        // Update t (from 0) uses lr / (1 + max(0, t − after) / 10).
+        let sum = |after: u64| {
+            (0..50u64)
+                .map(|t| 1.0 / (1.0 + t.saturating_sub(after) as f64 / 10.0))
+                .sum::<f64>()
+                / 50.0
+        };
+        for (moved, after) in [(decayed, 0), (late, 20)] {
+            let (ratio, expected) = (moved / constant, sum(after));
+            assert!(
+                (ratio - expected).abs() < 1e-4,
+                "{ratio} against {expected} (decay after {after})"
+            );
+        }
+        for adapt in [adapt_decayed, adapt_constant, adapt_late] {
             let ratio = adapt / (constant / 50.0);
             assert!(
                 (ratio - 1.0).abs() < 1e-3,
