@@ -99,7 +99,7 @@ pub fn step_chart(out: &Path, title: &str, y_desc: &str, series: &[Series]) -> R
 
 /// Plots the greedy tests' mean normalised reward and success rate against
 /// environment steps.
-pub fn learning_curve(rows: &[Metrics], out: &Path, title: &str) -> Result<()> {
+fn learning_curve(rows: &[Metrics], out: &Path, title: &str) -> Result<()> {
     let line = |name: &str, color, f: &dyn Fn(&Metrics) -> f64| Series {
         name: name.to_string(),
         color,
@@ -126,10 +126,29 @@ pub fn first_reaching(rows: &[Metrics], level: f64) -> Option<u64> {
         .map(|m| m.step)
 }
 
-/// Writes `report.md`: the run (`what`: "training" or "adaptation"), the
-/// final greedy test per task, when the mean first passed 0.9 and 0.95,
-/// and a link to its learning curve (`curve`, a file beside it).
-pub fn write_report(
+/// Writes a run's learning curve (`curve`, a PNG) and its report
+/// (`report`, beside it, linking the curve): `what` is "training" or
+/// "adaptation", `source` the map and tasks.
+pub fn write_run(
+    curve: &Path,
+    report: &Path,
+    what: &str,
+    source: &str,
+    cfg: &TrainConfig,
+    setup: &Setup,
+    rows: &[Metrics],
+) -> Result<()> {
+    learning_curve(rows, curve, &format!("MQMT {what} on {source}"))?;
+    let link = curve.file_name().map_or_else(
+        || curve.display().to_string(),
+        |n| n.to_string_lossy().into_owned(),
+    );
+    write_report(report, what, source, cfg, setup, rows, &link)
+}
+
+/// Writes `report.md`: the run, the final greedy test per task, when the
+/// mean first passed 0.9 and 0.95, and a link to its learning curve.
+fn write_report(
     path: &Path,
     what: &str,
     source: &str,

@@ -104,16 +104,15 @@ pub fn run(args: &Args) -> CliResult {
     let names: Vec<String> = setup.tasks.tasks.iter().map(|t| t.name.clone()).collect();
     write_metrics(&csv, &names, metrics)?;
     let curve = out.join("curve.png");
-    mqmt::report::learning_curve(metrics, &curve, &format!("MQMT adaptation on {source}"))?;
     let report = out.join("report.md");
-    mqmt::report::write_report(
+    mqmt::report::write_run(
+        &curve,
         &report,
         "adaptation",
         &source,
         &run_cfg,
         &setup,
         metrics,
-        "curve.png",
     )?;
     let zero = metrics.first().map_or(0.0, |m| m.mean_normalized());
     let last = metrics.last();

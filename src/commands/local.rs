@@ -140,8 +140,15 @@ fn write_outputs(
         let r = rows(events, phase);
         let source = format!("{} with {}", spec.map_name, spec.tasks_name);
         mqmt::train::write_metrics(&out.join(csv), &names(&train), &r)?;
-        mqmt::report::learning_curve(&r, &out.join(png), &format!("MQMT training on {source}"))?;
-        mqmt::report::write_report(&out.join(md), "training", &source, &cfg, &train, &r, png)?;
+        mqmt::report::write_run(
+            &out.join(png),
+            &out.join(md),
+            "training",
+            &source,
+            &cfg,
+            &train,
+            &r,
+        )?;
         written.extend([out.join(csv), out.join(png), out.join(md)]);
     }
     if !spec.adapt_map_text.is_empty() {
@@ -158,19 +165,14 @@ fn write_outputs(
         let r = rows(events, "adapt");
         let source = format!("{} with {}", spec.adapt_map_name, spec.adapt_tasks_name);
         mqmt::train::write_metrics(&out.join("adapt-metrics.csv"), &names(&setup), &r)?;
-        mqmt::report::learning_curve(
-            &r,
+        mqmt::report::write_run(
             &out.join("adapt-curve.png"),
-            &format!("MQMT adaptation on {source}"),
-        )?;
-        mqmt::report::write_report(
             &out.join("adapt-report.md"),
             "adaptation",
             &source,
             &run_cfg,
             &setup,
             &r,
-            "adapt-curve.png",
         )?;
         written.extend([
             out.join("adapt-metrics.csv"),

@@ -144,20 +144,15 @@ pub fn run(args: &Args) -> CliResult {
     let names: Vec<String> = setup.tasks.tasks.iter().map(|t| t.name.clone()).collect();
     write_metrics(&csv, &names, &trained.metrics)?;
     let curve = out.join("curve.png");
-    mqmt::report::learning_curve(
-        &trained.metrics,
-        &curve,
-        &format!("MQMT training on {source}"),
-    )?;
     let report = out.join("report.md");
-    mqmt::report::write_report(
+    mqmt::report::write_run(
+        &curve,
         &report,
         "training",
         &source,
         &cfg,
         &setup,
         &trained.metrics,
-        "curve.png",
     )?;
     let last = trained.metrics.last();
     eprintln!(
