@@ -36,19 +36,25 @@ pub struct LearnerConfig {
     /// noise, and the values drift and diverge after a few tens of
     /// thousands of updates.
     pub adam_eps: f64,
-    /// Updates over which the training step size halves: update t uses
-    /// lr / (1 + t / lr_decay), the Robbins–Monro schedule, which depends
-    /// on the update's number and not on the run's length. 0 keeps lr
-    /// constant. Default 10,000: with a constant 1e-4, LPOPL's
+    /// Updates over which the decayed step size halves: update t uses
+    /// lr / (1 + max(0, t − lr_decay_after) / lr_decay), the Robbins–Monro
+    /// schedule, which depends on the update's number and not on the run's
+    /// length. 0 keeps lr constant. Default 3,000 (after 15,000 full
+    /// updates, `lr_decay_after`). With a constant 1e-4, LPOPL's
     /// interleaving suite on craft map 6 (seed 0) held 0.909 to 80,000
     /// steps while the loss grew a thousandfold from 35,000, then fell to
-    /// 0.378; with the decay its loss falls to the end and it holds 0.909
-    /// from 6,000 steps, as early as before (a constant 3e-5 also holds,
-    /// but from 11,000). Adaptation keeps its own constant rate.
+    /// 0.378; a decay from update 0 (10,000) stops that but halves the
+    /// sequence suite's early learning (map 0 first ≥ 0.95 at 28,000 steps
+    /// instead of 15,000). The default keeps both: 15,000 steps to 0.95 on
+    /// sequence map 0, and interleaving map 6 at 0.909 from 6,000 steps
+    /// with its loss falling to the end. The loss turned up wherever the
+    /// summed step size Σ lr_t passed about 3; this schedule sums 2.5 by
+    /// 100,000 updates.
+    /// Adaptation keeps its own constant rate.
     pub lr_decay: u64,
-    /// Updates made at the full lr before `lr_decay` starts: update t
-    /// uses lr / (1 + max(0, t − lr_decay_after) / lr_decay). Default 0
-    /// (the decay starts at once).
+    /// Updates made at the full lr before `lr_decay` starts. Default
+    /// 15,000: the sequence suite's early learning wants the full step
+    /// that long; 0 starts the decay at once.
     pub lr_decay_after: u64,
     /// Transitions per update. Default 32 (LPOPL's).
     pub batch_size: usize,
@@ -82,8 +88,8 @@ impl Default for LearnerConfig {
             gamma: 0.9,
             lr: 1e-4,
             adam_eps: 1.5e-4,
-            lr_decay: 10_000,
-            lr_decay_after: 0,
+            lr_decay: 3_000,
+            lr_decay_after: 15_000,
             batch_size: 32,
             subtasks_per_batch: 0,
             target_sync: 100,
