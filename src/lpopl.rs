@@ -47,19 +47,23 @@ fn run_path(runs_dir: &Path, suite: &str, map: usize, seed: u64) -> std::path::P
     runs_dir.join(format!("{suite}_map{map}_seed{seed}.csv"))
 }
 
-/// Writes one run's curve as `step,mean_normalized` (atomically: a file
-/// that exists is a finished run).
-fn save_curve(path: &Path, curve: &Curve) -> Result<()> {
-    let mut text = String::from("step,mean_normalized\n");
-    for (s, v) in curve {
-        text += &format!("{s},{v}\n");
+/// Writes one run's curve as `step,mean_normalized,loss` (atomically: a
+/// file that exists is a finished run). `loss[i]` is the mean training
+/// loss over the steps before test i (NaN before any update), kept so that
+/// a run whose test holds while its loss grows shows it.
+fn save_curve(path: &Path, curve: &Curve, loss: &[f64]) -> Result<()> {
+    let mut text = String::from("step,mean_normalized,loss\n");
+    for (i, (s, v)) in curve.iter().enumerate() {
+        let l = loss.get(i).copied().unwrap_or(f64::NAN);
+        text += &format!("{s},{v},{l}\n");
     }
     let tmp = path.with_extension("csv.tmp");
     std::fs::write(&tmp, text).with_context(|| format!("writing {}", tmp.display()))?;
     std::fs::rename(&tmp, path).with_context(|| format!("writing {}", path.display()))
 }
 
-/// Reads a curve written by [`save_curve`].
+/// Reads the curve of a file written by [`save_curve`], or by earlier
+/// versions, which wrote `step,mean_normalized` alone.
 fn load_curve(path: &Path) -> Result<Curve> {
     let text =
         std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
@@ -67,8 +71,22 @@ fn load_curve(path: &Path) -> Result<Curve> {
         .enumerate()
         .skip(1)
         .map(|(i, line)| {
-            let bad = || anyhow!("{}:{}: expected `step,value`", path.display(), i + 1);
-            let (s, v) = line.split_once(',').ok_or_else(bad)?;
+            let bad = || {
+                anyhow!(
+                    "{}:{}: expected `step,value` or `step,value,loss`",
+                    path.display(),
+                    i + 1
+                )
+            };
+            let mut fields = line.split(',');
+            let (Some(s), Some(v)) = (fields.next(), fields.next()) else {
+                return Err(bad());
+            };
+            match (fields.next(), fields.next()) {
+                (None, None) => {}
+                (Some(l), None) if l.parse::<f64>().is_ok() => {}
+                _ => return Err(bad()),
+            }
             Ok((s.parse().map_err(|_| bad())?, v.parse().map_err(|_| bad())?))
         })
         .collect()
@@ -130,7 +148,8 @@ pub fn run_all(
                             .map(|r| (r.step, r.mean_normalized()))
                             .collect();
                         if let Some(d) = runs_dir {
-                            save_curve(&run_path(d, suite, m, seed), &curve)?;
+                            let loss: Vec<f64> = trained.metrics.iter().map(|r| r.loss).collect();
+                            save_curve(&run_path(d, suite, m, seed), &curve, &loss)?;
                         }
                         eprintln!("{suite}: map_{m} seed {seed} done");
                         results.lock().expect("results lock").push((m, seed, curve));
@@ -299,11 +318,21 @@ mod tests {
         std::fs::create_dir_all(&dir).unwrap();
         let path = run_path(&dir, "sequence", 3, 1);
         let curve = vec![(0, 0.125), (1000, 0.9375)];
-        save_curve(&path, &curve).unwrap();
+        save_curve(&path, &curve, &[f64::NAN, 2.5e-4]).unwrap();
+        let text = std::fs::read_to_string(&path).unwrap();
+        assert_eq!(
+            text,
+            "step,mean_normalized,loss\n0,0.125,NaN\n1000,0.9375,0.00025\n"
+        );
         assert_eq!(load_curve(&path).unwrap(), curve);
-        std::fs::write(&path, "step,mean_normalized\n10;x\n").unwrap();
-        let err = load_curve(&path).unwrap_err().to_string();
-        assert!(err.contains(":2:"), "{err}");
+        // Runs kept before the loss was recorded still read.
+        std::fs::write(&path, "step,mean_normalized\n0,0.125\n1000,0.9375\n").unwrap();
+        assert_eq!(load_curve(&path).unwrap(), curve);
+        for bad in ["10;x", "10,0.5,x", "10,0.5,1,2", "10"] {
+            std::fs::write(&path, format!("step,mean_normalized\n{bad}\n")).unwrap();
+            let err = load_curve(&path).unwrap_err().to_string();
+            assert!(err.contains(":2:"), "{bad}: {err}");
+        }
         std::fs::remove_dir_all(&dir).unwrap();
     }
 

@@ -637,6 +637,13 @@ fn the_lpopl_protocol_writes_percentile_curves() {
         "{csv}"
     );
     assert!(image::open(dir.join("curve_sequence.png")).is_ok());
+    // Each kept run carries its training loss next to its test.
+    let run = std::fs::read_to_string(dir.join("runs/sequence_map5_seed0.csv")).unwrap();
+    let rows: Vec<Vec<&str>> = run.lines().map(|l| l.split(',').collect()).collect();
+    assert_eq!(rows[0], ["step", "mean_normalized", "loss"], "{run}");
+    let last = rows.last().unwrap();
+    let loss: f64 = last[2].parse().unwrap();
+    assert!(last[0] == "1100" && loss.is_finite() && loss > 0.0, "{run}");
     let summary = std::fs::read_to_string(dir.join("summary.md")).unwrap();
     assert!(
         summary.contains("| sequence | random maps 0–4 |")
