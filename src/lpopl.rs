@@ -47,14 +47,13 @@ fn run_path(runs_dir: &Path, suite: &str, map: usize, seed: u64) -> std::path::P
     runs_dir.join(format!("{suite}_map{map}_seed{seed}.csv"))
 }
 
-/// Writes one run's curve as `step,mean_normalized,loss` (atomically: a
-/// file that exists is a finished run). `loss[i]` is the mean training
-/// loss over the steps before test i (NaN before any update), kept so that
-/// a run whose test holds while its loss grows shows it.
-fn save_curve(path: &Path, curve: &Curve, loss: &[f64]) -> Result<()> {
+/// Writes one run's tests as `step,mean_normalized,loss` (atomically: a
+/// file that exists is a finished run). Each row's loss is the mean
+/// training loss over the steps before that test (NaN before any update),
+/// kept so that a run whose test holds while its loss grows shows it.
+fn save_curve(path: &Path, rows: impl IntoIterator<Item = (u64, f64, f64)>) -> Result<()> {
     let mut text = String::from("step,mean_normalized,loss\n");
-    for (i, (s, v)) in curve.iter().enumerate() {
-        let l = loss.get(i).copied().unwrap_or(f64::NAN);
+    for (s, v, l) in rows {
         text += &format!("{s},{v},{l}\n");
     }
     let tmp = path.with_extension("csv.tmp");
@@ -142,14 +141,15 @@ pub fn run_all(
                         };
                         let setup = Setup::new(arena, tasks, map, &props, &run_cfg)?;
                         let trained = train(&setup, &run_cfg, |_| {})?;
-                        let curve = trained
+                        let curve: Curve = trained
                             .metrics
                             .iter()
                             .map(|r| (r.step, r.mean_normalized()))
                             .collect();
                         if let Some(d) = runs_dir {
-                            let loss: Vec<f64> = trained.metrics.iter().map(|r| r.loss).collect();
-                            save_curve(&run_path(d, suite, m, seed), &curve, &loss)?;
+                            let rows = curve.iter().zip(&trained.metrics);
+                            let rows = rows.map(|(&(s, v), r)| (s, v, r.loss));
+                            save_curve(&run_path(d, suite, m, seed), rows)?;
                         }
                         eprintln!("{suite}: map_{m} seed {seed} done");
                         results.lock().expect("results lock").push((m, seed, curve));
@@ -318,7 +318,7 @@ mod tests {
         std::fs::create_dir_all(&dir).unwrap();
         let path = run_path(&dir, "sequence", 3, 1);
         let curve = vec![(0, 0.125), (1000, 0.9375)];
-        save_curve(&path, &curve, &[f64::NAN, 2.5e-4]).unwrap();
+        save_curve(&path, [(0, 0.125, f64::NAN), (1000, 0.9375, 2.5e-4)]).unwrap();
         let text = std::fs::read_to_string(&path).unwrap();
         assert_eq!(
             text,
