@@ -420,15 +420,24 @@ impl QNet {
             // those (their route values and weights) rather than weighing
             // every pair, which would cost P² · actions per row.
             let pairs = m.props * m.props;
-            let gains = x.narrow(1, m.gains, m.props + pairs)?.to_vec2::<f32>()?;
+            // One contiguous copy (a block per row) and a slice per row:
+            // `to_vec2` on the narrowed view walks it element by element.
+            let width = m.props + pairs;
+            let flat = x
+                .narrow(1, m.gains, width)?
+                .contiguous()?
+                .flatten_all()?
+                .to_vec1::<f32>()?;
+            let gains: Vec<&[f32]> = flat.chunks_exact(width).collect();
+            // Pairs in ascending k = p · props + q, only for p with g[p] ≠ 0.
             let active: Vec<Vec<u32>> = gains
                 .iter()
                 .map(|g| {
-                    (0..pairs as u32)
-                        .filter(|&k| {
-                            let p = k as usize / m.props;
-                            g[p] != 0.0 && g[m.props + k as usize] != 0.0
-                        })
+                    (0..m.props)
+                        .filter(|&p| g[p] != 0.0)
+                        .flat_map(|p| p * m.props..(p + 1) * m.props)
+                        .filter(|&k| g[m.props + k] != 0.0)
+                        .map(|k| k as u32)
                         .collect()
                 })
                 .collect();
