@@ -35,6 +35,9 @@ pub fn step_chart(out: &Path, title: &str, y_desc: &str, series: &[Series]) -> R
     let mut chart = ChartBuilder::on(&root)
         .caption(title, ("sans-serif", 20))
         .margin(16)
+        // Room for half of the last step label ("100000"), which is
+        // centred on the plot's right edge.
+        .margin_right(40)
         .x_label_area_size(40)
         .y_label_area_size(56)
         .build_cartesian_2d(0u64..max_step, 0.0f64..1.05)
