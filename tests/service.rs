@@ -129,7 +129,12 @@ fn text(o: &Output) -> String {
     )
 }
 
-const SETTINGS: &str = "learning_starts = 200\neval_every = 500\n\n[adapt]\neval_every = 50\n";
+/// The tests' training settings: a short warm-up and few greedy tests,
+/// and a smaller Q-network than the default (one hidden layer of 32, not
+/// two of 128; 2 transitions of context into 8, not 8 into 32). These
+/// tests are about the service, not about learning, and the small network
+/// updates 2.4 times as fast.
+const SETTINGS: &str = "learning_starts = 200\neval_every = 500\n\n[learner.model]\nhidden = [32]\ncontext_len = 2\ncontext_dim = 8\n\n[adapt]\neval_every = 50\n";
 
 /// Submits a home-21 training job of `steps` steps with the tests'
 /// settings; returns its id.
@@ -516,7 +521,8 @@ fn a_job_survives_its_actors_shard_and_learner_killed_at_random_moments() {
     const EVERY: u64 = 250;
     let dir = temp_dir("chaos");
     let serve = Serve::start(&dir, 1, None);
-    let job = submit_home_with(&serve, &dir, 3000, &format!("checkpoint_every = {EVERY}\n"));
+    // The six kills land in its first few hundred updates.
+    let job = submit_home_with(&serve, &dir, 2000, &format!("checkpoint_every = {EVERY}\n"));
     let mut seed = std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
         .unwrap()
@@ -745,9 +751,10 @@ fn fails_and_serving_goes_on(serve: &Serve, dir: &Path, job: &str, reason: &str)
 
 /// A full disk fails the job with the reason (the file that could not be
 /// written, "No space left on device") and the coordinator goes on
-/// serving: its data directory on a 2 MB tmpfs, which the job's
-/// checkpoint (5.4 MB) does not fit. Mounting needs root, as CI has;
-/// without it the test fails, saying so, unless `MQMT_SKIP_ROOT=1`.
+/// serving: its data directory on a 2 MB tmpfs, which cannot hold the
+/// job's checkpoint (1.6 MB) beside the coordinator's 1 MB reserve; one
+/// restart, which fails as the first did, then the job ends. Mounting needs root, as CI has; without
+/// it the test fails, saying so, unless `MQMT_SKIP_ROOT=1`.
 #[test]
 fn a_full_disk_fails_the_job_with_the_reason_and_the_coordinator_goes_on() {
     if !root_or_skip("mounts a tmpfs") {
@@ -764,9 +771,10 @@ fn a_full_disk_fails_the_job_with_the_reason_and_the_coordinator_goes_on() {
         .unwrap();
     assert!(mounted.success());
     let _mount = Mount(small.clone());
-    let serve = Serve::start(&dir, 1, None);
+    let serve = Serve::start_with(&dir, 1, None, &["--max-restarts", "1"]);
     let job = submit_home(&serve, &dir, 600);
     let shown = fails_and_serving_goes_on(&serve, &dir, &job, "No space left on device");
+    assert!(shown.contains("it died 2 times"), "{shown}");
     assert!(shown.contains("safetensors"), "{shown}");
     drop(serve);
 }
