@@ -20,9 +20,10 @@ fn data(rel: &str) -> String {
         .into_owned()
 }
 
-/// A scratch file unique to one test.
+/// A scratch file unique to one test, in the target folder's own
+/// scratch space (each run writes the same names over the last's).
 fn scratch(name: &str, bytes: &[u8]) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("mqmt-cli-{}", std::process::id()));
+    let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join("cli");
     std::fs::create_dir_all(&dir).unwrap();
     let path = dir.join(name);
     std::fs::write(&path, bytes).unwrap();

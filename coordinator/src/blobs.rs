@@ -143,8 +143,8 @@ mod tests {
 
     #[test]
     fn blobs_round_trip_and_refuse_paths_and_corruption() {
-        let dir = std::env::temp_dir().join(format!("mqmt-blobs-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&dir);
+        let temp = tempfile::tempdir().unwrap();
+        let dir = temp.path().join("checkpoints");
         let blobs = Blobs::open(&dir).unwrap();
         let sha = blobs.put(b"weights").unwrap();
         assert_eq!(blobs.put(b"weights").unwrap(), sha);

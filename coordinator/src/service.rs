@@ -827,16 +827,17 @@ impl Coordinator for Service {
 mod tests {
     use super::*;
 
-    fn service(name: &str) -> Service {
-        let dir = std::env::temp_dir().join(format!("mqmt-roles-{name}-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&dir);
-        std::fs::create_dir_all(&dir).unwrap();
-        Service::new(
+    /// A service on a fresh folder, removed with the folder.
+    fn service() -> (tempfile::TempDir, Service) {
+        let temp = tempfile::tempdir().unwrap();
+        let dir = temp.path();
+        let service = Service::new(
             Arc::new(Store::open(&dir.join("jobs.sqlite")).unwrap()),
             Arc::new(Blobs::open(&dir.join("checkpoints")).unwrap()),
             Limits::default(),
             Arc::new(|_: &mut JobSpec| Ok(())),
-        )
+        );
+        (temp, service)
     }
 
     async fn register(s: &Service, role: WorkerRole) -> String {
@@ -896,7 +897,7 @@ mod tests {
 
     #[tokio::test]
     async fn a_multi_host_job_gets_a_learner_and_its_rollout_hosts_and_frees_them() {
-        let s = service("hosts");
+        let (_dir, s) = service();
         let job = s
             .submit_job(Request::new(SubmitJobRequest {
                 spec: Some(JobSpec {

@@ -489,11 +489,11 @@ fn append(tx: &rusqlite::Transaction<'_>, id: &str, now: i64, kind: Kind) -> Res
 mod tests {
     use super::*;
 
-    fn temp(name: &str) -> std::path::PathBuf {
-        let dir = std::env::temp_dir().join(format!("mqmt-store-{name}-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&dir);
-        std::fs::create_dir_all(&dir).unwrap();
-        dir.join("jobs.sqlite")
+    /// A job store's path in a fresh folder, removed with the folder.
+    fn temp() -> (tempfile::TempDir, std::path::PathBuf) {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("jobs.sqlite");
+        (dir, path)
     }
 
     /// A long job's progress does not grow the write-ahead log without
@@ -502,7 +502,7 @@ mod tests {
     /// and reclaiming truncates it.
     #[test]
     fn the_write_ahead_log_stays_small_and_reclaiming_empties_it() {
-        let path = temp("wal");
+        let (_dir, path) = temp();
         let store = Store::open(&path).unwrap();
         let job = store.create(&JobSpec::default()).unwrap();
         assert!(store.transition(&job.id, JobState::Running, "").unwrap().1);
@@ -531,7 +531,7 @@ mod tests {
 
     #[test]
     fn a_job_walks_its_state_machine_and_survives_a_reopen() {
-        let path = temp("walk");
+        let (_dir, path) = temp();
         let store = Store::open(&path).unwrap();
         let spec = JobSpec {
             name: "home".into(),
@@ -578,7 +578,8 @@ mod tests {
 
     #[test]
     fn running_jobs_go_back_to_the_queue_after_a_restart() {
-        let store = Store::open(&temp("requeue")).unwrap();
+        let (_dir, path) = temp();
+        let store = Store::open(&path).unwrap();
         let job = store.create(&JobSpec::default()).unwrap();
         store.transition(&job.id, JobState::Running, "").unwrap();
         assert_eq!(store.requeue_running().unwrap(), vec![job.id.clone()]);
@@ -598,7 +599,8 @@ mod tests {
             assert!(matches!(valid_job_id(bad), Err(Error::Invalid(_))), "{bad}");
         }
         valid_job_id("j-00ff").unwrap();
-        let store = Store::open(&temp("ids")).unwrap();
+        let (_dir, path) = temp();
+        let store = Store::open(&path).unwrap();
         assert!(matches!(store.get("j-0"), Err(Error::NotFound(_))));
         assert!(matches!(store.get("../x"), Err(Error::Invalid(_))));
     }

@@ -1242,9 +1242,8 @@ mod tests {
             .map(|i| (i as f32 * 0.11).cos())
             .collect();
         let q = l.q_values(&x, rows, &ctx).unwrap();
-        let dir = std::env::temp_dir().join(format!("mqmt-learner-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
-        let path = dir.join("ck.safetensors");
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("ck.safetensors");
         let extra = [("replay.reward".to_string(), vec![3], vec![0.5, -1.0, 2.0])];
         l.save(
             &path,
