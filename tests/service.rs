@@ -753,8 +753,9 @@ fn fails_and_serving_goes_on(serve: &Serve, dir: &Path, job: &str, reason: &str)
 /// written, "No space left on device") and the coordinator goes on
 /// serving: its data directory on a 2 MB tmpfs, which cannot hold the
 /// job's checkpoint (1.6 MB) beside the coordinator's 1 MB reserve; one
-/// restart, which fails as the first did, then the job ends. Mounting needs root, as CI has; without
-/// it the test fails, saying so, unless `MQMT_SKIP_ROOT=1`.
+/// restart, which fails as the first did, then the job ends. Mounting
+/// needs root, as CI has; without it the test fails, saying so, unless
+/// `MQMT_SKIP_ROOT=1`.
 #[test]
 fn a_full_disk_fails_the_job_with_the_reason_and_the_coordinator_goes_on() {
     if !root_or_skip("mounts a tmpfs") {
