@@ -4,7 +4,7 @@
 
 use learner::{Dims, Encoding, Learner, LearnerConfig, ModelConfig, Tables};
 use ltl::{Arena, SubtaskId};
-use replay::{Ring, Transition};
+use replay::{Features, Ring, Transition};
 use world::{GridMap, NUM_ACTIONS, World, WorldConfig, feature_props};
 
 /// Updates to run: the error is about 1.6e-2 after 6,000 and 1e-3 after
@@ -38,28 +38,24 @@ fn q_values_on_a_corridor_match_the_closed_form() {
         shaping: world.shaping(),
         encoding: &encoding,
         chains: None,
+        features: Features::new(world.obs_dim(), world.feature_table()),
     };
 
     // Every (cell, action) transition, each its own one-step episode.
-    let mut ring = Ring::new(1024, world.obs_dim());
+    let mut ring = Ring::new(1024);
     let mut episode = 0;
     for _ in 0..8 {
         for c in 0..world.num_cells() as u32 {
             for a in 0..NUM_ACTIONS {
                 let next = world.next_cell(c, a);
                 ring.push(&Transition {
-                    obs: world.obs(c),
-                    action: a as u8,
-                    next_obs: world.obs(next),
-                    next_label: world.label(next).0,
-                    reward: 0.0,
-                    subtask: 0,
-                    root: 0,
-                    terminal: false,
                     episode,
-                    last: true,
-                    cell: 0,
-                    next_cell: 0,
+                    cell: c,
+                    next_cell: next,
+                    next_label: world.label(next).0,
+                    action: a as u8,
+                    flags: Transition::LAST,
+                    ..Transition::default()
                 });
                 episode += 1;
             }

@@ -114,27 +114,26 @@ pub fn argmax(q: &[f32]) -> usize {
 
 /// Environment `i`'s step in `out` as a transition of `task`'s episode
 /// `episode`.
-pub fn transition<'a>(
-    world: &'a World,
+pub fn transition(
+    world: &World,
     out: &Steps,
     action: u8,
     i: usize,
     task: usize,
     episode: u64,
-) -> Transition<'a> {
+) -> Transition {
     Transition {
-        obs: world.obs(out.cell[i]),
-        action,
-        next_obs: world.obs(out.next_cell[i]),
-        next_label: out.label[i].0,
-        reward: out.shaped[i],
-        subtask: out.subtask[i].0,
-        root: world.roots()[task].0,
-        terminal: false,
-        episode,
-        last: out.done[i] || out.truncated[i],
+        // An episode is told from the others of its writer by its low 32
+        // bits.
+        episode: episode as u32,
         cell: out.cell[i],
         next_cell: out.next_cell[i],
+        subtask: out.subtask[i].0,
+        root: world.roots()[task].0,
+        reward: out.shaped[i],
+        next_label: out.label[i].0,
+        action,
+        flags: Transition::flags(false, out.done[i] || out.truncated[i]),
     }
 }
 
@@ -193,7 +192,7 @@ impl Acting {
         policy: &mut P,
         ring: &mut Ring,
         eps: f64,
-        sent: &mut dyn FnMut(&Transition<'_>),
+        sent: &mut dyn FnMut(&Transition),
     ) -> Result<(), P::Error> {
         let q = policy.q_values(&self.envs, &self.last, ring)?;
         let rng = &mut self.rng;
@@ -214,7 +213,7 @@ impl Acting {
             let seq = ring.push(&t);
             sent(&t);
             self.last[i] = Some(seq);
-            if t.last {
+            if t.last() {
                 self.last[i] = None;
                 self.episode[i] = self.next_episode;
                 self.next_episode += 1;

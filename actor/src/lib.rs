@@ -30,7 +30,7 @@
 //! let world = World::new(&map, &mut arena, &[task], map.props(), &WorldConfig::default())?;
 //! let cfg = ActingConfig { envs: 2, ..ActingConfig::default() };
 //! let mut acting = Acting::new(&world, 1, &cfg, 7, 0);
-//! let mut ring = replay::Ring::new(64, world.obs_dim());
+//! let mut ring = replay::Ring::new(64);
 //! let mut sent = 0;
 //! acting.act(&world, &mut First, &mut ring, 0.1, &mut |_| sent += 1)?;
 //! assert_eq!(sent, 2);

@@ -15,8 +15,7 @@ use mqmt_proto::transport;
 use mqmt_proto::v1::WatchWeightsRequest;
 use mqmt_proto::v1::learner_client::LearnerClient;
 use replay::Ring;
-use replay::shard::Sent;
-use replay::shm::{Backpressure, Channel, Sender, ShmError, wire};
+use replay::shm::{Backpressure, Channel, Sender, ShmError};
 use tokio_stream::StreamExt;
 use tokio_util::sync::CancellationToken;
 use tracing::Instrument;
@@ -271,23 +270,6 @@ where
     })
 }
 
-/// The iceoryx2 record of a transition.
-fn record(t: &replay::Transition<'_>) -> replay::shm::WireTransition {
-    wire(&Sent {
-        seq: 0,
-        episode: t.episode,
-        cell: t.cell,
-        next_cell: t.next_cell,
-        next_label: t.next_label,
-        action: t.action,
-        reward: t.reward,
-        subtask: t.subtask,
-        root: t.root,
-        terminal: t.terminal,
-        last: t.last,
-    })
-}
-
 /// Acts on `world` with `net` until the learner's weight stream ends
 /// (training is over) or `shutdown`, flushing what it gathered to the
 /// shard first. Acts only with the learner's weights: it waits up to
@@ -343,7 +325,7 @@ where
     let mut acting = Acting::new(world, cfg.tasks, &cfg.acting, seed, cfg.index as u64 + 1);
     // Enough for the context of every environment's current episode.
     let context = cfg.context_len + 1;
-    let mut ring = Ring::new((cfg.acting.envs * context * 4).max(64), world.obs_dim());
+    let mut ring = Ring::new((cfg.acting.envs * context * 4).max(64));
     let mut latency = cfg
         .latency_log
         .as_deref()
@@ -392,7 +374,7 @@ where
         acting
             .act(world, net, &mut ring, eps, &mut |t| {
                 if failed.is_none()
-                    && let Err(e) = sender.push(record(t))
+                    && let Err(e) = sender.push(*t)
                 {
                     failed = Some(e);
                 }

@@ -17,7 +17,7 @@ use learner::{
     flops_per_update,
 };
 use ltl::{Alphabet, Arena, Shaping, Subtasks};
-use replay::{Ring, Transition};
+use replay::{Features, Ring, Transition};
 
 struct Case {
     name: &'static str,
@@ -77,30 +77,27 @@ fn bench(c: &mut Criterion) {
             .collect();
         let enc = Encoding::for_props(&st, &sh, &arena, &names);
         assert_eq!(enc.dim(), encoding_dim(props.len()));
+        // A cell per transition, each sensing its own features.
+        let table: Vec<f32> = (0..4096 * case.obs)
+            .map(|j| (((j / case.obs) * 31 + j % case.obs) % 17) as f32 / 17.0)
+            .collect();
         let tables = Tables {
             subtasks: &st,
             shaping: &sh,
             encoding: &enc,
             chains: None,
+            features: Features::new(case.obs, &table),
         };
-        let mut ring = Ring::new(4096, case.obs);
+        let mut ring = Ring::new(4096);
         for i in 0..4096u64 {
-            let obs: Vec<f32> = (0..case.obs)
-                .map(|k| ((i as usize * 31 + k) % 17) as f32 / 17.0)
-                .collect();
             ring.push(&Transition {
-                obs: &obs,
-                action: (i % 4) as u8,
-                next_obs: &obs,
+                episode: (i / 50) as u32,
+                cell: i as u32,
+                next_cell: i as u32,
                 next_label: (i % alphabet.len() as u64) as u16,
-                reward: 0.0,
-                subtask: 0,
-                root: 0,
-                terminal: false,
-                episode: i / 50,
-                last: i % 50 == 49,
-                cell: 0,
-                next_cell: 0,
+                action: (i % 4) as u8,
+                flags: Transition::flags(false, i % 50 == 49),
+                ..Transition::default()
             });
         }
         let dims = learner::Dims {

@@ -21,7 +21,7 @@ use anyhow::{Result, anyhow};
 use candle_core::Tensor;
 use ltl::{Label, Shaping, SubtaskId, Subtasks};
 use rand::SeedableRng;
-use replay::Ring;
+use replay::{FeatureTable, Features, Ring, Store};
 use serde::{Deserialize, Serialize};
 
 use crate::checkpoint::{Checkpoint, ReplaySample, save_checkpoint};
@@ -169,6 +169,8 @@ impl OwnedTables {
             shaping: &self.shaping,
             encoding: &self.encoding,
             chains: None,
+            // The caller's: the tables of D_meta read its own.
+            features: Features::new(0, &[]),
         }
     }
 }
@@ -235,9 +237,9 @@ pub fn meta_ring(
         .collect();
     let mut snap = sample.snapshot.clone();
     let mut keep = vec![false; snap.len()];
-    for (l, k) in snap.next_label.iter_mut().zip(&mut keep) {
-        if let Some(&Some(id)) = translated.get(*l as usize) {
-            *l = id;
+    for (t, k) in snap.items.iter_mut().zip(&mut keep) {
+        if let Some(&Some(id)) = translated.get(t.next_label as usize) {
+            t.next_label = id;
             *k = true;
         }
     }
@@ -246,9 +248,9 @@ pub fn meta_ring(
             Some(&Some(new)) => *c = new,
             _ => *k = false,
         };
-        for ((sub, root), k) in snap.subtask.iter_mut().zip(&mut snap.root).zip(&mut keep) {
-            read(sub, k);
-            read(root, k);
+        for (t, k) in snap.items.iter_mut().zip(&mut keep) {
+            read(&mut t.subtask, k);
+            read(&mut t.root, k);
         }
     }
     let ring = Ring::from_snapshot(&snap, |i| keep[i]).ok()?;
@@ -270,6 +272,8 @@ pub struct Reweighing {
 pub struct Adapter {
     cfg: AdaptConfig,
     meta: Option<Ring>,
+    /// What D_meta's transitions sensed (their cells index it).
+    meta_features: FeatureTable,
     /// The old tasks' tables, for updates that learn only from the
     /// acted-on sub-task; `None`: D_meta is relabelled against Φ̃_new.
     meta_tables: Option<OwnedTables>,
@@ -285,17 +289,23 @@ pub struct Adapter {
 }
 
 impl Adapter {
-    /// Starts from `learner`'s weights as θ_meta, with D_meta `meta` (read
-    /// through `meta_tables` when given).
+    /// Starts from `learner`'s weights as θ_meta, with D_meta `meta` and
+    /// the features its cells index (read through `meta_tables` when
+    /// given).
     pub fn new(
         learner: &Learner,
-        meta: Option<Ring>,
+        meta: Option<(Ring, FeatureTable)>,
         meta_tables: Option<OwnedTables>,
         cfg: &AdaptConfig,
     ) -> Result<Adapter> {
+        let (meta, meta_features) = match meta {
+            Some((ring, features)) => (Some(ring), features),
+            None => (None, FeatureTable::default()),
+        };
         Ok(Adapter {
             cfg: cfg.clone(),
             meta,
+            meta_features,
             meta_tables,
             blank_chains: {
                 let dims = learner.dims();
@@ -322,26 +332,30 @@ impl Adapter {
         self.state
     }
 
-    /// The propensity features of `slots` of `ring`: z from the context
-    /// before each transition (⊕ the observation), or the observation
-    /// alone without a context.
-    fn features(&self, learner: &Learner, ring: &Ring, slots: &[usize]) -> Result<Vec<f32>> {
+    /// The propensity model's inputs for `slots` of `ring` (whose cells
+    /// index `features`): z from the context before each transition (⊕ the
+    /// observation), or the observation alone without a context.
+    fn inputs(
+        &self,
+        learner: &Learner,
+        ring: &Ring,
+        features: Features<'_>,
+        slots: &[usize],
+    ) -> Result<Vec<f32>> {
         let shape = learner.context_shape();
         let core = learner.dims().core_obs();
+        let obs = |s: usize| &features.row(ring.get(s).cell)[..core];
         let z = if shape.len > 0 {
             let mut seq = Vec::new();
             for &s in slots {
-                context_seq(ring, s, shape, false, &mut seq);
+                context_seq(ring, features, s, shape, false, &mut seq);
             }
             learner.context_features(&seq, slots.len())?
         } else {
             None
         };
         let Some(z) = z else {
-            return Ok(slots
-                .iter()
-                .flat_map(|&s| ring.obs(s)[..core].to_vec())
-                .collect());
+            return Ok(slots.iter().flat_map(|&s| obs(s).to_vec()).collect());
         };
         if !self.cfg.propensity_obs {
             return Ok(z);
@@ -353,7 +367,7 @@ impl Adapter {
             .flat_map(|(i, &s)| {
                 z[i * k..(i + 1) * k]
                     .iter()
-                    .chain(&ring.obs(s)[..core])
+                    .chain(obs(s))
                     .copied()
                     .collect::<Vec<_>>()
             })
@@ -370,13 +384,19 @@ impl Adapter {
         }
     }
 
-    fn refit(&mut self, learner: &Learner, new: &Ring, meta: &Ring) -> Result<()> {
+    fn refit(
+        &mut self,
+        learner: &Learner,
+        new: &Ring,
+        new_features: Features<'_>,
+        meta: &Ring,
+    ) -> Result<()> {
         let n = self.cfg.propensity_samples;
         let (mut a, mut b) = (Vec::new(), Vec::new());
         meta.sample(&mut self.rng, n, &mut a);
         new.sample(&mut self.rng, n, &mut b);
-        let xm = self.features(learner, meta, &a)?;
-        let xn = self.features(learner, new, &b)?;
+        let xm = self.inputs(learner, meta, self.meta_features.view(), &a)?;
+        let xn = self.inputs(learner, new, new_features, &b)?;
         let dim = self.feature_dim(learner);
         self.propensity = Propensity::fit(&xm, &xn, dim, self.cfg.propensity.l2);
         let betas = match &self.propensity {
@@ -408,21 +428,23 @@ impl Adapter {
             let mut old = None;
             if let Some(meta) = meta.as_ref().filter(|_| self.cfg.meta_batch > 0) {
                 if self.updates % self.cfg.refit_every == 0 {
-                    self.refit(learner, ring, meta)?;
+                    self.refit(learner, ring, tables.features, meta)?;
                 }
                 if let Some(p) = self.propensity.clone() {
                     let mut slots = Vec::new();
                     meta.sample(&mut self.rng, self.cfg.meta_batch, &mut slots);
-                    let x = self.features(learner, meta, &slots)?;
+                    let x = self.inputs(learner, meta, self.meta_features.view(), &slots)?;
                     let betas = p.betas(&x, &self.cfg.propensity);
                     let (relabel, source) = match &self.meta_tables {
                         Some(t) => (learner.config().relabel, t.tables()),
                         None => (Relabel::All, *tables),
                     };
-                    // D_meta's cells are the training map's, whose chain
-                    // values this map does not know: its slots are empty.
+                    // D_meta's cells index its own features, and the
+                    // training map's chain values are not known here: its
+                    // chain slots are empty.
                     let source = Tables {
                         chains: self.blank_chains.as_ref(),
+                        features: self.meta_features.view(),
                         ..source
                     };
                     let all: Vec<SubtaskId> = source.subtasks.ids().collect();
@@ -483,6 +505,7 @@ pub fn adapt(
         (meta_ring(&ck.replay, setup, Some(&classes)), Some(tables))
     };
     let meta_transitions = meta.as_ref().map_or(0, Ring::len);
+    let meta = meta.map(|ring| (ring, ck.replay.features.clone()));
     let mut ck = ck;
     if let Some(lr) = cfg.lr {
         ck.learner.set_learning_rate(lr);
@@ -530,7 +553,7 @@ impl Adapted {
 mod tests {
     use super::*;
     use ltl::{Arena, LabelId, TaskSet};
-    use replay::Snapshot;
+    use replay::{Snapshot, Transition};
     use world::GridMap;
 
     #[test]
@@ -554,17 +577,20 @@ mod tests {
         let n = 4;
         let sample = ReplaySample {
             snapshot: Snapshot {
-                obs_dim: d,
-                obs: (0..n * d).map(|i| (i / d) as f32).collect(),
-                next_obs: vec![0.0; n * d],
-                action: vec![0, 1, 2, 3],
-                next_label: vec![0, 1, 2, 3],
-                reward: vec![0.0; n],
-                subtask: vec![0; n],
-                root: vec![0; n],
-                terminal: vec![false; n],
+                items: (0..n as u8)
+                    .map(|i| Transition {
+                        cell: i as u32,
+                        action: i,
+                        next_label: i as u16,
+                        ..Transition::default()
+                    })
+                    .collect(),
                 prev: vec![-1, 0, 1, 2],
-                ..Snapshot::default()
+            },
+            // Row i senses i.
+            features: FeatureTable {
+                dim: d,
+                table: (0..n * d).map(|i| (i / d) as f32).collect(),
             },
             // The old map's alphabet: b, nothing, z (not on this map), a.
             labels: vec![vec!["b".into()], vec![], vec!["z".into()], vec!["a".into()]],
@@ -580,7 +606,10 @@ mod tests {
                 .collect()
         };
         let kept: Vec<(f32, Vec<String>)> = (0..3)
-            .map(|s| (ring.obs(s)[0], name(ring.next_label(s))))
+            .map(|s| {
+                let t = ring.get(s);
+                (sample.features.view().row(t.cell)[0], name(t.next_label))
+            })
             .collect();
         assert_eq!(
             kept,

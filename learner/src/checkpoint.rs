@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, anyhow};
 use ltl::{Arena, TaskSet};
-use replay::Snapshot;
+use replay::{FeatureTable, Snapshot, Transition};
 use serde::{Deserialize, Serialize};
 use world::{GridMap, NUM_ACTIONS};
 
@@ -122,46 +122,55 @@ pub fn save_learner(
         })
         .collect();
     meta.insert("replay_labels".to_string(), serde_json::to_string(&labels)?);
-    let r = replay;
-    let (n, d) = (r.len(), r.obs_dim);
-    let floats = |v: &mut dyn Iterator<Item = f32>| v.collect::<Vec<f32>>();
+    // The features of the cells, so that a reader on another map (which
+    // cannot look the cells up) still has what the agent sensed.
+    let features = setup.features();
+    let r = &replay.items;
+    let (n, d) = (r.len(), features.dim());
+    let obs = |cell: fn(&Transition) -> u32| -> Vec<f32> {
+        r.iter()
+            .flat_map(|t| features.row(cell(t)))
+            .copied()
+            .collect()
+    };
+    let column = |f: fn(&Transition) -> f32| r.iter().map(f).collect::<Vec<f32>>();
     let extra = vec![
-        (REPLAY_TENSORS[0].to_string(), vec![n, d], r.obs.clone()),
+        (REPLAY_TENSORS[0].to_string(), vec![n, d], obs(|t| t.cell)),
         (
             REPLAY_TENSORS[1].to_string(),
             vec![n, d],
-            r.next_obs.clone(),
+            obs(|t| t.next_cell),
         ),
         (
             REPLAY_TENSORS[2].to_string(),
             vec![n],
-            floats(&mut r.action.iter().map(|&a| a as f32)),
+            column(|t| t.action as f32),
         ),
         (
             REPLAY_TENSORS[3].to_string(),
             vec![n],
-            floats(&mut r.next_label.iter().map(|&l| l as f32)),
+            column(|t| t.next_label as f32),
         ),
-        (REPLAY_TENSORS[4].to_string(), vec![n], r.reward.clone()),
+        (REPLAY_TENSORS[4].to_string(), vec![n], column(|t| t.reward)),
         (
             REPLAY_TENSORS[5].to_string(),
             vec![n],
-            floats(&mut r.terminal.iter().map(|&t| t as u8 as f32)),
+            column(|t| t.terminal() as u8 as f32),
         ),
         (
             REPLAY_TENSORS[6].to_string(),
             vec![n],
-            floats(&mut r.prev.iter().map(|&p| p as f32)),
+            replay.prev.iter().map(|&p| p as f32).collect(),
         ),
         (
             REPLAY_TENSORS[7].to_string(),
             vec![n],
-            floats(&mut r.subtask.iter().map(|&c| c as f32)),
+            column(|t| t.subtask as f32),
         ),
         (
             REPLAY_TENSORS[8].to_string(),
             vec![n],
-            floats(&mut r.root.iter().map(|&c| c as f32)),
+            column(|t| t.root as f32),
         ),
     ];
     let mut extra = extra;
@@ -207,28 +216,21 @@ const RESUME_TENSORS: [&str; 9] = [
 
 fn resume_columns(r: &Snapshot) -> Vec<crate::Extra> {
     let n = r.len();
-    let col = |name: &str, v: Vec<f32>| (name.to_string(), vec![n], v);
-    let f = |v: &[u32]| v.iter().map(|&x| x as f32).collect::<Vec<f32>>();
+    let col = |name: &str, f: fn(&Transition) -> f32| {
+        (name.to_string(), vec![n], r.items.iter().map(f).collect())
+    };
     vec![
-        col(RESUME_TENSORS[0], f(&r.cell)),
-        col(RESUME_TENSORS[1], f(&r.next_cell)),
-        col(
-            RESUME_TENSORS[2],
-            r.action.iter().map(|&a| a as f32).collect(),
-        ),
-        col(
-            RESUME_TENSORS[3],
-            r.next_label.iter().map(|&l| l as f32).collect(),
-        ),
-        col(RESUME_TENSORS[4], r.reward.clone()),
-        col(RESUME_TENSORS[5], f(&r.subtask)),
-        col(RESUME_TENSORS[6], f(&r.root)),
-        col(
-            RESUME_TENSORS[7],
-            r.terminal.iter().map(|&t| t as u8 as f32).collect(),
-        ),
-        col(
-            RESUME_TENSORS[8],
+        col(RESUME_TENSORS[0], |t| t.cell as f32),
+        col(RESUME_TENSORS[1], |t| t.next_cell as f32),
+        col(RESUME_TENSORS[2], |t| t.action as f32),
+        col(RESUME_TENSORS[3], |t| t.next_label as f32),
+        col(RESUME_TENSORS[4], |t| t.reward),
+        col(RESUME_TENSORS[5], |t| t.subtask as f32),
+        col(RESUME_TENSORS[6], |t| t.root as f32),
+        col(RESUME_TENSORS[7], |t| t.terminal() as u8 as f32),
+        (
+            RESUME_TENSORS[8].to_string(),
+            vec![n],
             r.prev.iter().map(|&p| p as f32).collect(),
         ),
     ]
@@ -329,19 +331,22 @@ pub fn load_resume(path: &Path) -> Result<Resume> {
     {
         return Err(bad("its replay is malformed"));
     }
-    let u = |c: &[f32]| c.iter().map(|&v| v as u32).collect::<Vec<u32>>();
+    let items = (0..n)
+        .map(|i| Transition {
+            episode: 0,
+            cell: cols[0][i] as u32,
+            next_cell: cols[1][i] as u32,
+            action: cols[2][i] as u8,
+            next_label: cols[3][i] as u16,
+            reward: cols[4][i],
+            subtask: cols[5][i] as u32,
+            root: cols[6][i] as u32,
+            flags: Transition::flags(cols[7][i] != 0.0, false),
+        })
+        .collect();
     let replay = Snapshot {
-        obs_dim: 0,
-        cell: u(&cols[0]),
-        next_cell: u(&cols[1]),
-        action: cols[2].iter().map(|&a| a as u8).collect(),
-        next_label: cols[3].iter().map(|&l| l as u16).collect(),
-        reward: cols[4].clone(),
-        subtask: u(&cols[5]),
-        root: u(&cols[6]),
-        terminal: cols[7].iter().map(|&t| t != 0.0).collect(),
+        items,
         prev: cols[8].iter().map(|&p| p as i64).collect(),
-        ..Snapshot::default()
     };
     Ok(Resume {
         tensors,
@@ -358,11 +363,15 @@ pub fn load_resume(path: &Path) -> Result<Resume> {
 }
 
 /// The replay sample a checkpoint carries: transitions whose labels are
-/// named by their propositions.
+/// named by their propositions, and what the agent sensed in them.
 #[derive(Clone, Debug, Default)]
 pub struct ReplaySample {
-    /// The transitions; `next_label` indexes `labels`.
+    /// The transitions; `next_label` indexes `labels`, and the cells index
+    /// `features` (row 2i is what transition i sensed in s, row 2i + 1 in
+    /// s'): the training map's cells mean nothing on another map.
     pub snapshot: Snapshot,
+    /// The observation features of the transitions' states.
+    pub features: FeatureTable,
     /// Each label's propositions.
     pub labels: Vec<Vec<String>>,
 }
@@ -417,22 +426,36 @@ fn read_replay(
     {
         return Err(anyhow!("the checkpoint's replay sample is malformed"));
     }
+    let mut table = Vec::with_capacity(2 * n * obs_dim);
+    for i in 0..n {
+        table.extend_from_slice(&columns[0][i * obs_dim..(i + 1) * obs_dim]);
+        table.extend_from_slice(&columns[1][i * obs_dim..(i + 1) * obs_dim]);
+    }
+    let items = (0..n)
+        .map(|i| Transition {
+            episode: 0,
+            cell: 2 * i as u32,
+            next_cell: 2 * i as u32 + 1,
+            action: columns[2][i] as u8,
+            next_label: columns[3][i] as u16,
+            reward: columns[4][i],
+            subtask: columns[7][i] as u32,
+            root: columns[8][i] as u32,
+            flags: Transition::flags(columns[5][i] != 0.0, false),
+        })
+        .collect();
     let snapshot = Snapshot {
-        obs_dim,
-        obs: std::mem::take(&mut columns[0]),
-        next_obs: std::mem::take(&mut columns[1]),
-        action: columns[2].iter().map(|&a| a as u8).collect(),
-        next_label: columns[3].iter().map(|&l| l as u16).collect(),
-        reward: std::mem::take(&mut columns[4]),
-        terminal: columns[5].iter().map(|&t| t != 0.0).collect(),
+        items,
         prev: columns[6].iter().map(|&p| p as i64).collect(),
-        subtask: columns[7].iter().map(|&c| c as u32).collect(),
-        root: columns[8].iter().map(|&c| c as u32).collect(),
-        // Cells belong to the training map; a checkpoint keeps the features.
-        cell: Vec::new(),
-        next_cell: Vec::new(),
     };
-    Ok(ReplaySample { snapshot, labels })
+    Ok(ReplaySample {
+        snapshot,
+        features: FeatureTable {
+            dim: obs_dim,
+            table,
+        },
+        labels,
+    })
 }
 
 /// Reads a checkpoint written by `mqmt train`.

@@ -45,7 +45,7 @@ pub fn evaluate(setup: &Setup, learner: &Learner, max_steps: u32) -> Result<Vec<
     for i in 0..n {
         envs.set_task(&setup.world, i, i);
     }
-    let mut ring = Ring::new(n * max_steps as usize + 1, setup.world.obs_dim());
+    let mut ring = Ring::new(n * max_steps as usize + 1);
     let mut last: Vec<Option<u64>> = vec![None; n];
     let mut finished: Vec<Option<(bool, usize)>> = vec![None; n];
     let (mut inputs, mut out) = (Inputs::default(), Steps::default());
@@ -68,7 +68,7 @@ pub fn evaluate(setup: &Setup, learner: &Learner, max_steps: u32) -> Result<Vec<
             }
             let tr = transition(&setup.world, &out, actions[i], i, i, i as u64);
             last[i] = Some(ring.push(&tr));
-            if tr.last {
+            if tr.last() {
                 finished[i] = Some((out.next_subtask[i] == SubtaskId::TRUE, t));
             }
         }
@@ -120,7 +120,7 @@ pub fn greedy_path(
         random_start: false,
     };
     let mut envs = Envs::new(&setup.world, 1, task, 0, cfg);
-    let mut ring = Ring::new(max_steps as usize + 1, setup.world.obs_dim());
+    let mut ring = Ring::new(max_steps as usize + 1);
     let mut last = [None];
     let (mut inputs, mut out) = (Inputs::default(), Steps::default());
     let mut greedy = Net {
@@ -136,7 +136,7 @@ pub fn greedy_path(
         let t = transition(&setup.world, &out, action, 0, task, 0);
         last[0] = Some(ring.push(&t));
         path.push(out.next_cell[0]);
-        if t.last {
+        if t.last() {
             return Ok((path, out.next_subtask[0] == SubtaskId::TRUE));
         }
     }

@@ -47,7 +47,9 @@ impl Inputs {
             }
             if context_len > 0 {
                 match last.and_then(|seq| ring.slot_of(seq)) {
-                    Some(slot) => context_seq(ring, slot, shape, true, &mut self.ctx),
+                    Some(slot) => {
+                        context_seq(ring, setup.features(), slot, shape, true, &mut self.ctx)
+                    }
                     None => self
                         .ctx
                         .resize(self.ctx.len() + context_len * shape.step(), 0.0),

@@ -50,7 +50,7 @@ pub fn run(
 ) -> Result<Trained> {
     cfg.validate().map_err(|e| anyhow!(e))?;
     let tables = setup.tables();
-    let mut ring = Ring::new(cfg.replay_capacity, setup.world.obs_dim());
+    let mut ring = Ring::new(cfg.replay_capacity);
     let n = cfg.envs;
     let mut acting = Acting::new(&setup.world, setup.tasks.len(), &cfg.acting(), cfg.seed, 0);
     let mut inputs = Inputs::default();

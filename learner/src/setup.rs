@@ -435,7 +435,13 @@ impl Setup {
             shaping: self.world.shaping(),
             encoding: &self.encoding,
             chains: self.chains.as_ref(),
+            features: self.features(),
         }
+    }
+
+    /// The world's observation features by cell.
+    pub fn features(&self) -> replay::Features<'_> {
+        replay::Features::new(self.world.obs_dim(), self.world.feature_table())
     }
 
     /// The network's input sizes.

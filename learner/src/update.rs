@@ -15,7 +15,7 @@ use candle_core::{DType, Device, Result, Tensor};
 use candle_nn::{ParamsAdamW, VarBuilder, VarMap};
 use ltl::{Shaping, SubtaskId, Subtasks};
 use rand::{Rng, RngExt, SeedableRng};
-use replay::Ring;
+use replay::{Features, Ring, Store};
 use serde::{Deserialize, Serialize};
 
 use crate::adam::Adam;
@@ -114,6 +114,8 @@ pub struct Tables<'a> {
     /// The gated head's three-goal chain values, when the network reads
     /// them (they follow the encoding in each row).
     pub chains: Option<&'a ChainValues>,
+    /// The observation features of the transitions' cells.
+    pub features: Features<'a>,
 }
 
 /// One batch of (transition, sub-task) rows, laid out for the network.
@@ -150,7 +152,8 @@ pub struct Batch {
 /// when `inclusive`): `shape.len` steps, oldest first, zeros before the
 /// episode.
 pub fn context_seq(
-    ring: &Ring,
+    ring: &impl Store,
+    features: Features<'_>,
     slot: usize,
     shape: ContextShape,
     inclusive: bool,
@@ -170,16 +173,17 @@ pub fn context_seq(
     let pad = len - slots.len();
     for (k, &s) in slots.iter().rev().enumerate() {
         let row = &mut out[start + (pad + k) * step..start + (pad + k + 1) * step];
-        row[..d].copy_from_slice(&ring.obs(s)[..d]);
-        row[d + ring.action(s) as usize] = 1.0;
-        row[d + actions] = ring.reward(s);
+        let t = ring.get(s);
+        row[..d].copy_from_slice(&features.row(t.cell)[..d]);
+        row[d + t.action as usize] = 1.0;
+        row[d + actions] = t.reward;
     }
 }
 
 impl Batch {
     /// Lays out `slots` of `ring` against the sub-tasks `subtasks`.
     pub fn build(
-        ring: &Ring,
+        ring: &impl Store,
         slots: &[usize],
         subtasks: &[SubtaskId],
         tables: &Tables<'_>,
@@ -191,7 +195,7 @@ impl Batch {
     /// Lays out `slots` of `ring` as `relabel` says: against `subtasks`
     /// ([`Relabel::All`]) or each against its own acting sub-task.
     pub fn laid_out(
-        ring: &Ring,
+        ring: &impl Store,
         slots: &[usize],
         relabel: Relabel,
         subtasks: &[SubtaskId],
@@ -204,7 +208,8 @@ impl Batch {
             Relabel::Acting | Relabel::Whole => 1,
         };
         let rows = slots.len() * per_slot;
-        let width = ring.obs_dim() + tables.encoding.dim() + tables.chains.map_or(0, |c| c.width());
+        let features = tables.features;
+        let width = features.dim() + tables.encoding.dim() + tables.chains.map_or(0, |c| c.width());
         let mut b = Batch {
             rows,
             transitions: slots.len(),
@@ -221,29 +226,30 @@ impl Batch {
         let classes = tables.subtasks.num_classes() as u32;
         let stored = |c: u32| SubtaskId(if c < classes { c } else { 0 });
         for (i, &slot) in slots.iter().enumerate() {
-            let label = ltl::LabelId(ring.next_label(slot));
-            let acting = [stored(ring.subtask(slot))];
+            let t = ring.get(slot);
+            let label = ltl::LabelId(t.next_label);
+            let acting = [stored(t.subtask)];
             let chosen = match relabel {
                 Relabel::All => subtasks,
                 Relabel::Acting | Relabel::Whole => &acting[..],
             };
+            let (obs, next_obs) = (features.row(t.cell), features.row(t.next_cell));
             for &s in chosen {
                 let s2 = tables.subtasks.step(s, label);
                 // The whole formula stands in for the progressed one.
                 let (shown, shown2) = match relabel {
-                    Relabel::Whole => (stored(ring.root(slot)), stored(ring.root(slot))),
+                    Relabel::Whole => (stored(t.root), stored(t.root)),
                     _ => (s, s2),
                 };
-                b.x.extend_from_slice(ring.obs(slot));
+                b.x.extend_from_slice(obs);
                 b.x.extend_from_slice(tables.encoding.row(shown));
-                b.next_x.extend_from_slice(ring.next_obs(slot));
+                b.next_x.extend_from_slice(next_obs);
                 b.next_x.extend_from_slice(tables.encoding.row(shown2));
                 if let Some(chains) = tables.chains {
-                    b.x.extend_from_slice(chains.row(shown, ring.cell(slot)));
-                    b.next_x
-                        .extend_from_slice(chains.row(shown2, ring.next_cell(slot)));
+                    b.x.extend_from_slice(chains.row(shown, t.cell));
+                    b.next_x.extend_from_slice(chains.row(shown2, t.next_cell));
                 }
-                b.action.push(ring.action(slot) as u32);
+                b.action.push(t.action as u32);
                 let base = Shaping::base_reward(s, s2) as f32;
                 let shaped = base + gamma * tables.shaping.potential(s2) as f32
                     - tables.shaping.potential(s) as f32;
@@ -253,7 +259,7 @@ impl Batch {
                 b.low.push(v - shaped_by);
                 b.high.push(1.0 + v);
                 b.bootstrap
-                    .push(if s2.is_terminal() || ring.terminal(slot) {
+                    .push(if s2.is_terminal() || t.terminal() {
                         0.0
                     } else {
                         1.0
@@ -261,8 +267,8 @@ impl Batch {
                 b.transition.push(i as u32);
             }
             if context.len > 0 {
-                context_seq(ring, slot, context, false, &mut b.context);
-                context_seq(ring, slot, context, true, &mut b.next_context);
+                context_seq(ring, features, slot, context, false, &mut b.context);
+                context_seq(ring, features, slot, context, true, &mut b.next_context);
             }
         }
         b
@@ -574,8 +580,8 @@ impl Learner {
 
     /// Lays out `slots` of `ring` against every sub-task or a random subset
     /// (drawn here): the batch of one update. A learner fed by a replay
-    /// shard calls this on the ring it rebuilt from the shard's sample.
-    pub fn batch_on(&mut self, ring: &Ring, slots: &[usize], tables: &Tables<'_>) -> Batch {
+    /// shard calls this on the shard's sample.
+    pub fn batch_on(&mut self, ring: &impl Store, slots: &[usize], tables: &Tables<'_>) -> Batch {
         let all: Vec<SubtaskId> = tables.subtasks.ids().collect();
         let chosen = choose(&mut self.rng, all, self.cfg.subtasks_per_batch);
         Batch::laid_out(
@@ -1094,27 +1100,23 @@ mod tests {
     #[test]
     fn a_batch_relabels_one_transition_for_every_subtask() {
         let (alphabet, st, sh, enc, a, b) = a_then_b(true);
+        // Cell 0 senses 0.5, cell 1 senses 0.25.
+        let table = [0.5, 0.25];
         let tables = Tables {
             subtasks: &st,
             shaping: &sh,
             encoding: &enc,
             chains: None,
+            features: Features::new(1, &table),
         };
-        let mut ring = Ring::new(4, 1);
+        let mut ring = Ring::new(4);
         let lb = alphabet.id_of(Label::single(b)).unwrap().0;
         ring.push(&Transition {
-            obs: &[0.5],
             action: 3,
-            next_obs: &[0.25],
             next_label: lb,
-            reward: 0.0,
-            subtask: 0,
-            root: 0,
-            terminal: false,
-            episode: 0,
-            last: false,
             cell: 0,
-            next_cell: 0,
+            next_cell: 1,
+            ..Transition::default()
         });
         let root = st.roots()[0];
         let fb = st.step(root, alphabet.id_of(Label::single(a)).unwrap());
@@ -1145,29 +1147,28 @@ mod tests {
     #[test]
     fn acting_and_whole_relabelling_teach_only_the_acted_sub_task() {
         let (alphabet, st, sh, enc, a, b) = a_then_b(false);
+        let table = [0.5, 0.25];
         let tables = Tables {
             subtasks: &st,
             shaping: &sh,
             encoding: &enc,
             chains: None,
+            features: Features::new(1, &table),
         };
         let root = st.roots()[0];
         let fb = st.step(root, alphabet.id_of(Label::single(a)).unwrap());
         // The actor was on F b (task F(a & F b)) and saw b.
-        let mut ring = Ring::new(4, 1);
+        let mut ring = Ring::new(4);
         ring.push(&Transition {
-            obs: &[0.5],
             action: 1,
-            next_obs: &[0.25],
             next_label: alphabet.id_of(Label::single(b)).unwrap().0,
             reward: 1.0,
             subtask: fb.0,
             root: root.0,
-            terminal: false,
-            episode: 0,
-            last: true,
+            flags: Transition::LAST,
             cell: 0,
-            next_cell: 0,
+            next_cell: 1,
+            ..Transition::default()
         });
         let width = 1 + enc.dim();
         let ctx0 = ContextShape {
@@ -1191,21 +1192,19 @@ mod tests {
 
     #[test]
     fn context_sequences_are_zero_padded_history() {
-        let mut ring = Ring::new(8, 1);
+        let mut ring = Ring::new(8);
+        // Cell i senses i.
+        let table = [0.0, 1.0, 2.0];
+        let features = Features::new(1, &table);
         for (i, last) in [(0, false), (1, false), (2, true)] {
             ring.push(&Transition {
-                obs: &[i as f32],
                 action: i as u8,
-                next_obs: &[0.0],
-                next_label: 0,
                 reward: 10.0 + i as f32,
-                subtask: 0,
-                root: 0,
-                terminal: false,
                 episode: 5,
-                last,
-                cell: 0,
+                flags: Transition::flags(false, last),
+                cell: i,
                 next_cell: 0,
+                ..Transition::default()
             });
         }
         let mut before = Vec::new();
@@ -1214,12 +1213,12 @@ mod tests {
             obs: 1,
             actions: 4,
         };
-        context_seq(&ring, 1, shape(3), false, &mut before);
+        context_seq(&ring, features, 1, shape(3), false, &mut before);
         // Three steps of [obs, one-hot(4), reward]: two zero pads, then transition 0.
         assert_eq!(before[..12], [0.0; 12]);
         assert_eq!(before[12..], [0.0, 1.0, 0.0, 0.0, 0.0, 10.0]);
         let mut upto = Vec::new();
-        context_seq(&ring, 2, shape(2), true, &mut upto);
+        context_seq(&ring, features, 2, shape(2), true, &mut upto);
         assert_eq!(
             upto,
             [1.0, 0.0, 1.0, 0.0, 0.0, 11.0, 2.0, 0.0, 0.0, 1.0, 0.0, 12.0]

@@ -9,8 +9,9 @@
 use std::time::Duration;
 
 use criterion::{Criterion, Throughput, criterion_group, criterion_main};
-use replay::shard::{Limiter, Sent, Shard};
-use replay::shm::{Backpressure, Channel, Receiver, Sender, remove_shm, wire};
+use replay::Transition;
+use replay::shard::{Limiter, Shard};
+use replay::shm::{Backpressure, Channel, Receiver, Sender, remove_shm};
 
 const PER_ITER: u64 = 65_536;
 
@@ -40,7 +41,7 @@ fn ingest(c: &mut Criterion) {
             let mut next = 0u64;
             while let Ok(n) = bursts.recv() {
                 for _ in 0..n {
-                    tx.push(wire(&Sent::numbered(next))).unwrap();
+                    tx.push(Transition::numbered(next)).unwrap();
                     next += 1;
                 }
                 tx.flush().unwrap();

@@ -11,8 +11,9 @@
 
 use std::time::{Duration, Instant};
 
-use replay::shard::{Limiter, Sent, Shard};
-use replay::shm::{Backpressure, Channel, Receiver, Sender, remove_shm, wire};
+use replay::Transition;
+use replay::shard::{Limiter, Shard};
+use replay::shm::{Backpressure, Channel, Receiver, Sender, remove_shm};
 
 fn main() {
     let args: Vec<u64> = std::env::args()
@@ -46,7 +47,7 @@ fn main() {
                 let mut tx = Sender::new(&channel, p, Backpressure::Block, Duration::from_secs(60))
                     .expect("a sender");
                 for i in 0..each {
-                    tx.push(wire(&Sent::numbered(i))).expect("sending");
+                    tx.push(Transition::numbered(i)).expect("sending");
                 }
                 tx.flush().expect("flushing");
             })

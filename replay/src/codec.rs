@@ -4,20 +4,20 @@
 
 use mqmt_proto::v1::{InsertBatch, SampleBatch};
 
-use crate::Snapshot;
-use crate::shard::Sent;
+use crate::{Snapshot, Transition};
 
 /// A snapshot (cells, links) as the wire's columns.
 pub fn to_batch(snap: &Snapshot, sampled: Vec<usize>, inserted: u64, instance: u64) -> SampleBatch {
+    let col = |f: fn(&Transition) -> u32| snap.items.iter().map(f).collect::<Vec<u32>>();
     SampleBatch {
-        cell: snap.cell.clone(),
-        next_cell: snap.next_cell.clone(),
-        action: snap.action.iter().map(|&a| a as u32).collect(),
-        next_label: snap.next_label.iter().map(|&l| l as u32).collect(),
-        reward: snap.reward.clone(),
-        subtask: snap.subtask.clone(),
-        root: snap.root.clone(),
-        terminal: snap.terminal.clone(),
+        cell: col(|t| t.cell),
+        next_cell: col(|t| t.next_cell),
+        action: col(|t| u32::from(t.action)),
+        next_label: col(|t| u32::from(t.next_label)),
+        reward: snap.items.iter().map(|t| t.reward).collect(),
+        subtask: col(|t| t.subtask),
+        root: col(|t| t.root),
+        terminal: snap.items.iter().map(Transition::terminal).collect(),
         prev: snap.prev.clone(),
         sampled: sampled.into_iter().map(|r| r as u32).collect(),
         inserted,
@@ -25,7 +25,8 @@ pub fn to_batch(snap: &Snapshot, sampled: Vec<usize>, inserted: u64, instance: u
     }
 }
 
-/// The wire's columns as a snapshot (without features), checked.
+/// The wire's columns as a snapshot, checked. The wire carries no episode
+/// numbers or ends (the links stand for them): they read back as 0.
 pub fn from_batch(b: &SampleBatch) -> Result<(Snapshot, Vec<usize>), String> {
     let n = b.cell.len();
     let lens = [
@@ -45,24 +46,29 @@ pub fn from_batch(b: &SampleBatch) -> Result<(Snapshot, Vec<usize>), String> {
     {
         return Err("a sampled batch whose columns disagree".into());
     }
+    let items = (0..n)
+        .map(|i| Transition {
+            episode: 0,
+            cell: b.cell[i],
+            next_cell: b.next_cell[i],
+            subtask: b.subtask[i],
+            root: b.root[i],
+            reward: b.reward[i],
+            next_label: b.next_label[i] as u16,
+            action: b.action[i] as u8,
+            flags: Transition::flags(b.terminal[i], false),
+        })
+        .collect();
     let snap = Snapshot {
-        obs_dim: 0,
-        action: b.action.iter().map(|&a| a as u8).collect(),
-        next_label: b.next_label.iter().map(|&l| l as u16).collect(),
-        reward: b.reward.clone(),
-        subtask: b.subtask.clone(),
-        root: b.root.clone(),
-        terminal: b.terminal.clone(),
+        items,
         prev: b.prev.clone(),
-        cell: b.cell.clone(),
-        next_cell: b.next_cell.clone(),
-        ..Snapshot::default()
     };
+    snap.check()?;
     Ok((snap, b.sampled.iter().map(|&r| r as usize).collect()))
 }
 
-/// Transitions in a gRPC batch, checked.
-pub fn unpack(b: &InsertBatch) -> Result<Vec<Sent>, String> {
+/// Numbered transitions in a gRPC batch, checked.
+pub fn unpack(b: &InsertBatch) -> Result<Vec<(u64, Transition)>, String> {
     let n = b.seq.len();
     let lens = [
         b.episode.len(),
@@ -83,41 +89,39 @@ pub fn unpack(b: &InsertBatch) -> Result<Vec<Sent>, String> {
     }
     (0..n)
         .map(|i| {
-            Ok(Sent {
-                seq: b.seq[i],
-                episode: b.episode[i],
+            let t = Transition {
+                // An actor's episodes are told apart by their low 32 bits.
+                episode: b.episode[i] as u32,
                 cell: b.cell[i],
                 next_cell: b.next_cell[i],
-                next_label: u16::try_from(b.next_label[i]).map_err(|_| "next_label over 65,535")?,
-                action: u8::try_from(b.action[i]).map_err(|_| "action over 255")?,
-                reward: b.reward[i],
                 subtask: b.subtask[i],
                 root: b.root[i],
-                terminal: b.flags[i] & 1 != 0,
-                last: b.flags[i] & 2 != 0,
-            })
+                reward: b.reward[i],
+                next_label: u16::try_from(b.next_label[i]).map_err(|_| "next_label over 65,535")?,
+                action: u8::try_from(b.action[i]).map_err(|_| "action over 255")?,
+                flags: (b.flags[i] & 3) as u8,
+            };
+            Ok((b.seq[i], t))
         })
         .collect::<Result<_, &str>>()
         .map_err(str::to_string)
 }
 
-/// Transitions as a gRPC batch.
-pub fn pack(actor: u32, sent: &[Sent]) -> InsertBatch {
+/// Numbered transitions as a gRPC batch.
+pub fn pack(actor: u32, sent: &[(u64, Transition)]) -> InsertBatch {
+    let col = |f: fn(&Transition) -> u32| sent.iter().map(|(_, t)| f(t)).collect::<Vec<u32>>();
     InsertBatch {
         actor,
-        seq: sent.iter().map(|t| t.seq).collect(),
-        episode: sent.iter().map(|t| t.episode).collect(),
-        cell: sent.iter().map(|t| t.cell).collect(),
-        next_cell: sent.iter().map(|t| t.next_cell).collect(),
-        subtask: sent.iter().map(|t| t.subtask).collect(),
-        root: sent.iter().map(|t| t.root).collect(),
-        reward: sent.iter().map(|t| t.reward).collect(),
-        next_label: sent.iter().map(|t| u32::from(t.next_label)).collect(),
-        action: sent.iter().map(|t| u32::from(t.action)).collect(),
-        flags: sent
-            .iter()
-            .map(|t| u32::from(t.terminal) | (u32::from(t.last) << 1))
-            .collect(),
+        seq: sent.iter().map(|&(seq, _)| seq).collect(),
+        episode: sent.iter().map(|(_, t)| u64::from(t.episode)).collect(),
+        cell: col(|t| t.cell),
+        next_cell: col(|t| t.next_cell),
+        subtask: col(|t| t.subtask),
+        root: col(|t| t.root),
+        reward: sent.iter().map(|(_, t)| t.reward).collect(),
+        next_label: col(|t| u32::from(t.next_label)),
+        action: col(|t| u32::from(t.action)),
+        flags: col(|t| u32::from(t.flags)),
     }
 }
 
@@ -126,19 +130,22 @@ mod tests {
     use super::*;
 
     fn snapshot(n: usize) -> Snapshot {
-        let u = |k: u32| (0..n as u32).map(|i| i * 3 + k).collect::<Vec<u32>>();
+        let items = (0..n as u32)
+            .map(|i| Transition {
+                episode: 0,
+                cell: i * 3,
+                next_cell: i * 3 + 3,
+                subtask: i * 3 + 2,
+                root: i * 3 + 1,
+                reward: i as f32 * 0.5 - 1.0,
+                next_label: (i % 7) as u16,
+                action: (i % 4) as u8,
+                flags: Transition::flags(i % 5 == 0, false),
+            })
+            .collect();
         Snapshot {
-            obs_dim: 0,
-            action: (0..n).map(|i| (i % 4) as u8).collect(),
-            next_label: (0..n).map(|i| (i % 7) as u16).collect(),
-            reward: (0..n).map(|i| i as f32 * 0.5 - 1.0).collect(),
-            subtask: u(2),
-            root: u(1),
-            terminal: (0..n).map(|i| i % 5 == 0).collect(),
+            items,
             prev: (0..n as i64).map(|i| i - 1).collect(),
-            cell: u(0),
-            next_cell: u(3),
-            ..Snapshot::default()
         }
     }
 
@@ -161,16 +168,18 @@ mod tests {
         out_of_range.sampled.push(4);
         let mut wide_action = good.clone();
         wide_action.action[0] = 256;
-        let mut wide_label = good;
+        let mut wide_label = good.clone();
         wide_label.next_label[1] = 65_536;
-        for b in [short, out_of_range, wide_action, wide_label] {
+        let mut forward_link = good;
+        forward_link.prev[1] = 2;
+        for b in [short, out_of_range, wide_action, wide_label, forward_link] {
             assert!(from_batch(&b).is_err());
         }
     }
 
     #[test]
     fn inserted_transitions_read_back_as_they_were_packed() {
-        let sent: Vec<Sent> = (0..120).map(Sent::numbered).collect();
+        let sent: Vec<(u64, Transition)> = (0..120).map(|i| (i, Transition::numbered(i))).collect();
         let b = pack(3, &sent);
         assert_eq!(b.actor, 3);
         assert_eq!(unpack(&b).unwrap(), sent);
@@ -178,7 +187,7 @@ mod tests {
 
     #[test]
     fn an_insert_batch_that_cannot_be_transitions_is_refused() {
-        let sent: Vec<Sent> = (0..4).map(Sent::numbered).collect();
+        let sent: Vec<(u64, Transition)> = (0..4).map(|i| (i, Transition::numbered(i))).collect();
         let mut short = pack(0, &sent);
         short.flags.pop();
         let mut action = pack(0, &sent);
@@ -188,7 +197,8 @@ mod tests {
         for b in [short, action, label] {
             assert!(unpack(&b).is_err());
         }
-        let many: Vec<Sent> = (0..65_537).map(Sent::numbered).collect();
+        let many: Vec<(u64, Transition)> =
+            (0..65_537).map(|i| (i, Transition::numbered(i))).collect();
         assert!(unpack(&pack(0, &many)).unwrap_err().contains("65,536"));
     }
 }

@@ -300,7 +300,7 @@ impl Replay for ReplayService {
                 {
                     let mut shard = self.shared.lock();
                     while at < sent.len() && (shard.full() || shard.may_insert()) {
-                        shard.insert(b.actor, &sent[at]);
+                        shard.insert(b.actor, sent[at].0, &sent[at].1);
                         at += 1;
                     }
                     if shard.full() {

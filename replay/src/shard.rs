@@ -51,54 +51,6 @@ impl Limiter {
     }
 }
 
-/// One transition as an actor sends it: cells, not features.
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct Sent {
-    /// The actor's own sequence number (0, 1, 2, ...).
-    pub seq: u64,
-    /// The actor's episode number.
-    pub episode: u64,
-    /// Cell of s.
-    pub cell: u32,
-    /// Cell of s'.
-    pub next_cell: u32,
-    /// The label of s'.
-    pub next_label: u16,
-    /// The action.
-    pub action: u8,
-    /// The acting reward.
-    pub reward: f32,
-    /// Acting sub-task class.
-    pub subtask: u32,
-    /// Acting task class.
-    pub root: u32,
-    /// s' is a dead end.
-    pub terminal: bool,
-    /// The episode ends here.
-    pub last: bool,
-}
-
-impl Sent {
-    /// A made-up transition numbered `i` (sequence `i`, episodes of 50
-    /// steps, cells and actions derived from `i`), for measuring and
-    /// testing the transport.
-    pub fn numbered(i: u64) -> Sent {
-        Sent {
-            seq: i,
-            episode: i / 50,
-            cell: (i % 400) as u32,
-            next_cell: ((i + 1) % 400) as u32,
-            next_label: 0,
-            action: (i % 4) as u8,
-            reward: 0.0,
-            subtask: 0,
-            root: 0,
-            terminal: false,
-            last: i % 50 == 49,
-        }
-    }
-}
-
 /// What a shard has seen.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct Stats {
@@ -127,7 +79,7 @@ impl Shard {
     /// An empty shard of `capacity` transitions.
     pub fn new(capacity: usize, limiter: Limiter) -> Shard {
         Shard {
-            ring: Ring::new(capacity, 0),
+            ring: Ring::new(capacity),
             limiter,
             stats: Stats::default(),
             next: HashMap::default(),
@@ -145,9 +97,6 @@ impl Shard {
         inserted: u64,
         sampled: u64,
     ) -> Result<Shard, String> {
-        if snap.cell.len() != snap.len() || snap.obs_dim != 0 {
-            return Err("the replay to resume from has no cells".into());
-        }
         if (snap.len() as u64) > inserted {
             return Err(format!(
                 "the replay to resume from holds {} transitions, more than the {inserted} taken",
@@ -220,18 +169,22 @@ impl Shard {
     /// a new id) is a duplicate, one past the run's length is dropped, and
     /// a gap in an actor's numbers (batches it dropped) is counted as lost;
     /// returns whether it was stored.
-    pub fn insert(&mut self, actor: u32, t: &Sent) -> bool {
-        self.insert_all(actor, std::iter::once(*t)) == 1
+    pub fn insert(&mut self, actor: u32, seq: u64, t: &Transition) -> bool {
+        self.insert_all(actor, std::iter::once((seq, *t))) == 1
     }
 
-    /// [`Shard::insert`] for each of `actor`'s transitions `ts`, in order,
-    /// looking the actor up once; returns how many were stored.
-    pub fn insert_all(&mut self, actor: u32, ts: impl IntoIterator<Item = Sent>) -> usize {
+    /// [`Shard::insert`] for each of `actor`'s numbered transitions `ts`, in
+    /// order, looking the actor up once; returns how many were stored.
+    pub fn insert_all(
+        &mut self,
+        actor: u32,
+        ts: impl IntoIterator<Item = (u64, Transition)>,
+    ) -> usize {
         let next = self.next.entry(actor).or_insert(0);
         let mut expect = *next;
         let mut stored = 0;
-        for t in ts {
-            if t.seq < expect {
+        for (seq, t) in ts {
+            if seq < expect {
                 self.stats.duplicates += 1;
                 continue;
             }
@@ -239,23 +192,11 @@ impl Shard {
                 self.stats.dropped += 1;
                 continue;
             }
-            self.stats.lost += t.seq - expect;
-            expect = t.seq + 1;
-            self.ring.push(&Transition {
-                obs: &[],
-                action: t.action,
-                next_obs: &[],
-                next_label: t.next_label,
-                reward: t.reward,
-                subtask: t.subtask,
-                root: t.root,
-                terminal: t.terminal,
-                // Episodes are numbered per actor.
-                episode: ((actor as u64) << 40) | (t.episode & ((1 << 40) - 1)),
-                last: t.last,
-                cell: t.cell,
-                next_cell: t.next_cell,
-            });
+            self.stats.lost += seq - expect;
+            expect = seq + 1;
+            // Episodes are numbered per actor.
+            self.ring
+                .extend(std::slice::from_ref(&t), u64::from(actor) << 40);
             self.stats.inserted += 1;
             stored += 1;
         }
@@ -283,7 +224,7 @@ impl Shard {
             *next = first + stored as u64;
             // Episodes are numbered per actor.
             self.ring
-                .push_wire(&fresh[..stored], u64::from(b.actor) << 40);
+                .extend(&fresh[..stored], u64::from(b.actor) << 40);
             self.stats.inserted += stored as u64;
         }
         stored
@@ -303,7 +244,7 @@ impl Shard {
         let mut slots = Vec::with_capacity(n);
         self.ring.sample(rng, n, &mut slots);
         self.stats.sampled += 1;
-        Some(self.ring.gather(&slots, history, false))
+        Some(self.ring.gather(&slots, history))
     }
 
     /// The newest `n` transitions with their links (the D_meta sample a
@@ -321,7 +262,8 @@ pub fn sampler(seed: u64) -> rand::rngs::SmallRng {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::shm::{BATCH, WireBatch, wire};
+    use crate::Store;
+    use crate::shm::{BATCH, WireBatch};
     use proptest::prelude::*;
 
     proptest! {
@@ -347,9 +289,8 @@ mod tests {
                 b.len = len as u32;
                 for (i, w) in b.items[..len].iter_mut().enumerate() {
                     let seq = first + i as u64;
-                    *w = wire(&Sent {
-                        seq,
-                        episode: seq / 7,
+                    *w = Transition {
+                        episode: (seq / 7) as u32,
                         cell: seq as u32,
                         next_cell: (bits >> (i % 60)) as u32 & 0xff,
                         next_label: (bits >> 3) as u16,
@@ -357,9 +298,8 @@ mod tests {
                         reward: seq as f32 * 0.5,
                         subtask: actor,
                         root: (bits & 3) as u32,
-                        terminal: bits >> (i % 64) & 1 == 1,
-                        last: seq % 7 == 6,
-                    });
+                        flags: Transition::flags(bits >> (i % 64) & 1 == 1, seq % 7 == 6),
+                    };
                 }
                 sent[actor as usize] = sent[actor as usize].max(first + len as u64);
                 let one = by_one.insert_all(actor, b.transitions());
@@ -371,19 +311,13 @@ mod tests {
         }
     }
 
-    fn sent(seq: u64) -> Sent {
-        Sent {
-            seq,
-            episode: seq / 10,
+    fn sent(seq: u64) -> Transition {
+        Transition {
+            episode: (seq / 10) as u32,
             cell: seq as u32,
             next_cell: seq as u32 + 1,
-            next_label: 0,
-            action: 0,
-            reward: 0.0,
-            subtask: 0,
-            root: 0,
-            terminal: false,
-            last: seq % 10 == 9,
+            flags: Transition::flags(false, seq % 10 == 9),
+            ..Transition::default()
         }
     }
 
@@ -427,7 +361,7 @@ mod tests {
         };
         let mut shard = Shard::new(40, l);
         for seq in 0..25 {
-            shard.insert(2, &sent(seq));
+            shard.insert(2, seq, &sent(seq));
         }
         let snap = shard.newest(40);
         // 25 in, 12 batches served before the checkpoint.
@@ -456,15 +390,14 @@ mod tests {
             2
         );
         // A restarted actor (new wire id) continues the count.
-        assert!(back.insert(1 << 16 | 2, &sent(0)));
+        assert!(back.insert(1 << 16 | 2, 0, &sent(0)));
         assert_eq!(back.stats().inserted, 26);
         assert_eq!(back.stats().lost, 0);
-        // A snapshot with features but no cells, or more than was taken,
-        // is refused.
-        let mut no_cells = snap.clone();
-        no_cells.cell.clear();
-        no_cells.next_cell.clear();
-        assert!(Shard::resume(40, l, &no_cells, 25, 12).is_err());
+        // A snapshot of more than was taken, or with broken links, is
+        // refused.
+        let mut bad_links = snap.clone();
+        bad_links.prev[3] = 7;
+        assert!(Shard::resume(40, l, &bad_links, 25, 12).is_err());
         assert!(Shard::resume(40, l, &snap, 5, 0).is_err());
     }
 
@@ -479,7 +412,7 @@ mod tests {
         let mut shard = Shard::new(100, l);
         let mut seq = 0;
         while shard.may_insert() {
-            assert!(shard.insert(7, &sent(seq)));
+            assert!(shard.insert(7, seq, &sent(seq)));
             seq += 1;
         }
         // Ten to start, then three batches' lead.
@@ -494,7 +427,7 @@ mod tests {
         assert_eq!(served, 3);
         for _round in 0..100 {
             while shard.may_insert() {
-                shard.insert(7, &sent(seq));
+                shard.insert(7, seq, &sent(seq));
                 seq += 1;
             }
             while shard.sample(&mut rng, 4, 2).is_some() {}
@@ -502,7 +435,7 @@ mod tests {
         assert_eq!(shard.stats().inserted, 20);
         assert_eq!(shard.stats().sampled, l.due(20));
         assert!(shard.finished());
-        assert!(!shard.insert(7, &sent(seq)), "past the run's length");
+        assert!(!shard.insert(7, seq, &sent(seq)), "past the run's length");
     }
 
     #[test]
@@ -514,12 +447,12 @@ mod tests {
             total: 100,
         };
         let mut shard = Shard::new(10, l);
-        assert!(shard.insert(0, &sent(0)));
-        assert!(!shard.insert(0, &sent(0)));
-        assert!(shard.insert(0, &sent(3)));
-        assert!(!shard.insert(0, &sent(2)));
-        assert!(shard.insert(1, &sent(0)));
-        assert!(shard.insert(1, &sent(1)));
+        assert!(shard.insert(0, 0, &sent(0)));
+        assert!(!shard.insert(0, 0, &sent(0)));
+        assert!(shard.insert(0, 3, &sent(3)));
+        assert!(!shard.insert(0, 2, &sent(2)));
+        assert!(shard.insert(1, 0, &sent(0)));
+        assert!(shard.insert(1, 1, &sent(1)));
         let s = shard.stats();
         assert_eq!((s.inserted, s.duplicates, s.lost, s.dropped), (4, 2, 2, 0));
     }

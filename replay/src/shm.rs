@@ -15,7 +15,7 @@ use std::time::{Duration, Instant};
 use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::prelude::*;
 
-use crate::shard::Sent;
+use crate::Transition;
 
 /// Transitions per batch.
 pub const BATCH: usize = 64;
@@ -31,49 +31,7 @@ pub const QUEUE: usize = 4;
 /// The most actors one shard serves.
 pub const MAX_ACTORS: usize = 256;
 
-/// One transition on the wire: cells, not features (28 bytes; its
-/// sequence number is its batch's first plus its place in the batch).
-/// Small, because moving it is what bounds a shard's intake: on the
-/// development machine a shard that only reads its actors' batches takes
-/// in 1.8 GB/s, which was 45 M transitions/s at 40 bytes.
-#[derive(Debug, Clone, Copy, ZeroCopySend)]
-#[repr(C)]
-pub struct WireTransition {
-    /// The actor's episode (the low 32 bits of its count).
-    pub episode: u32,
-    /// Cell of s.
-    pub cell: u32,
-    /// Cell of s'.
-    pub next_cell: u32,
-    /// Acting sub-task class.
-    pub subtask: u32,
-    /// Acting task class.
-    pub root: u32,
-    /// The acting reward.
-    pub reward: f32,
-    /// The label of s'.
-    pub next_label: u16,
-    /// The action.
-    pub action: u8,
-    /// Bit 0: s' is a dead end; bit 1: the episode ends here.
-    pub flags: u8,
-}
-
-impl WireTransition {
-    /// Whether s' is a dead end (flag bit 0).
-    #[inline]
-    pub fn terminal(&self) -> bool {
-        self.flags & 1 != 0
-    }
-
-    /// Whether the episode ends here (flag bit 1).
-    #[inline]
-    pub fn last(&self) -> bool {
-        self.flags & 2 != 0
-    }
-}
-
-const EMPTY: WireTransition = WireTransition {
+const EMPTY: Transition = Transition {
     episode: 0,
     cell: 0,
     next_cell: 0,
@@ -97,7 +55,7 @@ pub struct WireBatch {
     /// The sequence number of `items[0]`; the others follow it.
     pub first_seq: u64,
     /// The transitions.
-    pub items: [WireTransition; BATCH],
+    pub items: [Transition; BATCH],
 }
 
 impl WireBatch {
@@ -111,25 +69,13 @@ impl WireBatch {
         }
     }
 
-    /// The filled transitions.
-    pub fn transitions(&self) -> impl Iterator<Item = Sent> + '_ {
-        let first = self.first_seq;
+    /// The filled transitions, each with its sequence number.
+    pub fn transitions(&self) -> impl Iterator<Item = (u64, Transition)> + '_ {
         self.items[..(self.len as usize).min(BATCH)]
             .iter()
-            .zip(first..)
-            .map(|(w, seq)| Sent {
-                seq,
-                episode: u64::from(w.episode),
-                cell: w.cell,
-                next_cell: w.next_cell,
-                next_label: w.next_label,
-                action: w.action,
-                reward: w.reward,
-                subtask: w.subtask,
-                root: w.root,
-                terminal: w.terminal(),
-                last: w.last(),
-            })
+            .copied()
+            .enumerate()
+            .map(|(i, t)| (self.first_seq + i as u64, t))
     }
 }
 
@@ -268,7 +214,7 @@ impl Sender {
     /// read it back 16 bytes at a time, a store-forwarding stall that was
     /// 70 % of the push and a third of an actor's sending.
     #[inline]
-    pub fn push(&mut self, t: WireTransition) -> Result<(), ShmError> {
+    pub fn push(&mut self, t: Transition) -> Result<(), ShmError> {
         if self.batch.len == 0 {
             self.batch.first_seq = self.next_seq;
         }
@@ -414,22 +360,6 @@ pub fn remove_shm(prefix: &str) {
     }
 }
 
-/// A transition for the wire.
-#[inline]
-pub fn wire(t: &Sent) -> WireTransition {
-    WireTransition {
-        episode: t.episode as u32,
-        cell: t.cell,
-        next_cell: t.next_cell,
-        subtask: t.subtask,
-        root: t.root,
-        reward: t.reward,
-        next_label: t.next_label,
-        action: t.action,
-        flags: t.terminal as u8 | ((t.last as u8) << 1),
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -458,19 +388,14 @@ mod tests {
                     )
                     .unwrap();
                     for i in 0..N {
-                        tx.push(wire(&Sent {
-                            seq: 0,
-                            episode: i / 7,
+                        tx.push(Transition {
+                            episode: (i / 7) as u32,
                             cell: i as u32,
                             next_cell: actor,
-                            next_label: 0,
                             action: (i % 4) as u8,
-                            reward: 0.0,
-                            subtask: 0,
-                            root: 0,
-                            terminal: false,
-                            last: i % 7 == 6,
-                        }))
+                            flags: Transition::flags(false, i % 7 == 6),
+                            ..Transition::default()
+                        })
                         .unwrap();
                     }
                     tx.flush().unwrap();
@@ -486,9 +411,9 @@ mod tests {
             );
             let got = rx
                 .drain(|b| {
-                    for t in b.transitions() {
+                    for (seq, t) in b.transitions() {
                         let a = b.actor as usize;
-                        assert_eq!(t.seq, next[a], "actor {a}");
+                        assert_eq!(seq, next[a], "actor {a}");
                         assert_eq!(t.cell as u64, next[a]);
                         assert_eq!(t.next_cell, b.actor);
                         next[a] += 1;

@@ -11,24 +11,22 @@
 use std::process::Command;
 use std::time::{Duration, Instant};
 
-use replay::shard::{Limiter, Sent, Shard};
-use replay::shm::{Backpressure, Channel, Receiver, Sender, cleanup_dead, remove_shm, wire};
+use replay::Transition;
+use replay::shard::{Limiter, Shard};
+use replay::shm::{Backpressure, Channel, Receiver, Sender, cleanup_dead, remove_shm};
 
 const N: u64 = 20_000;
 
-fn sent(i: u64, actor: u32) -> Sent {
-    Sent {
-        seq: 0,
-        episode: i / 9,
+fn sent(i: u64, actor: u32) -> Transition {
+    Transition {
+        episode: (i / 9) as u32,
         cell: i as u32,
         next_cell: actor,
         next_label: (i % 3) as u16,
         action: (i % 4) as u8,
         reward: i as f32,
-        subtask: 0,
-        root: 0,
-        terminal: false,
-        last: i % 9 == 8,
+        flags: Transition::flags(false, i % 9 == 8),
+        ..Transition::default()
     }
 }
 
@@ -53,7 +51,7 @@ fn publisher_child() {
     )
     .unwrap();
     for i in 0..N {
-        tx.push(wire(&sent(i, actor))).unwrap();
+        tx.push(sent(i, actor)).unwrap();
     }
     tx.flush().unwrap();
 }
@@ -71,7 +69,7 @@ fn holder_child() {
     };
     let _rx = Receiver::new(&channel).unwrap();
     let mut tx = Sender::new(&channel, 0, Backpressure::Drop, Duration::from_secs(1)).unwrap();
-    tx.push(wire(&sent(0, 0))).unwrap();
+    tx.push(sent(0, 0)).unwrap();
     tx.flush().unwrap();
     println!("holding");
     std::thread::sleep(Duration::from_secs(120));
@@ -148,7 +146,7 @@ fn a_killed_process_leaves_nothing_once_cleaned_up() {
     };
     let rx = Receiver::new(&channel).unwrap();
     let mut tx = Sender::new(&channel, 1, Backpressure::Block, Duration::from_secs(5)).unwrap();
-    tx.push(wire(&sent(1, 1))).unwrap();
+    tx.push(sent(1, 1)).unwrap();
     tx.flush().unwrap();
     let mut got = 0;
     let start = Instant::now();
@@ -208,19 +206,13 @@ fn two_actor_processes_arrive_exactly_once_in_order() {
         );
         let got = rx
             .drain(|b| {
-                for t in b.transitions() {
+                for (seq, t) in b.transitions() {
                     let a = b.actor as usize;
                     // In order, and each exactly once.
-                    assert_eq!(t.seq, next[a], "actor {a}");
-                    assert_eq!(
-                        t,
-                        Sent {
-                            seq: next[a],
-                            ..sent(next[a], b.actor)
-                        }
-                    );
+                    assert_eq!(seq, next[a], "actor {a}");
+                    assert_eq!(t, sent(next[a], b.actor));
                     next[a] += 1;
-                    assert!(shard.insert(b.actor, &t));
+                    assert!(shard.insert(b.actor, seq, &t));
                 }
             })
             .unwrap();

@@ -22,8 +22,8 @@ use learner::{Learner, QNet, flops_per_update};
 use mqmt_proto::v1::replay_client::ReplayClient;
 use mqmt_proto::v1::{JobSpec, ReplayStatsRequest};
 use replay::Ring;
-use replay::shard::Sent;
-use replay::shm::{Backpressure, Channel, Sender, wire};
+use replay::Transition;
+use replay::shm::{Backpressure, Channel, Sender};
 
 use super::job::JobDir;
 use super::{CliError, CliResult};
@@ -111,7 +111,7 @@ fn actor_rate(setup: &Setup, cfg: &TrainConfig, acts: usize) -> Result<f64, CliE
         Learner::new(setup.dims(), cfg.learner.clone(), 1).map_err(anyhow::Error::from)?;
     let mut acting = Acting::new(&setup.world, setup.tasks.len(), &cfg.acting(), 1, 1);
     let context = cfg.learner.model.context_len + 1;
-    let mut ring = Ring::new((cfg.envs * context * 4).max(64), setup.world.obs_dim());
+    let mut ring = Ring::new((cfg.envs * context * 4).max(64));
     let mut inputs = Inputs::default();
     let mut net = Net {
         setup,
@@ -133,7 +133,7 @@ fn learner_rates(setup: &Setup, cfg: &TrainConfig, updates: usize) -> Result<[f6
     let mut learner =
         Learner::new(setup.dims(), cfg.learner.clone(), 1).map_err(anyhow::Error::from)?;
     let mut acting = Acting::new(&setup.world, setup.tasks.len(), &cfg.acting(), 2, 2);
-    let mut ring = Ring::new(4096, setup.world.obs_dim());
+    let mut ring = Ring::new(4096);
     let mut inputs = Inputs::default();
     for _ in 0..4096 / cfg.envs {
         let mut net = Net {
@@ -195,7 +195,7 @@ fn publish(how: &str, target: &str, count: u64) -> CliResult {
             // When sending starts, for the shard's side to time the rest.
             println!("start_us {}", super::grpc::now_us());
             for i in 0..count {
-                tx.push(wire(&Sent::numbered(i)))
+                tx.push(Transition::numbered(i))
                     .map_err(anyhow::Error::from)?;
             }
             tx.flush().map_err(anyhow::Error::from)?;
@@ -211,7 +211,8 @@ fn publish(how: &str, target: &str, count: u64) -> CliResult {
                 // its batches.
                 let batches = (0..count).step_by(replay::shm::BATCH).map(move |from| {
                     let to = (from + replay::shm::BATCH as u64).min(count);
-                    let sent: Vec<Sent> = (from..to).map(Sent::numbered).collect();
+                    let sent: Vec<(u64, Transition)> =
+                        (from..to).map(|i| (i, Transition::numbered(i))).collect();
                     replay::codec::pack(0, &sent)
                 });
                 println!("start_us {}", super::grpc::now_us());

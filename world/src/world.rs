@@ -501,6 +501,11 @@ impl World {
         self.dim
     }
 
+    /// Every cell's observation features, [`World::obs_dim`] a cell.
+    pub fn feature_table(&self) -> &[f32] {
+        &self.features
+    }
+
     /// The observation features of a free cell.
     #[inline]
     pub fn obs(&self, c: u32) -> &[f32] {

@@ -10,7 +10,7 @@ use std::time::{Duration, Instant};
 use mqmt_proto::transport::{self, Authed};
 use mqmt_proto::v1::replay_client::ReplayClient;
 use mqmt_proto::v1::{ReplayStatsRequest, SampleBatch, SampleRequest, ShardCount, ShardProgress};
-use replay::Ring;
+use replay::Snapshot;
 use tokio_stream::StreamExt;
 use tokio_util::sync::CancellationToken;
 use tracing::Instrument;
@@ -20,25 +20,24 @@ use crate::{Setup, ShardRecord};
 /// The HTTP/2 receive window of the learner's `Sample` streams, bytes.
 const SAMPLE_WINDOW: u32 = 64 * 1024;
 
-/// Turns a sampled batch into a ring with features, and the sampled rows.
-pub(crate) fn rebuild(setup: &Setup, b: &SampleBatch) -> anyhow::Result<(Ring, Vec<usize>)> {
-    let (mut snap, rows) = replay::codec::from_batch(b).map_err(|e| anyhow::anyhow!(e))?;
-    let cells = setup.map.width() * setup.map.height();
+/// A sampled batch as the transitions and links it carries, and the
+/// sampled rows, checked against the map: the update lays it out as it
+/// is, looking the cells' features up in the world.
+pub(crate) fn rebuild(setup: &Setup, b: &SampleBatch) -> anyhow::Result<(Snapshot, Vec<usize>)> {
+    let (snap, rows) = replay::codec::from_batch(b).map_err(|e| anyhow::anyhow!(e))?;
+    let cells = (setup.map.width() * setup.map.height()).min(setup.features().cells());
+    let labels = setup.world.subtasks().alphabet().len();
     if snap
-        .cell
+        .items
         .iter()
-        .chain(&snap.next_cell)
-        .any(|&c| c as usize >= cells)
+        .any(|t| t.cell as usize >= cells || t.next_cell as usize >= cells)
     {
         anyhow::bail!("a sampled batch names a cell off the map");
     }
-    let labels = setup.world.subtasks().alphabet().len();
-    if snap.next_label.iter().any(|&l| l as usize >= labels) {
+    if snap.items.iter().any(|t| t.next_label as usize >= labels) {
         anyhow::bail!("a sampled batch names a label the map does not have");
     }
-    snap.fill_obs(setup.world.obs_dim(), |c| setup.world.obs(c));
-    let ring = Ring::from_snapshot(&snap, |_| true).map_err(|e| anyhow::anyhow!(e))?;
-    Ok((ring, rows))
+    Ok((snap, rows))
 }
 
 /// What the learner knows of one replay shard.

@@ -365,21 +365,16 @@ fn start_feeds(
     Ok((feeds, brx))
 }
 
-/// The D_meta sample, with features, of the newest of `cells`.
-fn with_features(
-    setup: &Setup,
-    cells: &replay::Snapshot,
-    keep: usize,
-) -> anyhow::Result<replay::Snapshot> {
-    let mut snap = if cells.len() > keep {
-        Ring::from_snapshot(cells, |_| true)
+/// The newest `keep` of a replay's transitions (the D_meta sample a
+/// checkpoint keeps).
+fn newest(replay: &replay::Snapshot, keep: usize) -> anyhow::Result<replay::Snapshot> {
+    Ok(if replay.len() > keep {
+        Ring::from_snapshot(replay, |_| true)
             .map_err(|e| anyhow::anyhow!(e))?
             .snapshot(keep)
     } else {
-        cells.clone()
-    };
-    snap.fill_obs(setup.world.obs_dim(), |c| setup.world.obs(c));
-    Ok(snap)
+        replay.clone()
+    })
 }
 
 /// Trains, then writes and uploads the trained checkpoint; returns its
@@ -424,7 +419,7 @@ fn train_and_upload(
                 shards: feeds.records(),
                 metrics: metrics.to_vec(),
             };
-            let sample = with_features(setup, &point.replay, train.checkpoint_replay)?;
+            let sample = newest(&point.replay, train.checkpoint_replay)?;
             save_learner(
                 &path,
                 setup,
@@ -462,11 +457,11 @@ fn train_and_upload(
             bytes as f64 / 1e3 / batches.max(1) as f64
         ))?;
     }
-    let newest = feeds.newest(&rt, train.checkpoint_replay)?.0;
+    let replay = feeds.newest(&rt, train.checkpoint_replay)?.0;
     let trained = Trained {
         learner,
         metrics,
-        replay: with_features(setup, &newest, train.checkpoint_replay)?,
+        replay: newest(&replay, train.checkpoint_replay)?,
     };
     let ck = out.join("train.safetensors");
     save_checkpoint(&ck, setup, train, &cfg.props, train.steps, &trained)?;

@@ -174,8 +174,8 @@ impl Training<'_, '_, '_> {
                     // while the last updates are made.
                     self.weights.end();
                 }
-                let (ring, rows) = rebuild(self.setup, &batch)?;
-                let b = learner.batch_on(&ring, &rows, &tables);
+                let (sample, rows) = rebuild(self.setup, &batch)?;
+                let b = learner.batch_on(&sample, &rows, &tables);
                 run.loss_sum += learner.step(&b)? as f64;
                 run.loss_n += 1;
                 if learner.updates() % self.weights.every == 0 {
