@@ -9,46 +9,119 @@ use learner::{Setup, TrainConfig, layout};
 use ltl::{Arena, TaskSet};
 use mqmt_proto::v1::JobSpec;
 use prost::Message;
-use world::GridMap;
+use world::{GridMap, MapError};
+
+/// Why a job cannot run as submitted; each names the user's file (and
+/// the position, where there is one). What a client gets back as
+/// `INVALID_ARGUMENT`.
+#[derive(Debug, thiserror::Error)]
+pub enum JobError {
+    /// The settings file does not parse, or its settings cannot run.
+    #[error("{file}: {reason}")]
+    Settings {
+        /// The settings file's name.
+        file: String,
+        /// What is wrong.
+        reason: String,
+    },
+    /// The adaptation settings cannot run.
+    #[error("adapt settings: {0}")]
+    AdaptSettings(String),
+    /// A map does not parse.
+    #[error(transparent)]
+    Map(#[from] MapError),
+    /// A task file does not parse: every error in it, in order.
+    #[error("{}", .0.join("; "))]
+    Tasks(Vec<String>),
+    /// A task names a proposition the map does not have.
+    #[error("{tasks}:{pos}: proposition '{name}' {where_}")]
+    UnknownProposition {
+        /// The task file.
+        tasks: String,
+        /// Where in it.
+        pos: ltl::Pos,
+        /// The proposition.
+        name: String,
+        /// Which map lacks it, in words.
+        where_: String,
+    },
+    /// A task cannot be finished on its map.
+    #[error("{tasks}: task '{task}' cannot be finished on {map}")]
+    Unfinishable {
+        /// The task file.
+        tasks: String,
+        /// The task.
+        task: String,
+        /// The map.
+        map: String,
+    },
+    /// The adaptation map's propositions are not the training map's.
+    #[error("{map}: the map's propositions [{}] are not the training map's [{}]", .on_map.join(", "), .trained.join(", "))]
+    OtherPropositions {
+        /// The adaptation map.
+        map: String,
+        /// Its propositions.
+        on_map: Vec<String>,
+        /// The training map's.
+        trained: Vec<String>,
+    },
+    /// The world cannot be set up.
+    #[error(transparent)]
+    Setup(#[from] learner::SetupError),
+    /// A job directory's spec cannot be read.
+    #[error("{}: {reason}", path.display())]
+    Spec {
+        /// The spec's file.
+        path: PathBuf,
+        /// What failed.
+        reason: String,
+    },
+}
 
 /// The training and adaptation settings a spec asks for: its TOML holds
 /// `mqmt train --config` keys, and an `[adapt]` table of `mqmt adapt`'s.
-pub fn settings(spec: &JobSpec) -> Result<(TrainConfig, AdaptConfig), String> {
+pub fn settings(spec: &JobSpec) -> Result<(TrainConfig, AdaptConfig), JobError> {
     let name = or_default(&spec.config_name, "config_toml");
+    let bad = |reason: String| JobError::Settings {
+        file: name.to_string(),
+        reason,
+    };
     let mut table: toml::Table =
-        toml::from_str(&spec.config_toml).map_err(|e| format!("{name}: {e}"))?;
+        toml::from_str(&spec.config_toml).map_err(|e| bad(e.to_string()))?;
     let adapt = table.remove("adapt");
     let mut train: TrainConfig = table
         .try_into()
-        .map_err(|e: toml::de::Error| format!("{name}: {e}"))?;
+        .map_err(|e: toml::de::Error| bad(e.to_string()))?;
     if spec.steps > 0 {
         train.steps = spec.steps;
     }
     train.seed = spec.seed;
     train
         .validate()
-        .map_err(|e| format!("{name}: settings: {e}"))?;
+        .map_err(|e| bad(format!("settings: {e}")))?;
     let mut adapt: AdaptConfig = match adapt {
         Some(v) => v
             .try_into()
-            .map_err(|e: toml::de::Error| format!("{name}: [adapt]: {e}"))?,
+            .map_err(|e: toml::de::Error| bad(format!("[adapt]: {e}")))?,
         None => AdaptConfig::default(),
     };
     if spec.adapt_steps > 0 {
         adapt.steps = spec.adapt_steps;
     }
     adapt.seed = spec.seed;
-    adapt
-        .validate()
-        .map_err(|e| format!("adapt settings: {e}"))?;
+    adapt.validate().map_err(JobError::AdaptSettings)?;
     Ok((train, adapt))
 }
 
 /// Puts `defaults` under the spec's own settings: its keys win, table by
 /// table.
-pub fn with_defaults(spec: &mut JobSpec, defaults: &toml::Table) -> Result<(), String> {
+pub fn with_defaults(spec: &mut JobSpec, defaults: &toml::Table) -> Result<(), JobError> {
     let name = or_default(&spec.config_name, "config_toml");
-    let own: toml::Table = toml::from_str(&spec.config_toml).map_err(|e| format!("{name}: {e}"))?;
+    let bad = |reason: String| JobError::Settings {
+        file: name.to_string(),
+        reason,
+    };
+    let own: toml::Table = toml::from_str(&spec.config_toml).map_err(|e| bad(e.to_string()))?;
     fn merge(into: &mut toml::Table, over: toml::Table) {
         for (k, v) in over {
             match (into.get_mut(&k), v) {
@@ -61,15 +134,13 @@ pub fn with_defaults(spec: &mut JobSpec, defaults: &toml::Table) -> Result<(), S
     }
     let mut merged = defaults.clone();
     merge(&mut merged, own);
-    spec.config_toml = toml::to_string(&merged).map_err(|e| format!("{name}: {e}"))?;
+    spec.config_toml = toml::to_string(&merged).map_err(|e| bad(e.to_string()))?;
     Ok(())
 }
 
-fn parse_tasks(arena: &mut Arena, name: &str, text: &str) -> Result<TaskSet, String> {
-    TaskSet::parse(arena, name, text).map_err(|e| {
-        let lines: Vec<String> = e.errors.iter().map(|e| e.to_string()).collect();
-        lines.join("; ")
-    })
+fn parse_tasks(arena: &mut Arena, name: &str, text: &str) -> Result<TaskSet, JobError> {
+    TaskSet::parse(arena, name, text)
+        .map_err(|e| JobError::Tasks(e.errors.iter().map(|e| e.to_string()).collect()))
 }
 
 fn or_default<'a>(name: &'a str, fallback: &'a str) -> &'a str {
@@ -89,56 +160,64 @@ fn unknown_proposition(tasks: &TaskSet, known: &[String]) -> Option<(String, ltl
 /// parse, every task can be finished, the adaptation map has the training
 /// map's propositions, the settings are valid. `Err` names the file and
 /// position.
-pub fn validate(spec: &JobSpec) -> Result<(), String> {
+pub fn validate(spec: &JobSpec) -> Result<(), JobError> {
     let (cfg, _) = settings(spec)?;
     let map_name = or_default(&spec.map_name, "map");
     let tasks_name = or_default(&spec.tasks_name, "tasks");
-    let map = GridMap::parse(map_name, &spec.map_text).map_err(|e| e.to_string())?;
+    let map = GridMap::parse(map_name, &spec.map_text)?;
     let mut arena = Arena::new();
     let tasks = parse_tasks(&mut arena, tasks_name, &spec.tasks_text)?;
     if let Some((name, pos)) = unknown_proposition(&tasks, map.props()) {
-        return Err(format!(
-            "{tasks_name}:{pos}: proposition '{name}' does not appear on the map {map_name}"
-        ));
+        return Err(JobError::UnknownProposition {
+            tasks: tasks_name.to_string(),
+            pos,
+            name,
+            where_: format!("does not appear on the map {map_name}"),
+        });
     }
     let props = layout(&map, &arena, &tasks);
-    let setup = Setup::new(arena, tasks, map, &props, &cfg).map_err(|e| format!("{e:#}"))?;
+    let setup = Setup::new(arena, tasks, map, &props, &cfg)?;
     if let Some(i) = setup.optimal.iter().position(Option::is_none) {
-        return Err(format!(
-            "{tasks_name}: task '{}' cannot be finished on {map_name}",
-            setup.tasks.tasks[i].name
-        ));
+        return Err(JobError::Unfinishable {
+            tasks: tasks_name.to_string(),
+            task: setup.tasks.tasks[i].name.clone(),
+            map: map_name.to_string(),
+        });
     }
     if spec.adapt_map_text.is_empty() {
         return Ok(());
     }
     let adapt_map_name = or_default(&spec.adapt_map_name, "adapt map");
     let adapt_tasks_name = or_default(&spec.adapt_tasks_name, "adapt tasks");
-    let map = GridMap::parse(adapt_map_name, &spec.adapt_map_text).map_err(|e| e.to_string())?;
+    let map = GridMap::parse(adapt_map_name, &spec.adapt_map_text)?;
     let mut on_map: Vec<String> = map.props().to_vec();
     on_map.sort();
     let mut sorted = props.clone();
     sorted.sort();
     if on_map != sorted {
-        return Err(format!(
-            "{adapt_map_name}: the map's propositions [{}] are not the training map's [{}]",
-            on_map.join(", "),
-            sorted.join(", ")
-        ));
+        return Err(JobError::OtherPropositions {
+            map: adapt_map_name.to_string(),
+            on_map,
+            trained: sorted,
+        });
     }
     let mut arena = Arena::new();
     let tasks = parse_tasks(&mut arena, adapt_tasks_name, &spec.adapt_tasks_text)?;
     if let Some((name, pos)) = unknown_proposition(&tasks, &props) {
-        return Err(format!(
-            "{adapt_tasks_name}:{pos}: proposition '{name}' is not on the training map"
-        ));
+        return Err(JobError::UnknownProposition {
+            tasks: adapt_tasks_name.to_string(),
+            pos,
+            name,
+            where_: "is not on the training map".to_string(),
+        });
     }
-    let setup = Setup::new(arena, tasks, map, &props, &cfg).map_err(|e| format!("{e:#}"))?;
+    let setup = Setup::new(arena, tasks, map, &props, &cfg)?;
     if let Some(i) = setup.optimal.iter().position(Option::is_none) {
-        return Err(format!(
-            "{adapt_tasks_name}: task '{}' cannot be finished on {adapt_map_name}",
-            setup.tasks.tasks[i].name
-        ));
+        return Err(JobError::Unfinishable {
+            tasks: adapt_tasks_name.to_string(),
+            task: setup.tasks.tasks[i].name.clone(),
+            map: adapt_map_name.to_string(),
+        });
     }
     Ok(())
 }
@@ -174,11 +253,14 @@ impl JobDir {
     }
 
     /// The spec.
-    pub fn spec(&self) -> Result<JobSpec, String> {
+    pub fn spec(&self) -> Result<JobSpec, JobError> {
         let path = self.dir.join("spec.pb");
-        let bytes =
-            std::fs::read(&path).map_err(|e| format!("{}: cannot read: {e}", path.display()))?;
-        JobSpec::decode(&bytes[..]).map_err(|e| format!("{}: not a job spec: {e}", path.display()))
+        let bad = |reason: String| JobError::Spec {
+            path: path.clone(),
+            reason,
+        };
+        let bytes = std::fs::read(&path).map_err(|e| bad(format!("cannot read: {e}")))?;
+        JobSpec::decode(&bytes[..]).map_err(|e| bad(format!("not a job spec: {e}")))
     }
 
     /// A file of the job.
@@ -217,6 +299,7 @@ mod tests {
         assert!(
             with_defaults(&mut bad, &defaults)
                 .unwrap_err()
+                .to_string()
                 .starts_with("job.toml:")
         );
     }

@@ -17,7 +17,6 @@ use std::path::Path;
 use crate::{
     ChainValues, Encoding, Learner, Propensity, PropensityConfig, Relabel, Tables, context_seq, ess,
 };
-use anyhow::{Result, anyhow};
 use candle_core::Tensor;
 use ltl::{Label, Shaping, SubtaskId, Subtasks};
 use rand::SeedableRng;
@@ -25,6 +24,7 @@ use replay::{FeatureTable, Features, Ring, Store};
 use serde::{Deserialize, Serialize};
 
 use crate::checkpoint::{Checkpoint, ReplaySample, save_checkpoint};
+use crate::error::{Error, Result};
 use crate::eval::{Metrics, write_metrics};
 use crate::runner::{Trained, run};
 use crate::{Setup, TrainConfig};
@@ -189,11 +189,12 @@ pub fn old_tables(
     for (name, text) in &ck.task_formulas {
         roots.push(
             ltl::parse(&mut arena, text)
-                .map_err(|e| anyhow!("the checkpoint's task '{name}': {e}"))?,
+                .map_err(|e| Error::Tasks(format!("the checkpoint's task '{name}': {e}")))?,
         );
     }
     let alphabet = setup.world.subtasks().alphabet().clone();
-    let subtasks = Subtasks::build(&mut arena, &roots, &alphabet, ltl::DEFAULT_MAX_FORMULAS)?;
+    let subtasks = Subtasks::build(&mut arena, &roots, &alphabet, ltl::DEFAULT_MAX_FORMULAS)
+        .map_err(|e| Error::Tasks(format!("the checkpoint's tasks on this map: {e}")))?;
     let shaping = Shaping::new(&subtasks, cfg.learner.gamma).with_potentials(cfg.shaping);
     let encoding = Encoding::for_props(&subtasks, &shaping, &arena, &ck.props);
     let mut classes = vec![Some(SubtaskId::TRUE.0), Some(SubtaskId::FALSE.0)];
@@ -495,7 +496,7 @@ pub fn adapt(
     cfg: &AdaptConfig,
     mut progress: impl FnMut(&Metrics),
 ) -> Result<Adapted> {
-    cfg.validate().map_err(|e| anyhow!(e))?;
+    cfg.validate().map_err(Error::Settings)?;
     let run_cfg = cfg.run_config(&ck.config);
     let (props, steps) = (ck.props.clone(), ck.training_steps + cfg.steps);
     let (meta, meta_tables) = if ck.config.learner.relabel == Relabel::All {

@@ -5,12 +5,12 @@
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
-use anyhow::{Context, Result, anyhow};
 use ltl::{Arena, TaskSet};
 use replay::{FeatureTable, Snapshot, Transition};
 use serde::{Deserialize, Serialize};
 use world::{GridMap, NUM_ACTIONS};
 
+use crate::error::{Error, Result};
 use crate::eval::Metrics;
 use crate::runner::Trained;
 use crate::{Dims, Learner, Setup, TrainConfig};
@@ -26,7 +26,7 @@ pub fn checkpoint_metadata(
     cfg: &TrainConfig,
     props: &[String],
     steps: u64,
-) -> Result<HashMap<String, String>> {
+) -> serde_json::Result<HashMap<String, String>> {
     let subtasks: Vec<String> = setup
         .world
         .subtasks()
@@ -109,7 +109,11 @@ pub fn save_learner(
     replay: &Snapshot,
     resume: Option<&ResumePoint>,
 ) -> Result<()> {
-    let mut meta = checkpoint_metadata(setup, cfg, props, steps)?;
+    let unwritable = |e: &dyn std::fmt::Display| Error::Write {
+        path: path.to_path_buf(),
+        reason: e.to_string(),
+    };
+    let mut meta = checkpoint_metadata(setup, cfg, props, steps).map_err(|e| unwritable(&e))?;
     // Labels are alphabet indices of this map: keep their propositions, so
     // another map's alphabet can read them.
     let alphabet = setup.world.subtasks().alphabet();
@@ -121,7 +125,10 @@ pub fn save_learner(
                 .collect()
         })
         .collect();
-    meta.insert("replay_labels".to_string(), serde_json::to_string(&labels)?);
+    meta.insert(
+        "replay_labels".to_string(),
+        serde_json::to_string(&labels).map_err(|e| unwritable(&e))?,
+    );
     // The features of the cells, so that a reader on another map (which
     // cannot look the cells up) still has what the agent sensed.
     let features = setup.features();
@@ -181,18 +188,25 @@ pub fn save_learner(
         extra.extend(resume_columns(&point.replay));
         meta.insert("resume.inserted".into(), point.inserted.to_string());
         meta.insert("resume.instance".into(), point.instance.to_string());
-        meta.insert(
-            "resume.shards".into(),
-            serde_json::to_string(&point.shards)?,
-        );
-        meta.insert(
-            "resume.metrics".into(),
-            serde_json::to_string(&point.metrics)?,
-        );
+        let shards = serde_json::to_string(&point.shards).map_err(|e| unwritable(&e))?;
+        let metrics = serde_json::to_string(&point.metrics).map_err(|e| unwritable(&e))?;
+        meta.insert("resume.shards".into(), shards);
+        meta.insert("resume.metrics".into(), metrics);
     }
-    learner
-        .save(path, &extra, meta)
-        .with_context(|| format!("writing {}", path.display()))
+    learner.save(path, &extra, meta).map_err(|e| unwritable(&e))
+}
+
+/// Metadata field `k` of the checkpoint at `path`, read as JSON.
+fn meta_json<T: serde::de::DeserializeOwned>(
+    meta: &HashMap<String, String>,
+    path: &Path,
+    k: &str,
+) -> Result<T> {
+    let text = meta
+        .get(k)
+        .ok_or_else(|| Error::checkpoint(path, format!("the checkpoint has no '{k}' metadata")))?;
+    serde_json::from_str(text)
+        .map_err(|e| Error::checkpoint(path, format!("its '{k}' metadata: {e}")))
 }
 
 /// The most transitions of the replay a checkpoint keeps to resume from
@@ -279,9 +293,10 @@ pub struct Resume {
 /// reading only its header; `None` for a checkpoint that cannot be
 /// resumed from (a final one, or an older format).
 pub fn resume_counts(path: &Path) -> Result<Option<(u64, u64)>> {
-    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    let bytes =
+        std::fs::read(path).map_err(|e| Error::checkpoint(path, format!("cannot read: {e}")))?;
     let meta = crate::read_metadata(&bytes)
-        .map_err(|e| anyhow!("{}: not a readable checkpoint: {e}", path.display()))?;
+        .map_err(|e| Error::checkpoint(path, format!("not a readable checkpoint: {e}")))?;
     let count = |k: &str| meta.get(k).and_then(|v| v.parse::<u64>().ok());
     Ok(count("resume.inserted").zip(count("resume.updates")))
 }
@@ -289,8 +304,8 @@ pub fn resume_counts(path: &Path) -> Result<Option<(u64, u64)>> {
 /// Reads a checkpoint written with a [`ResumePoint`], checked.
 pub fn load_resume(path: &Path) -> Result<Resume> {
     let (tensors, meta) = crate::load_file(path)
-        .map_err(|e| anyhow!("{}: not a readable checkpoint: {e}", path.display()))?;
-    let bad = |what: &str| anyhow!("{}: cannot resume from it: {what}", path.display());
+        .map_err(|e| Error::checkpoint(path, format!("not a readable checkpoint: {e}")))?;
+    let bad = |what: &str| Error::checkpoint(path, format!("cannot resume from it: {what}"));
     let count = |k: &str| {
         meta.get(k)
             .and_then(|v| v.parse::<u64>().ok())
@@ -312,7 +327,8 @@ pub fn load_resume(path: &Path) -> Result<Resume> {
         let t = tensors
             .get(name)
             .ok_or_else(|| bad(&format!("no tensor '{name}'")))?;
-        cols.push(t.flatten_all()?.to_vec1::<f32>()?);
+        let column = t.flatten_all().and_then(|t| t.to_vec1::<f32>());
+        cols.push(column.map_err(|e| bad(&format!("its tensor '{name}': {e}")))?);
     }
     let n = cols[0].len();
     let whole = |v: f32| v.fract() == 0.0 && (0.0..16_777_216.0).contains(&v);
@@ -400,17 +416,20 @@ fn read_replay(
     tensors: &HashMap<String, candle_core::Tensor>,
     meta: &HashMap<String, String>,
     obs_dim: usize,
-) -> Result<ReplaySample> {
+) -> std::result::Result<ReplaySample, String> {
     let labels: Vec<Vec<String>> = match meta.get("replay_labels") {
-        Some(text) => serde_json::from_str(text)?,
+        Some(text) => {
+            serde_json::from_str(text).map_err(|e| format!("its replay's labels: {e}"))?
+        }
         None => return Ok(ReplaySample::default()),
     };
     let mut columns = Vec::new();
     for name in REPLAY_TENSORS {
         let t = tensors
             .get(name)
-            .ok_or_else(|| anyhow!("the checkpoint has no tensor '{name}'"))?;
-        columns.push(t.flatten_all()?.to_vec1::<f32>()?);
+            .ok_or_else(|| format!("the checkpoint has no tensor '{name}'"))?;
+        let column = t.flatten_all().and_then(|t| t.to_vec1::<f32>());
+        columns.push(column.map_err(|e| format!("its tensor '{name}': {e}"))?);
     }
     let n = columns[2].len();
     let whole = |v: f32, below: f32| v.fract() == 0.0 && v >= 0.0 && v < below;
@@ -424,7 +443,7 @@ fn read_replay(
             .flatten()
             .all(|&c| whole(c, u32::MAX as f32))
     {
-        return Err(anyhow!("the checkpoint's replay sample is malformed"));
+        return Err("the checkpoint's replay sample is malformed".to_string());
     }
     let mut table = Vec::with_capacity(2 * n * obs_dim);
     for i in 0..n {
@@ -448,6 +467,7 @@ fn read_replay(
         items,
         prev: columns[6].iter().map(|&p| p as i64).collect(),
     };
+    snapshot.check().map_err(|e| e.to_string())?;
     Ok(ReplaySample {
         snapshot,
         features: FeatureTable {
@@ -461,33 +481,34 @@ fn read_replay(
 /// Reads a checkpoint written by `mqmt train`.
 pub fn load_checkpoint(path: &Path) -> Result<Checkpoint> {
     let (tensors, meta) = crate::load_file(path)
-        .map_err(|e| anyhow!("{}: not a readable checkpoint: {e}", path.display()))?;
+        .map_err(|e| Error::checkpoint(path, format!("not a readable checkpoint: {e}")))?;
     let field = |k: &str| {
         meta.get(k)
-            .ok_or_else(|| anyhow!("{}: the checkpoint has no '{k}' metadata", path.display()))
+            .map(String::as_str)
+            .ok_or_else(|| Error::checkpoint(path, format!("the checkpoint has no '{k}' metadata")))
     };
     if field("format")? != CHECKPOINT_FORMAT {
-        return Err(anyhow!(
-            "{}: unknown checkpoint format '{}'",
-            path.display(),
-            field("format")?
+        return Err(Error::checkpoint(
+            path,
+            format!("unknown checkpoint format '{}'", field("format")?),
         ));
     }
-    let props: Vec<String> = serde_json::from_str(field("propositions")?)?;
-    let mut config: TrainConfig = serde_json::from_str(field("train_config")?)?;
-    let dims: Dims = serde_json::from_str(field("dims")?)?;
+    let props: Vec<String> = meta_json(&meta, path, "propositions")?;
+    let mut config: TrainConfig = meta_json(&meta, path, "train_config")?;
+    let dims: Dims = meta_json(&meta, path, "dims")?;
     // The network's shape decides, whatever a setting's default was when
     // the checkpoint was written (one from before chains has none).
     config.chains = dims.chain_slots();
-    let training_steps = field("training_steps")?.parse()?;
+    let training_steps = field("training_steps")?
+        .parse()
+        .map_err(|e| Error::checkpoint(path, format!("its 'training_steps' metadata: {e}")))?;
     let mut learner = Learner::new(dims, config.learner.clone(), 0)?;
     learner
         .load_weights(&tensors)
-        .map_err(|e| anyhow!("{}: {e}", path.display()))?;
-    let replay =
-        read_replay(&tensors, &meta, dims.obs).map_err(|e| anyhow!("{}: {e}", path.display()))?;
-    let subtask_formulas = serde_json::from_str(field("subtasks")?)?;
-    let task_formulas = serde_json::from_str(field("tasks")?)?;
+        .map_err(|e| Error::checkpoint(path, e))?;
+    let replay = read_replay(&tensors, &meta, dims.obs).map_err(|e| Error::checkpoint(path, e))?;
+    let subtask_formulas = meta_json(&meta, path, "subtasks")?;
+    let task_formulas = meta_json(&meta, path, "tasks")?;
     Ok(Checkpoint {
         learner,
         props,

@@ -11,6 +11,7 @@ pub mod adam;
 pub mod adapt;
 pub mod checkpoint;
 pub mod encoding;
+pub mod error;
 pub mod eval;
 pub mod model;
 pub mod ops;
@@ -27,6 +28,7 @@ pub use checkpoint::{
     load_resume, out_paths, resume_counts, save_checkpoint, save_learner,
 };
 pub use encoding::{Chain, ChainValues, Encoding, chains, encoding_dim};
+pub use error::Error;
 pub use eval::{Metrics, TaskResult, WriteError, evaluate, greedy_path, write_metrics};
 pub use model::{
     ChainWeights, ContextShape, Dims, GateInputs, Head, ModelConfig, MoveValues, QNet,

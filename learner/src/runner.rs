@@ -5,9 +5,9 @@
 use std::time::Instant;
 
 use actor::Acting;
-use anyhow::{Result, anyhow};
 use replay::{Ring, Snapshot};
 
+use crate::error::{Error, Result};
 use crate::eval::{Metrics, evaluate};
 use crate::policy::{Inputs, Net};
 use crate::{Learner, Setup, Tables, TrainConfig};
@@ -48,7 +48,7 @@ pub fn run(
     update: &mut UpdateFn<'_>,
     mut progress: impl FnMut(&Metrics),
 ) -> Result<Trained> {
-    cfg.validate().map_err(|e| anyhow!(e))?;
+    cfg.validate().map_err(Error::Settings)?;
     let tables = setup.tables();
     let mut ring = Ring::new(cfg.replay_capacity);
     let n = cfg.envs;

@@ -258,12 +258,11 @@ impl Batch {
                 let shaped_by = if tables.shaping.is_shaped() { 1.0 } else { 0.0 };
                 b.low.push(v - shaped_by);
                 b.high.push(1.0 + v);
-                b.bootstrap
-                    .push(if s2.is_terminal() || t.terminal() {
-                        0.0
-                    } else {
-                        1.0
-                    });
+                b.bootstrap.push(if s2.is_terminal() || t.terminal() {
+                    0.0
+                } else {
+                    1.0
+                });
                 b.transition.push(i as u32);
             }
             if context.len > 0 {

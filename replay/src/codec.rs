@@ -4,7 +4,33 @@
 
 use mqmt_proto::v1::{InsertBatch, SampleBatch};
 
-use crate::{Snapshot, Transition};
+use crate::{BadLinks, Snapshot, Transition};
+
+/// Why a message cannot be transitions.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum Error {
+    /// A sampled batch whose columns are not one length, or whose sampled
+    /// rows or values lie outside them.
+    #[error("a sampled batch whose columns disagree")]
+    SampleColumns,
+    /// A sampled batch whose episode links are broken.
+    #[error("a sampled batch: {0}")]
+    SampleLinks(#[from] BadLinks),
+    /// An insert batch whose columns are not one length.
+    #[error("an insert batch whose columns disagree")]
+    InsertColumns,
+    /// An insert batch longer than the most one message may carry.
+    #[error("an insert batch of more than 65,536 transitions")]
+    InsertTooLong,
+    /// A value wider than its field.
+    #[error("an insert batch's {field} over {max}")]
+    TooWide {
+        /// The field.
+        field: &'static str,
+        /// Its largest value.
+        max: u32,
+    },
+}
 
 /// A snapshot (cells, links) as the wire's columns.
 pub fn to_batch(snap: &Snapshot, sampled: Vec<usize>, inserted: u64, instance: u64) -> SampleBatch {
@@ -27,7 +53,7 @@ pub fn to_batch(snap: &Snapshot, sampled: Vec<usize>, inserted: u64, instance: u
 
 /// The wire's columns as a snapshot, checked. The wire carries no episode
 /// numbers or ends (the links stand for them): they read back as 0.
-pub fn from_batch(b: &SampleBatch) -> Result<(Snapshot, Vec<usize>), String> {
+pub fn from_batch(b: &SampleBatch) -> Result<(Snapshot, Vec<usize>), Error> {
     let n = b.cell.len();
     let lens = [
         b.next_cell.len(),
@@ -44,7 +70,7 @@ pub fn from_batch(b: &SampleBatch) -> Result<(Snapshot, Vec<usize>), String> {
         || b.action.iter().any(|&a| a > u8::MAX as u32)
         || b.next_label.iter().any(|&l| l > u16::MAX as u32)
     {
-        return Err("a sampled batch whose columns disagree".into());
+        return Err(Error::SampleColumns);
     }
     let items = (0..n)
         .map(|i| Transition {
@@ -68,7 +94,7 @@ pub fn from_batch(b: &SampleBatch) -> Result<(Snapshot, Vec<usize>), String> {
 }
 
 /// Numbered transitions in a gRPC batch, checked.
-pub fn unpack(b: &InsertBatch) -> Result<Vec<(u64, Transition)>, String> {
+pub fn unpack(b: &InsertBatch) -> Result<Vec<(u64, Transition)>, Error> {
     let n = b.seq.len();
     let lens = [
         b.episode.len(),
@@ -82,10 +108,10 @@ pub fn unpack(b: &InsertBatch) -> Result<Vec<(u64, Transition)>, String> {
         b.flags.len(),
     ];
     if lens.iter().any(|&l| l != n) {
-        return Err("an insert batch whose columns disagree".into());
+        return Err(Error::InsertColumns);
     }
     if n > 65_536 {
-        return Err("an insert batch of more than 65,536 transitions".into());
+        return Err(Error::InsertTooLong);
     }
     (0..n)
         .map(|i| {
@@ -97,14 +123,19 @@ pub fn unpack(b: &InsertBatch) -> Result<Vec<(u64, Transition)>, String> {
                 subtask: b.subtask[i],
                 root: b.root[i],
                 reward: b.reward[i],
-                next_label: u16::try_from(b.next_label[i]).map_err(|_| "next_label over 65,535")?,
-                action: u8::try_from(b.action[i]).map_err(|_| "action over 255")?,
+                next_label: u16::try_from(b.next_label[i]).map_err(|_| Error::TooWide {
+                    field: "next_label",
+                    max: u16::MAX.into(),
+                })?,
+                action: u8::try_from(b.action[i]).map_err(|_| Error::TooWide {
+                    field: "action",
+                    max: u8::MAX.into(),
+                })?,
                 flags: (b.flags[i] & 3) as u8,
             };
             Ok((b.seq[i], t))
         })
-        .collect::<Result<_, &str>>()
-        .map_err(str::to_string)
+        .collect()
 }
 
 /// Numbered transitions as a gRPC batch.
@@ -199,6 +230,6 @@ mod tests {
         }
         let many: Vec<(u64, Transition)> =
             (0..65_537).map(|i| (i, Transition::numbered(i))).collect();
-        assert!(unpack(&pack(0, &many)).unwrap_err().contains("65,536"));
+        assert_eq!(unpack(&pack(0, &many)), Err(Error::InsertTooLong));
     }
 }

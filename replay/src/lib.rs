@@ -34,7 +34,7 @@ pub mod shm;
 
 use iceoryx2::prelude::ZeroCopySend;
 
-pub use ring::{Ring, Snapshot};
+pub use ring::{BadLinks, Ring, Snapshot};
 
 /// One transition (28 bytes): what an actor records, iceoryx2 carries, the
 /// ring stores and a shard serves. Cells, not features: every process

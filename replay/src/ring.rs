@@ -7,6 +7,12 @@ use crate::{Store, Transition};
 
 const NONE: u64 = u64::MAX;
 
+/// A snapshot with a link per transition missing, or a link to one not
+/// before it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+#[error("the replay snapshot's links do not agree")]
+pub struct BadLinks;
+
 /// A fixed-capacity ring of transitions; the oldest is overwritten.
 #[derive(Clone, Debug)]
 pub struct Ring {
@@ -210,7 +216,7 @@ impl Ring {
     /// A ring holding a snapshot's transitions, with the same histories;
     /// `keep` picks which to hold (by index), and a history stops at one
     /// left out. Fails on a snapshot whose links are not to earlier rows.
-    pub fn from_snapshot(snap: &Snapshot, keep: impl Fn(usize) -> bool) -> Result<Ring, String> {
+    pub fn from_snapshot(snap: &Snapshot, keep: impl Fn(usize) -> bool) -> Result<Ring, BadLinks> {
         Ring::restore(snap, snap.len().max(1), keep)
     }
 
@@ -221,7 +227,7 @@ impl Ring {
         snap: &Snapshot,
         capacity: usize,
         keep: impl Fn(usize) -> bool,
-    ) -> Result<Ring, String> {
+    ) -> Result<Ring, BadLinks> {
         snap.check()?;
         let n = snap.len();
         // An episode per chain of links: a transition continues the episode
@@ -295,11 +301,11 @@ impl Snapshot {
 
     /// Refuses a snapshot with a link per transition missing, or a link to
     /// one not before it.
-    pub fn check(&self) -> Result<(), String> {
+    pub fn check(&self) -> Result<(), BadLinks> {
         if self.prev.len() != self.items.len()
             || self.prev.iter().enumerate().any(|(i, &p)| p >= i as i64)
         {
-            return Err("the replay snapshot's links do not agree".to_string());
+            return Err(BadLinks);
         }
         Ok(())
     }

@@ -61,7 +61,7 @@ pub struct Resumed {
 pub enum Error {
     /// The checkpoint's replay cannot be taken back.
     #[error("cannot resume from it: {0}")]
-    Resume(String),
+    Resume(#[from] crate::shard::ResumeError),
     /// The actors' shared memory failed.
     #[error("replay shard: {0}")]
     Ingest(#[from] crate::shm::ShmError),
@@ -294,7 +294,7 @@ impl Replay for ReplayService {
     ) -> Result<Response<InsertResponse>, Status> {
         let mut stream = request.into_inner();
         while let Some(b) = stream.message().await? {
-            let sent = unpack(&b).map_err(Status::invalid_argument)?;
+            let sent = unpack(&b).map_err(|e| Status::invalid_argument(e.to_string()))?;
             let mut at = 0;
             while at < sent.len() {
                 {

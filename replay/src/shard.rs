@@ -14,7 +14,23 @@ use rustc_hash::FxHashMap as HashMap;
 
 use rand::SeedableRng;
 
-use crate::{Ring, Snapshot, Transition};
+use crate::{BadLinks, Ring, Snapshot, Transition};
+
+/// Why a replay cannot be taken back into a shard.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum ResumeError {
+    /// Its links are broken.
+    #[error(transparent)]
+    Links(#[from] BadLinks),
+    /// It holds more than the run had taken in.
+    #[error("the replay to resume from holds {held} transitions, more than the {inserted} taken")]
+    MoreThanTaken {
+        /// Transitions it holds.
+        held: usize,
+        /// Transitions the run had taken in.
+        inserted: u64,
+    },
+}
 
 /// The update schedule a shard enforces.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -96,12 +112,12 @@ impl Shard {
         snap: &Snapshot,
         inserted: u64,
         sampled: u64,
-    ) -> Result<Shard, String> {
+    ) -> Result<Shard, ResumeError> {
         if (snap.len() as u64) > inserted {
-            return Err(format!(
-                "the replay to resume from holds {} transitions, more than the {inserted} taken",
-                snap.len()
-            ));
+            return Err(ResumeError::MoreThanTaken {
+                held: snap.len(),
+                inserted,
+            });
         }
         Ok(Shard {
             ring: Ring::restore(snap, capacity, |_| true)?,
@@ -223,8 +239,7 @@ impl Shard {
             self.stats.lost += first - expect;
             *next = first + stored as u64;
             // Episodes are numbered per actor.
-            self.ring
-                .extend(&fresh[..stored], u64::from(b.actor) << 40);
+            self.ring.extend(&fresh[..stored], u64::from(b.actor) << 40);
             self.stats.inserted += stored as u64;
         }
         stored

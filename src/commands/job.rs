@@ -20,7 +20,7 @@ pub fn load_defaults(path: &str) -> Result<toml::Table, CliError> {
         config_name: path.to_string(),
         ..JobSpec::default()
     };
-    settings(&probe).map_err(CliError::Input)?;
+    settings(&probe).map_err(|e| CliError::Input(e.to_string()))?;
     Ok(table)
 }
 
@@ -53,8 +53,8 @@ impl HostJob {
 pub fn train_setup(
     dir: &JobDir,
 ) -> Result<(Setup, TrainConfig, AdaptConfig, Vec<String>), CliError> {
-    let spec = dir.spec().map_err(CliError::Input)?;
-    let (cfg, adapt) = settings(&spec).map_err(CliError::Input)?;
+    let spec = dir.spec().map_err(|e| CliError::Input(e.to_string()))?;
+    let (cfg, adapt) = settings(&spec).map_err(|e| CliError::Input(e.to_string()))?;
     let map = super::load_map(&dir.file("train.map"))?;
     let mut arena = Arena::new();
     let tasks = super::load_tasks(&mut arena, &dir.file("train.ltl"))?;

@@ -64,7 +64,7 @@ pub struct Args {
 pub fn run(args: &Args) -> Result<u8, CliError> {
     grpc::exit_with_parent();
     let dir = JobDir::open(&args.job_dir);
-    let spec = dir.spec().map_err(CliError::Input)?;
+    let spec = dir.spec().map_err(|e| CliError::Input(e.to_string()))?;
     let (setup, train, adapt, props) = super::job::train_setup(&dir)?;
     let start = match &args.resume {
         None => Start::Fresh,
@@ -140,6 +140,6 @@ pub fn run(args: &Args) -> Result<u8, CliError> {
         }
         Err(Error::Input(e)) => Err(CliError::Input(e)),
         Err(Error::Transport(e)) => Err(e.into()),
-        Err(Error::Failed(e)) => Err(CliError::Other(e)),
+        Err(e) => Err(CliError::Other(e.into())),
     }
 }

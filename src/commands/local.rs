@@ -200,7 +200,7 @@ async fn evaluations(
 
 pub fn run(args: &Args) -> CliResult {
     let spec = spec(args)?;
-    validate(&spec).map_err(CliError::Input)?;
+    validate(&spec).map_err(|e| CliError::Input(e.to_string()))?;
     let runs = PathBuf::from("runs");
     // A service of this run's own: a job left from an earlier run that
     // was stopped must not run first. It moves to `runs/<job>/service/`

@@ -79,6 +79,7 @@ macro_rules! other_errors {
 }
 other_errors!(
     candle_core::Error,
+    ::learner::Error,
     ::learner::WriteError,
     ::learner::SetupError
 );

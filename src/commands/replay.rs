@@ -38,7 +38,12 @@ pub fn run(args: &Args) -> CliResult {
     let (_, cfg, _, _) = super::job::train_setup(&dir)?;
     // With several rollout hosts, each shard holds its part of the
     // learning-starts steps; the updates per step stay the run's.
-    let hosts = u64::from(dir.spec().map_err(CliError::Input)?.rollout_hosts.max(1));
+    let hosts = u64::from(
+        dir.spec()
+            .map_err(|e| CliError::Input(e.to_string()))?
+            .rollout_hosts
+            .max(1),
+    );
     let limiter = Limiter {
         learning_starts: cfg.learning_starts.div_ceil(hosts),
         train_every: cfg.train_every,

@@ -89,9 +89,9 @@ pub async fn serve(
         Limits::default(),
         Arc::new(move |spec: &mut mqmt_proto::v1::JobSpec| {
             if let Some(d) = &defaults {
-                super::job::with_defaults(spec, d)?;
+                super::job::with_defaults(spec, d).map_err(|e| e.to_string())?;
             }
-            super::job::validate(spec)
+            super::job::validate(spec).map_err(|e| e.to_string())
         }),
     );
     let tls = args.tls.config()?;

@@ -82,13 +82,84 @@ pub enum Error {
     Transport(#[from] transport::Error),
 }
 
+/// Why a job's processes could not go on; its text is what the job's
+/// events and failure say.
+#[derive(Debug, thiserror::Error)]
+pub(super) enum Failure {
+    /// The job's settings or files are not a job that can run.
+    #[error(transparent)]
+    Job(#[from] crate::job::JobError),
+    /// The assignment is not one this worker can take.
+    #[error("{0}")]
+    Assignment(String),
+    /// The job's files could not be written.
+    #[error("writing the job's files: {0}")]
+    Files(std::io::Error),
+    /// A role's process could not be started.
+    #[error("{what}: {source}")]
+    Spawn {
+        /// What was started, in words ("starting the learner").
+        what: String,
+        /// Why.
+        source: std::io::Error,
+    },
+    /// A role never said where it listens.
+    #[error("the {role}: {reason} ({tail})")]
+    NotReady {
+        /// The role.
+        role: String,
+        /// Why.
+        reason: transport::Error,
+        /// The end of its log.
+        tail: String,
+    },
+    /// A role's process ended.
+    #[error("the {role} {how} ({tail})")]
+    Exited {
+        /// The role.
+        role: String,
+        /// How it ended, in words ("exited with …", "died").
+        how: String,
+        /// The end of its log.
+        tail: String,
+    },
+    /// An actor crashed more often than a job allows.
+    #[error("{role} crashed {times} times, last with {status} ({tail})")]
+    CrashedTooOften {
+        /// The actor.
+        role: String,
+        /// How often.
+        times: u32,
+        /// Its last exit status.
+        status: String,
+        /// The end of its log.
+        tail: String,
+    },
+    /// The learner or the shard died more often than a job allows.
+    #[error("{last}; it died {deaths} times")]
+    DiedTooOften {
+        /// The last death.
+        last: Box<Failure>,
+        /// How often.
+        deaths: u32,
+    },
+    /// The coordinator did not take a role's address.
+    #[error("announcing the {kind}: {reason}")]
+    Announce {
+        /// The role.
+        kind: String,
+        /// The coordinator's answer.
+        reason: String,
+    },
+}
+
 /// How a job's processes ended.
 enum Outcome {
     Succeeded,
-    Failed(String),
+    Failed(Failure),
     /// It died (a signal, a panic, an error that may pass): worth going on
     /// from the newest checkpoint.
-    Crashed(String),
+    Crashed(Failure),
     Cancelled,
     /// This worker's part is over, but not the job (a rollout host, or a
     /// worker asked to stop): the coordinator decides what happens next.
@@ -132,7 +203,7 @@ async fn announce(
     worker: &str,
     kind: &str,
     addr: &str,
-) -> Result<(), String> {
+) -> Result<(), Failure> {
     client
         .announce(AnnounceRequest {
             job_id: ctx.id.clone(),
@@ -143,7 +214,10 @@ async fn announce(
         })
         .await
         .map(|_| ())
-        .map_err(|s| format!("announcing the {kind}: {}", s.message()))
+        .map_err(|s| Failure::Announce {
+            kind: kind.to_string(),
+            reason: s.message().to_string(),
+        })
 }
 
 /// The learner's outcome from its exit status.
@@ -160,14 +234,8 @@ fn learner_outcome(learner: &mut Proc) -> Option<Outcome> {
         // to the queue when this worker leaves, not to failed.
         Some(c) if c == learner::process::Outcome::Terminated.exit_code() as i32 => Outcome::Left,
         // Bad input: the same again would fail the same way.
-        Some(2) => Outcome::Failed(format!(
-            "the learner exited with {status} ({})",
-            learner.tail()
-        )),
-        _ => Outcome::Crashed(format!(
-            "the learner exited with {status} ({})",
-            learner.tail()
-        )),
+        Some(2) => Outcome::Failed(learner.exited(&status)),
+        _ => Outcome::Crashed(learner.exited(&status)),
     })
 }
 
@@ -192,19 +260,19 @@ async fn run_job(
 ) -> Outcome {
     let role = a.role();
     let Some(spec) = a.spec else {
-        return Outcome::Failed("the assignment had no spec".into());
+        return Outcome::Failed(Failure::Assignment("the assignment had no spec".into()));
     };
     if let Err(e) = crate::store::valid_job_id(&a.job_id) {
-        return Outcome::Failed(e.to_string());
+        return Outcome::Failed(Failure::Assignment(e.to_string()));
     }
     let dir = cfg.work.join(&a.job_id);
     let _ = std::fs::remove_dir_all(&dir);
     let job = match JobDir::write(&dir, &spec) {
         Ok(j) => j,
-        Err(e) => return Outcome::Failed(format!("writing the job's files: {e:#}")),
+        Err(e) => return Outcome::Failed(Failure::Files(e)),
     };
     if let Err(e) = settings(&spec) {
-        return Outcome::Failed(e);
+        return Outcome::Failed(e.into());
     }
     let ctx = JobCtx {
         cfg,
@@ -323,7 +391,7 @@ fn local_resume_point(ctx: &JobCtx<'_>, lives: u32) -> Option<(PathBuf, u64, Str
 async fn going_on(
     ctx: &mut JobCtx<'_>,
     client: &mut CoordinatorClient<Authed>,
-    reason: &str,
+    reason: &Failure,
     (deaths, max): (u32, u32),
     life: u32,
 ) {
@@ -472,7 +540,7 @@ async fn serve_assignments(
             .await;
         let (state, reason) = match outcome {
             Outcome::Succeeded => (JobState::Succeeded, String::new()),
-            Outcome::Failed(r) | Outcome::Crashed(r) => (JobState::Failed, r),
+            Outcome::Failed(r) | Outcome::Crashed(r) => (JobState::Failed, r.to_string()),
             Outcome::Cancelled => {
                 tracing::info!("job {id} ended by the coordinator");
                 continue;
@@ -552,6 +620,7 @@ mod tests {
         let (mut p, _d) = ended(2, "a\nb\nerror: tasks.ltl:3:4: bad\n").await;
         match learner_outcome(&mut p) {
             Some(Outcome::Failed(why)) => {
+                let why = why.to_string();
                 assert!(why.contains("tasks.ltl:3:4: bad"), "{why}");
                 assert!(why.contains("exit status: 2"), "{why}");
             }

@@ -8,6 +8,7 @@ use std::time::Duration;
 use mqmt_proto::transport;
 use tokio::process::{Child, Command};
 
+use super::Failure;
 use crate::slots::Slot;
 
 /// The last lines of a log, for a failure's reason.
@@ -29,7 +30,7 @@ pub(super) struct Proc {
 }
 
 impl Proc {
-    pub(super) fn spawn(name: &str, args: &[String], log: &Path) -> anyhow::Result<Proc> {
+    pub(super) fn spawn(name: &str, args: &[String], log: &Path) -> std::io::Result<Proc> {
         let exe = std::env::current_exe()?;
         let file = std::fs::File::create(log)?;
         let child = Command::new(exe)
@@ -59,14 +60,32 @@ impl Proc {
         &mut self,
         path: &Path,
         timeout: Duration,
-    ) -> Result<String, String> {
+    ) -> Result<String, Failure> {
         let child = std::sync::Mutex::new(&mut self.child);
         let alive = || {
             let mut c = child.lock().unwrap_or_else(|p| p.into_inner());
             matches!(c.try_wait(), Ok(None))
         };
         let got = transport::wait_announced(path, timeout, alive).await;
-        got.map_err(|e| format!("the {}: {e} ({})", self.name, self.tail()))
+        got.map_err(|reason| Failure::NotReady {
+            role: self.name.clone(),
+            reason,
+            tail: self.tail(),
+        })
+    }
+
+    /// Its end with `status`, as a failure.
+    pub(super) fn exited(&self, status: &std::process::ExitStatus) -> Failure {
+        self.ended(format!("exited with {status}"))
+    }
+
+    /// Its end, `how` in words, as a failure.
+    pub(super) fn ended(&self, how: String) -> Failure {
+        Failure::Exited {
+            role: self.name.clone(),
+            how,
+            tail: self.tail(),
+        }
     }
 
     pub(super) fn alive(&mut self) -> bool {

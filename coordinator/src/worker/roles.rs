@@ -7,8 +7,8 @@ use std::time::Duration;
 use mqmt_proto::v1::JobSpec;
 use tokio_util::sync::CancellationToken;
 
-use super::Config;
 use super::procs::{Actor, Proc};
+use super::{Config, Failure};
 use crate::job::JobDir;
 use crate::slots::Slot;
 
@@ -175,11 +175,13 @@ impl JobCtx<'_> {
     }
 
     /// Starts the replay shard on `port`; returns it and its address.
-    pub(super) async fn shard(&self, port: u16, log: &Path) -> Result<(Proc, String), String> {
+    pub(super) async fn shard(&self, port: u16, log: &Path) -> Result<(Proc, String), Failure> {
         let _ = std::fs::remove_file(self.ready("replay"));
         let a = self.argv(Role::Replay { port });
-        let mut p = Proc::spawn("replay shard", &a, log)
-            .map_err(|e| format!("starting the replay shard: {e:#}"))?;
+        let mut p = Proc::spawn("replay shard", &a, log).map_err(|source| Failure::Spawn {
+            what: "starting the replay shard".into(),
+            source,
+        })?;
         match p
             .announced(&self.ready("replay"), Duration::from_secs(30))
             .await
@@ -199,14 +201,16 @@ impl JobCtx<'_> {
         replay: &str,
         log: &Path,
         port: Option<u16>,
-    ) -> Result<(Proc, String), String> {
+    ) -> Result<(Proc, String), Failure> {
         let _ = std::fs::remove_file(self.ready("learner"));
         let a = self.argv(Role::Learner {
             replay,
             port: port.unwrap_or(self.cfg.learner_port),
         });
-        let mut p =
-            Proc::spawn("learner", &a, log).map_err(|e| format!("starting the learner: {e:#}"))?;
+        let mut p = Proc::spawn("learner", &a, log).map_err(|source| Failure::Spawn {
+            what: "starting the learner".into(),
+            source,
+        })?;
         match p
             .announced(&self.ready("learner"), Duration::from_secs(60))
             .await
@@ -227,7 +231,7 @@ impl JobCtx<'_> {
         total: u32,
         generation: u32,
         learner: &str,
-    ) -> anyhow::Result<Actor> {
+    ) -> std::io::Result<Actor> {
         let a = self.argv(Role::Actor {
             i,
             first,
@@ -255,11 +259,14 @@ impl JobCtx<'_> {
         first: u32,
         total: u32,
         learner: &str,
-    ) -> Result<Vec<Actor>, String> {
+    ) -> Result<Vec<Actor>, Failure> {
         (0..self.actors)
             .map(|i| {
                 self.actor(i, first, total, 0, learner)
-                    .map_err(|e| format!("starting actor {i}: {e:#}"))
+                    .map_err(|source| Failure::Spawn {
+                        what: format!("starting actor {i}"),
+                        source,
+                    })
             })
             .collect()
     }
@@ -273,7 +280,7 @@ pub(super) fn supervise_actors(
     (first, total): (u32, u32),
     learner: &str,
     notices: &mut Vec<String>,
-) -> Result<(), String> {
+) -> Result<(), Failure> {
     for (i, p) in procs.iter_mut().enumerate() {
         let Some((success, status)) = p.exited() else {
             continue;
@@ -284,12 +291,12 @@ pub(super) fn supervise_actors(
         }
         restarts[i] += 1;
         if restarts[i] > ctx.cfg.max_restarts {
-            return Err(format!(
-                "{} crashed {} times, last with {status} ({})",
-                p.name(),
-                restarts[i],
-                p.tail()
-            ));
+            return Err(Failure::CrashedTooOften {
+                role: p.name().to_string(),
+                times: restarts[i],
+                status: status.to_string(),
+                tail: p.tail(),
+            });
         }
         let line = format!(
             "{} exited with {status}; restarting ({}/{})",
@@ -301,7 +308,10 @@ pub(super) fn supervise_actors(
         notices.push(line);
         *p = ctx
             .actor(i as u32, first, total, restarts[i], learner)
-            .map_err(|e| format!("restarting {}: {e:#}", p.name()))?;
+            .map_err(|source| Failure::Spawn {
+                what: format!("restarting {}", p.name()),
+                source,
+            })?;
     }
     Ok(())
 }

@@ -48,7 +48,7 @@ pub(super) async fn run_rollout(
     let mut replay_now = replay_addr.clone();
     'job: {
         if let Err(reason) = announce(client, ctx, worker, "shard", &replay_addr).await {
-            notice(client, &ctx.id, &source, reason).await;
+            notice(client, &ctx.id, &source, reason.to_string()).await;
             break 'job;
         }
         // The learner may still be starting.
@@ -66,7 +66,7 @@ pub(super) async fn run_rollout(
         let mut procs = match ctx.actors(span.0, span.1, &learner) {
             Ok(p) => p,
             Err(reason) => {
-                notice(client, &ctx.id, &source, reason).await;
+                notice(client, &ctx.id, &source, reason.to_string()).await;
                 break 'job;
             }
         };
@@ -100,12 +100,12 @@ pub(super) async fn run_rollout(
                         replay = p;
                         replay_now = addr.clone();
                         if let Err(reason) = announce(client, ctx, worker, "shard", &addr).await {
-                            notice(client, &ctx.id, &source, reason).await;
+                            notice(client, &ctx.id, &source, reason.to_string()).await;
                             break;
                         }
                     }
                     Err(reason) => {
-                        notice(client, &ctx.id, &source, reason).await;
+                        notice(client, &ctx.id, &source, reason.to_string()).await;
                         break;
                     }
                 }

@@ -14,7 +14,7 @@ struct Whole {
 impl Whole {
     /// Starts the shard, the learner, then the actors; `life` numbers the
     /// logs of a restart.
-    async fn start(ctx: &JobCtx<'_>, life: u32, restarts: &[u32]) -> Result<Whole, String> {
+    async fn start(ctx: &JobCtx<'_>, life: u32, restarts: &[u32]) -> Result<Whole, Failure> {
         let log = |name: &str| match life {
             0 => ctx.log(name),
             l => ctx.job.dir.join(format!("{name}.r{l}.log")),
@@ -32,11 +32,14 @@ impl Whole {
         for i in 0..ctx.actors {
             match ctx.actor(i, 0, ctx.actors, restarts[i as usize], &learner_addr) {
                 Ok(a) => actors.push(a),
-                Err(e) => {
+                Err(source) => {
                     stop_all(&mut actors).await;
                     learner.stop().await;
                     replay.stop().await;
-                    return Err(format!("starting actor {i}: {e:#}"));
+                    return Err(Failure::Spawn {
+                        what: format!("starting actor {i}"),
+                        source,
+                    });
                 }
             }
         }
@@ -94,10 +97,7 @@ pub(super) async fn run_whole(
             Some(o) => break o,
             None if !whole.replay.alive() => {
                 shard_deaths += 1;
-                Some((
-                    format!("the replay shard died ({})", whole.replay.tail()),
-                    shard_deaths,
-                ))
+                Some((whole.replay.ended("died".into()), shard_deaths))
             }
             None => None,
         };
@@ -112,7 +112,10 @@ pub(super) async fn run_whole(
             // (a process killed before it listened) counts as a death.
             let started = loop {
                 if deaths > max {
-                    break Err(format!("{reason}; it died {deaths} times"));
+                    break Err(Failure::DiedTooOften {
+                        last: Box::new(reason),
+                        deaths,
+                    });
                 }
                 life += 1;
                 going_on(ctx, client, &reason, (deaths, max), life).await;
@@ -196,7 +199,10 @@ pub(super) async fn run_learner(
                     }
                 }
                 if deaths > max {
-                    break Outcome::Failed(format!("{reason}; it died {deaths} times"));
+                    break Outcome::Failed(Failure::DiedTooOften {
+                        last: Box::new(reason),
+                        deaths,
+                    });
                 }
             }
             Some(o) => break o,

@@ -8,7 +8,7 @@ use std::time::Instant;
 use mqmt_proto::v1::{Progress, report_request};
 
 use super::report::{Reporter, evaluation};
-use super::{AdaptJob, Stop};
+use super::{AdaptJob, Error, Stop};
 use crate::adapt;
 use crate::checkpoint::setup_for;
 
@@ -30,9 +30,11 @@ pub(crate) fn adapt_phase(
         job.tasks,
         &job.tasks_name,
     )
-    .map_err(|e| anyhow::anyhow!("{e}"))?;
+    // The coordinator checked the job's map and tasks against the
+    // settings, not against the trained network: a failure, not bad input.
+    .map_err(|e| Error::Learner(crate::Error::Tasks(e)))?;
     let cfg = &job.config;
-    let mut failure: Option<anyhow::Error> = None;
+    let mut failure: Option<Error> = None;
     let mut cancelled = false;
     let start = Instant::now();
     let adapted = adapt(&setup, ck, cfg, |m| {

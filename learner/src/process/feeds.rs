@@ -15,6 +15,7 @@ use tokio_stream::StreamExt;
 use tokio_util::sync::CancellationToken;
 use tracing::Instrument;
 
+use super::Error;
 use crate::{Setup, ShardRecord};
 
 /// The HTTP/2 receive window of the learner's `Sample` streams, bytes.
@@ -23,8 +24,8 @@ const SAMPLE_WINDOW: u32 = 64 * 1024;
 /// A sampled batch as the transitions and links it carries, and the
 /// sampled rows, checked against the map: the update lays it out as it
 /// is, looking the cells' features up in the world.
-pub(crate) fn rebuild(setup: &Setup, b: &SampleBatch) -> anyhow::Result<(Snapshot, Vec<usize>)> {
-    let (snap, rows) = replay::codec::from_batch(b).map_err(|e| anyhow::anyhow!(e))?;
+pub(crate) fn rebuild(setup: &Setup, b: &SampleBatch) -> Result<(Snapshot, Vec<usize>), Error> {
+    let (snap, rows) = replay::codec::from_batch(b).map_err(|e| Error::Shards(e.to_string()))?;
     let cells = (setup.map.width() * setup.map.height()).min(setup.features().cells());
     let labels = setup.world.subtasks().alphabet().len();
     if snap
@@ -32,10 +33,14 @@ pub(crate) fn rebuild(setup: &Setup, b: &SampleBatch) -> anyhow::Result<(Snapsho
         .iter()
         .any(|t| t.cell as usize >= cells || t.next_cell as usize >= cells)
     {
-        anyhow::bail!("a sampled batch names a cell off the map");
+        return Err(Error::Shards(
+            "a sampled batch names a cell off the map".into(),
+        ));
     }
     if snap.items.iter().any(|t| t.next_label as usize >= labels) {
-        anyhow::bail!("a sampled batch names a label the map does not have");
+        return Err(Error::Shards(
+            "a sampled batch names a label the map does not have".into(),
+        ));
     }
     Ok((snap, rows))
 }
@@ -182,9 +187,9 @@ impl Feeds {
         &self,
         rt: &tokio::runtime::Handle,
         newest: usize,
-    ) -> anyhow::Result<(replay::Snapshot, u64, u64)> {
+    ) -> Result<(replay::Snapshot, u64, u64), Error> {
         let newest = newest as u32;
-        let mut last = anyhow::anyhow!("no replay shard to take the D_meta sample from");
+        let mut last = "no replay shard to take the D_meta sample from".to_string();
         let mut got = None;
         let mut order = self.feeds();
         order.sort_by_key(|f| !f.connected.load(Ordering::SeqCst));
@@ -205,12 +210,13 @@ impl Feeds {
                     got = Some(b);
                     break;
                 }
-                Ok(None) => last = anyhow::anyhow!("the replay shard sent no sample"),
-                Err(s) => last = anyhow::anyhow!("replay shard: {}", s.message()),
+                Ok(None) => last = "the replay shard sent no sample".to_string(),
+                Err(s) => last = format!("replay shard: {}", s.message()),
             }
         }
-        let batch = got.ok_or(last)?;
-        let (snap, _) = replay::codec::from_batch(&batch).map_err(|e| anyhow::anyhow!(e))?;
+        let batch = got.ok_or(Error::Shards(last))?;
+        let (snap, _) =
+            replay::codec::from_batch(&batch).map_err(|e| Error::Shards(e.to_string()))?;
         Ok((snap, batch.inserted, batch.instance))
     }
 
@@ -356,18 +362,20 @@ pub(crate) struct Source<'a> {
 impl Source<'_> {
     /// The next batch, waiting for one; fails when no shard has been
     /// reachable for the timeout, or when asked to stop.
-    pub(crate) fn next(&mut self) -> anyhow::Result<Option<SampleBatch>> {
+    pub(crate) fn next(&mut self) -> Result<Option<SampleBatch>, Error> {
         let (rt, batches) = (self.rt, &mut self.batches);
         let got = rt.block_on(async {
             tokio::time::timeout(Duration::from_millis(500), batches.recv()).await
         });
         match got {
             Ok(Some(b)) => Ok(Some(b)),
-            Ok(None) => anyhow::bail!("the replay shards closed their streams"),
-            Err(_) if self.feeds.idle_for() > self.shard_timeout => anyhow::bail!(
+            Ok(None) => Err(Error::Shards(
+                "the replay shards closed their streams".into(),
+            )),
+            Err(_) if self.feeds.idle_for() > self.shard_timeout => Err(Error::Shards(format!(
                 "no replay shard reachable for {} s",
                 self.shard_timeout.as_secs()
-            ),
+            ))),
             Err(_) => Ok(None),
         }
     }

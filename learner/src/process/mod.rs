@@ -14,7 +14,7 @@ mod train;
 mod weights;
 
 use std::collections::BTreeMap;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
@@ -130,9 +130,49 @@ pub enum Error {
     /// An address or a token is wrong.
     #[error(transparent)]
     Transport(#[from] transport::Error),
-    /// Anything else: the shards, the coordinator, a checkpoint.
+    /// Training, adapting or a checkpoint failed.
     #[error(transparent)]
-    Failed(#[from] anyhow::Error),
+    Learner(#[from] crate::Error),
+    /// The coordinator refused or could not be reached.
+    #[error("{0}")]
+    Coordinator(String),
+    /// The replay shards failed the learner: they closed their streams,
+    /// went silent, or sent what cannot be transitions of this map.
+    #[error("{0}")]
+    Shards(String),
+    /// A file of the learner's could not be written or read.
+    #[error("{}: {source}", path.display())]
+    Io {
+        /// The file or directory.
+        path: std::path::PathBuf,
+        /// What failed.
+        source: std::io::Error,
+    },
+    /// The server of the weights failed.
+    #[error("learner server: {0}")]
+    Serve(#[from] tonic::transport::Error),
+}
+
+impl From<candle_core::Error> for Error {
+    fn from(e: candle_core::Error) -> Self {
+        Error::Learner(e.into())
+    }
+}
+
+impl From<crate::WriteError> for Error {
+    fn from(e: crate::WriteError) -> Self {
+        Error::Learner(e.into())
+    }
+}
+
+impl Error {
+    /// A failure of the file at `path`.
+    pub(crate) fn io(path: &Path, source: std::io::Error) -> Error {
+        Error::Io {
+            path: path.to_path_buf(),
+            source,
+        }
+    }
 }
 
 /// How the training loop ended early.
@@ -142,23 +182,11 @@ pub(crate) enum Stop {
     /// See [`Outcome::Terminated`].
     Terminated,
     /// A failure.
-    Failed(anyhow::Error),
+    Failed(Error),
 }
 
-impl From<anyhow::Error> for Stop {
-    fn from(e: anyhow::Error) -> Self {
-        Stop::Failed(e)
-    }
-}
-
-impl From<candle_core::Error> for Stop {
-    fn from(e: candle_core::Error) -> Self {
-        Stop::Failed(e.into())
-    }
-}
-
-impl From<crate::WriteError> for Stop {
-    fn from(e: crate::WriteError) -> Self {
+impl<E: Into<Error>> From<E> for Stop {
+    fn from(e: E) -> Self {
         Stop::Failed(e.into())
     }
 }
@@ -198,7 +226,7 @@ pub fn run(
         client: CoordinatorClient::new(coordinator),
         job: cfg.job.clone(),
     };
-    std::fs::create_dir_all(&cfg.out).map_err(anyhow::Error::from)?;
+    std::fs::create_dir_all(&cfg.out).map_err(|e| Error::io(&cfg.out, e))?;
     let resume = match &cfg.start {
         Start::Trained(ck) => {
             let trained = crate::load_checkpoint(ck)?;
@@ -227,13 +255,12 @@ pub fn run(
         resume.as_ref().map(|r| &r.point),
         &serving,
     )?;
-    let mut learner = Learner::new(setup.dims(), cfg.train.learner.clone(), cfg.train.seed)
-        .map_err(anyhow::Error::from)?;
+    let mut learner = Learner::new(setup.dims(), cfg.train.learner.clone(), cfg.train.seed)?;
     let resumed = match (resume, &cfg.start) {
         (Some(r), Start::Resume(path)) => {
-            learner
-                .resume(&r.tensors, &r.meta)
-                .map_err(|e| anyhow::anyhow!("{}: cannot resume from it: {e}", path.display()))?;
+            learner.resume(&r.tensors, &r.meta).map_err(|e| {
+                crate::Error::checkpoint(path, format!("cannot resume from it: {e}"))
+            })?;
             let line = format!(
                 "resumed from the checkpoint at {} env steps and {} updates",
                 r.point.inserted, r.updates
@@ -272,7 +299,7 @@ fn outcome(r: Result<(), Stop>) -> Result<Outcome, Error> {
         Ok(()) => Ok(Outcome::Done),
         Err(Stop::Cancelled) => Ok(Outcome::Cancelled),
         Err(Stop::Terminated) => Ok(Outcome::Terminated),
-        Err(Stop::Failed(e)) => Err(e.into()),
+        Err(Stop::Failed(e)) => Err(e),
     }
 }
 
@@ -367,10 +394,10 @@ fn start_feeds(
 
 /// The newest `keep` of a replay's transitions (the D_meta sample a
 /// checkpoint keeps).
-fn newest(replay: &replay::Snapshot, keep: usize) -> anyhow::Result<replay::Snapshot> {
+fn newest(replay: &replay::Snapshot, keep: usize) -> Result<replay::Snapshot, Error> {
     Ok(if replay.len() > keep {
         Ring::from_snapshot(replay, |_| true)
-            .map_err(|e| anyhow::anyhow!(e))?
+            .map_err(|e| Error::Shards(format!("the replay shard's replay: {e}")))?
             .snapshot(keep)
     } else {
         replay.clone()
@@ -394,7 +421,7 @@ fn train_and_upload(
     // A checkpoint in the middle of training carries the whole replay
     // (cells), so that a job whose learner or shard dies goes on from it.
     let mut checkpoint =
-        |l: &Learner, r: &mut Reporter, metrics: &[Metrics]| -> anyhow::Result<()> {
+        |l: &Learner, r: &mut Reporter, metrics: &[Metrics]| -> Result<(), Error> {
             let path = out.join("train-partial.safetensors");
             let keep = train
                 .replay_capacity
@@ -472,6 +499,7 @@ fn train_and_upload(
     )?;
     reporter.upload(&ck, "train", train.steps)?;
     // What a learner started again after this goes on from.
-    std::fs::write(out.join(TRAINED_MARK), b"").map_err(anyhow::Error::from)?;
+    let mark = out.join(TRAINED_MARK);
+    std::fs::write(&mark, b"").map_err(|e| Error::io(&mark, e))?;
     Ok(ck)
 }

@@ -11,6 +11,7 @@ use mqmt_proto::v1::{
 };
 use sha2::Digest;
 
+use super::Error;
 use super::weights::CHUNK;
 use crate::Metrics;
 
@@ -32,7 +33,7 @@ pub(crate) struct Reporter {
 
 impl Reporter {
     /// Sends a report; returns whether the job was cancelled.
-    pub(crate) fn send(&mut self, kind: report_request::Kind) -> anyhow::Result<bool> {
+    pub(crate) fn send(&mut self, kind: report_request::Kind) -> Result<bool, Error> {
         let req = ReportRequest {
             job_id: self.job.clone(),
             kind: Some(kind),
@@ -41,25 +42,22 @@ impl Reporter {
         let resp = self
             .rt
             .block_on(async move { client.report(req).await })
-            .map_err(|s| anyhow::anyhow!("the coordinator refused a report: {}", s.message()))?;
+            .map_err(|s| {
+                Error::Coordinator(format!("the coordinator refused a report: {}", s.message()))
+            })?;
         Ok(resp.into_inner().cancelled)
     }
 
     /// Tells the job's events something, as the learner.
-    pub(crate) fn notice(&mut self, message: impl Into<String>) -> anyhow::Result<bool> {
+    pub(crate) fn notice(&mut self, message: impl Into<String>) -> Result<bool, Error> {
         self.send(report_request::Kind::Notice(Notice {
             source: "learner".into(),
             message: message.into(),
         }))
     }
 
-    pub(crate) fn upload(
-        &mut self,
-        path: &Path,
-        phase: &str,
-        env_steps: u64,
-    ) -> anyhow::Result<()> {
-        let bytes = std::fs::read(path)?;
+    pub(crate) fn upload(&mut self, path: &Path, phase: &str, env_steps: u64) -> Result<(), Error> {
+        let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
         let sha = sha256_hex(&bytes);
         let total = bytes.len() as u64;
         let msgs: Vec<UploadCheckpointRequest> = bytes
@@ -81,7 +79,9 @@ impl Reporter {
         let mut client = self.client.clone();
         self.rt
             .block_on(async move { client.upload_checkpoint(tokio_stream::iter(msgs)).await })
-            .map_err(|s| anyhow::anyhow!("checkpoint upload refused: {}", s.message()))?;
+            .map_err(|s| {
+                Error::Coordinator(format!("checkpoint upload refused: {}", s.message()))
+            })?;
         Ok(())
     }
 }

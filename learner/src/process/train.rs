@@ -31,7 +31,7 @@ pub(crate) fn next_test(step: u64, every: u64, total: u64) -> u64 {
 /// Writes and uploads a checkpoint in the middle of training: the learner
 /// and the tests so far (the shard says what it has taken in).
 pub(crate) type Checkpointer<'a> =
-    dyn FnMut(&Learner, &mut Reporter, &[Metrics]) -> anyhow::Result<()> + 'a;
+    dyn FnMut(&Learner, &mut Reporter, &[Metrics]) -> Result<(), super::Error> + 'a;
 
 /// The weights as the actors get them: a new version every `every`
 /// updates while they act.
@@ -61,7 +61,7 @@ impl Broadcast {
     }
 
     /// Publishes `learner`'s weights as the next version.
-    fn publish(&mut self, learner: &Learner) -> anyhow::Result<()> {
+    fn publish(&mut self, learner: &Learner) -> candle_core::Result<()> {
         let Some(tx) = &self.tx else {
             return Ok(());
         };

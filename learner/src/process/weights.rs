@@ -114,7 +114,7 @@ pub(crate) async fn serve(
         .add_service(LearnerServer::new(LearnerService { weights, ended }))
         .serve_with_incoming_shutdown(transport::incoming(listener), shutdown.cancelled_owned())
         .await
-        .map_err(|e| super::Error::Failed(anyhow::anyhow!("learner server: {e}")))
+        .map_err(super::Error::from)
 }
 
 #[cfg(test)]
