@@ -9,6 +9,7 @@
 
 pub mod adam;
 pub mod adapt;
+pub mod batch;
 pub mod checkpoint;
 pub mod encoding;
 pub mod error;
@@ -20,9 +21,11 @@ pub mod process;
 pub mod propensity;
 pub mod runner;
 pub mod setup;
+pub mod tensors;
 pub mod update;
 
 pub use adapt::{AdaptConfig, Adapted, adapt};
+pub use batch::{Batch, Relabel, Tables, context_seq};
 pub use checkpoint::{
     CHECKPOINT_FORMAT, Checkpoint, ReplaySample, Resume, ResumePoint, ShardRecord, load_checkpoint,
     load_resume, out_paths, resume_counts, save_checkpoint, save_learner,
@@ -37,7 +40,5 @@ pub use policy::{Inputs, Net, OwnedNet};
 pub use propensity::{Propensity, PropensityConfig, ess};
 pub use runner::{Trained, UpdateFn, train};
 pub use setup::{EncodingKind, ServiceConfig, Setup, SetupError, TrainConfig, layout, move_values};
-pub use update::{
-    Batch, Extra, Learner, LearnerConfig, Relabel, Tables, context_seq, flops_per_update,
-    load_file, read_metadata, save_vars,
-};
+pub use tensors::{Extra, load_bytes, load_file, read_metadata, save_vars};
+pub use update::{Learner, LearnerConfig, flops_per_update};

@@ -115,7 +115,7 @@ impl Policy for OwnedNet<'_> {
 
 impl actor::process::Network for OwnedNet<'_> {
     fn load(&mut self, weights: &[u8]) -> Result<(), Self::Error> {
-        let (tensors, _) = crate::update::load_bytes(weights)?;
+        let (tensors, _) = crate::load_bytes(weights)?;
         self.learner.load_weights(&tensors)
     }
 }

@@ -1,0 +1,304 @@
+//! A study's report: `report.md` with the paper's table, and its figures
+//! as CSV and PNG (training and adaptation curves, mean ± sd over seeds).
+
+use std::io::Write;
+use std::path::Path;
+
+use anyhow::{Context, Result};
+use plotters::style::RGBColor;
+
+use super::{Algorithm, Cell, Study};
+use crate::report::{Series, step_chart};
+
+/// Mean and (population) standard deviation.
+fn mean_sd(values: &[f64]) -> (f64, f64) {
+    if values.is_empty() {
+        return (f64::NAN, f64::NAN);
+    }
+    let m = values.iter().sum::<f64>() / values.len() as f64;
+    let v = values.iter().map(|x| (x - m).powi(2)).sum::<f64>() / values.len() as f64;
+    (m, v.sqrt())
+}
+
+/// "mean ± sd" of `f` over the cells that have it.
+fn mean_sd_text(cells: &[&Cell], f: &dyn Fn(&Cell) -> Option<f64>) -> String {
+    let v: Vec<f64> = cells.iter().filter_map(|c| f(c)).collect();
+    let (m, sd) = mean_sd(&v);
+    format!("{m:.3} ± {sd:.3}")
+}
+
+/// Writes `<stem>.csv` and `<stem>.png` of the named curves.
+fn figure(out: &Path, stem: &str, title: &str, curves: &[Named]) -> Result<()> {
+    write_curves_csv(&out.join(format!("{stem}.csv")), curves)?;
+    chart(&out.join(format!("{stem}.png")), title, curves)
+}
+
+const COLORS: [RGBColor; 6] = [
+    RGBColor(200, 40, 40),
+    RGBColor(40, 90, 200),
+    RGBColor(30, 150, 70),
+    RGBColor(230, 140, 20),
+    RGBColor(120, 60, 170),
+    RGBColor(90, 90, 90),
+];
+
+/// A curve of (step, mean, sd) per test.
+type Band = Vec<(u64, f64, f64)>;
+/// A named [`Band`].
+type Named = (String, Band);
+
+/// Per algorithm, per test step: mean and sd of `pick` over its cells.
+fn curves(cells: &[&Cell], pick: impl Fn(&Cell) -> &Vec<(u64, f64)>) -> Band {
+    let Some(first) = cells.first() else {
+        return Vec::new();
+    };
+    (0..pick(first).len())
+        .map(|i| {
+            let vals: Vec<f64> = cells
+                .iter()
+                .filter_map(|c| pick(c).get(i).map(|p| p.1))
+                .collect();
+            let (m, sd) = mean_sd(&vals);
+            (pick(first)[i].0, m, sd)
+        })
+        .collect()
+}
+
+fn write_curves_csv(path: &Path, by_alg: &[Named]) -> Result<()> {
+    let mut f =
+        std::fs::File::create(path).with_context(|| format!("creating {}", path.display()))?;
+    write!(f, "step")?;
+    for (name, _) in by_alg {
+        write!(f, ",{name}_mean,{name}_sd")?;
+    }
+    writeln!(f)?;
+    let steps: std::collections::BTreeSet<u64> = by_alg
+        .iter()
+        .flat_map(|(_, c)| c.iter().map(|p| p.0))
+        .collect();
+    for s in steps {
+        write!(f, "{s}")?;
+        for (_, c) in by_alg {
+            match c.iter().find(|p| p.0 == s) {
+                Some(p) => write!(f, ",{:.4},{:.4}", p.1, p.2)?,
+                None => write!(f, ",,")?,
+            }
+        }
+        writeln!(f)?;
+    }
+    Ok(())
+}
+
+fn chart(path: &Path, title: &str, by_alg: &[Named]) -> Result<()> {
+    let series: Vec<Series> = by_alg
+        .iter()
+        .enumerate()
+        .map(|(i, (name, c))| Series {
+            name: name.clone(),
+            color: COLORS[i % COLORS.len()],
+            points: c.iter().map(|p| (p.0, p.1)).collect(),
+            band: c
+                .iter()
+                .map(|p| (p.0, (p.1 - p.2).max(0.0), (p.1 + p.2).min(1.0)))
+                .collect(),
+        })
+        .collect();
+    step_chart(path, title, "mean normalised reward", &series)
+}
+
+/// Writes the study's CSVs, plots and `report.md`; returns the report.
+pub fn write_study(study: &Study, cells: &[Cell], out: &Path, wall_seconds: f64) -> Result<String> {
+    let suite = study.suite;
+    let main: Vec<&Cell> = cells
+        .iter()
+        .filter(|c| c.train_steps == study.train.steps)
+        .collect();
+    let of = |alg: Algorithm| -> Vec<&Cell> {
+        main.iter()
+            .copied()
+            .filter(|c| c.algorithm == alg.name())
+            .collect()
+    };
+    let mut report = format!("# MQMT experiment: {}\n\n", suite.name());
+    report += &format!(
+        "{} seeds; {} training steps{}; algorithms run: {}. Cells run: {}; this invocation took {:.1} min of wall time on {} worker(s).\n\n",
+        study.seeds,
+        study.train.steps,
+        if suite.adapts() {
+            format!(
+                ", then {} adaptation steps on the unseen tasks (home-25)",
+                study.adapt.steps
+            )
+        } else {
+            " per map (maps 0–9)".to_string()
+        },
+        study
+            .algorithms
+            .iter()
+            .map(|a| a.name())
+            .collect::<Vec<_>>()
+            .join(", "),
+        cells.len(),
+        wall_seconds / 60.0,
+        study.workers
+    );
+    report += "Not run here: E-LDGBA, GNN_prog and HRL-L (the paper's other baselines).\n\n";
+    if study.algorithms.contains(&Algorithm::Untrained) {
+        report += "`untrained` is MQMT's network as initialised and never updated (one environment step, no update in either phase): what the architecture's prior scores alone. A method scoring no better than it has learnt nothing the report can show.\n\n";
+    }
+    let training: Vec<Named> = study
+        .algorithms
+        .iter()
+        .map(|&a| (a.name().to_string(), curves(&of(a), |c| &c.train_curve)))
+        .collect();
+    figure(
+        out,
+        "training",
+        &format!("{}: training (mean ± sd over seeds)", suite.name()),
+        &training,
+    )?;
+    if !suite.adapts() {
+        report += "| algorithm | runs | final training score (mean ± sd) | train min/run |\n| --- | --- | --- | --- |\n";
+        for &a in &study.algorithms {
+            let cs = of(a);
+            let finals = mean_sd_text(&cs, &|c| c.train_curve.last().map(|p| p.1));
+            let t = mean_sd(
+                &cs.iter()
+                    .map(|c| c.train_seconds / 60.0)
+                    .collect::<Vec<_>>(),
+            )
+            .0;
+            report += &format!("| {} | {} | {finals} | {t:.1} |\n", a.name(), cs.len());
+        }
+        report += "\n![training](training.png)\n";
+        std::fs::write(out.join("report.md"), &report)?;
+        return Ok(report);
+    }
+    let adaptation: Vec<Named> = study
+        .algorithms
+        .iter()
+        .map(|&a| (a.name().to_string(), curves(&of(a), |c| &c.adapt_curve)))
+        .collect();
+    figure(
+        out,
+        "adaptation",
+        &format!(
+            "{}: adaptation to unseen tasks on home-25 (Fig. 3a/4a)",
+            suite.name()
+        ),
+        &adaptation,
+    )?;
+    report += "## Adaptation to the unseen tasks (Fig. 3a/4a)\n\nMean normalised discounted reward of the greedy test on the unseen tasks, mean ± sd over seeds. Zero-shot is θ_meta before any new data; 100 steps is the paper's learning period; AUC is the mean over the adaptation curve.\n\n";
+    report += "| algorithm | seeds | training score | zero-shot | after 100 steps | final | AUC | train min | adapt min |\n| --- | --- | --- | --- | --- | --- | --- | --- | --- |\n";
+    for &a in &study.algorithms {
+        let cs = of(a);
+        let stat = |f: &dyn Fn(&Cell) -> Option<f64>| mean_sd_text(&cs, f);
+        report += &format!(
+            "| {} | {} | {} | {} | {} | {} | {} | {:.1} | {:.1} |\n",
+            a.name(),
+            cs.len(),
+            stat(&|c| c.train_curve.last().map(|p| p.1)),
+            stat(&|c| c.adapt_at(0)),
+            stat(&|c| c.adapt_at(100)),
+            stat(&|c| c.adapt_curve.last().map(|p| p.1)),
+            stat(&|c| c.adapt_auc()),
+            mean_sd(
+                &cs.iter()
+                    .map(|c| c.train_seconds / 60.0)
+                    .collect::<Vec<_>>()
+            )
+            .0,
+            mean_sd(
+                &cs.iter()
+                    .map(|c| c.adapt_seconds / 60.0)
+                    .collect::<Vec<_>>()
+            )
+            .0,
+        );
+    }
+    report += "\n![adaptation](adaptation.png)\n\n![training](training.png)\n\n";
+    // Fig. 5: per task, the adaptation steps until the greedy test first
+    // finished it (median over seeds), and the final greedy steps.
+    if let Some(first) = main.iter().find(|c| !c.tasks.is_empty()) {
+        report += "## Steps per unseen task (Fig. 5)\n\nFor each task: the adaptation step at which the greedy test first finished it (median over seeds; 0 = zero-shot; `never` if no seed did), then the greedy steps of the last test (median) against the optimum.\n\n| task | optimal |";
+        for &a in &study.algorithms {
+            report += &format!(" {} |", a.name());
+        }
+        report += "\n| --- | --- |";
+        for _ in &study.algorithms {
+            report += " --- |";
+        }
+        report += "\n";
+        for (k, task) in first.tasks.iter().enumerate() {
+            let opt = first.optimal_steps.get(k).copied().flatten();
+            report += &format!("| {task} | {} |", opt.map_or("-".into(), |s| s.to_string()));
+            for &a in &study.algorithms {
+                let cs = of(a);
+                let mut firsts: Vec<f64> = cs
+                    .iter()
+                    .filter_map(|c| c.first_success().get(k).copied().flatten())
+                    .map(|s| s as f64)
+                    .collect();
+                let mut steps: Vec<f64> = cs
+                    .iter()
+                    .filter_map(|c| c.final_steps.get(k).copied().flatten())
+                    .map(|s| s as f64)
+                    .collect();
+                let show = |v: &mut Vec<f64>| {
+                    if v.len() * 2 <= cs.len() {
+                        "never".to_string()
+                    } else {
+                        format!("{:.0}", crate::lpopl::percentile(v, 50.0))
+                    }
+                };
+                report += &format!(" {} → {} |", show(&mut firsts), show(&mut steps));
+            }
+            report += "\n";
+        }
+        report += "\n";
+    }
+    let lengths: Vec<u64> = {
+        let mut l: Vec<u64> = cells
+            .iter()
+            .filter(|c| c.algorithm == "mqmt")
+            .map(|c| c.train_steps)
+            .collect();
+        l.sort_unstable();
+        l.dedup();
+        l
+    };
+    if lengths.len() > 1 {
+        report += "## MQMT adaptation after different training lengths (Fig. 3b/4b)\n\n| training steps | training score | zero-shot | after 100 steps | final | AUC |\n| --- | --- | --- | --- | --- | --- |\n";
+        let mut by_len = Vec::new();
+        for &l in &lengths {
+            let cs: Vec<&Cell> = cells
+                .iter()
+                .filter(|c| c.algorithm == "mqmt" && c.train_steps == l)
+                .collect();
+            let stat = |f: &dyn Fn(&Cell) -> Option<f64>| mean_sd_text(&cs, f);
+            report += &format!(
+                "| {l} | {} | {} | {} | {} | {} |\n",
+                stat(&|c| c.train_curve.last().map(|p| p.1)),
+                stat(&|c| c.adapt_at(0)),
+                stat(&|c| c.adapt_at(100)),
+                stat(&|c| c.adapt_curve.last().map(|p| p.1)),
+                stat(&|c| c.adapt_auc()),
+            );
+            by_len.push((
+                format!("{l} training steps"),
+                curves(&cs, |c| &c.adapt_curve),
+            ));
+        }
+        chart(
+            &out.join("adaptation_by_training.png"),
+            &format!(
+                "{}: MQMT adaptation by training length (Fig. 3b/4b)",
+                suite.name()
+            ),
+            &by_len,
+        )?;
+        report += "\n![by training length](adaptation_by_training.png)\n";
+    }
+    std::fs::write(out.join("report.md"), &report)?;
+    Ok(report)
+}
