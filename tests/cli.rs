@@ -350,9 +350,10 @@ fn train_writes_a_checkpoint_that_eval_and_adapt_read() {
     assert!(header.starts_with("step,epsilon,loss,updates,updates_per_sec,mean_normalized,success_rate,success_ab,normalized_ab"));
     assert_eq!(
         csv.lines().count(),
-        1 + 2,
-        "a greedy test every 1,000 steps and at the end"
+        1 + 3,
+        "the untrained network's test, one every 1,000 steps and one at the end"
     );
+    assert!(csv.lines().nth(1).unwrap().starts_with("0,"), "{csv}");
     let ck = dir.join("checkpoint.safetensors");
     let report = json(&mqmt(&[
         "eval",
@@ -526,7 +527,11 @@ fn a_model_with_chains_follows_the_third_goal_on_a_map_it_never_saw() {
         b"XXXXXXXX\nXaA.b.cX\nXc.b..aX\nXXXXXXXX\n",
     );
     let tasks = scratch("chains.ltl", b"abc: F(a & F(b & F c))\n");
-    let cfg = scratch("chains.toml", b"chains = 4\nlearning_starts = 100\n");
+    // Chains are values of the privileged planner features.
+    let cfg = scratch(
+        "chains.toml",
+        b"features = \"planner\"\nchains = 4\nlearning_starts = 100\n",
+    );
     let run = mqmt(&[
         "train",
         "--inprocess",
@@ -633,8 +638,11 @@ fn the_lpopl_protocol_writes_percentile_curves() {
         lines[0],
         "step,random_p25,random_p50,random_p75,adversarial_p25,adversarial_p50,adversarial_p75"
     );
+    // The untrained network's test first, then every 1,000 steps and the end.
     assert!(
-        lines[1].starts_with("1000,") && lines[2].starts_with("1100,"),
+        lines[1].starts_with("0,")
+            && lines[2].starts_with("1000,")
+            && lines[3].starts_with("1100,"),
         "{csv}"
     );
     assert!(image::open(dir.join("curve_sequence.png")).is_ok());

@@ -107,3 +107,43 @@ fn q_values_on_a_corridor_match_the_closed_form() {
     assert!(subtasks.step(root, world.label(4)) == SubtaskId::TRUE);
     assert!(worst < 1e-2, "largest error {worst}");
 }
+
+/// A map with a wall between the agent and its goal: the compass points
+/// right, into the wall, and the way is down, right and up again.
+const AROUND: &str = "A.X..\n..X..\n..X.b\n.....\n";
+
+#[test]
+fn a_sensor_network_learns_to_go_around_a_wall_and_an_untrained_one_does_not() {
+    let map = GridMap::parse("around.map", AROUND).unwrap();
+    let mut arena = Arena::new();
+    let tasks = ltl::TaskSet::parse(&mut arena, "around.ltl", "goal: F b\n").unwrap();
+    let props = learner::layout(&map, &arena, &tasks);
+    let cfg = learner::TrainConfig {
+        steps: 3_000,
+        learning_starts: 200,
+        epsilon_steps: 1_500,
+        eval_every: 3_000,
+        max_episode_steps: 40,
+        eval_max_steps: 40,
+        learner: LearnerConfig {
+            model: ModelConfig {
+                hidden: vec![64, 64],
+                context_len: 0,
+                context_dim: 0,
+                ..Default::default()
+            },
+            ..Default::default()
+        },
+        ..Default::default()
+    };
+    assert_eq!(cfg.features, world::Features::Sensor, "the default");
+    let setup = learner::Setup::new(arena, tasks, map, &props, &cfg).unwrap();
+    assert_eq!(setup.optimal, [Some(8)]);
+    let untrained = Learner::new(setup.dims(), cfg.learner.clone(), cfg.seed).unwrap();
+    let before = learner::Metrics::before_any_step(&setup, &untrained, &cfg).unwrap();
+    assert!(!before.eval[0].success, "the untrained network: {before:?}");
+    let trained = learner::train(&setup, &cfg, |_| {}).unwrap();
+    let after = trained.metrics.last().unwrap();
+    assert!(after.eval[0].success, "trained for 3,000 steps: {after:?}");
+    assert!(after.eval[0].steps <= Some(10), "{after:?}");
+}

@@ -1405,7 +1405,11 @@ fn the_service_and_the_in_process_runner_reach_comparable_scores() {
     .unwrap();
     let tasks = dir.join("room.ltl");
     std::fs::write(&tasks, "ab: F(a & F b)\nba: F(b & F a)\nb: F b\n").unwrap();
-    let settings = "routes = false\neval_every = 250\n[learner.model]\nsigned = false\n";
+    // The planner's distances without routes, and unsigned weights: an
+    // untrained network scores low, and 1,500 steps are enough to learn
+    // (this compares the two runners; learning from sensor features is
+    // tests/learning.rs's).
+    let settings = "features = \"planner\"\nroutes = false\neval_every = 250\n[learner.model]\nsigned = false\n";
     let config = dir.join("room.toml");
     std::fs::write(&config, format!("learning_starts = 200\n{settings}")).unwrap();
     let untrained = dir.join("untrained.toml");

@@ -42,6 +42,7 @@ fn bench(c: &mut Criterion) {
                 gains: 321,
                 routes: Some(64),
                 chains: 0,
+                sensed: None,
             }),
             tasks: include_str!("../../tasks/home-sequential-train.ltl"),
             model: ModelConfig::default(),
@@ -61,6 +62,7 @@ fn bench(c: &mut Criterion) {
                 signed: false,
                 chain_max: true,
                 chain_weights: learner::ChainWeights::Shared,
+                sensed: false,
             },
         },
     ];

@@ -555,12 +555,16 @@ pub fn setup_for(
     }
     let setup =
         Setup::new(arena, tasks, map, &ck.props, &ck.config).map_err(|e| format!("{e:#}"))?;
-    if setup.dims() != ck.learner.dims() {
+    let (here, trained) = (setup.dims(), ck.learner.dims());
+    if here.obs != trained.obs {
         return Err(format!(
             "{}: this map gives {} observation features but the checkpoint expects {} (LPOPL features depend on the map)",
-            map_name,
-            setup.dims().obs,
-            ck.learner.dims().obs
+            map_name, here.obs, trained.obs
+        ));
+    }
+    if here != trained {
+        return Err(format!(
+            "{ck_name}: the checkpoint's network reads its inputs otherwise than these settings build them (its head, chains or encoding)"
         ));
     }
     Ok((setup, ck))

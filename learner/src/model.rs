@@ -47,6 +47,12 @@ pub struct ModelConfig {
     pub chain_max: bool,
     /// How the chain slots are weighed. Default `shared`.
     pub chain_weights: ChainWeights,
+    /// With sensor features, whether the gated head learns each
+    /// proposition's move values from its view (one network shared by the
+    /// propositions, [`Sensed`]); otherwise sensor features get the plain
+    /// head. Default false: on the home world it learned less than the
+    /// plain head (docs/results.md, 2026-12-20).
+    pub sensed: bool,
 }
 
 /// How the gated head weighs a row's three-goal chains.
@@ -115,6 +121,7 @@ impl Default for ModelConfig {
             signed: true,
             chain_max: true,
             chain_weights: ChainWeights::Shared,
+            sensed: false,
         }
     }
 }
@@ -180,6 +187,34 @@ pub struct MoveValues {
     /// none.
     #[serde(default)]
     pub chains: usize,
+    /// The observation does not hold the values: the network learns them
+    /// from what it senses of each proposition ([`Sensed`]).
+    #[serde(default)]
+    pub sensed: Option<Sensed>,
+}
+
+/// A sensor observation's layout (`features = "sensor"`): a wall window
+/// of `window` cells at 0, one channel of `window` cells per proposition
+/// after it, then a compass of `compass` numbers per proposition. The
+/// gated head's m_p(s, ·) is then a learned function of the walls, p's
+/// channel and p's compass, one network shared by every proposition:
+/// what is learned of heading for one goal holds for every goal.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Sensed {
+    /// Cells of the window.
+    pub window: usize,
+    /// Numbers of one proposition's compass.
+    pub compass: usize,
+    /// The trunk's hidden width.
+    pub hidden: usize,
+}
+
+impl Sensed {
+    /// One proposition's input to the trunk: walls, its channel, its
+    /// compass.
+    pub fn input(&self) -> usize {
+        2 * self.window + self.compass
+    }
 }
 
 impl MoveValues {
@@ -205,7 +240,7 @@ impl Dims {
 impl Dims {
     /// The observation's features before its route values (all of them
     /// without): what the MLP and the context read. The route values, the
-    /// bulk of a local observation, only feed the gated head's sum.
+    /// bulk of a planner observation, only feed the gated head's sum.
     pub fn core_obs(&self) -> usize {
         self.moves.and_then(|m| m.routes).unwrap_or(self.obs)
     }
@@ -252,6 +287,8 @@ pub struct QNet {
     moves: Option<MoveValues>,
     /// The gated head's per-action residual.
     residual: Option<Linear>,
+    /// The learned per-proposition move values of a sensor observation.
+    trunk: Option<[Linear; 2]>,
     gru: Option<Gru>,
     cfg: ModelConfig,
     dims: Dims,
@@ -287,6 +324,13 @@ impl QNet {
             None => (dims.actions, None),
         };
         layers.push(linear(width, outputs, vb.pp("q_out"))?);
+        let trunk = match moves.and_then(|m| m.sensed) {
+            Some(t) => Some([
+                linear(t.input(), t.hidden, vb.pp("sensed0"))?,
+                linear(t.hidden, dims.actions, vb.pp("sensed1"))?,
+            ]),
+            None => None,
+        };
         let gru = if cfg.has_context() {
             Some(Gru::new(
                 dims.context_step(),
@@ -300,6 +344,7 @@ impl QNet {
             layers,
             moves,
             residual,
+            trunk,
             gru,
             cfg: cfg.clone(),
             dims,
@@ -385,11 +430,29 @@ impl QNet {
         };
         let residual = self.residual.as_ref();
         let (rows, actions) = (x.dim(0)?, self.dims.actions);
-        // rows × props × actions, read from the observation's columns.
-        let values = x
-            .narrow(1, m.offset, m.props * m.stride)?
-            .reshape((rows, m.props, m.stride))?
-            .narrow(2, m.lead, actions)?;
+        // rows × props × actions: learned from what the agent senses, or
+        // read from the observation's columns.
+        let values = match (&self.trunk, m.sensed) {
+            (Some([l0, l1]), Some(t)) => {
+                let (w, p) = (t.window, m.props);
+                let walls = x
+                    .narrow(1, 0, w)?
+                    .unsqueeze(1)?
+                    .broadcast_as((rows, p, w))?;
+                let channels = x.narrow(1, w, p * w)?.reshape((rows, p, w))?;
+                let compass = x
+                    .narrow(1, w + p * w, p * t.compass)?
+                    .reshape((rows, p, t.compass))?;
+                let input = Tensor::cat(&[&walls, &channels, &compass], 2)?
+                    .reshape((rows * p, t.input()))?;
+                l1.forward(&l0.forward(&input)?.relu()?)?
+                    .reshape((rows, p, actions))?
+            }
+            _ => x
+                .narrow(1, m.offset, m.props * m.stride)?
+                .reshape((rows, m.props, m.stride))?
+                .narrow(2, m.lead, actions)?,
+        };
         // Only propositions that move the sub-task (gain ≠ 0) can matter:
         // its value depends on the cell only through the distances to them.
         // (Masking also those after which the sub-task goes on, whose own
@@ -565,6 +628,7 @@ mod tests {
                 gains: 11,
                 routes: None,
                 chains: 0,
+                sensed: None,
             }),
         };
         let cfg = ModelConfig {
@@ -577,6 +641,7 @@ mod tests {
             signed: false,
             chain_max: true,
             chain_weights: ChainWeights::Shared,
+            sensed: false,
         };
         let mut vars = VarMap::new();
         let dev = Device::Cpu;
@@ -612,6 +677,58 @@ mod tests {
     }
 
     #[test]
+    fn sensed_move_values_are_one_network_over_each_propositions_view() {
+        // A sensor observation of a 1-cell window: [wall, chan p0, chan
+        // p1, compass p0 (2), compass p1 (2)]; encoding [g, gain(p0),
+        // gain(p1)].
+        let dims = Dims {
+            obs: 7,
+            enc: 3,
+            actions: 4,
+            moves: Some(MoveValues {
+                offset: 0,
+                props: 2,
+                stride: 0,
+                lead: 0,
+                gains: 8,
+                routes: None,
+                chains: 0,
+                sensed: Some(Sensed {
+                    window: 1,
+                    compass: 2,
+                    hidden: 8,
+                }),
+            }),
+        };
+        let cfg = ModelConfig {
+            hidden: vec![16],
+            context_len: 0,
+            context_dim: 0,
+            ..ModelConfig::default()
+        };
+        let vars = VarMap::new();
+        let dev = Device::Cpu;
+        let net = QNet::new(dims, &cfg, VarBuilder::from_varmap(&vars, DType::F32, &dev)).unwrap();
+        // The MLP reads the task only; the trunk reads [wall, chan, compass].
+        assert_eq!(QNet::input_width(&dims, &cfg), 3);
+        let row = |p0: [f32; 3], p1: [f32; 3], gains: [f32; 2]| {
+            let x = vec![
+                0.0, p0[0], p1[0], p0[1], p0[2], p1[1], p1[2], 0.9, gains[0], gains[1],
+            ];
+            q_of(&net, x)
+        };
+        let (near, far) = ([1.0, 0.0, 0.0], [0.0, 0.5, -0.5]);
+        // Only p0 moves the sub-task: what is sensed of p1 does not matter.
+        assert_eq!(row(near, far, [1.0, 0.0]), row(near, near, [1.0, 0.0]));
+        assert_ne!(row(near, far, [1.0, 0.0]), row(far, far, [1.0, 0.0]));
+        // One network for both goals: [wall, channel, compass] → hidden →
+        // a value per action.
+        let data = vars.data().lock().unwrap();
+        assert_eq!(data["sensed0.weight"].dims(), [8, 4]);
+        assert_eq!(data["sensed1.weight"].dims(), [4, 8]);
+    }
+
+    #[test]
     fn route_weights_count_only_pairs_whose_both_goals_move_the_sub_task() {
         // Observation: two propositions' blocks of 5, then the four pairs'
         // route values; encoding: [g, gain(p0), gain(p1), gain(p, q) × 4].
@@ -627,6 +744,7 @@ mod tests {
                 gains: 27,
                 routes: Some(10),
                 chains: 0,
+                sensed: None,
             }),
         };
         let cfg = ModelConfig {
@@ -639,6 +757,7 @@ mod tests {
             signed: false,
             chain_max: true,
             chain_weights: ChainWeights::Shared,
+            sensed: false,
         };
         let mut vars = VarMap::new();
         let dev = Device::Cpu;
@@ -704,6 +823,7 @@ mod tests {
                 gains: 7,
                 routes: None,
                 chains: 0,
+                sensed: None,
             }),
         };
         let q = |gate_inputs, rows: [[f32; 8]; 2]| {
@@ -717,6 +837,7 @@ mod tests {
                 signed: false,
                 chain_max: true,
                 chain_weights: ChainWeights::Shared,
+                sensed: false,
             };
             let vars = VarMap::new();
             let dev = Device::Cpu;
@@ -750,6 +871,7 @@ mod tests {
                 gains: 6,
                 routes: None,
                 chains: 2,
+                sensed: None,
             }),
         };
         assert_eq!(dims.width(), 17);
@@ -847,6 +969,7 @@ mod tests {
                 gains: 11,
                 routes: None,
                 chains: 0,
+                sensed: None,
             }),
         };
         let cfg = ModelConfig {

@@ -26,16 +26,25 @@ pub struct Trained {
 pub type UpdateFn<'a> = dyn FnMut(&mut Learner, &Ring, &Tables<'_>) -> Result<Option<f32>> + 'a;
 
 /// Trains on `setup` with `cfg` from a fresh network; `progress` is told
-/// after every test.
-pub fn train(setup: &Setup, cfg: &TrainConfig, progress: impl FnMut(&Metrics)) -> Result<Trained> {
+/// after every test. The first test is the untrained network's, at step
+/// 0: the floor every later score is read against.
+pub fn train(
+    setup: &Setup,
+    cfg: &TrainConfig,
+    mut progress: impl FnMut(&Metrics),
+) -> Result<Trained> {
     let learner = Learner::new(setup.dims(), cfg.learner.clone(), cfg.seed)?;
-    run(
+    let floor = Metrics::before_any_step(setup, &learner, cfg)?;
+    progress(&floor);
+    let mut trained = run(
         setup,
         cfg,
         learner,
         &mut |l: &mut Learner, ring: &Ring, tables: &Tables<'_>| Ok(l.update(ring, tables)?),
-        progress,
-    )
+        &mut progress,
+    )?;
+    trained.metrics.insert(0, floor);
+    Ok(trained)
 }
 
 /// The in-process loop: acts ε-greedily with `learner` under the

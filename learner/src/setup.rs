@@ -62,7 +62,7 @@ pub struct TrainConfig {
     /// Shape rewards with Alg. 1's potentials (eq. 2); `false` trains on
     /// the base reward alone (the no-shaping ablation). Default true.
     pub shaping: bool,
-    /// Give `local` observations the two-goal route values (the move's
+    /// Give `planner` observations the two-goal route values (the move's
     /// worth for reaching q through p, for every pair); `false` is the
     /// nearest-goal ablation. Default true.
     pub routes: bool,
@@ -83,7 +83,11 @@ pub struct TrainConfig {
     /// encoding, for formulas never seen too) or `onehot` (the class, for
     /// the DQN baseline; no gated head). Default `gains`.
     pub encoding: EncodingKind,
-    /// Observation features. Default `local`.
+    /// Observation features: `sensor` (what the agent senses: its window
+    /// and a compass per proposition), `planner` (privileged: path
+    /// distances, per-move and route values computed from the whole map's
+    /// walls) or `lpopl` (LPOPL's distances to every object). Default
+    /// `sensor`.
     pub features: Features,
     /// The egocentric window's radius. Default 2.
     pub window: usize,
@@ -160,7 +164,7 @@ impl Default for TrainConfig {
             routes: true,
             chains: 8,
             encoding: EncodingKind::Gains,
-            features: Features::Local,
+            features: Features::Sensor,
             window: 2,
             checkpoint_replay: 2_000,
             checkpoint_every: 5_000,
@@ -368,6 +372,9 @@ pub struct Setup {
     /// The three-goal chain values of every class and cell, when the
     /// network reads them (`TrainConfig::chains`).
     pub chains: Option<ChainValues>,
+    /// The gated head learns sensor features' move values
+    /// (`learner.model.sensed`).
+    pub sensed: bool,
 }
 
 impl Setup {
@@ -420,6 +427,7 @@ impl Setup {
             kind: cfg.encoding,
             optimal,
             chains,
+            sensed: cfg.learner.model.sensed,
         })
     }
 
@@ -453,7 +461,7 @@ impl Setup {
             actions: NUM_ACTIONS,
             // The gated head reads the gains' columns.
             moves: move_values(&self.world)
-                .filter(|_| self.kind == EncodingKind::Gains)
+                .filter(|m| self.kind == EncodingKind::Gains && (m.sensed.is_none() || self.sensed))
                 .map(|m| MoveValues { chains, ..m }),
         }
     }
@@ -470,9 +478,30 @@ pub enum EncodingKind {
     OneHot,
 }
 
+/// The hidden width of the network that learns a sensor observation's
+/// per-proposition move values.
+const SENSED_HIDDEN: usize = 64;
+
 /// Where `world`'s observations hold the per-move values the gated head
-/// reads (`None` for features without them).
+/// reads, or for sensor features what the network learns them from
+/// (`None` for features without either).
 pub fn move_values(world: &World) -> Option<MoveValues> {
+    if let Some((window, compass)) = world.sensor_layout() {
+        return Some(MoveValues {
+            offset: 0,
+            props: world.props().len(),
+            stride: 0,
+            lead: 0,
+            gains: world.obs_dim() + 1,
+            routes: None,
+            chains: 0,
+            sensed: Some(crate::Sensed {
+                window,
+                compass,
+                hidden: SENSED_HIDDEN,
+            }),
+        });
+    }
     world.move_values().map(|(offset, stride)| MoveValues {
         offset,
         props: world.props().len(),
@@ -482,10 +511,27 @@ pub fn move_values(world: &World) -> Option<MoveValues> {
         gains: world.obs_dim() + 1,
         routes: world.route_values(),
         chains: 0,
+        sensed: None,
     })
 }
 
 /// The feature layout for a run on `map`: its propositions and the tasks'.
 pub fn layout(map: &GridMap, arena: &Arena, tasks: &TaskSet) -> Vec<String> {
     feature_props(map, arena, &tasks.formulas())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn features_default_to_the_sensor_and_the_old_name_reads_as_the_planner() {
+        assert_eq!(TrainConfig::default().features, Features::Sensor);
+        // Checkpoints and settings written before `sensor` say `local`.
+        let old: TrainConfig = toml::from_str("features = \"local\"\n").unwrap();
+        assert_eq!(old.features, Features::Planner);
+        let new: TrainConfig = toml::from_str("features = \"planner\"\n").unwrap();
+        assert_eq!(new.features, Features::Planner);
+        assert!(toml::from_str::<TrainConfig>("features = \"map\"\n").is_err());
+    }
 }

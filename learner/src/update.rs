@@ -588,6 +588,7 @@ mod tests {
                 signed: false,
                 chain_max: true,
                 chain_weights: crate::model::ChainWeights::Shared,
+                sensed: false,
             },
             ..LearnerConfig::default()
         };

@@ -153,11 +153,13 @@ pub fn run(args: &Args) -> CliResult {
         &setup,
         &trained.metrics,
     )?;
-    let last = trained.metrics.last();
+    let (first, last) = (trained.metrics.first(), trained.metrics.last());
     eprintln!(
-        "done: mean normalised reward {:.3}, success {:.0}%; wrote {}, {}, {} and {}",
+        "done: mean normalised reward {:.3}, success {:.0}% (untrained: {:.3}, {:.0}%); wrote {}, {}, {} and {}",
         last.map_or(0.0, |m| m.mean_normalized()),
         100.0 * last.map_or(0.0, |m| m.success_rate()),
+        first.map_or(0.0, |m| m.mean_normalized()),
+        100.0 * first.map_or(0.0, |m| m.success_rate()),
         ck.display(),
         csv.display(),
         curve.display(),

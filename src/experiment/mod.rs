@@ -15,7 +15,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{Context, Result, anyhow};
-use learner::{Head, Learner, Relabel};
+use learner::{Head, Relabel};
 use ltl::{Arena, TaskSet};
 use serde::{Deserialize, Serialize};
 use world::GridMap;
@@ -449,11 +449,8 @@ fn run_cell(
             let mut runs = Vec::new();
             for i in 0..n {
                 let setup = Setup::new(arena.clone(), only(&tasks, i), grid.clone(), &props, &cfg)?;
-                let fresh = Learner::new(setup.dims(), cfg.learner.clone(), cfg.seed)?;
-                let zero = Metrics::before_any_step(&setup, &fresh, &cfg)?;
-                let mut rows = train(&setup, &cfg, |_| {})?.metrics;
-                rows.insert(0, zero);
-                runs.push(rows);
+                // From the untrained network's test at step 0 on.
+                runs.push(train(&setup, &cfg, |_| {})?.metrics);
             }
             join_per_task(runs)
         }

@@ -33,7 +33,7 @@ fn world(features: Features) -> World {
 
 fn stepping(c: &mut Criterion) {
     const STEPS: usize = 1024;
-    for features in [Features::Local, Features::Lpopl] {
+    for features in [Features::Sensor, Features::Planner, Features::Lpopl] {
         let w = world(features);
         let mut group = c.benchmark_group(format!("env_step_obs_{features:?}").to_lowercase());
         for e in [1usize, 256] {

@@ -4,8 +4,24 @@
 //!
 //! # Observation layout
 //!
-//! [`Features::Local`] (the default) has the same meaning on every map with
-//! the same proposition list, so a model trained on one map runs on another:
+//! [`Features::Sensor`] (the default) is what a robot senses without a
+//! model of the dynamics: nothing in it reads walls outside its window or
+//! searches the map. It has the same length and meaning on every map with
+//! the same proposition list, so a model trained on one map runs on
+//! another:
+//! - a wall channel over the egocentric window of radius `r`: `(2r+1)²`
+//!   flags, row-major around the agent (its own cell included, never a
+//!   wall; outside the grid is wall);
+//! - then one channel of `(2r+1)²` flags per proposition, in the world's
+//!   proposition order: this cell carries p;
+//! - then, per proposition, a compass of three numbers: the straight-line
+//!   displacement (columns, then rows) to the nearest cell carrying it, each
+//!   divided by [`COMPASS_RANGE`] and clamped to [−1, 1], and 1 if there is
+//!   such a cell (all three 0 when there is none).
+//!
+//! [`Features::Planner`] is privileged: it reads the whole map's walls and
+//! hands the network a planner's values (an option, not the default). It
+//! has the same meaning on every map with the same proposition list:
 //! - `(2r+1)² − 1` wall flags of the egocentric window of radius `r`
 //!   (row-major around the agent, the agent's own cell left out; outside
 //!   the grid is wall);
@@ -38,9 +54,17 @@ pub const MOVES: [(isize, isize); 4] = [(-1, 0), (0, 1), (1, 0), (0, -1)];
 /// The number of actions.
 pub const NUM_ACTIONS: usize = 4;
 
-/// A proposition's block in [`Features::Local`]: γ^d, then one per-move
+/// A proposition's block in [`Features::Planner`]: γ^d, then one per-move
 /// value per action.
 const PROP_BLOCK: usize = 1 + NUM_ACTIONS;
+
+/// A proposition's compass in [`Features::Sensor`]: dx, dy, and whether it
+/// exists.
+const COMPASS_BLOCK: usize = 3;
+
+/// The displacement a [`Features::Sensor`] compass reads as ±1: farther
+/// goals read the same as this far, on every map.
+pub const COMPASS_RANGE: f32 = 16.0;
 
 /// Writes `γ^d` of the cell each action leads to, `moves[a]`, into `out`
 /// (left alone where `d` is unreachable).
@@ -56,10 +80,17 @@ fn write_moves(moves: &[u32; NUM_ACTIONS], d: &[u32], gamma: f32, out: &mut [f32
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Features {
-    /// Egocentric walls plus per-proposition path distance, from here and
-    /// after each move (map-independent meaning).
+    /// What the agent senses: an egocentric window of walls and
+    /// propositions, and a compass to the nearest cell of each proposition
+    /// (map-independent meaning, no model of the dynamics).
     #[default]
-    Local,
+    Sensor,
+    /// Privileged: per-proposition path distances from here and after each
+    /// move, and two-goal route values, all computed from the whole map's
+    /// walls (a planner's values; map-independent meaning). Read as
+    /// `local` too, its name in checkpoints written before `sensor`.
+    #[serde(alias = "local")]
+    Planner,
     /// LPOPL's Manhattan distance to every labelled cell (map-specific).
     Lpopl,
 }
@@ -69,13 +100,14 @@ pub enum Features {
 pub struct WorldConfig {
     /// The observation features.
     pub features: Features,
-    /// The egocentric window's radius for [`Features::Local`].
+    /// The egocentric window's radius for [`Features::Sensor`] and
+    /// [`Features::Planner`].
     pub window: usize,
     /// The discount for shaping (Alg. 1).
     pub gamma: f64,
     /// Whether rewards are shaped (eq. 2); off, R̃ is the base reward.
     pub shaping: bool,
-    /// Whether [`Features::Local`] carries the two-goal route values.
+    /// Whether [`Features::Planner`] carries the two-goal route values.
     pub routes: bool,
     /// The most formulas closing the tasks may reach.
     pub max_formulas: usize,
@@ -84,7 +116,7 @@ pub struct WorldConfig {
 impl Default for WorldConfig {
     fn default() -> Self {
         WorldConfig {
-            features: Features::Local,
+            features: Features::Sensor,
             window: 2,
             gamma: 0.9,
             shaping: true,
@@ -137,12 +169,14 @@ pub struct World {
     props: Vec<String>,
     features: Vec<f32>,
     dim: usize,
-    /// Where the per-move values start, for [`Features::Local`].
+    /// Where the per-move values start, for [`Features::Planner`].
     move_offset: Option<usize>,
     /// Where the two-goal route values start, when they are on.
     route_offset: Option<usize>,
-    /// The cells carrying each feature proposition (for [`Features::Local`]).
+    /// The cells carrying each feature proposition (for [`Features::Planner`]).
     carriers: Vec<Vec<u32>>,
+    /// The window's cells, for [`Features::Sensor`].
+    sensor_window: Option<usize>,
 }
 
 impl World {
@@ -226,6 +260,7 @@ impl World {
             move_offset: None,
             route_offset: None,
             carriers: Vec::new(),
+            sensor_window: None,
         };
         world.compute_features(map, cfg);
         Ok(world)
@@ -234,7 +269,7 @@ impl World {
     fn compute_features(&mut self, map: &GridMap, cfg: &WorldConfig) {
         let n = self.pos.len();
         match cfg.features {
-            Features::Local => {
+            Features::Planner => {
                 let r = cfg.window as isize;
                 let gamma = cfg.gamma as f32;
                 let window = ((2 * r + 1) * (2 * r + 1) - 1) as usize;
@@ -299,6 +334,66 @@ impl World {
                                 let out = &mut self.features[c * self.dim + base..][..NUM_ACTIONS];
                                 write_moves(&self.moves[c], &r, gamma, out);
                             }
+                        }
+                    }
+                }
+            }
+            Features::Sensor => {
+                let r = cfg.window as isize;
+                let side = (2 * r + 1) as usize;
+                let window = side * side;
+                let p = self.props.len();
+                let compass = window * (1 + p);
+                self.dim = compass + COMPASS_BLOCK * p;
+                self.sensor_window = Some(window);
+                self.features = vec![0.0; n * self.dim];
+                // Where each feature proposition is on the map, by (row,
+                // column): the sensor's beacons.
+                let kinds: Vec<Option<u8>> = self
+                    .props
+                    .iter()
+                    .map(|q| map.props().iter().position(|m| m == q).map(|k| k as u8))
+                    .collect();
+                let beacons: Vec<Vec<(isize, isize)>> = kinds
+                    .iter()
+                    .map(|&k| {
+                        (0..n as u32)
+                            .map(|c| self.rc(c))
+                            .filter(|&(row, col)| {
+                                k.is_some() && map.cell(row, col) == Cell::Free(k)
+                            })
+                            .collect()
+                    })
+                    .collect();
+                for c in 0..n {
+                    let (row, col) = self.rc(c as u32);
+                    let f = &mut self.features[c * self.dim..(c + 1) * self.dim];
+                    for (w, (dr, dc)) in (-r..=r)
+                        .flat_map(|dr| (-r..=r).map(move |dc| (dr, dc)))
+                        .enumerate()
+                    {
+                        match map.cell(row + dr, col + dc) {
+                            Cell::Wall => f[w] = 1.0,
+                            Cell::Free(Some(k)) => {
+                                for (j, &kind) in kinds.iter().enumerate() {
+                                    if kind == Some(k) {
+                                        f[window * (1 + j) + w] = 1.0;
+                                    }
+                                }
+                            }
+                            Cell::Free(None) => {}
+                        }
+                    }
+                    for (j, cells) in beacons.iter().enumerate() {
+                        let nearest = cells
+                            .iter()
+                            .map(|&(br, bc)| (br - row, bc - col))
+                            .min_by_key(|&(dr, dc)| (dr * dr + dc * dc, dr, dc));
+                        if let Some((dr, dc)) = nearest {
+                            let out = &mut f[compass + COMPASS_BLOCK * j..][..COMPASS_BLOCK];
+                            out[0] = (dc as f32 / COMPASS_RANGE).clamp(-1.0, 1.0);
+                            out[1] = (dr as f32 / COMPASS_RANGE).clamp(-1.0, 1.0);
+                            out[2] = 1.0;
                         }
                     }
                 }
@@ -385,7 +480,7 @@ impl World {
     /// proposition `chain[0]`, then one carrying `chain[1]`, then the
     /// nearest carrying `chain[2]` (0 where there is no such route):
     /// cell-major, `num_cells() × NUM_ACTIONS`. All zeros for features
-    /// other than [`Features::Local`].
+    /// other than [`Features::Planner`].
     pub fn chain_values(&self, chain: [usize; 3], gamma: f32) -> Vec<f32> {
         let n = self.pos.len();
         let mut out = vec![0.0; n * NUM_ACTIONS];
@@ -481,7 +576,14 @@ impl World {
         &self.props
     }
 
-    /// Where [`Features::Local`] observations hold, per proposition, the
+    /// A [`Features::Sensor`] observation's layout: the cells of its
+    /// window and the numbers of one proposition's compass. `None` for
+    /// other features.
+    pub fn sensor_layout(&self) -> Option<(usize, usize)> {
+        self.sensor_window.map(|w| (w, COMPASS_BLOCK))
+    }
+
+    /// Where [`Features::Planner`] observations hold, per proposition, the
     /// value `γ^d` of the cell each action leads to: `(offset, stride)`,
     /// proposition p's action a at `offset + p · stride + 1 + a`. `None`
     /// for other features.
@@ -489,7 +591,7 @@ impl World {
         self.move_offset.map(|o| (o, PROP_BLOCK))
     }
 
-    /// Where [`Features::Local`] observations hold the two-goal route
+    /// Where [`Features::Planner`] observations hold the two-goal route
     /// values, when [`WorldConfig::routes`] is on: pair (p, q)'s action a at
     /// `offset + (p · props + q) · NUM_ACTIONS + a`.
     pub fn route_values(&self) -> Option<usize> {
@@ -530,6 +632,97 @@ mod tests {
         (arena, w)
     }
 
+    fn planner() -> WorldConfig {
+        WorldConfig {
+            features: Features::Planner,
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn sensor_features_are_the_window_and_a_compass() {
+        // A 3×4 map: a wall right of A, b two columns right and one down,
+        // c nowhere near but on the map.
+        let text = "A X .\n. . b\n. . .\n. . c\n".replace(' ', "");
+        let (_, w) = world(
+            &text,
+            &["F b", "F c"],
+            &WorldConfig {
+                window: 1,
+                ..Default::default()
+            },
+        );
+        assert_eq!(w.props(), ["b", "c"]);
+        // 9 wall flags, 9 per proposition, 3 compass numbers each.
+        assert_eq!(w.obs_dim(), 9 * 3 + 3 * 2);
+        let f = w.obs(w.start());
+        // The window around (0, 0), row-major: the row above and the left
+        // column are outside (wall); X is right of A.
+        assert_eq!(&f[..9], &[1.0, 1.0, 1.0, 1.0, 0.0, 1.0, 1.0, 0.0, 0.0]);
+        assert_eq!(&f[9..18], &[0.0; 9], "no b in view from A");
+        let below = w.next_cell(w.start(), 2);
+        let g = w.obs(below);
+        // From (1, 0), b at (1, 2) is outside a radius-1 window; one step
+        // right it is in view, to the right of the agent.
+        let right = w.next_cell(below, 1);
+        let h = w.obs(right);
+        assert_eq!(&h[9..18], &[0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0]);
+        // The compasses: b is 2 right and 1 down of A; c 2 right and 3 down.
+        let r = COMPASS_RANGE;
+        assert_eq!(&f[27..30], &[2.0 / r, 1.0 / r, 1.0]);
+        assert_eq!(&f[30..33], &[2.0 / r, 3.0 / r, 1.0]);
+        assert_eq!(&g[27..30], &[2.0 / r, 0.0, 1.0]);
+        // Standing on b: it is in the window's centre, the compass at 0.
+        let on_b = w.next_cell(right, 1);
+        let k = w.obs(on_b);
+        assert_eq!(k[9 + 4], 1.0);
+        assert_eq!(&k[27..30], &[0.0, 0.0, 1.0]);
+    }
+
+    #[test]
+    fn sensor_features_mean_the_same_on_maps_of_other_sizes() {
+        let small = "Ab\n";
+        let large = "A.........\n..........\n.........b\n..........\n..........\n..........\n..........\n..........\n..........\n.........c\n";
+        let cfg = WorldConfig::default();
+        let props = ["b".to_string(), "c".to_string()];
+        let dim = |text: &str| {
+            let map = GridMap::parse("m.map", text).unwrap();
+            let mut arena = Arena::new();
+            let f = ltl::parse(&mut arena, "F b").unwrap();
+            let w = World::new(&map, &mut arena, &[f], &props, &cfg).unwrap();
+            (w.obs_dim(), w.obs(w.start()).to_vec())
+        };
+        let (d_small, f_small) = dim(small);
+        let (d_large, f_large) = dim(large);
+        assert_eq!(d_small, d_large);
+        let compass = 25 * 3;
+        // c is not on the small map: its compass is all zeros there.
+        assert_eq!(&f_small[compass + 3..], &[0.0, 0.0, 0.0]);
+        // Far goals saturate at the compass range: c is 9 right, 9 down.
+        assert_eq!(&f_large[compass + 3..], &[9.0 / 16.0, 9.0 / 16.0, 1.0]);
+        // A goal farther than the range reads as ±1.
+        let far = format!("A{}b\n", ".".repeat(30));
+        let (_, f_far) = dim(&far);
+        assert_eq!(f_far[compass], 1.0);
+    }
+
+    #[test]
+    fn the_sensor_sees_nothing_beyond_its_window() {
+        // Two maps that differ only outside A's window of radius 2 (a
+        // wall column at x = 4 or none) give A the same observation, though
+        // the way to b differs.
+        let open = "A......b\n........\n";
+        let walled = "A...X..b\n........\n";
+        let cfg = WorldConfig::default();
+        let (_, a) = world(open, &["F b"], &cfg);
+        let (_, b) = world(walled, &["F b"], &cfg);
+        assert_eq!(a.obs(a.start()), b.obs(b.start()));
+        // The planner's features do tell them apart.
+        let (_, a) = world(open, &["F b"], &planner());
+        let (_, b) = world(walled, &["F b"], &planner());
+        assert_ne!(a.obs(a.start()), b.obs(b.start()));
+    }
+
     #[test]
     fn walls_stop_moves_and_labels_follow_cells() {
         let (_, w) = world("XXXXX\nXA.bX\nXXXXX\n", &["F b"], &WorldConfig::default());
@@ -547,12 +740,13 @@ mod tests {
     }
 
     #[test]
-    fn local_features_give_distance_here_and_after_each_move() {
+    fn planner_features_give_distance_here_and_after_each_move() {
         // b is two moves right of A.
         let (_, w) = world(
             "A.b\n...\n",
             &["F b"],
             &WorldConfig {
+                features: Features::Planner,
                 window: 1,
                 ..Default::default()
             },
@@ -574,7 +768,7 @@ mod tests {
     #[test]
     fn route_values_take_the_farther_first_goal_when_it_lies_on_the_way() {
         // a..A: the nearer a is on the left, but the way to c is right.
-        let (_, w) = world("a.A..a.c\n", &["F(a & F c)"], &WorldConfig::default());
+        let (_, w) = world("a.A..a.c\n", &["F(a & F c)"], &planner());
         let props = w.props();
         let (ka, kc) = (
             props.iter().position(|p| p == "a").unwrap(),
@@ -604,11 +798,7 @@ mod tests {
     fn chain_values_take_the_first_goal_the_third_one_favours() {
         // b a A . a . b c: through the nearer a the nearest b is on the
         // left, but the way on to c is right.
-        let (_, w) = world(
-            "baA.a.bc\n",
-            &["F(a & F(b & F c))"],
-            &WorldConfig::default(),
-        );
+        let (_, w) = world("baA.a.bc\n", &["F(a & F(b & F c))"], &planner());
         let k = |name: &str| w.props().iter().position(|p| p == name).unwrap();
         let g = |d: i32| 0.9f32.powi(d);
         let close =
