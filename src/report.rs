@@ -184,6 +184,14 @@ fn write_report(
         "- mean normalised reward first ≥ 0.95: {}",
         show(first_reaching(rows, 0.95))
     )?;
+    if let Some(first) = rows.first().filter(|m| m.step == 0) {
+        writeln!(
+            f,
+            "- at step 0, before any update: mean normalised reward {:.3}, success {:.0}% (the floor)",
+            first.mean_normalized(),
+            100.0 * first.success_rate()
+        )?;
+    }
     if let Some(last) = rows.last() {
         writeln!(
             f,

@@ -1,6 +1,6 @@
 //! A sampled batch laid out for the network: every (transition, sub-task)
 //! row of the simultaneous update (eq. 4), each transition relabelled with
-//! φ̃' = table[φ̃][L(s')] and R̃ from eq. 2, and the context sequences
+//! φ̃' = table\[φ̃\]\[L(s')\] and R̃ from eq. 2, and the context sequences
 //! (Sec. IV-A) rebuilt from the episode links.
 
 use ltl::{Shaping, SubtaskId, Subtasks};
@@ -45,7 +45,7 @@ pub struct Batch {
     /// 0 where the target is R̃ alone, else 1.
     pub bootstrap: Vec<f32>,
     /// The least and the greatest value any policy has for the row's
-    /// sub-task (see [`LearnerConfig::bound_targets`]); empty: unbounded.
+    /// sub-task (see [`LearnerConfig::bound_targets`](crate::LearnerConfig::bound_targets)); empty: unbounded.
     pub low: Vec<f32>,
     /// See [`Batch::low`].
     pub high: Vec<f32>,

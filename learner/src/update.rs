@@ -369,7 +369,7 @@ impl Learner {
             .collect()
     }
 
-    /// The context z of each of `n` sequences laid out as [`context_seq`]
+    /// The context z of each of `n` sequences laid out as [`context_seq`](crate::context_seq)
     /// writes them (n × context_dim, row-major); `None` without a context.
     pub fn context_features(&self, seq: &[f32], n: usize) -> Result<Option<Vec<f32>>> {
         self.contexts(&self.online, seq, n)?

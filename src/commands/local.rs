@@ -66,6 +66,26 @@ fn spec(args: &Args) -> Result<JobSpec, CliError> {
 }
 
 /// The greedy tests of one phase, from the job's events, as metrics rows.
+/// Each phase's test before any update (the untrained network for
+/// training, θ_meta zero-shot for adaptation): the floor its result is
+/// read against.
+fn floors(events: &[Evaluation]) -> String {
+    let mut out = String::new();
+    for (phase, what) in [
+        ("train", "untrained network"),
+        ("adapt", "zero-shot, before adapting"),
+    ] {
+        if let Some(e) = events.iter().find(|e| e.phase == phase && e.env_steps == 0) {
+            out += &format!(
+                "{phase} at step 0 ({what}): mean normalised reward {:.3}, success {:.0}%\n",
+                e.mean_normalized,
+                100.0 * e.success_rate
+            );
+        }
+    }
+    out
+}
+
 fn rows(events: &[Evaluation], phase: &str) -> Vec<Metrics> {
     events
         .iter()
@@ -287,18 +307,20 @@ pub fn run(args: &Args) -> CliResult {
         }
         let events = evaluations(&mut client, &done.id).await?;
         written.extend(write_outputs(&out, &spec, &events)?);
+        let floors = floors(&events);
         let _ = stop.send(());
         let _ = server.await;
-        Ok::<_, CliError>((done, written, out))
+        Ok::<_, CliError>((done, written, out, floors))
     });
     drop(rt);
     replay::shm::remove_shm(&prefix);
-    let (done, written, out) = result?;
+    let (done, written, out, floors) = result?;
     let kept = out.join("service");
     if std::fs::rename(&data, &kept).is_ok() {
         eprintln!("the service's job store and logs are in {}", kept.display());
     }
     emit(&result_table(&done))?;
+    emit(&floors)?;
     let list: Vec<String> = written.iter().map(|p| p.display().to_string()).collect();
     if done.state() == JobState::Succeeded {
         eprintln!("job {} succeeded; wrote {}", done.id, list.join(", "));
