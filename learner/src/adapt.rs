@@ -506,8 +506,11 @@ pub fn adapt(
         (meta_ring(&ck.replay, setup, Some(&classes)), Some(tables))
     };
     let meta_transitions = meta.as_ref().map_or(0, Ring::len);
-    let meta = meta.map(|ring| (ring, ck.replay.features.clone()));
     let mut ck = ck;
+    // D_meta's feature table moves to the adapter; the checkpoint keeps
+    // its network.
+    let features = std::mem::take(&mut ck.replay.features);
+    let meta = meta.map(|ring| (ring, features));
     if let Some(lr) = cfg.lr {
         ck.learner.set_learning_rate(lr);
     }

@@ -81,7 +81,7 @@ impl Ring {
     /// [`Ring::push`] into the episode keyed `episode`, which ends with it
     /// when `last`.
     #[inline]
-    fn push_keyed(&mut self, t: &Transition, episode: u64, last: bool) -> u64 {
+    pub(crate) fn push_keyed(&mut self, t: &Transition, episode: u64, last: bool) -> u64 {
         let seq = self.next_seq;
         self.next_seq += 1;
         let slot = self.next_slot;

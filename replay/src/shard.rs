@@ -212,7 +212,7 @@ impl Shard {
             expect = seq + 1;
             // Episodes are numbered per actor.
             self.ring
-                .extend(std::slice::from_ref(&t), u64::from(actor) << 40);
+                .push_keyed(&t, u64::from(actor) << 40 | u64::from(t.episode), t.last());
             self.stats.inserted += 1;
             stored += 1;
         }
