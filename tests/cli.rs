@@ -381,6 +381,32 @@ fn train_writes_a_checkpoint_that_eval_and_adapt_read() {
     }
     let mean = report["mean_normalized"].as_f64().unwrap();
     assert!((0.0..=1.0).contains(&mean));
+    assert!(report.get("subtasks").is_none());
+    // Against the exact values: one entry per sub-task, over the cells
+    // where the moves' values differ (all 15 free cells here).
+    let fit = json(&mqmt(&[
+        "eval",
+        "--checkpoint",
+        ck.to_str().unwrap(),
+        "--map",
+        map.to_str().unwrap(),
+        "--tasks",
+        tasks.to_str().unwrap(),
+        "--subtasks",
+        "--json",
+    ]));
+    let subtasks = fit["subtasks"].as_array().unwrap();
+    let formulas: Vec<&str> = subtasks
+        .iter()
+        .map(|s| s["formula"].as_str().unwrap())
+        .collect();
+    assert_eq!(formulas, ["F(a & F b)", "F b"]);
+    for s in subtasks {
+        assert_eq!(s["cells"], 15, "{s}");
+        let share = s["optimal_share"].as_f64().unwrap();
+        assert!((0.0..=1.0).contains(&share), "{s}");
+        assert!(s["rms_error"].as_f64().unwrap() >= 0.0, "{s}");
+    }
     // The policy's path can be drawn.
     let png = dir.join("policy.png");
     let out = mqmt(&[
@@ -530,7 +556,7 @@ fn a_model_with_chains_follows_the_third_goal_on_a_map_it_never_saw() {
     // Chains are values of the privileged planner features.
     let cfg = scratch(
         "chains.toml",
-        b"features = \"planner\"\nchains = 4\nlearning_starts = 100\n",
+        b"features = \"planner\"\nchains = 4\nlearning_starts = 100\n[learner]\nlr = 1e-4\nadam_eps = 1.5e-4\n[learner.model]\nhead = \"gated\"\nhidden = [128, 128]\n",
     );
     let run = mqmt(&[
         "train",

@@ -32,12 +32,13 @@ fn q_values_on_a_corridor_match_the_closed_form() {
     .unwrap();
     let subtasks = world.subtasks();
     let root = world.roots()[0];
-    let encoding = Encoding::for_props(subtasks, world.shaping(), &arena, &props);
+    let encoding = Encoding::for_props(subtasks, world.shaping(), &arena, &props, 3);
     let tables = Tables {
         subtasks,
         shaping: world.shaping(),
         encoding: &encoding,
         chains: None,
+        compact: false,
         features: Features::new(world.obs_dim(), world.feature_table()),
     };
 
@@ -146,4 +147,15 @@ fn a_sensor_network_learns_to_go_around_a_wall_and_an_untrained_one_does_not() {
     let after = trained.metrics.last().unwrap();
     assert!(after.eval[0].success, "trained for 3,000 steps: {after:?}");
     assert!(after.eval[0].steps <= Some(10), "{after:?}");
+    // Beyond the path from A: the share of the map's cells whose greedy
+    // action is optimal against the exact Q̃*.
+    let share = |l: &Learner| learner::against_optimum(&setup, l).unwrap()[0].clone();
+    let (before, after) = (share(&untrained), share(&trained.learner));
+    assert_eq!(before.cells, after.cells);
+    assert!(after.cells >= 15, "{after:?}");
+    assert!(
+        after.optimal_share >= 0.8 && after.optimal_share > before.optimal_share,
+        "untrained {before:?}, trained {after:?}"
+    );
+    assert!(after.rms_error < before.rms_error, "{before:?} {after:?}");
 }

@@ -1409,7 +1409,7 @@ fn the_service_and_the_in_process_runner_reach_comparable_scores() {
     // untrained network scores low, and 1,500 steps are enough to learn
     // (this compares the two runners; learning from sensor features is
     // tests/learning.rs's).
-    let settings = "features = \"planner\"\nroutes = false\neval_every = 250\n[learner.model]\nsigned = false\n";
+    let settings = "features = \"planner\"\nroutes = false\neval_every = 250\n[learner]\nlr = 1e-4\nadam_eps = 1.5e-4\n[learner.model]\nhead = \"gated\"\nhidden = [128, 128]\nsigned = false\n";
     let config = dir.join("room.toml");
     std::fs::write(&config, format!("learning_starts = 200\n{settings}")).unwrap();
     let untrained = dir.join("untrained.toml");

@@ -63,6 +63,8 @@ fn bench(c: &mut Criterion) {
                 chain_max: true,
                 chain_weights: learner::ChainWeights::Shared,
                 sensed: false,
+                film_hidden: 64,
+                joint: vec![],
             },
         },
     ];
@@ -77,8 +79,8 @@ fn bench(c: &mut Criterion) {
             .iter()
             .map(|&p| arena.prop_name(p).to_string())
             .collect();
-        let enc = Encoding::for_props(&st, &sh, &arena, &names);
-        assert_eq!(enc.dim(), encoding_dim(props.len()));
+        let enc = Encoding::for_props(&st, &sh, &arena, &names, 2);
+        assert_eq!(enc.dim(), encoding_dim(props.len(), 2));
         // A cell per transition, each sensing its own features.
         let table: Vec<f32> = (0..4096 * case.obs)
             .map(|j| (((j / case.obs) * 31 + j % case.obs) % 17) as f32 / 17.0)
@@ -88,6 +90,7 @@ fn bench(c: &mut Criterion) {
             shaping: &sh,
             encoding: &enc,
             chains: None,
+            compact: false,
             features: Features::new(case.obs, &table),
         };
         let mut ring = Ring::new(4096);

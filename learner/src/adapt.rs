@@ -169,6 +169,7 @@ impl OwnedTables {
             shaping: &self.shaping,
             encoding: &self.encoding,
             chains: None,
+            compact: false,
             // The caller's: the tables of D_meta read its own.
             features: Features::new(0, &[]),
         }
@@ -196,7 +197,8 @@ pub fn old_tables(
     let subtasks = Subtasks::build(&mut arena, &roots, &alphabet, ltl::DEFAULT_MAX_FORMULAS)
         .map_err(|e| Error::Tasks(format!("the checkpoint's tasks on this map: {e}")))?;
     let shaping = Shaping::new(&subtasks, cfg.learner.gamma).with_potentials(cfg.shaping);
-    let encoding = Encoding::for_props(&subtasks, &shaping, &arena, &ck.props);
+    let encoding =
+        Encoding::for_props(&subtasks, &shaping, &arena, &ck.props, cfg.encoding_depth());
     let mut classes = vec![Some(SubtaskId::TRUE.0), Some(SubtaskId::FALSE.0)];
     for text in &ck.subtask_formulas {
         let class = ltl::parse(&mut arena, text)
@@ -446,6 +448,7 @@ impl Adapter {
                     let source = Tables {
                         chains: self.blank_chains.as_ref(),
                         features: self.meta_features.view(),
+                        compact: learner.lays_out_compact(),
                         ..source
                     };
                     let all: Vec<SubtaskId> = source.subtasks.ids().collect();

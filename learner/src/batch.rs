@@ -25,6 +25,11 @@ pub struct Tables<'a> {
     pub chains: Option<&'a ChainValues>,
     /// The observation features of the transitions' cells.
     pub features: Features<'a>,
+    /// Lay a batch out with one observation row per transition and no
+    /// encodings in `x` ([`Batch::compact`]): the `film` head's factored
+    /// update reads nothing else. [`Learner::batch_on`](crate::Learner::batch_on)
+    /// sets it from the network's head.
+    pub compact: bool,
 }
 
 /// One batch of (transition, sub-task) rows, laid out for the network.
@@ -34,10 +39,14 @@ pub struct Batch {
     pub rows: usize,
     /// Transitions in the batch.
     pub transitions: usize,
-    /// [obs(s) ⊕ enc(φ̃)] per row.
+    /// [obs(s) ⊕ enc(φ̃)] per row; obs(s) per transition when `compact`.
     pub x: Vec<f32>,
-    /// [obs(s') ⊕ enc(φ̃')] per row.
+    /// [obs(s') ⊕ enc(φ̃')] per row; obs(s') per transition when
+    /// `compact`.
     pub next_x: Vec<f32>,
+    /// Whether `x` and `next_x` hold one observation row per transition,
+    /// the rows' encodings being `encodings` at `class` and `next_class`.
+    pub compact: bool,
     /// The action per row.
     pub action: Vec<u32>,
     /// R̃ per row.
@@ -51,6 +60,12 @@ pub struct Batch {
     pub high: Vec<f32>,
     /// The transition each row belongs to.
     pub transition: Vec<u32>,
+    /// The class whose encoding each row of `x` shows.
+    pub class: Vec<u32>,
+    /// The class whose encoding each row of `next_x` shows.
+    pub next_class: Vec<u32>,
+    /// The encoding of every class, row by row (what `class` indexes).
+    pub encodings: Vec<f32>,
     /// Context sequences for s, per transition (context_len steps).
     pub context: Vec<f32>,
     /// Context sequences for s', per transition.
@@ -118,18 +133,28 @@ impl Batch {
         };
         let rows = slots.len() * per_slot;
         let features = tables.features;
-        let width = features.dim() + tables.encoding.dim() + tables.chains.map_or(0, |c| c.width());
+        let compact = tables.compact;
+        let (width, x_rows) = if compact {
+            (features.dim(), slots.len())
+        } else {
+            let chains = tables.chains.map_or(0, |c| c.width());
+            (features.dim() + tables.encoding.dim() + chains, rows)
+        };
         let mut b = Batch {
             rows,
             transitions: slots.len(),
-            x: Vec::with_capacity(rows * width),
-            next_x: Vec::with_capacity(rows * width),
+            x: Vec::with_capacity(x_rows * width),
+            next_x: Vec::with_capacity(x_rows * width),
+            compact,
             action: Vec::with_capacity(rows),
             reward: Vec::with_capacity(rows),
             bootstrap: Vec::with_capacity(rows),
             low: Vec::with_capacity(rows),
             high: Vec::with_capacity(rows),
             transition: Vec::with_capacity(rows),
+            class: Vec::with_capacity(rows),
+            next_class: Vec::with_capacity(rows),
+            encodings: tables.encoding.table().to_vec(),
             ..Batch::default()
         };
         let classes = tables.subtasks.num_classes() as u32;
@@ -143,6 +168,10 @@ impl Batch {
                 Relabel::Acting | Relabel::Whole => &acting[..],
             };
             let (obs, next_obs) = (features.row(t.cell), features.row(t.next_cell));
+            if compact {
+                b.x.extend_from_slice(obs);
+                b.next_x.extend_from_slice(next_obs);
+            }
             for &s in chosen {
                 let s2 = tables.subtasks.step(s, label);
                 // The whole formula stands in for the progressed one.
@@ -150,13 +179,15 @@ impl Batch {
                     Relabel::Whole => (stored(t.root), stored(t.root)),
                     _ => (s, s2),
                 };
-                b.x.extend_from_slice(obs);
-                b.x.extend_from_slice(tables.encoding.row(shown));
-                b.next_x.extend_from_slice(next_obs);
-                b.next_x.extend_from_slice(tables.encoding.row(shown2));
-                if let Some(chains) = tables.chains {
-                    b.x.extend_from_slice(chains.row(shown, t.cell));
-                    b.next_x.extend_from_slice(chains.row(shown2, t.next_cell));
+                if !compact {
+                    b.x.extend_from_slice(obs);
+                    b.x.extend_from_slice(tables.encoding.row(shown));
+                    b.next_x.extend_from_slice(next_obs);
+                    b.next_x.extend_from_slice(tables.encoding.row(shown2));
+                    if let Some(chains) = tables.chains {
+                        b.x.extend_from_slice(chains.row(shown, t.cell));
+                        b.next_x.extend_from_slice(chains.row(shown2, t.next_cell));
+                    }
                 }
                 b.action.push(t.action as u32);
                 let base = Shaping::base_reward(s, s2) as f32;
@@ -173,6 +204,8 @@ impl Batch {
                     1.0
                 });
                 b.transition.push(i as u32);
+                b.class.push(shown.0);
+                b.next_class.push(shown2.0);
             }
             if context.len > 0 {
                 context_seq(ring, features, slot, context, false, &mut b.context);
@@ -219,7 +252,7 @@ mod tests {
             alphabet.id_of(Label::single(a)),
             alphabet.id_of(Label::single(b)),
         ];
-        let enc = Encoding::new(&st, &sh, &labels);
+        let enc = Encoding::new(&st, &sh, &labels, 2);
         (alphabet, st, sh, enc, a, b)
     }
 
@@ -233,6 +266,7 @@ mod tests {
             shaping: &sh,
             encoding: &enc,
             chains: None,
+            compact: false,
             features: Features::new(1, &table),
         };
         let mut ring = Ring::new(4);
@@ -279,6 +313,7 @@ mod tests {
             shaping: &sh,
             encoding: &enc,
             chains: None,
+            compact: false,
             features: Features::new(1, &table),
         };
         let root = st.roots()[0];

@@ -5,14 +5,17 @@
 //! no per-formula embedding: for a sub-task φ and the propositions p, q of
 //! the feature layout,
 //!
-//! `enc(φ) = [g(φ)] ++ [gain(φ, p) for p] ++ [gain(prog(p, φ), q) for p, q]`
+//! `enc(φ) = [g(φ)] ++ [gain(φ, p) for p] ++ [gain(prog(p, φ), q) for p, q]
+//! ++ [gain(prog(q, prog(p, φ)), r) for p, q, r] ++ …`, `depth` blocks
 //!
 //! where g(true) = 1, g(false) = 0 and g(φ) = γ·v*(φ) = γ^d for a live φ
 //! that needs d more progression steps (Alg. 1), and gain(φ, p) is how many
 //! of those steps seeing p saves, d(φ) − d(prog(p, φ)), clamped to
 //! [−1, 4], with −1 for a step to false. It says which propositions move
 //! the task forward, by how much, and what each leads to one step later:
-//! the next goal and the one after it. Gains are small integers: the
+//! the next goals, `depth` of them (two sub-tasks alike in their next
+//! `depth` goals get the same encoding: with two, home-21's `water` and
+//! `feed`, which differ only in the third room, would). Gains are small integers: the
 //! sub-tasks differ by whole units in the entries that matter, which a
 //! network separates quickly (values γ^d differ by about 1 − γ, and
 //! learn ten times slower). A proposition the map does not carry leaves φ
@@ -31,8 +34,8 @@ pub struct Encoding {
 const MAX_GAIN: f64 = 4.0;
 
 /// The length of an encoding over `props` propositions.
-pub fn encoding_dim(props: usize) -> usize {
-    1 + props + props * props
+pub fn encoding_dim(props: usize, depth: usize) -> usize {
+    1 + (1..=depth).map(|k| props.pow(k as u32)).sum::<usize>()
 }
 
 /// Progression gains over the feature layout's propositions: what the
@@ -160,6 +163,7 @@ impl Encoding {
         subtasks: &Subtasks,
         shaping: &Shaping,
         prop_labels: &[Option<LabelId>],
+        depth: usize,
     ) -> Encoding {
         let gains = Gains {
             subtasks,
@@ -167,18 +171,23 @@ impl Encoding {
             prop_labels,
         };
         let p = prop_labels.len();
-        let dim = encoding_dim(p);
+        let dim = encoding_dim(p, depth);
         let mut rows = Vec::with_capacity(subtasks.num_classes() * dim);
         for s in (0..subtasks.num_classes() as u32).map(SubtaskId) {
             rows.push(gains.g(s));
-            for a in 0..p {
-                rows.push(gains.gain(s, gains.step(s, a)));
-            }
-            for a in 0..p {
-                let after = gains.step(s, a);
-                for b in 0..p {
-                    rows.push(gains.gain(after, gains.step(after, b)));
+            // Block k: for every k propositions in a row, the gain of the
+            // last one after the first k − 1.
+            let mut frontier = vec![s];
+            for _ in 0..depth {
+                let mut next = Vec::with_capacity(frontier.len() * p);
+                for &from in &frontier {
+                    for a in 0..p {
+                        let to = gains.step(from, a);
+                        rows.push(gains.gain(from, to));
+                        next.push(to);
+                    }
                 }
+                frontier = next;
             }
         }
         Encoding { dim, rows }
@@ -186,14 +195,20 @@ impl Encoding {
 
     /// Encodes every class for the feature layout's proposition `names`
     /// (each found in `arena` and as a single-proposition label of the
-    /// table's alphabet, or absent from the map).
+    /// table's alphabet, or absent from the map), `depth` goals ahead.
     pub fn for_props(
         subtasks: &Subtasks,
         shaping: &Shaping,
         arena: &Arena,
         names: &[String],
+        depth: usize,
     ) -> Encoding {
-        Encoding::new(subtasks, shaping, &prop_labels(subtasks, arena, names))
+        Encoding::new(
+            subtasks,
+            shaping,
+            &prop_labels(subtasks, arena, names),
+            depth,
+        )
     }
 
     /// One-hot rows, one entry per class: the automaton state as a plain
@@ -211,6 +226,11 @@ impl Encoding {
     /// The encoding length.
     pub fn dim(&self) -> usize {
         self.dim
+    }
+
+    /// Every class's encoding, row by row (class c at `c · dim`).
+    pub fn table(&self) -> &[f32] {
+        &self.rows
     }
 
     /// The encoding of one class.
@@ -355,8 +375,39 @@ mod tests {
     /// propositions in layout order.
     fn encode(text: &str) -> (Arena, Encoding, SubtaskId, Vec<PropId>) {
         let t = task(text);
-        let enc = Encoding::new(&t.st, &t.sh, &t.labels);
+        let enc = Encoding::new(&t.st, &t.sh, &t.labels, 2);
         (t.ar, enc, t.st.roots()[0], t.props)
+    }
+
+    #[test]
+    fn a_third_block_tells_apart_sequences_that_share_their_first_two_goals() {
+        // F(a & F(b & F c)) and F(a & F(b & F d)): alike two goals ahead.
+        let mut ar = Arena::new();
+        let fs = [
+            ltl::parse(&mut ar, "F(a & F(b & F c))").unwrap(),
+            ltl::parse(&mut ar, "F(a & F(b & F d))").unwrap(),
+        ];
+        let props: Vec<_> = ar.props().collect();
+        let alphabet = Alphabet::singletons(props.clone());
+        let st = Subtasks::build(&mut ar, &fs, &alphabet, 100).unwrap();
+        let sh = Shaping::new(&st, 0.9);
+        let labels: Vec<_> = props
+            .iter()
+            .map(|&p| alphabet.id_of(Label::single(p)))
+            .collect();
+        let roots = st.roots();
+        let two = Encoding::new(&st, &sh, &labels, 2);
+        assert_eq!(two.row(roots[0]), two.row(roots[1]));
+        let three = Encoding::new(&st, &sh, &labels, 3);
+        assert_eq!(three.dim(), encoding_dim(4, 3));
+        assert_eq!(three.dim(), 1 + 4 + 16 + 64);
+        assert_ne!(three.row(roots[0]), three.row(roots[1]));
+        // The first two blocks are depth 2's; after a, b: c saves a step.
+        assert_eq!(&three.row(roots[0])[..two.dim()], two.row(roots[0]));
+        let (a, b, c) = (0, 1, 2);
+        let at = 1 + 4 + 16 + (a * 4 + b) * 4 + c;
+        assert_eq!(three.row(roots[0])[at], 1.0);
+        assert_eq!(three.row(roots[1])[at], 0.0);
     }
 
     #[test]

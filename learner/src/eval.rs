@@ -33,6 +33,78 @@ pub struct TaskResult {
     pub normalized: f64,
 }
 
+/// How near a network's Q-values are to the exact ones for one sub-task,
+/// over the free cells where not every action is as good.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct SubtaskFit {
+    /// The sub-task's formula.
+    pub formula: String,
+    /// Cells counted.
+    pub cells: usize,
+    /// The share of them whose greedy action is an optimal one.
+    pub optimal_share: f64,
+    /// The root mean square of Q − Q̃* over them and every action.
+    pub rms_error: f64,
+}
+
+/// Every sub-task's [`SubtaskFit`] against Q̃*, the exact shaped values by
+/// value iteration over the real dynamics without slip
+/// ([`world::q_star`]), over the cells where the actions' values differ: where a greedy test only says whether the path
+/// from `A` got there, this says in how much of the map the network has
+/// learned each sub-task. A network with a context reads that of an
+/// episode's first step (all zeros).
+pub fn against_optimum(setup: &Setup, learner: &Learner) -> Result<Vec<SubtaskFit>> {
+    let w = &setup.world;
+    let q_star = world::q_star(w, 1e-9);
+    let classes = w.subtasks().num_classes();
+    let cells = w.num_cells();
+    let shape = setup
+        .dims()
+        .context_shape(learner.config().model.context_len);
+    let context = vec![0.0; cells * shape.len * shape.step()];
+    let mut fits = Vec::new();
+    for s in w.subtasks().ids() {
+        let mut x = Vec::new();
+        for c in 0..cells as u32 {
+            x.extend_from_slice(w.obs(c));
+            x.extend_from_slice(setup.encoding.row(s));
+            if let Some(chains) = &setup.chains {
+                x.extend_from_slice(chains.row(s, c));
+            }
+        }
+        let q = learner.q_values(&x, cells, &context)?;
+        let (mut counted, mut optimal, mut squares) = (0usize, 0usize, 0.0f64);
+        for c in 0..cells {
+            let exact = &q_star[(c * classes + s.index()) * NUM_ACTIONS..][..NUM_ACTIONS];
+            let best = exact.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+            let worst = exact.iter().copied().fold(f64::INFINITY, f64::min);
+            // Every action is as good (the sub-task cannot be finished
+            // from here): nothing to get right.
+            if best - worst < 1e-9 {
+                continue;
+            }
+            let row = &q[c * NUM_ACTIONS..][..NUM_ACTIONS];
+            counted += 1;
+            if exact[argmax(row)] >= best - 1e-9 {
+                optimal += 1;
+            }
+            squares += row
+                .iter()
+                .zip(exact)
+                .map(|(&a, &b)| (a as f64 - b).powi(2))
+                .sum::<f64>();
+        }
+        let n = counted.max(1) as f64;
+        fits.push(SubtaskFit {
+            formula: ltl::syntax::print(&setup.arena, w.subtasks().formula(s)),
+            cells: counted,
+            optimal_share: optimal as f64 / n,
+            rms_error: (squares / (n * NUM_ACTIONS as f64)).sqrt(),
+        });
+    }
+    Ok(fits)
+}
+
 /// Greedy rollouts from `A` for every task, all stepped together.
 pub fn evaluate(setup: &Setup, learner: &Learner, max_steps: u32) -> Result<Vec<TaskResult>> {
     let n = setup.tasks.len();

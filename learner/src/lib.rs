@@ -32,9 +32,13 @@ pub use checkpoint::{
 };
 pub use encoding::{Chain, ChainValues, Encoding, chains, encoding_dim};
 pub use error::Error;
-pub use eval::{Metrics, TaskResult, WriteError, evaluate, greedy_path, write_metrics};
+pub use eval::{
+    Metrics, SubtaskFit, TaskResult, WriteError, against_optimum, evaluate, greedy_path,
+    write_metrics,
+};
 pub use model::{
-    ChainWeights, ContextShape, Dims, GateInputs, Head, ModelConfig, MoveValues, QNet, Sensed,
+    ChainWeights, ContextShape, Dims, GateInputs, Groups, Head, ModelConfig, MoveValues, QNet,
+    Sensed,
 };
 pub use policy::{Inputs, Net, OwnedNet};
 pub use propensity::{Propensity, PropensityConfig, ess};

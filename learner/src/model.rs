@@ -15,8 +15,10 @@ pub const RESIDUAL: &str = "q_residual";
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct ModelConfig {
-    /// Hidden layer widths of the Q-network's MLP (ReLU between layers).
-    /// Default `[128, 128]`.
+    /// Hidden layer widths of the Q-network's MLP (ReLU between layers;
+    /// under the `film` head, its trunk). Default `[256, 256]`: on home-21
+    /// with sensor features 2×128 learned none of the twelve tasks in
+    /// 20,000 steps where 2×256 began to.
     pub hidden: Vec<usize>,
     /// Transitions of history the context GRU reads (Sec. IV-A, as in
     /// Meta-Q-Learning; zero-padded at an episode's start). 0 turns the
@@ -24,7 +26,9 @@ pub struct ModelConfig {
     pub context_len: usize,
     /// The context z's size (the GRU's hidden size). Default 32.
     pub context_dim: usize,
-    /// How the last layer becomes Q-values. Default `gated`.
+    /// How the last layer becomes Q-values. Default `film`, the factored
+    /// network for sensor and LPOPL features; the privileged planner
+    /// features go with `gated` (configs/planner.toml).
     pub head: Head,
     /// Whether the gated head has its per-action residual u_a. Default
     /// false: on the home world it adds enough noise to the moves' order
@@ -53,6 +57,14 @@ pub struct ModelConfig {
     /// head. Default false: on the home world it learned less than the
     /// plain head (docs/results.md, 2026-12-20).
     pub sensed: bool,
+    /// Under the `film` head, the hidden width of the small network that
+    /// turns the sub-task's encoding into each trunk unit's scale and
+    /// shift. Default 64.
+    pub film_hidden: usize,
+    /// Under the `film` head, widths of hidden layers between the
+    /// modulated trunk and the actions' outputs (they run once per
+    /// transition and sub-task). Default none.
+    pub joint: Vec<usize>,
 }
 
 /// How the gated head weighs a row's three-goal chains.
@@ -105,23 +117,32 @@ pub enum Head {
     /// order until the data asks for it.
     /// Where the observation has no such values (LPOPL's features) it is
     /// the plain head.
-    #[default]
     Gated,
+    /// Feature-wise modulation (FiLM): a trunk (`hidden`) over the
+    /// observation and the context, run once per transition; a small
+    /// network over the sub-task's encoding, run once per class, gives
+    /// each trunk unit a scale and a shift; the modulated units (then
+    /// `joint` layers) give one output per action. Only the modulation
+    /// and the last layers run once per (transition, sub-task) row.
+    #[default]
+    Film,
 }
 
 impl Default for ModelConfig {
     fn default() -> Self {
         ModelConfig {
-            hidden: vec![128, 128],
+            hidden: vec![256, 256],
             context_len: 8,
             context_dim: 32,
-            head: Head::Gated,
+            head: Head::Film,
             residual: false,
             gate_inputs: GateInputs::Task,
             signed: true,
             chain_max: true,
             chain_weights: ChainWeights::Shared,
             sensed: false,
+            film_hidden: 64,
+            joint: Vec::new(),
         }
     }
 }
@@ -290,8 +311,34 @@ pub struct QNet {
     /// The learned per-proposition move values of a sensor observation.
     trunk: Option<[Linear; 2]>,
     gru: Option<Gru>,
+    /// The `film` head's task network and joint layers.
+    film: Option<Film>,
     cfg: ModelConfig,
     dims: Dims,
+}
+
+/// The `film` head's layers beyond the trunk.
+#[derive(Clone, Debug)]
+struct Film {
+    /// Encoding → hidden → (scale, shift) of every trunk unit.
+    task: [Linear; 2],
+    /// Modulated units → ... → one output per action.
+    joint: Vec<Linear>,
+}
+
+/// How a batch's rows share their work: the rows of one transition share
+/// its observation and context, those of one class its encoding. With
+/// these the `film` head runs its trunk once per transition and its task
+/// network once per class; other heads ignore them.
+#[derive(Clone, Debug)]
+pub struct Groups {
+    /// The first row of each transition (transitions).
+    pub first: Tensor,
+    /// Each row's transition (rows).
+    pub transition: Tensor,
+    /// The encoding of every class (classes × encoding) and each row's
+    /// class (rows); the `film` head needs them, the others do not.
+    pub classes: Option<(Tensor, Tensor)>,
 }
 
 impl QNet {
@@ -306,6 +353,9 @@ impl QNet {
         let moves = dims
             .moves
             .filter(|m| cfg.head == Head::Gated && m.props > 0);
+        if cfg.head == Head::Film {
+            return QNet::film(dims, cfg, vb);
+        }
         let mut width = QNet::input_width(&dims, cfg);
         let mut layers = Vec::new();
         for (i, &h) in cfg.hidden.iter().enumerate() {
@@ -346,6 +396,50 @@ impl QNet {
             residual,
             trunk,
             gru,
+            film: None,
+            cfg: cfg.clone(),
+            dims,
+        })
+    }
+
+    /// The `film` head's network: the trunk over [core observation, z],
+    /// the task network over the encoding, the joint layers.
+    fn film(dims: Dims, cfg: &ModelConfig, vb: VarBuilder) -> Result<QNet> {
+        if cfg.hidden.is_empty() || cfg.film_hidden == 0 {
+            candle_core::bail!("the film head needs a hidden layer and a film_hidden width");
+        }
+        let mut width = QNet::input_width(&dims, cfg);
+        let mut layers = Vec::new();
+        for (i, &h) in cfg.hidden.iter().enumerate() {
+            layers.push(linear(width, h, vb.pp(format!("q{i}")))?);
+            width = h;
+        }
+        let task = [
+            linear(dims.enc, cfg.film_hidden, vb.pp("film0"))?,
+            linear(cfg.film_hidden, 2 * width, vb.pp("film1"))?,
+        ];
+        let mut joint = Vec::new();
+        for (i, &h) in cfg.joint.iter().enumerate() {
+            joint.push(linear(width, h, vb.pp(format!("joint{i}")))?);
+            width = h;
+        }
+        joint.push(linear(width, dims.actions, vb.pp("q_out"))?);
+        let gru = if cfg.has_context() {
+            Some(Gru::new(
+                dims.context_step(),
+                cfg.context_dim,
+                vb.pp("context"),
+            )?)
+        } else {
+            None
+        };
+        Ok(QNet {
+            layers,
+            moves: None,
+            residual: None,
+            trunk: None,
+            gru,
+            film: Some(Film { task, joint }),
             cfg: cfg.clone(),
             dims,
         })
@@ -365,6 +459,9 @@ impl QNet {
         } else {
             0
         };
+        if cfg.head == Head::Film {
+            return dims.core_obs() + z;
+        }
         obs + dims.enc + z
     }
 
@@ -376,6 +473,60 @@ impl QNet {
     /// Its input sizes.
     pub fn dims(&self) -> Dims {
         self.dims
+    }
+
+    /// The `film` head's Q-values: the trunk once per transition, the task
+    /// network once per class (with `groups`; once per row without).
+    fn film_q(
+        &self,
+        film: &Film,
+        x: &Tensor,
+        z: Option<&Tensor>,
+        groups: Option<&Groups>,
+    ) -> Result<Tensor> {
+        let obs = x.narrow(1, 0, self.dims.core_obs())?;
+        let obs = match groups {
+            Some(g) => obs.contiguous()?.index_select(&g.first, 0)?,
+            None => obs,
+        };
+        let mut h = match z {
+            Some(z) => Tensor::cat(&[&obs, z], D::Minus1)?,
+            None => obs.contiguous()?,
+        };
+        for layer in &self.layers {
+            h = layer.forward(&h)?.relu()?;
+        }
+        let width = h.dim(1)?;
+        let [t0, t1] = &film.task;
+        let modulation = |enc: &Tensor| t1.forward(&t0.forward(enc)?.relu()?);
+        let (mods, h) = match groups {
+            Some(g) => {
+                let Some((encodings, class)) = &g.classes else {
+                    candle_core::bail!("the film head needs the rows' classes");
+                };
+                (
+                    modulation(encodings)?.index_select(class, 0)?,
+                    h.index_select(&g.transition, 0)?,
+                )
+            }
+            None => {
+                let enc = x.narrow(1, self.dims.obs, self.dims.enc)?.contiguous()?;
+                (modulation(&enc)?, h)
+            }
+        };
+        // Scale 1 + s, so an untrained task network leaves the trunk's
+        // units as they are.
+        let scale = (mods.narrow(1, 0, width)? + 1.0)?;
+        let shift = mods.narrow(1, width, width)?;
+        let mut h = ((h * scale)? + shift)?.relu()?;
+        let last = film.joint.len() - 1;
+        for (i, layer) in film.joint.iter().enumerate() {
+            h = layer.forward(&h)?;
+            if i < last {
+                h = h.relu()?;
+            }
+        }
+        Ok(h)
     }
 
     /// The context z of each sequence in `seq` (batch × context_len ×
@@ -394,8 +545,17 @@ impl QNet {
     }
 
     /// Q-values (rows × actions) for rows of [observation ⊕ encoding] and,
-    /// with a context, the z of each row.
-    pub fn q(&self, x: &Tensor, z: Option<&Tensor>) -> Result<Tensor> {
+    /// with a context, z: one per row, or with `groups` one per
+    /// transition.
+    pub fn q(&self, x: &Tensor, z: Option<&Tensor>, groups: Option<&Groups>) -> Result<Tensor> {
+        if let Some(film) = &self.film {
+            return self.film_q(film, x, z, groups);
+        }
+        let z = match (z, groups) {
+            (Some(z), Some(g)) => Some(z.index_select(&g.transition, 0)?),
+            (z, _) => z.cloned(),
+        };
+        let z = z.as_ref();
         let core = self.dims.core_obs();
         let task_only = self.moves.is_some() && self.cfg.gate_inputs == GateInputs::Task;
         let mut parts = if task_only {
@@ -604,7 +764,7 @@ mod tests {
     fn q_of(net: &QNet, x: Vec<f32>) -> Vec<f32> {
         let width = x.len();
         let x = Tensor::from_vec(x, (1, width), &Device::Cpu).unwrap();
-        net.q(&x, None)
+        net.q(&x, None, None)
             .unwrap()
             .flatten_all()
             .unwrap()
@@ -642,6 +802,8 @@ mod tests {
             chain_max: true,
             chain_weights: ChainWeights::Shared,
             sensed: false,
+            film_hidden: 64,
+            joint: vec![],
         };
         let mut vars = VarMap::new();
         let dev = Device::Cpu;
@@ -704,6 +866,7 @@ mod tests {
             hidden: vec![16],
             context_len: 0,
             context_dim: 0,
+            head: Head::Gated,
             ..ModelConfig::default()
         };
         let vars = VarMap::new();
@@ -758,6 +921,8 @@ mod tests {
             chain_max: true,
             chain_weights: ChainWeights::Shared,
             sensed: false,
+            film_hidden: 64,
+            joint: vec![],
         };
         let mut vars = VarMap::new();
         let dev = Device::Cpu;
@@ -838,13 +1003,15 @@ mod tests {
                 chain_max: true,
                 chain_weights: ChainWeights::Shared,
                 sensed: false,
+                film_hidden: 64,
+                joint: vec![],
             };
             let vars = VarMap::new();
             let dev = Device::Cpu;
             let net =
                 QNet::new(dims, &cfg, VarBuilder::from_varmap(&vars, DType::F32, &dev)).unwrap();
             let x = Tensor::from_vec(rows.concat(), (2, 8), &dev).unwrap();
-            net.q(&x, None).unwrap().to_vec2::<f32>().unwrap()
+            net.q(&x, None, None).unwrap().to_vec2::<f32>().unwrap()
         };
         let here = [1.0, 0.9, 0.81, 0.729, 0.81, 0.9, 0.9, 1.0];
         // Another cell (other walls, farther) with the same move values.
@@ -882,6 +1049,7 @@ mod tests {
                 context_dim: 0,
                 signed,
                 chain_weights,
+                head: Head::Gated,
                 ..ModelConfig::default()
             };
             let mut vars = VarMap::new();
@@ -976,6 +1144,7 @@ mod tests {
             hidden: vec![],
             context_len: 0,
             context_dim: 0,
+            head: Head::Gated,
             ..ModelConfig::default()
         };
         let mut vars = VarMap::new();
@@ -1010,5 +1179,95 @@ mod tests {
         // p1 fails the task: its weight is −softplus(2) < 0.
         let want: Vec<f32> = m1.iter().map(|m| -softplus(2.0) * m).collect();
         assert!(close(&q([0.0, -1.0]), &want));
+    }
+
+    #[test]
+    fn the_film_head_gives_the_same_values_and_gradients_factored_and_row_by_row() {
+        // 3 transitions × 2 classes of 4 observation features, a 3-number
+        // encoding, a context of 2: the factored forward (trunk once per
+        // transition, task network once per class) against every row on
+        // its own.
+        let (obs, enc, zdim, transitions, classes) = (4, 3, 2, 3, 2);
+        let dims = Dims {
+            obs,
+            enc,
+            actions: 4,
+            moves: None,
+        };
+        let cfg = ModelConfig {
+            head: Head::Film,
+            hidden: vec![8, 6],
+            joint: vec![5],
+            film_hidden: 7,
+            context_len: 2,
+            context_dim: zdim,
+            ..ModelConfig::default()
+        };
+        let dev = Device::Cpu;
+        let vars = VarMap::new();
+        let net = QNet::new(dims, &cfg, VarBuilder::from_varmap(&vars, DType::F32, &dev)).unwrap();
+        let wave =
+            |n: usize, k: f32| -> Vec<f32> { (0..n).map(|i| (i as f32 * k).sin()).collect() };
+        let o = wave(transitions * obs, 0.7);
+        let e = wave(classes * enc, 1.3);
+        let zs = wave(transitions * zdim, 2.1);
+        let (mut x, mut z_rows, mut of_row, mut class, mut first) =
+            (vec![], vec![], vec![], vec![], vec![]);
+        for t in 0..transitions {
+            first.push((t * classes) as u32);
+            for c in 0..classes {
+                // Rows of one transition show its classes in another order.
+                let c = (c + t) % classes;
+                x.extend_from_slice(&o[t * obs..(t + 1) * obs]);
+                x.extend_from_slice(&e[c * enc..(c + 1) * enc]);
+                z_rows.extend_from_slice(&zs[t * zdim..(t + 1) * zdim]);
+                of_row.push(t as u32);
+                class.push(c as u32);
+            }
+        }
+        let rows = transitions * classes;
+        let x = Tensor::from_vec(x, (rows, obs + enc), &dev).unwrap();
+        let groups = Groups {
+            first: Tensor::from_vec(first, transitions, &dev).unwrap(),
+            transition: Tensor::from_vec(of_row, rows, &dev).unwrap(),
+            classes: Some((
+                Tensor::from_vec(e, (classes, enc), &dev).unwrap(),
+                Tensor::from_vec(class, rows, &dev).unwrap(),
+            )),
+        };
+        let z = Tensor::from_vec(zs, (transitions, zdim), &dev).unwrap();
+        let z_rows = Tensor::from_vec(z_rows, (rows, zdim), &dev).unwrap();
+        let factored = net.q(&x, Some(&z), Some(&groups)).unwrap();
+        let by_row = net.q(&x, Some(&z_rows), None).unwrap();
+        let diff = (&factored - &by_row).unwrap().abs().unwrap();
+        let worst = diff.max_all().unwrap().to_scalar::<f32>().unwrap();
+        assert!(worst < 1e-6, "values differ by {worst}");
+        // The loss's gradients, weight by weight.
+        let w = Tensor::from_vec(wave(rows * 4, 0.3), (rows, 4), &dev).unwrap();
+        let loss = |q: &Tensor| (q * &w).unwrap().sum_all().unwrap();
+        let (g1, g2) = (
+            loss(&factored).backward().unwrap(),
+            loss(&by_row).backward().unwrap(),
+        );
+        let data = vars.data().lock().unwrap();
+        let mut compared = 0;
+        for (name, var) in data.iter() {
+            // The context GRU is not run here (z is given).
+            match (g1.get(var), g2.get(var)) {
+                (Some(a), Some(b)) => {
+                    let worst = (a - b).unwrap().abs().unwrap().max_all().unwrap();
+                    let worst = worst.to_scalar::<f32>().unwrap();
+                    assert!(worst < 1e-5, "{name}: gradients differ by {worst}");
+                    compared += 1;
+                }
+                (None, None) => assert!(name.starts_with("context"), "{name} has no gradient"),
+                _ => panic!("{name} has a gradient one way only"),
+            }
+        }
+        // Trunk (2 layers), task network (2), joint (1), output (1).
+        assert_eq!(compared, 12);
+        // The task network reads the encoding: another class, other values.
+        let q = by_row.to_vec2::<f32>().unwrap();
+        assert_ne!(q[0], q[1]);
     }
 }

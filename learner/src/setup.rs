@@ -83,6 +83,13 @@ pub struct TrainConfig {
     /// encoding, for formulas never seen too) or `onehot` (the class, for
     /// the DQN baseline; no gated head). Default `gains`.
     pub encoding: EncodingKind,
+    /// How many goals ahead the `gains` encoding describes (blocks of P,
+    /// P², P³… entries over P propositions). Default: 3 with sensor and
+    /// LPOPL features, where with two the sub-tasks that share their next
+    /// two goals look alike (home-21's `water` and `feed`, which differ in
+    /// the third room only); 2 with planner features, whose chain values
+    /// tell the third goal.
+    pub encoding_depth: Option<usize>,
     /// Observation features: `sensor` (what the agent senses: its window
     /// and a compass per proposition), `planner` (privileged: path
     /// distances, per-move and route values computed from the whole map's
@@ -164,6 +171,7 @@ impl Default for TrainConfig {
             routes: true,
             chains: 8,
             encoding: EncodingKind::Gains,
+            encoding_depth: None,
             features: Features::Sensor,
             window: 2,
             checkpoint_replay: 2_000,
@@ -217,6 +225,10 @@ impl TrainConfig {
             (self.steps == 0, "steps must be at least 1"),
             (self.envs == 0, "envs must be at least 1"),
             (self.chains > 64, "chains may be at most 64"),
+            (
+                !(1..=4).contains(&self.encoding_depth()),
+                "encoding_depth must lie in 1..=4",
+            ),
             (
                 self.replay_capacity == 0,
                 "replay_capacity must be at least 1",
@@ -314,6 +326,14 @@ impl TrainConfig {
         }
     }
 
+    /// The `gains` encoding's depth (see [`TrainConfig::encoding_depth`]).
+    pub fn encoding_depth(&self) -> usize {
+        self.encoding_depth.unwrap_or(match self.features {
+            Features::Planner => 2,
+            _ => 3,
+        })
+    }
+
     /// ε after `step` environment steps.
     pub fn epsilon(&self, step: u64) -> f64 {
         self.exploration().epsilon(step)
@@ -398,9 +418,13 @@ impl Setup {
         };
         let world = World::new(&map, &mut arena, &formulas, props, &wcfg)?;
         let encoding = match cfg.encoding {
-            EncodingKind::Gains => {
-                Encoding::for_props(world.subtasks(), world.shaping(), &arena, props)
-            }
+            EncodingKind::Gains => Encoding::for_props(
+                world.subtasks(),
+                world.shaping(),
+                &arena,
+                props,
+                cfg.encoding_depth(),
+            ),
             EncodingKind::OneHot => Encoding::one_hot(world.subtasks()),
         };
         let optimal = (0..formulas.len())
@@ -443,6 +467,7 @@ impl Setup {
             shaping: self.world.shaping(),
             encoding: &self.encoding,
             chains: self.chains.as_ref(),
+            compact: false,
             features: self.features(),
         }
     }

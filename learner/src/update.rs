@@ -20,7 +20,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::adam::Adam;
 use crate::batch::{Batch, Relabel, Tables};
-use crate::model::{ContextShape, Dims, Head, ModelConfig, QNet, RESIDUAL};
+use crate::model::{ContextShape, Dims, Groups, Head, ModelConfig, QNet, RESIDUAL};
 use crate::tensors::{Extra, save_vars, vars_bytes};
 
 /// The update's settings. Every field has a documented default.
@@ -29,13 +29,18 @@ use crate::tensors::{Extra, save_vars, vars_bytes};
 pub struct LearnerConfig {
     /// The discount γ. Default 0.9 (LPOPL's and the paper's).
     pub gamma: f64,
-    /// Adam's learning rate. Default 1e-4 (LPOPL's; 5e-4 learns as fast
-    /// but drifts once the tasks are solved).
+    /// Adam's learning rate. Default 3e-4: with sensor features on
+    /// home-21, 1e-4 (LPOPL's) had learned half as many tasks by 20,000
+    /// steps. The planner features keep 1e-4 (configs/planner.toml).
     pub lr: f64,
-    /// Adam's ε. Default 1.5e-4 (Rainbow's): with the default 1e-8, once
-    /// the loss is small Adam keeps taking full-size steps along gradient
-    /// noise, and the values drift and diverge after a few tens of
-    /// thousands of updates.
+    /// Adam's ε. Default 1e-8 (Adam's and LPOPL's own). The TD errors
+    /// here are of order 1e-2 over hundreds of rows, so the gradients are
+    /// far below a larger ε, which then turns Adam into plain SGD with a
+    /// tiny step: with Rainbow's 1.5e-4 the sensor network on home-21 had
+    /// learned one task of twelve by 20,000 steps, with 1e-8 six to nine.
+    /// The planner features, whose untrained network is already near the
+    /// answer, keep 1.5e-4 (configs/planner.toml): there 1e-8 drifted
+    /// once the loss was small.
     pub adam_eps: f64,
     /// Updates over which the decayed step size halves: update t uses
     /// lr / (1 + max(0, t − lr_decay_after) / lr_decay), the Robbins–Monro
@@ -87,8 +92,8 @@ impl Default for LearnerConfig {
     fn default() -> Self {
         LearnerConfig {
             gamma: 0.9,
-            lr: 1e-4,
-            adam_eps: 1.5e-4,
+            lr: 3e-4,
+            adam_eps: 1e-8,
             lr_decay: 3_000,
             lr_decay_after: 15_000,
             batch_size: 32,
@@ -258,23 +263,67 @@ impl Learner {
         net.context(&seq)
     }
 
+    /// Whether this learner's batches are laid out per transition
+    /// ([`Batch::compact`]): under the `film` head.
+    pub fn lays_out_compact(&self) -> bool {
+        self.cfg.model.head == Head::Film
+    }
+
+    /// The input rows of a batch (`next`: of s'), as a tensor.
+    fn inputs(&self, b: &Batch, next: bool) -> Result<Tensor> {
+        let data = if next { &b.next_x } else { &b.x };
+        if b.compact {
+            if !self.lays_out_compact() {
+                candle_core::bail!("a compact batch needs the film head");
+            }
+            return self.tensor(data, (b.transitions, self.dims.obs));
+        }
+        self.tensor(data, (b.rows, self.dims.width()))
+    }
+
+    /// How a batch's rows share work (`next`: those of `next_x`).
+    fn groups(&self, b: &Batch, next: bool) -> Result<Groups> {
+        let mut first = Vec::with_capacity(b.transitions);
+        if b.compact {
+            first.extend(0..b.transitions as u32);
+        } else {
+            for (row, &t) in b.transition.iter().enumerate() {
+                if t as usize == first.len() {
+                    first.push(row as u32);
+                }
+            }
+        }
+        let classes = if self.lays_out_compact() {
+            let enc = self.dims.enc;
+            let n = b.encodings.len().checked_div(enc).unwrap_or(0);
+            let class = if next { &b.next_class } else { &b.class };
+            Some((
+                self.tensor(&b.encodings, (n, enc))?,
+                Tensor::from_slice(class, b.rows, &self.device)?,
+            ))
+        } else {
+            None
+        };
+        Ok(Groups {
+            first: Tensor::from_vec(first, b.transitions, &self.device)?,
+            transition: Tensor::from_slice(&b.transition, b.rows, &self.device)?,
+            classes,
+        })
+    }
+
     /// The double-DQN targets y of a batch (no gradient).
     pub fn targets(&self, b: &Batch) -> Result<Tensor> {
-        let width = self.dims.width();
-        let next_x = self.tensor(&b.next_x, (b.rows, width))?;
-        let rows = Tensor::from_slice(&b.transition, b.rows, &self.device)?;
-        let expand = |z: Option<Tensor>| -> Result<Option<Tensor>> {
-            z.map(|z| z.index_select(&rows, 0)).transpose()
-        };
-        let z_online = expand(self.contexts(&self.online, &b.next_context, b.transitions)?)?;
-        let z_target = expand(self.contexts(&self.target, &b.next_context, b.transitions)?)?;
+        let next_x = self.inputs(b, true)?;
+        let groups = self.groups(b, true)?;
+        let z_online = self.contexts(&self.online, &b.next_context, b.transitions)?;
+        let z_target = self.contexts(&self.target, &b.next_context, b.transitions)?;
         let best = self
             .online
-            .q(&next_x, z_online.as_ref())?
+            .q(&next_x, z_online.as_ref(), Some(&groups))?
             .argmax_keepdim(1)?;
         let q_next = self
             .target
-            .q(&next_x, z_target.as_ref())?
+            .q(&next_x, z_target.as_ref(), Some(&groups))?
             .gather(&best, 1)?
             .squeeze(1)?;
         let reward = Tensor::from_slice(&b.reward, b.rows, &self.device)?;
@@ -291,17 +340,13 @@ impl Learner {
     /// The Huber TD loss of every row of a batch (with gradient).
     fn row_losses(&self, b: &Batch) -> Result<Tensor> {
         let y = self.targets(b)?;
-        let width = self.dims.width();
-        let x = self.tensor(&b.x, (b.rows, width))?;
-        let rows = Tensor::from_slice(&b.transition, b.rows, &self.device)?;
-        let z = self
-            .contexts(&self.online, &b.context, b.transitions)?
-            .map(|z| z.index_select(&rows, 0))
-            .transpose()?;
+        let x = self.inputs(b, false)?;
+        let groups = self.groups(b, false)?;
+        let z = self.contexts(&self.online, &b.context, b.transitions)?;
         let action = Tensor::from_slice(&b.action, (b.rows, 1), &self.device)?;
         let q = self
             .online
-            .q(&x, z.as_ref())?
+            .q(&x, z.as_ref(), Some(&groups))?
             .gather(&action, 1)?
             .squeeze(1)?;
         huber(&(q - y)?, self.cfg.huber)
@@ -394,12 +439,16 @@ impl Learner {
     pub fn batch_on(&mut self, ring: &impl Store, slots: &[usize], tables: &Tables<'_>) -> Batch {
         let all: Vec<SubtaskId> = tables.subtasks.ids().collect();
         let chosen = choose(&mut self.rng, all, self.cfg.subtasks_per_batch);
+        let tables = Tables {
+            compact: self.lays_out_compact(),
+            ..*tables
+        };
         Batch::laid_out(
             ring,
             slots,
             self.cfg.relabel,
             &chosen,
-            tables,
+            &tables,
             self.context_shape(),
         )
     }
@@ -421,7 +470,7 @@ impl Learner {
         let x = self.tensor(x, (rows, width))?;
         let z = self.contexts(&self.online, context, rows)?;
         self.online
-            .q(&x, z.as_ref())?
+            .q(&x, z.as_ref(), None)?
             .flatten_all()?
             .to_vec1::<f32>()
     }
@@ -551,16 +600,39 @@ fn choose(rng: &mut impl Rng, mut all: Vec<SubtaskId>, k: usize) -> Vec<SubtaskI
 /// network's forward and backward on s, the online and target forwards on
 /// s'; the context GRU likewise over its window.
 pub fn flops_per_update(dims: Dims, model: &ModelConfig, rows: usize, transitions: usize) -> f64 {
-    let mut width = QNet::input_width(&dims, model);
-    let mut mlp = 0.0;
-    let gated = dims.moves.filter(|_| model.head == Head::Gated);
-    let outputs = gated.map_or(dims.actions, |m| 1 + m.weights());
-    for &h in model.hidden.iter().chain(std::iter::once(&outputs)) {
-        mlp += 2.0 * (width * h) as f64;
-        width = h;
-    }
+    let dense = |from: usize, widths: &[usize]| -> f64 {
+        let mut width = from;
+        let mut f = 0.0;
+        for &h in widths {
+            f += 2.0 * (width * h) as f64;
+            width = h;
+        }
+        f
+    };
     // Online forward+backward on s (3×), online and target forwards on s'.
-    let mut total = mlp * rows as f64 * 5.0;
+    let mut total = if model.head == Head::Film {
+        let trunk = dense(QNet::input_width(&dims, model), &model.hidden);
+        let top = *model.hidden.last().unwrap_or(&0);
+        let joint: Vec<usize> = model
+            .joint
+            .iter()
+            .copied()
+            .chain(std::iter::once(dims.actions))
+            .collect();
+        // The scale and shift (3 per unit), then the joint layers, per row.
+        let per_row = 3.0 * top as f64 + dense(top, &joint);
+        (trunk * transitions as f64 + per_row * rows as f64) * 5.0
+    } else {
+        let gated = dims.moves.filter(|_| model.head == Head::Gated);
+        let outputs = gated.map_or(dims.actions, |m| 1 + m.weights());
+        let widths: Vec<usize> = model
+            .hidden
+            .iter()
+            .copied()
+            .chain(std::iter::once(outputs))
+            .collect();
+        dense(QNet::input_width(&dims, model), &widths) * rows as f64 * 5.0
+    };
     if model.has_context() {
         let gru =
             2.0 * 3.0 * ((dims.context_step() + model.context_dim) * model.context_dim) as f64;
@@ -589,6 +661,8 @@ mod tests {
                 chain_max: true,
                 chain_weights: crate::model::ChainWeights::Shared,
                 sensed: false,
+                film_hidden: 64,
+                joint: vec![],
             },
             ..LearnerConfig::default()
         };
@@ -925,5 +999,90 @@ mod tests {
             load_bytes(&vars_bytes(&a.online_vars, &[], HashMap::new()).unwrap()).unwrap();
         let err = b.resume(&plain, &meta).unwrap_err().to_string();
         assert!(err.contains("resume.updates"), "{err}");
+    }
+
+    #[test]
+    fn a_compact_batch_gives_the_film_head_the_same_targets_and_losses() {
+        use crate::encoding::Encoding;
+        use ltl::{Alphabet, Arena, Label, Shaping, Subtasks};
+        use replay::{Features, Transition};
+        let mut ar = Arena::new();
+        let f = ltl::parse(&mut ar, "F(a & F(b & F c))").unwrap();
+        let props: Vec<_> = ar.props().collect();
+        let alphabet = Alphabet::singletons(props.clone());
+        let st = Subtasks::build(&mut ar, &[f], &alphabet, 100).unwrap();
+        let sh = Shaping::new(&st, 0.9);
+        let labels: Vec<_> = props
+            .iter()
+            .map(|&p| alphabet.id_of(Label::single(p)))
+            .collect();
+        let enc = Encoding::new(&st, &sh, &labels, 3);
+        // 5 cells of 3 features each.
+        let table: Vec<f32> = (0..15).map(|i| (i as f32 * 0.37).sin()).collect();
+        let tables = |compact| Tables {
+            subtasks: &st,
+            shaping: &sh,
+            encoding: &enc,
+            chains: None,
+            compact,
+            features: Features::new(3, &table),
+        };
+        let mut ring = Ring::new(16);
+        for i in 0..8u32 {
+            let label = labels[i as usize % 3].unwrap().0;
+            ring.push(&Transition {
+                episode: i / 4,
+                cell: i % 5,
+                next_cell: (i + 1) % 5,
+                action: (i % 4) as u8,
+                next_label: label,
+                subtask: st.roots()[0].0,
+                flags: Transition::flags(false, i % 4 == 3),
+                ..Transition::default()
+            });
+        }
+        let cfg = LearnerConfig {
+            model: ModelConfig {
+                head: Head::Film,
+                hidden: vec![8],
+                context_len: 2,
+                context_dim: 4,
+                ..ModelConfig::default()
+            },
+            ..LearnerConfig::default()
+        };
+        let dims = Dims {
+            obs: 3,
+            enc: enc.dim(),
+            actions: 4,
+            moves: None,
+        };
+        let mut l = Learner::new(dims, cfg, 7).unwrap();
+        let slots = [0, 2, 3, 5, 6];
+        let all: Vec<SubtaskId> = st.ids().collect();
+        let full = Batch::build(&ring, &slots, &all, &tables(false), l.context_shape());
+        let compact = l.batch_on(&ring, &slots, &tables(false));
+        assert!(compact.compact && !full.compact);
+        assert_eq!(compact.x.len(), slots.len() * 3);
+        assert_eq!(full.x.len(), full.rows * (3 + enc.dim()));
+        let values = |t: Tensor| t.to_vec1::<f32>().unwrap();
+        let (y_full, y_compact) = (
+            values(l.targets(&full).unwrap()),
+            values(l.targets(&compact).unwrap()),
+        );
+        let (loss_full, loss_compact) = (
+            values(l.row_losses(&full).unwrap()),
+            values(l.row_losses(&compact).unwrap()),
+        );
+        assert_eq!(y_full.len(), full.rows);
+        for (a, b) in y_full
+            .iter()
+            .zip(&y_compact)
+            .chain(loss_full.iter().zip(&loss_compact))
+        {
+            assert!((a - b).abs() < 1e-6, "{a} against {b}");
+        }
+        assert!(loss_full.iter().any(|&v| v > 0.0));
+        l.step(&compact).unwrap();
     }
 }

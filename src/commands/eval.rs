@@ -3,7 +3,9 @@
 
 use std::path::Path;
 
-use learner::{Checkpoint, Setup, TaskResult, evaluate, load_checkpoint};
+use learner::{
+    Checkpoint, Setup, SubtaskFit, TaskResult, against_optimum, evaluate, load_checkpoint,
+};
 use ltl::Arena;
 use serde::Serialize;
 
@@ -25,6 +27,13 @@ pub struct Args {
     /// Episodes are capped at this many steps.
     #[arg(long, default_value_t = 100)]
     max_steps: u32,
+    /// Also compare the Q-values with the exact ones (value iteration over
+    /// the map): per sub-task, the share of free cells whose greedy action
+    /// is optimal, and the RMS error. Where the greedy test from `A` says
+    /// whether one path got there, this says how much of the map is
+    /// learned.
+    #[arg(long)]
+    subtasks: bool,
     /// Print JSON instead of a table.
     #[arg(long)]
     json: bool,
@@ -35,6 +44,8 @@ struct Report {
     tasks: Vec<TaskResult>,
     mean_normalized: f64,
     success_rate: f64,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    subtasks: Option<Vec<SubtaskFit>>,
 }
 
 pub fn run(args: &Args) -> CliResult {
@@ -46,6 +57,11 @@ pub fn run(args: &Args) -> CliResult {
         mean_normalized: results.iter().map(|r| r.normalized).sum::<f64>() / n,
         success_rate: results.iter().filter(|r| r.success).count() as f64 / n,
         tasks: results,
+        subtasks: if args.subtasks {
+            Some(against_optimum(&setup, &ck.learner)?)
+        } else {
+            None
+        },
     };
     if args.json {
         return emit_json(&report);
@@ -73,6 +89,18 @@ pub fn run(args: &Args) -> CliResult {
         100.0 * report.success_rate,
         ck.training_steps
     );
+    if let Some(fits) = &report.subtasks {
+        text += "\noptimal greedy  rms error  cells  sub-task\n";
+        for f in fits {
+            text += &format!(
+                "{:>13.1}%  {:>9.4}  {:>5}  {}\n",
+                100.0 * f.optimal_share,
+                f.rms_error,
+                f.cells,
+                f.formula
+            );
+        }
+    }
     emit(&text)
 }
 

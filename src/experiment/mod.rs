@@ -231,15 +231,25 @@ impl Algorithm {
                 t.encoding = EncodingKind::OneHot;
                 t.learner.relabel = Relabel::Acting;
                 t.learner.model.context_len = 0;
-                t.learner.model.head = Head::Plain;
+                ungated(&mut t);
             }
             Algorithm::Mql => {
                 t.shaping = false;
                 t.learner.relabel = Relabel::Whole;
-                t.learner.model.head = Head::Plain;
+                ungated(&mut t);
             }
         }
         (t, a)
+    }
+}
+
+/// The gated head reads the LTL decomposition's gains (which goals move a
+/// sub-task), a structure the DQN and MQL baselines do not have: under it
+/// they get the plain head. The FiLM head only reads their encoding, so it
+/// stays.
+fn ungated(t: &mut TrainConfig) {
+    if t.learner.model.head == Head::Gated {
+        t.learner.model.head = Head::Plain;
     }
 }
 
