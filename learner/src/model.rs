@@ -5,7 +5,7 @@
 use candle_core::{D, Module, Result, Tensor};
 use candle_nn::VarBuilder;
 
-use crate::ops::{Gru, Linear, linear, sum_mid};
+use crate::ops::{Gru, Linear, film_rows, linear, sum_mid};
 use serde::{Deserialize, Serialize};
 
 /// The name of the gated head's residual layer, which starts at zero.
@@ -498,27 +498,29 @@ impl QNet {
         }
         let width = h.dim(1)?;
         let [t0, t1] = &film.task;
-        let modulation = |enc: &Tensor| t1.forward(&t0.forward(enc)?.relu()?);
-        let (mods, h) = match groups {
+        // Scale 1 + s, so an untrained task network leaves the trunk's
+        // units as they are.
+        let modulation = |enc: &Tensor| -> Result<(Tensor, Tensor)> {
+            let mods = t1.forward(&t0.forward(enc)?.relu()?)?;
+            Ok((
+                (mods.narrow(1, 0, width)? + 1.0)?,
+                mods.narrow(1, width, width)?,
+            ))
+        };
+        let mut h = match groups {
             Some(g) => {
                 let Some((encodings, class)) = &g.classes else {
                     candle_core::bail!("the film head needs the rows' classes");
                 };
-                (
-                    modulation(encodings)?.index_select(class, 0)?,
-                    h.index_select(&g.transition, 0)?,
-                )
+                let (scale, shift) = modulation(encodings)?;
+                film_rows(&h, &scale, &shift, &g.transition, class)?
             }
             None => {
                 let enc = x.narrow(1, self.dims.obs, self.dims.enc)?.contiguous()?;
-                (modulation(&enc)?, h)
+                let (scale, shift) = modulation(&enc)?;
+                ((h * scale)? + shift)?.relu()?
             }
         };
-        // Scale 1 + s, so an untrained task network leaves the trunk's
-        // units as they are.
-        let scale = (mods.narrow(1, 0, width)? + 1.0)?;
-        let shift = mods.narrow(1, width, width)?;
-        let mut h = ((h * scale)? + shift)?.relu()?;
         let last = film.joint.len() - 1;
         for (i, layer) in film.joint.iter().enumerate() {
             h = layer.forward(&h)?;

@@ -9,7 +9,9 @@
 //! rows adding whole rows, in the order candle adds them. Other devices and
 //! dtypes take candle's own operations.
 
-use candle_core::{CpuStorage, CustomOp1, CustomOp2, DType, Layout, Module, Result, Shape, Tensor};
+use candle_core::{
+    CpuStorage, CustomOp1, CustomOp2, CustomOp3, DType, Layout, Module, Result, Shape, Tensor,
+};
 use candle_nn::{Init, VarBuilder};
 
 /// Whether the fast forms apply to `t`.
@@ -122,6 +124,121 @@ impl CustomOp1 for SumMid {
 
     fn bwd(&self, x: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
         Ok(Some(grad.unsqueeze(1)?.broadcast_as(x.shape())?))
+    }
+}
+
+/// The FiLM head's modulation, fused: row r of the result is
+/// relu(h\[t_r\] · scale\[c_r\] + shift\[c_r\]) for its transition t_r and class
+/// c_r (`h`: transitions × width, `scale` and `shift`: classes × width).
+/// One pass forward and one back, where the same with candle's operations
+/// gathers rows × width twice and makes some ten passes over them.
+pub fn film_rows(
+    h: &Tensor,
+    scale: &Tensor,
+    shift: &Tensor,
+    transition: &Tensor,
+    class: &Tensor,
+) -> Result<Tensor> {
+    if !(fast(h) && fast(scale) && fast(shift)) {
+        let rows = (h.index_select(transition, 0)? * scale.index_select(class, 0)?)?;
+        return (rows + shift.index_select(class, 0)?)?.relu();
+    }
+    let op = FilmRows {
+        transition: transition.to_vec1::<u32>()?,
+        class: class.to_vec1::<u32>()?,
+    };
+    h.contiguous()?
+        .apply_op3(&scale.contiguous()?, &shift.contiguous()?, op)
+}
+
+struct FilmRows {
+    transition: Vec<u32>,
+    class: Vec<u32>,
+}
+
+impl CustomOp3 for FilmRows {
+    fn name(&self) -> &'static str {
+        "mqmt-film-rows"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let name = self.name();
+        let (h, scale, shift) = (
+            values(s1, l1, name)?,
+            values(s2, l2, name)?,
+            values(s3, l3, name)?,
+        );
+        let (transitions, width) = l1.shape().dims2()?;
+        let classes = l2.shape().dims2()?.0;
+        if l3.shape().dims2()? != (classes, width) || l2.shape().dims2()?.1 != width {
+            candle_core::bail!("{name}: scale and shift must be classes × {width}");
+        }
+        let rows = self.transition.len();
+        let mut out = Vec::with_capacity(rows * width);
+        for (&t, &c) in self.transition.iter().zip(&self.class) {
+            let (t, c) = (t as usize, c as usize);
+            if t >= transitions || c >= classes {
+                candle_core::bail!("{name}: row index out of range");
+            }
+            let (h, a, b) = (
+                &h[t * width..][..width],
+                &scale[c * width..][..width],
+                &shift[c * width..][..width],
+            );
+            out.extend(
+                h.iter()
+                    .zip(a)
+                    .zip(b)
+                    .map(|((h, a), b)| (h * a + b).max(0.0)),
+            );
+        }
+        Ok((CpuStorage::F32(out), Shape::from((rows, width))))
+    }
+
+    fn bwd(
+        &self,
+        h: &Tensor,
+        scale: &Tensor,
+        _shift: &Tensor,
+        res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let (transitions, width) = h.dims2()?;
+        let classes = scale.dim(0)?;
+        let flat = |t: &Tensor| t.contiguous()?.flatten_all()?.to_vec1::<f32>();
+        let (hv, av, rv, gv) = (flat(h)?, flat(scale)?, flat(res)?, flat(grad)?);
+        let mut dh = vec![0f32; transitions * width];
+        let mut da = vec![0f32; classes * width];
+        let mut db = vec![0f32; classes * width];
+        for (r, (&t, &c)) in self.transition.iter().zip(&self.class).enumerate() {
+            let (t, c) = (t as usize, c as usize);
+            let (g, out) = (&gv[r * width..][..width], &rv[r * width..][..width]);
+            let (hr, ar) = (&hv[t * width..][..width], &av[c * width..][..width]);
+            let dh = &mut dh[t * width..][..width];
+            let (da, db) = (&mut da[c * width..][..width], &mut db[c * width..][..width]);
+            for j in 0..width {
+                if out[j] > 0.0 {
+                    let g = g[j];
+                    dh[j] += g * ar[j];
+                    da[j] += g * hr[j];
+                    db[j] += g;
+                }
+            }
+        }
+        let dev = h.device();
+        Ok((
+            Some(Tensor::from_vec(dh, (transitions, width), dev)?),
+            Some(Tensor::from_vec(da, (classes, width), dev)?),
+            Some(Tensor::from_vec(db, (classes, width), dev)?),
+        ))
     }
 }
 
