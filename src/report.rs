@@ -166,12 +166,13 @@ fn write_report(
     writeln!(f, "- world: {source}")?;
     writeln!(
         f,
-        "- {} tasks, {} sub-tasks; {} environment steps, seed {}, γ = {}",
+        "- {} tasks, {} sub-tasks; {} environment steps, seed {}, γ = {} (the normalised reward's: {})",
         setup.tasks.len(),
         setup.world.subtasks().count(),
         cfg.steps,
         cfg.seed,
-        cfg.learner.gamma
+        cfg.learner.gamma,
+        cfg.metric_gamma
     )?;
     let show = |s: Option<u64>| s.map_or("never".to_string(), |s| format!("{s} steps"));
     writeln!(

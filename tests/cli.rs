@@ -617,6 +617,16 @@ fn train_refuses_bad_settings() {
             b"chains = 100000\n",
             "chains may be at most 64",
         ),
+        (
+            "depth.toml",
+            b"encoding_depth = 9\n",
+            "encoding_depth must lie in 1..=4",
+        ),
+        (
+            "metric.toml",
+            b"metric_gamma = 0\n",
+            "metric_gamma must lie in (0, 1]",
+        ),
     ] {
         let cfg = scratch(file, text);
         let out = mqmt(&[

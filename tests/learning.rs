@@ -158,4 +158,14 @@ fn a_sensor_network_learns_to_go_around_a_wall_and_an_untrained_one_does_not() {
         "untrained {before:?}, trained {after:?}"
     );
     assert!(after.rms_error < before.rms_error, "{before:?} {after:?}");
+    // The normalised reward discounts by the metric's γ, not the learner's.
+    let mut setup = setup;
+    setup.metric_gamma = 0.5;
+    let result = &learner::evaluate(&setup, &trained.learner, 40).unwrap()[0];
+    let k = result.steps.unwrap() as i32;
+    assert!(
+        (result.normalized - 0.5f64.powi(k - 8)).abs() < 1e-12,
+        "{result:?}"
+    );
+    assert_eq!(trained.learner.config().gamma, 0.9);
 }

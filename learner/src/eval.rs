@@ -126,7 +126,7 @@ pub fn evaluate(setup: &Setup, learner: &Learner, max_steps: u32) -> Result<Vec<
         learner,
         inputs: &mut inputs,
     };
-    let gamma = learner.config().gamma;
+    let gamma = setup.metric_gamma;
     for t in 1..=max_steps as usize {
         let q = greedy.q_values(&envs, &last, &ring)?;
         let actions: Vec<u8> = q

@@ -55,6 +55,11 @@ pub struct TrainConfig {
     pub curriculum_min_steps: u64,
     /// ... and at the latest after this many. Default 50,000.
     pub curriculum_max_steps: u64,
+    /// The discount of the normalised reward the greedy tests report,
+    /// γ^(k−1) / γ^(k*−1) for k steps against the optimum's k*: the
+    /// benchmark's (LPOPL's 0.9), whatever γ the learner discounts with.
+    /// Default 0.9.
+    pub metric_gamma: f64,
     /// Environment steps between greedy tests. Default 1,000.
     pub eval_every: u64,
     /// Greedy test episodes are capped at this many steps. Default 100.
@@ -165,6 +170,7 @@ impl Default for TrainConfig {
             p_succ: 0.9,
             curriculum_min_steps: 1_000,
             curriculum_max_steps: 50_000,
+            metric_gamma: 0.9,
             eval_every: 1_000,
             eval_max_steps: 100,
             shaping: true,
@@ -255,6 +261,10 @@ impl TrainConfig {
             (
                 !(self.learner.gamma > 0.0 && self.learner.gamma < 1.0),
                 "gamma must lie in (0, 1)",
+            ),
+            (
+                !(self.metric_gamma > 0.0 && self.metric_gamma <= 1.0),
+                "metric_gamma must lie in (0, 1]",
             ),
             (
                 self.learner.lr.is_nan() || self.learner.lr <= 0.0,
@@ -395,6 +405,9 @@ pub struct Setup {
     /// The gated head learns sensor features' move values
     /// (`learner.model.sensed`).
     pub sensed: bool,
+    /// The discount of the normalised reward greedy tests report
+    /// ([`TrainConfig::metric_gamma`]).
+    pub metric_gamma: f64,
 }
 
 impl Setup {
@@ -452,6 +465,7 @@ impl Setup {
             optimal,
             chains,
             sensed: cfg.learner.model.sensed,
+            metric_gamma: cfg.metric_gamma,
         })
     }
 
