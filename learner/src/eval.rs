@@ -66,11 +66,7 @@ pub fn against_optimum(setup: &Setup, learner: &Learner) -> Result<Vec<SubtaskFi
     for s in w.subtasks().ids() {
         let mut x = Vec::new();
         for c in 0..cells as u32 {
-            x.extend_from_slice(w.obs(c));
-            x.extend_from_slice(setup.encoding.row(s));
-            if let Some(chains) = &setup.chains {
-                x.extend_from_slice(chains.row(s, c));
-            }
+            setup.push_input(c, s, &mut x);
         }
         let q = learner.q_values(&x, cells, &context)?;
         let (mut counted, mut optimal, mut squares) = (0usize, 0usize, 0.0f64);

@@ -332,13 +332,37 @@ struct Film {
 /// network once per class; other heads ignore them.
 #[derive(Clone, Debug)]
 pub struct Groups {
-    /// The first row of each transition (transitions).
-    pub first: Tensor,
+    /// The first row of each transition (transitions); `None` where the
+    /// input has one row per transition already (a compact batch).
+    pub first: Option<Tensor>,
     /// Each row's transition (rows).
     pub transition: Tensor,
     /// The encoding of every class (classes × encoding) and each row's
     /// class (rows); the `film` head needs them, the others do not.
     pub classes: Option<(Tensor, Tensor)>,
+}
+
+/// Linear layers `{prefix}0`, `{prefix}1`, … of `widths` after an input of
+/// `width`, and the last one's width.
+fn stack(
+    mut width: usize,
+    widths: &[usize],
+    prefix: &str,
+    vb: &VarBuilder,
+) -> Result<(Vec<Linear>, usize)> {
+    let mut layers = Vec::with_capacity(widths.len() + 1);
+    for (i, &h) in widths.iter().enumerate() {
+        layers.push(linear(width, h, vb.pp(format!("{prefix}{i}")))?);
+        width = h;
+    }
+    Ok((layers, width))
+}
+
+/// The context GRU, when the network reads a context.
+fn context_gru(dims: &Dims, cfg: &ModelConfig, vb: &VarBuilder) -> Result<Option<Gru>> {
+    cfg.has_context()
+        .then(|| Gru::new(dims.context_step(), cfg.context_dim, vb.pp("context")))
+        .transpose()
 }
 
 impl QNet {
@@ -356,12 +380,7 @@ impl QNet {
         if cfg.head == Head::Film {
             return QNet::film(dims, cfg, vb);
         }
-        let mut width = QNet::input_width(&dims, cfg);
-        let mut layers = Vec::new();
-        for (i, &h) in cfg.hidden.iter().enumerate() {
-            layers.push(linear(width, h, vb.pp(format!("q{i}")))?);
-            width = h;
-        }
+        let (mut layers, width) = stack(QNet::input_width(&dims, cfg), &cfg.hidden, "q", &vb)?;
         let (outputs, residual) = match moves {
             // A baseline and one weight per proposition; the per-action
             // residual is its own layer, zero at the start.
@@ -381,15 +400,7 @@ impl QNet {
             ]),
             None => None,
         };
-        let gru = if cfg.has_context() {
-            Some(Gru::new(
-                dims.context_step(),
-                cfg.context_dim,
-                vb.pp("context"),
-            )?)
-        } else {
-            None
-        };
+        let gru = context_gru(&dims, cfg, &vb)?;
         Ok(QNet {
             layers,
             moves,
@@ -408,31 +419,14 @@ impl QNet {
         if cfg.hidden.is_empty() || cfg.film_hidden == 0 {
             candle_core::bail!("the film head needs a hidden layer and a film_hidden width");
         }
-        let mut width = QNet::input_width(&dims, cfg);
-        let mut layers = Vec::new();
-        for (i, &h) in cfg.hidden.iter().enumerate() {
-            layers.push(linear(width, h, vb.pp(format!("q{i}")))?);
-            width = h;
-        }
+        let (layers, width) = stack(QNet::input_width(&dims, cfg), &cfg.hidden, "q", &vb)?;
         let task = [
             linear(dims.enc, cfg.film_hidden, vb.pp("film0"))?,
             linear(cfg.film_hidden, 2 * width, vb.pp("film1"))?,
         ];
-        let mut joint = Vec::new();
-        for (i, &h) in cfg.joint.iter().enumerate() {
-            joint.push(linear(width, h, vb.pp(format!("joint{i}")))?);
-            width = h;
-        }
+        let (mut joint, width) = stack(width, &cfg.joint, "joint", &vb)?;
         joint.push(linear(width, dims.actions, vb.pp("q_out"))?);
-        let gru = if cfg.has_context() {
-            Some(Gru::new(
-                dims.context_step(),
-                cfg.context_dim,
-                vb.pp("context"),
-            )?)
-        } else {
-            None
-        };
+        let gru = context_gru(&dims, cfg, &vb)?;
         Ok(QNet {
             layers,
             moves: None,
@@ -484,11 +478,11 @@ impl QNet {
         z: Option<&Tensor>,
         groups: Option<&Groups>,
     ) -> Result<Tensor> {
-        let obs = x.narrow(1, 0, self.dims.core_obs())?;
-        let obs = match groups {
-            Some(g) => obs.contiguous()?.index_select(&g.first, 0)?,
-            None => obs,
-        };
+        let obs = match groups.and_then(|g| g.first.as_ref()) {
+            Some(first) => x.index_select(first, 0)?,
+            None => x.clone(),
+        }
+        .narrow(1, 0, self.dims.core_obs())?;
         let mut h = match z {
             Some(z) => Tensor::cat(&[&obs, z], D::Minus1)?,
             None => obs.contiguous()?,
@@ -1230,7 +1224,7 @@ mod tests {
         let rows = transitions * classes;
         let x = Tensor::from_vec(x, (rows, obs + enc), &dev).unwrap();
         let groups = Groups {
-            first: Tensor::from_vec(first, transitions, &dev).unwrap(),
+            first: Some(Tensor::from_vec(first, transitions, &dev).unwrap()),
             transition: Tensor::from_vec(of_row, rows, &dev).unwrap(),
             classes: Some((
                 Tensor::from_vec(e, (classes, enc), &dev).unwrap(),

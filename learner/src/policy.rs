@@ -40,11 +40,7 @@ impl Inputs {
             } else {
                 s
             };
-            self.x.extend_from_slice(setup.world.obs(c));
-            self.x.extend_from_slice(setup.encoding.row(shown));
-            if let Some(chains) = &setup.chains {
-                self.x.extend_from_slice(chains.row(shown, c));
-            }
+            setup.push_input(c, shown, &mut self.x);
             if context_len > 0 {
                 match last.and_then(|seq| ring.slot_of(seq)) {
                     Some(slot) => {

@@ -5,7 +5,7 @@
 use std::path::Path;
 
 use actor::{ActingConfig, Exploration};
-use ltl::{Arena, TaskSet};
+use ltl::{Arena, SubtaskId, TaskSet};
 use serde::{Deserialize, Serialize};
 use world::{Features, GridMap, NUM_ACTIONS, World, WorldConfig, feature_props, optimum};
 
@@ -467,6 +467,17 @@ impl Setup {
             sensed: cfg.learner.model.sensed,
             metric_gamma: cfg.metric_gamma,
         })
+    }
+
+    /// Appends the network's input row for cell `c` under sub-task
+    /// `shown`: its observation, the encoding, and the chain values when
+    /// the network reads them.
+    pub fn push_input(&self, c: u32, shown: SubtaskId, out: &mut Vec<f32>) {
+        out.extend_from_slice(self.world.obs(c));
+        out.extend_from_slice(self.encoding.row(shown));
+        if let Some(chains) = &self.chains {
+            out.extend_from_slice(chains.row(shown, c));
+        }
     }
 
     /// The tasks' names, in order: the columns of `metrics.csv`.

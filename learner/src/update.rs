@@ -283,16 +283,17 @@ impl Learner {
 
     /// How a batch's rows share work (`next`: those of `next_x`).
     fn groups(&self, b: &Batch, next: bool) -> Result<Groups> {
-        let mut first = Vec::with_capacity(b.transitions);
-        if b.compact {
-            first.extend(0..b.transitions as u32);
+        let first = if b.compact {
+            None
         } else {
+            let mut first = Vec::with_capacity(b.transitions);
             for (row, &t) in b.transition.iter().enumerate() {
                 if t as usize == first.len() {
                     first.push(row as u32);
                 }
             }
-        }
+            Some(Tensor::from_vec(first, b.transitions, &self.device)?)
+        };
         let classes = if self.lays_out_compact() {
             let enc = self.dims.enc;
             let n = b.encodings.len().checked_div(enc).unwrap_or(0);
@@ -305,7 +306,7 @@ impl Learner {
             None
         };
         Ok(Groups {
-            first: Tensor::from_vec(first, b.transitions, &self.device)?,
+            first,
             transition: Tensor::from_slice(&b.transition, b.rows, &self.device)?,
             classes,
         })
