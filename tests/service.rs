@@ -521,8 +521,11 @@ fn a_job_survives_its_actors_shard_and_learner_killed_at_random_moments() {
     const EVERY: u64 = 250;
     let dir = temp_dir("chaos");
     let serve = Serve::start(&dir, 1, None);
-    // The six kills land in its first few hundred updates.
-    let job = submit_home_with(&serve, &dir, 2000, &format!("checkpoint_every = {EVERY}\n"));
+    // The six kills land in its first few hundred updates, and a restart
+    // takes seconds: the job is long enough that its actors are still
+    // running at the last kill (at 2,000 steps they once had finished
+    // their share before it).
+    let job = submit_home_with(&serve, &dir, 4000, &format!("checkpoint_every = {EVERY}\n"));
     let mut seed = std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
         .unwrap()
