@@ -72,11 +72,26 @@ pub fn run(
     let mut clock = Instant::now();
     let mut updates_at_clock = 0u64;
     let mut step = 0u64;
+    // The stale copy the environments act with under `policy_lag`.
+    let mut lagged: Option<(Learner, u64)> = None;
     while step < cfg.steps {
         let eps = cfg.epsilon(step);
+        if cfg.policy_lag > 0
+            && lagged
+                .as_ref()
+                .is_none_or(|(_, at)| learner.updates() >= at + cfg.policy_lag)
+        {
+            let (tensors, _) = crate::load_bytes(&learner.weights_bytes()?)?;
+            let mut copy = match lagged.take() {
+                Some((copy, _)) => copy,
+                None => Learner::new(setup.dims(), cfg.learner.clone(), cfg.seed)?,
+            };
+            copy.load_weights(&tensors)?;
+            lagged = Some((copy, learner.updates()));
+        }
         let mut net = Net {
             setup,
-            learner: &learner,
+            learner: lagged.as_ref().map_or(&learner, |(copy, _)| copy),
             inputs: &mut inputs,
         };
         acting.act(&setup.world, &mut net, &mut ring, eps, &mut |_| {})?;
@@ -173,5 +188,52 @@ mod tests {
         // transitions taken, tests at the first step past each mark.
         assert_eq!(schedule_of(4, 40), (34 / 3, vec![12, 20, 32, 40]));
         assert_eq!(schedule_of(1, 5).0, 0);
+    }
+
+    /// The actions of a short run on a corridor, acting with weights
+    /// `policy_lag` updates old.
+    fn actions_with_lag(policy_lag: u64) -> Vec<u8> {
+        let map =
+            world::GridMap::parse("c.map", "G = Goal\nXXXXXXXX\nX.A...GX\nXXXXXXXX\n").unwrap();
+        let mut arena = ltl::Arena::new();
+        let tasks = ltl::TaskSet::parse(&mut arena, "c.ltl", "goal: F Goal\n").unwrap();
+        let cfg = TrainConfig {
+            steps: 600,
+            learning_starts: 20,
+            epsilon_start: 0.5,
+            epsilon_end: 0.5,
+            max_episode_steps: 20,
+            eval_every: 1_000,
+            checkpoint_replay: 600,
+            policy_lag,
+            learner: LearnerConfig {
+                batch_size: 8,
+                lr: 1e-2,
+                model: ModelConfig {
+                    hidden: vec![16],
+                    context_len: 0,
+                    ..ModelConfig::default()
+                },
+                ..LearnerConfig::default()
+            },
+            ..TrainConfig::default()
+        };
+        let props = layout(&map, &arena, &tasks);
+        let setup = Setup::new(arena, tasks, map, &props, &cfg).unwrap();
+        let replay = train(&setup, &cfg, |_| {}).unwrap().replay;
+        replay.items.iter().map(|t| t.action).collect()
+    }
+
+    #[test]
+    fn a_policy_lag_acts_on_weights_that_old() {
+        // Refreshed before every step (one update a step), the copy acts as
+        // the learner itself: the same run, transition for transition.
+        let fresh = actions_with_lag(0);
+        assert_eq!(actions_with_lag(1), fresh);
+        // Never refreshed after the first copy: the untrained network's
+        // greedy actions all along, which the trained one leaves.
+        let stale = actions_with_lag(1_000_000);
+        let differ = stale.iter().zip(&fresh).filter(|(a, b)| a != b).count();
+        assert!(differ > 50, "{differ} of {} actions differ", fresh.len());
     }
 }

@@ -37,7 +37,11 @@ pub struct TrainConfig {
     pub train_every: u64,
     /// ε at the start. Default 1.0.
     pub epsilon_start: f64,
-    /// ε after `epsilon_steps`. Default 0.02.
+    /// ε after `epsilon_steps`. Default 0.3: with less, the sensor agent
+    /// explores only through its greedy policy changing from update to
+    /// update, and a service actor, whose weights are hundreds of updates
+    /// old, loops where the in-process one would not (docs/results.md,
+    /// "policy lag"). LPOPL's is 0.02.
     pub epsilon_end: f64,
     /// Environment steps over which ε falls linearly. Default 5,000.
     pub epsilon_steps: u64,
@@ -103,6 +107,13 @@ pub struct TrainConfig {
     pub features: Features,
     /// The egocentric window's radius. Default 2.
     pub window: usize,
+    /// In process: updates between refreshes of the weights the
+    /// environments are stepped with (0: the learner's own, always fresh).
+    /// A service actor acts on weights some hundreds of updates old (the
+    /// broadcast interval, the shard's lead and its queue); this lets the
+    /// in-process runner act the same way, to measure what that lag costs.
+    /// Default 0.
+    pub policy_lag: u64,
     /// Transitions of the replay a checkpoint keeps (the newest), the
     /// D_meta sample that adaptation reweighs. Default 2,000.
     pub checkpoint_replay: usize,
@@ -129,8 +140,10 @@ pub struct ServiceConfig {
     /// Batches the learner may fall behind a replay shard before its
     /// actors wait. Default 32.
     pub max_lead: u64,
-    /// Ape-X's exponent: actor i of N explores with ε^(1 + α i / (N − 1)).
-    /// Default 7.
+    /// Ape-X's exponent: actor i of N explores with ε^(1 + α i / (N − 1)),
+    /// from the schedule's ε down to ε^(1+α). Default 1 (ε 0.3 to 0.09 at
+    /// the end of the schedule); Ape-X's 7 is for its base of 0.4 and
+    /// hundreds of actors, and leaves two actors one greedy.
     pub apex_alpha: f64,
     /// What an actor does when its shard's queue is full: `block` (wait)
     /// or `drop` (drop the batch). Default `block`.
@@ -145,7 +158,7 @@ impl Default for ServiceConfig {
         ServiceConfig {
             publish_every: 25,
             max_lead: 32,
-            apex_alpha: 7.0,
+            apex_alpha: 1.0,
             backpressure: replay::shm::Backpressure::Block,
             shard_timeout_secs: 300,
         }
@@ -162,7 +175,7 @@ impl Default for TrainConfig {
             learning_starts: 1_000,
             train_every: 1,
             epsilon_start: 1.0,
-            epsilon_end: 0.02,
+            epsilon_end: 0.3,
             epsilon_steps: 5_000,
             max_episode_steps: 100,
             slip: 0.0,
@@ -180,6 +193,7 @@ impl Default for TrainConfig {
             encoding_depth: None,
             features: Features::Sensor,
             window: 2,
+            policy_lag: 0,
             checkpoint_replay: 2_000,
             checkpoint_every: 5_000,
             learner: LearnerConfig::default(),
