@@ -62,7 +62,10 @@ pub struct LearnerConfig {
     /// 15,000: the sequence suite's early learning wants the full step
     /// that long; 0 starts the decay at once.
     pub lr_decay_after: u64,
-    /// Transitions per update. Default 32 (LPOPL's).
+    /// Transitions per update. Default 64: with LPOPL's 32 the values of
+    /// home-21's longest tasks (worth γ^45 or so, their moves a tenth of
+    /// that apart) stay below the noise of the updates: 75 % of the tasks
+    /// at 50,000 steps against 92 % (docs/results.md).
     pub batch_size: usize,
     /// Sub-tasks updated per transition: 0 means all of Φ̃, otherwise a
     /// random subset of this size per batch. Default 0.
@@ -96,7 +99,7 @@ impl Default for LearnerConfig {
             adam_eps: 1e-8,
             lr_decay: 3_000,
             lr_decay_after: 15_000,
-            batch_size: 32,
+            batch_size: 64,
             subtasks_per_batch: 0,
             target_sync: 100,
             huber: 1.0,
