@@ -81,12 +81,11 @@ pub fn run(
                 .as_ref()
                 .is_none_or(|(_, at)| learner.updates() >= at + cfg.policy_lag)
         {
-            let (tensors, _) = crate::load_bytes(&learner.weights_bytes()?)?;
             let mut copy = match lagged.take() {
                 Some((copy, _)) => copy,
                 None => Learner::new(setup.dims(), cfg.learner.clone(), cfg.seed)?,
             };
-            copy.load_weights(&tensors)?;
+            copy.load_weights(&learner.weights()?)?;
             lagged = Some((copy, learner.updates()));
         }
         let mut net = Net {
@@ -139,31 +138,43 @@ mod tests {
     use super::*;
     use crate::{LearnerConfig, ModelConfig, layout};
 
+    /// A corridor (`row`, walled above and below) with one task, `F Goal`.
+    fn corridor(row: &str, cfg: &TrainConfig) -> Setup {
+        let wall = "X".repeat(row.len());
+        let text = format!("G = Goal\n{wall}\n{row}\n{wall}\n");
+        let map = world::GridMap::parse("c.map", &text).unwrap();
+        let mut arena = ltl::Arena::new();
+        let tasks = ltl::TaskSet::parse(&mut arena, "c.ltl", "goal: F Goal\n").unwrap();
+        let props = layout(&map, &arena, &tasks);
+        Setup::new(arena, tasks, map, &props, cfg).unwrap()
+    }
+
+    /// A small network (one hidden layer) without a context.
+    fn small(batch_size: usize, hidden: usize) -> LearnerConfig {
+        LearnerConfig {
+            batch_size,
+            model: ModelConfig {
+                hidden: vec![hidden],
+                context_len: 0,
+                ..ModelConfig::default()
+            },
+            ..LearnerConfig::default()
+        }
+    }
+
     /// A run of `steps` on a corridor with `envs` environments: the updates
     /// it asks for, and the steps it tests at.
     fn schedule_of(envs: usize, steps: u64) -> (u64, Vec<u64>) {
-        let map = world::GridMap::parse("c.map", "G = Goal\nXXXXXXX\nXA...GX\nXXXXXXX\n").unwrap();
-        let mut arena = ltl::Arena::new();
-        let tasks = ltl::TaskSet::parse(&mut arena, "c.ltl", "goal: F Goal\n").unwrap();
         let cfg = TrainConfig {
             steps,
             envs,
             learning_starts: 7,
             train_every: 3,
             eval_every: 10,
-            learner: LearnerConfig {
-                batch_size: 4,
-                model: ModelConfig {
-                    hidden: vec![8],
-                    context_len: 0,
-                    ..ModelConfig::default()
-                },
-                ..LearnerConfig::default()
-            },
+            learner: small(4, 8),
             ..TrainConfig::default()
         };
-        let props = layout(&map, &arena, &tasks);
-        let setup = Setup::new(arena, tasks, map, &props, &cfg).unwrap();
+        let setup = corridor("XA...GX", &cfg);
         let learner = Learner::new(setup.dims(), cfg.learner.clone(), 0).unwrap();
         let mut calls = 0u64;
         let trained = run(
@@ -193,10 +204,6 @@ mod tests {
     /// The actions of a short run on a corridor, acting with weights
     /// `policy_lag` updates old.
     fn actions_with_lag(policy_lag: u64) -> Vec<u8> {
-        let map =
-            world::GridMap::parse("c.map", "G = Goal\nXXXXXXXX\nX.A...GX\nXXXXXXXX\n").unwrap();
-        let mut arena = ltl::Arena::new();
-        let tasks = ltl::TaskSet::parse(&mut arena, "c.ltl", "goal: F Goal\n").unwrap();
         let cfg = TrainConfig {
             steps: 600,
             learning_starts: 20,
@@ -207,19 +214,12 @@ mod tests {
             checkpoint_replay: 600,
             policy_lag,
             learner: LearnerConfig {
-                batch_size: 8,
                 lr: 1e-2,
-                model: ModelConfig {
-                    hidden: vec![16],
-                    context_len: 0,
-                    ..ModelConfig::default()
-                },
-                ..LearnerConfig::default()
+                ..small(8, 16)
             },
             ..TrainConfig::default()
         };
-        let props = layout(&map, &arena, &tasks);
-        let setup = Setup::new(arena, tasks, map, &props, &cfg).unwrap();
+        let setup = corridor("X.A...GX", &cfg);
         let replay = train(&setup, &cfg, |_| {}).unwrap().replay;
         replay.items.iter().map(|t| t.action).collect()
     }
