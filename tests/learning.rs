@@ -167,5 +167,5 @@ fn a_sensor_network_learns_to_go_around_a_wall_and_an_untrained_one_does_not() {
         (result.normalized - 0.5f64.powi(k - 8)).abs() < 1e-12,
         "{result:?}"
     );
-    assert_eq!(trained.learner.config().gamma, 0.9);
+    assert_eq!(trained.learner.config().gamma, 0.95);
 }

@@ -23,7 +23,10 @@ pub const MAX_TEST_STEPS: u32 = 10_000;
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct TrainConfig {
-    /// Environment steps to train for. Default 20,000.
+    /// Environment steps to train for. Default 30,000: the default job
+    /// (the local service) scores 0.83 on home-21 by then (0.54 at 20,000)
+    /// and finishes in about 7½ minutes here; the suite's last task comes
+    /// in process at 40,000–50,000 (docs/results.md).
     pub steps: u64,
     /// The seed of everything random. Default 0.
     pub seed: u64,
@@ -168,7 +171,7 @@ impl Default for ServiceConfig {
 impl Default for TrainConfig {
     fn default() -> Self {
         TrainConfig {
-            steps: 20_000,
+            steps: 30_000,
             seed: 0,
             envs: 1,
             replay_capacity: 25_000,

@@ -27,7 +27,15 @@ use crate::tensors::{Extra, save_vars, vars_bytes};
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct LearnerConfig {
-    /// The discount γ. Default 0.9 (LPOPL's and the paper's).
+    /// The learner's discount γ. Default 0.95. The paper gives none;
+    /// LPOPL's is 0.9, under which home-21's longest task (52 steps) is
+    /// worth γ⁵¹ ≈ 0.005 at its start and its moves differ by a tenth of
+    /// that, below the updates' noise: at 50,000 steps 0.9 had 67–92 % of
+    /// the tasks (3 seeds), 0.95 100 % on each, 0.97 fell back on one seed
+    /// (docs/results.md). Scores are discounted by the setup's
+    /// `metric_gamma` (0.9) whatever this is, and grid tasks' optimal
+    /// policies (shortest paths) do not depend on it. The planner
+    /// configuration keeps 0.9 (configs/planner.toml).
     pub gamma: f64,
     /// Adam's learning rate. Default 3e-4: with sensor features on
     /// home-21, 1e-4 (LPOPL's) had learned half as many tasks by 20,000
@@ -94,7 +102,7 @@ pub struct LearnerConfig {
 impl Default for LearnerConfig {
     fn default() -> Self {
         LearnerConfig {
-            gamma: 0.9,
+            gamma: 0.95,
             lr: 3e-4,
             adam_eps: 1e-8,
             lr_decay: 3_000,
@@ -668,6 +676,8 @@ mod tests {
                 film_hidden: 64,
                 joint: vec![],
             },
+            // The hand-computed targets below use γ = 0.9.
+            gamma: 0.9,
             ..LearnerConfig::default()
         };
         Learner::new(
