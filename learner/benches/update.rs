@@ -1,153 +1,199 @@
 //! Learner speed: one simultaneous sub-task double-DQN update on a full
-//! ring, for the default network (2×128, context 8) on the home world's
-//! shapes (64 features, 21 sub-tasks) and LPOPL's (3×64, no context, 27
-//! sub-tasks), next to a plain f32 matrix multiply of the first hidden
-//! layer's shape. Achieved GFLOP/s is printed from the layer shapes
-//! (forward = 2·rows·in·out per layer; backward counted as twice forward).
+//! ring of real observations, for
+//!
+//! - the default network (sensor features, the FiLM head, 2×256, context
+//!   8) on LPOPL's craft shapes (craft map 0, sequence suite: 32
+//!   transitions × 27 sub-tasks) and on the home world's (64 × 21, the
+//!   default batch);
+//! - an LPOPL-like network (LPOPL's features, 3×64, plain head, no
+//!   context) at 32 × 27,
+//!
+//! each next to an sgemm of its trunk's layer shapes (transitions × in →
+//! out, forward only) in the same run. The printed line gives the update's
+//! GFLOP/s from the layer shapes (`flops_per_update`: forward 2·rows·in·out
+//! per layer, backward twice that) and its share of the sgemm's rate.
+//!
+//! It runs as `mqmt`'s processes do: one compute thread, and glibc's
+//! allocator keeping freed memory. A long-running `mqmt` gets the latter by
+//! itself (glibc raises its mmap threshold as large blocks are freed:
+//! `mqmt bench` measures the update at the rate this bench gives with the
+//! setting); this process did not, and spent a fifth of each update in
+//! page faults (18.9 ms an update on craft shapes against 8.2 ms).
+//! Both are read at start-up, so the bench starts itself again with them
+//! set unless they already are.
 
 #![allow(missing_docs)]
 
 use std::hint::black_box;
 use std::time::Instant;
 
-use candle_core::{Device, Tensor};
-use criterion::{Criterion, criterion_group, criterion_main};
-use learner::{
-    Encoding, Head, Learner, LearnerConfig, ModelConfig, MoveValues, QNet, Tables, encoding_dim,
-    flops_per_update,
-};
-use ltl::{Alphabet, Arena, Shaping, Subtasks};
-use replay::{Features, Ring, Transition};
+use candle_core::{DType, Device, Tensor};
+use criterion::{Criterion, criterion_group};
+use learner::{Head, Learner, LearnerConfig, ModelConfig, QNet, Setup, TrainConfig, layout};
+use replay::{Ring, Transition};
+use world::{Features, GridMap, NUM_ACTIONS};
 
 struct Case {
     name: &'static str,
-    obs: usize,
-    moves: Option<MoveValues>,
+    map: &'static str,
     tasks: &'static str,
-    model: ModelConfig,
+    cfg: TrainConfig,
+}
+
+fn craft(cfg: TrainConfig) -> TrainConfig {
+    TrainConfig {
+        learner: LearnerConfig {
+            batch_size: 32,
+            ..cfg.learner
+        },
+        ..cfg
+    }
+}
+
+fn cases() -> Vec<Case> {
+    let craft_map = include_str!("../../data/lpopl-craft/maps/map_0.txt");
+    let sequence = include_str!("../../data/lpopl-craft/sequence.ltl");
+    vec![
+        Case {
+            name: "sensor_craft_32x27",
+            map: craft_map,
+            tasks: sequence,
+            cfg: craft(TrainConfig::default()),
+        },
+        Case {
+            name: "sensor_home_64x21",
+            map: include_str!("../../maps/home-21.map"),
+            tasks: include_str!("../../tasks/home-sequential-train.ltl"),
+            cfg: TrainConfig::default(),
+        },
+        Case {
+            name: "lpopl_3x64_craft_32x27",
+            map: craft_map,
+            tasks: sequence,
+            cfg: craft(TrainConfig {
+                features: Features::Lpopl,
+                learner: LearnerConfig {
+                    model: ModelConfig {
+                        hidden: vec![64, 64, 64],
+                        context_len: 0,
+                        context_dim: 0,
+                        head: Head::Plain,
+                        ..ModelConfig::default()
+                    },
+                    ..LearnerConfig::default()
+                },
+                ..TrainConfig::default()
+            }),
+        },
+    ]
+}
+
+/// A ring of 4,096 transitions between the map's open cells, in episodes
+/// of 50, with every label of the alphabet.
+fn ring(setup: &Setup) -> Ring {
+    let cells = setup.world.num_cells() as u64;
+    let labels = setup.world.subtasks().alphabet().len() as u64;
+    let classes = setup.world.subtasks().num_classes() as u64;
+    let mut ring = Ring::new(4096);
+    for i in 0..4096u64 {
+        ring.push(&Transition {
+            episode: (i / 50) as u32,
+            cell: (i * 7919 % cells) as u32,
+            next_cell: ((i * 7919 + 1) % cells) as u32,
+            subtask: (i % classes) as u32,
+            root: (i % classes) as u32,
+            reward: 0.0,
+            next_label: (i * 31 % labels) as u16,
+            action: (i % NUM_ACTIONS as u64) as u8,
+            flags: Transition::flags(false, i % 50 == 49),
+        });
+    }
+    ring
+}
+
+/// Seconds per call of `f`, over `n` calls.
+fn per_call(n: usize, mut f: impl FnMut()) -> f64 {
+    let t = Instant::now();
+    for _ in 0..n {
+        f();
+    }
+    t.elapsed().as_secs_f64() / n as f64
 }
 
 fn bench(c: &mut Criterion) {
-    let cases = [
-        Case {
-            name: "default_home",
-            obs: 320,
-            // The home world's layout: 24 window flags, 8 blocks of 5, then
-            // 8 × 8 route blocks of 4.
-            moves: Some(MoveValues {
-                offset: 24,
-                props: 8,
-                stride: 5,
-                lead: 1,
-                gains: 321,
-                routes: Some(64),
-                chains: 0,
-                sensed: None,
-            }),
-            tasks: include_str!("../../tasks/home-sequential-train.ltl"),
-            model: ModelConfig::default(),
-        },
-        Case {
-            name: "lpopl_3x64",
-            moves: None,
-            obs: 64,
-            tasks: include_str!("../../data/lpopl-craft/sequence.ltl"),
-            model: ModelConfig {
-                hidden: vec![64, 64, 64],
-                context_len: 0,
-                context_dim: 0,
-                head: Head::Plain,
-                residual: false,
-                gate_inputs: Default::default(),
-                signed: false,
-                chain_max: true,
-                chain_weights: learner::ChainWeights::Shared,
-                sensed: false,
-                film_hidden: 64,
-                joint: vec![],
-            },
-        },
-    ];
-    for case in cases {
-        let mut arena = Arena::new();
-        let set = ltl::TaskSet::parse(&mut arena, "t", case.tasks).unwrap();
-        let props: Vec<_> = arena.props().collect();
-        let alphabet = Alphabet::singletons(props.clone());
-        let st = Subtasks::build(&mut arena, &set.formulas(), &alphabet, 10_000).unwrap();
-        let sh = Shaping::new(&st, 0.9);
-        let names: Vec<String> = props
-            .iter()
-            .map(|&p| arena.prop_name(p).to_string())
-            .collect();
-        let enc = Encoding::for_props(&st, &sh, &arena, &names, 2);
-        assert_eq!(enc.dim(), encoding_dim(props.len(), 2));
-        // A cell per transition, each sensing its own features.
-        let table: Vec<f32> = (0..4096 * case.obs)
-            .map(|j| (((j / case.obs) * 31 + j % case.obs) % 17) as f32 / 17.0)
-            .collect();
-        let tables = Tables {
-            subtasks: &st,
-            shaping: &sh,
-            encoding: &enc,
-            chains: None,
-            compact: false,
-            features: Features::new(case.obs, &table),
-        };
-        let mut ring = Ring::new(4096);
-        for i in 0..4096u64 {
-            ring.push(&Transition {
-                episode: (i / 50) as u32,
-                cell: i as u32,
-                next_cell: i as u32,
-                next_label: (i % alphabet.len() as u64) as u16,
-                action: (i % 4) as u8,
-                flags: Transition::flags(false, i % 50 == 49),
-                ..Transition::default()
-            });
-        }
-        let dims = learner::Dims {
-            obs: case.obs,
-            enc: enc.dim(),
-            actions: 4,
-            moves: case.moves,
-        };
-        let cfg = LearnerConfig {
-            model: case.model.clone(),
-            ..Default::default()
-        };
-        let mut learner = Learner::new(dims, cfg, 1).unwrap();
-        let rows = 32 * st.count();
-        let flops = flops_per_update(dims, &case.model, rows, 32);
+    for case in cases() {
+        let map = GridMap::parse("map", case.map).unwrap();
+        let mut arena = ltl::Arena::new();
+        let tasks = ltl::TaskSet::parse(&mut arena, "tasks", case.tasks).unwrap();
+        let props = layout(&map, &arena, &tasks);
+        let setup = Setup::new(arena, tasks, map, &props, &case.cfg).unwrap();
+        let tables = setup.tables();
+        let ring = ring(&setup);
+        let dims = setup.dims();
+        let model = &case.cfg.learner.model;
+        let batch = case.cfg.learner.batch_size;
+        let mut learner = Learner::new(dims, case.cfg.learner.clone(), 1).unwrap();
+        let rows = batch * setup.world.subtasks().count();
+        let flops = learner::flops_per_update(dims, model, rows, batch);
         c.bench_function(&format!("update/{}", case.name), |b| {
             b.iter(|| black_box(learner.update(&ring, &tables).unwrap()))
         });
-        // A direct timing for the GFLOP/s line.
-        let n = 200;
-        let t = Instant::now();
-        for _ in 0..n {
+        let per = per_call(100, || {
             learner.update(&ring, &tables).unwrap();
+        });
+        // The trunk's layers, once per transition under the FiLM head and
+        // once per row under the others.
+        let trunk_rows = if model.head == Head::Film {
+            batch
+        } else {
+            rows
+        };
+        let mut width = QNet::input_width(&dims, model);
+        let (mut gemm_flops, mut gemm_secs) = (0.0, 0.0);
+        for &out in &model.hidden {
+            let a = Tensor::ones((trunk_rows, width), DType::F32, &Device::Cpu).unwrap();
+            let w = Tensor::ones((width, out), DType::F32, &Device::Cpu).unwrap();
+            gemm_secs += per_call(200, || {
+                black_box(a.matmul(&w).unwrap());
+            });
+            gemm_flops += 2.0 * (trunk_rows * width * out) as f64;
+            width = out;
         }
-        let per = t.elapsed().as_secs_f64() / n as f64;
-        // sgemm of the first layer's shape: rows × in → hidden.
-        let (k, m) = (QNet::input_width(&dims, &case.model), case.model.hidden[0]);
-        let a = Tensor::ones((rows, k), candle_core::DType::F32, &Device::Cpu).unwrap();
-        let w = Tensor::ones((k, m), candle_core::DType::F32, &Device::Cpu).unwrap();
-        let t = Instant::now();
-        for _ in 0..n {
-            black_box(a.matmul(&w).unwrap());
-        }
-        let gemm = t.elapsed().as_secs_f64() / n as f64;
+        let (rate, gemm_rate) = (flops / per / 1e9, gemm_flops / gemm_secs / 1e9);
         println!(
-            "{}: {} rows, {:.2} ms/update = {:.0} updates/s, {:.2} GFLOP/s; sgemm {rows}×{k}×{m}: {:.2} GFLOP/s",
+            "{}: {batch} transitions × {} sub-tasks, {:.2} ms/update = {:.0} updates/s, \
+             {rate:.2} GFLOP/s; sgemm of the trunk ({trunk_rows} rows, {:?}): \
+             {gemm_rate:.2} GFLOP/s; {:.0} % of it",
             case.name,
-            rows,
+            setup.world.subtasks().count(),
             per * 1e3,
             1.0 / per,
-            flops / per / 1e9,
-            2.0 * (rows * k * m) as f64 / gemm / 1e9
+            model.hidden,
+            100.0 * rate / gemm_rate,
         );
     }
 }
 
 criterion_group!(benches, bench);
-criterion_main!(benches);
+
+fn main() {
+    use std::os::unix::process::CommandExt;
+    let threads = std::env::var_os("RAYON_NUM_THREADS").is_none();
+    let malloc = std::env::var_os("GLIBC_TUNABLES").is_none();
+    if threads || malloc {
+        let mut cmd = std::process::Command::new(std::env::current_exe().unwrap());
+        cmd.args(std::env::args_os().skip(1));
+        if threads {
+            cmd.env("RAYON_NUM_THREADS", "1");
+        }
+        if malloc {
+            cmd.env(
+                "GLIBC_TUNABLES",
+                "glibc.malloc.mmap_threshold=33554432:glibc.malloc.trim_threshold=1073741824",
+            );
+        }
+        panic!("could not start the bench again: {}", cmd.exec());
+    }
+    benches();
+    Criterion::default().configure_from_args().final_summary();
+}
