@@ -3,8 +3,8 @@
 //!
 //! - the default network (sensor features, the FiLM head, 2×256, context
 //!   8) on LPOPL's craft shapes (craft map 0, sequence suite: 32
-//!   transitions × 27 sub-tasks) and on the home world's (64 × 21, the
-//!   default batch);
+//!   transitions × 27 sub-tasks; also without the context) and on the home
+//!   world's (64 × 21, the default batch);
 //! - an LPOPL-like network (LPOPL's features, 3×64, plain head, no
 //!   context) at 32 × 27,
 //!
@@ -59,6 +59,23 @@ fn cases() -> Vec<Case> {
             map: craft_map,
             tasks: sequence,
             cfg: craft(TrainConfig::default()),
+        },
+        // What the context GRU costs.
+        Case {
+            name: "sensor_craft_32x27_no_context",
+            map: craft_map,
+            tasks: sequence,
+            cfg: craft(TrainConfig {
+                learner: LearnerConfig {
+                    model: ModelConfig {
+                        context_len: 0,
+                        context_dim: 0,
+                        ..ModelConfig::default()
+                    },
+                    ..LearnerConfig::default()
+                },
+                ..TrainConfig::default()
+            }),
         },
         Case {
             name: "sensor_home_64x21",
