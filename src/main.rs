@@ -107,26 +107,14 @@ enum Command {
 }
 
 /// One compute thread per process unless `RAYON_NUM_THREADS` says
-/// otherwise: mqmt's parallelism is its processes (actors, learner, shards,
-/// `lpopl --workers`), and its matrices are small, so candle's threads cost
-/// more than they bring (measured with `mqmt bench` on 2 cores: the
-/// learner 94 updates/s with one thread against 52 with two, an actor
-/// 11,300 steps/s against 1,900). candle reads the variable on every call,
-/// so the process starts itself again with it set (`exec`: the same pid).
+/// otherwise ([`learner::startup::ONE_COMPUTE_THREAD`]).
 fn one_compute_thread_by_default() {
-    use std::os::unix::process::CommandExt;
-    if std::env::var_os("RAYON_NUM_THREADS").is_some() {
-        return;
+    if let Some(err) =
+        learner::startup::restart_with_defaults(&[learner::startup::ONE_COMPUTE_THREAD])
+    {
+        // Only reached when exec failed: go on with candle's default.
+        eprintln!("mqmt: could not set one compute thread ({err}); going on with candle's default");
     }
-    let Ok(exe) = std::env::current_exe() else {
-        return;
-    };
-    let err = std::process::Command::new(exe)
-        .args(std::env::args_os().skip(1))
-        .env("RAYON_NUM_THREADS", "1")
-        .exec();
-    // Only reached when exec failed: go on with candle's default.
-    eprintln!("mqmt: could not set one compute thread ({err}); going on with candle's default");
 }
 
 fn main() -> ExitCode {

@@ -194,22 +194,14 @@ fn bench(c: &mut Criterion) {
 criterion_group!(benches, bench);
 
 fn main() {
-    use std::os::unix::process::CommandExt;
-    let threads = std::env::var_os("RAYON_NUM_THREADS").is_none();
-    let malloc = std::env::var_os("GLIBC_TUNABLES").is_none();
-    if threads || malloc {
-        let mut cmd = std::process::Command::new(std::env::current_exe().unwrap());
-        cmd.args(std::env::args_os().skip(1));
-        if threads {
-            cmd.env("RAYON_NUM_THREADS", "1");
-        }
-        if malloc {
-            cmd.env(
-                "GLIBC_TUNABLES",
-                "glibc.malloc.mmap_threshold=33554432:glibc.malloc.trim_threshold=1073741824",
-            );
-        }
-        panic!("could not start the bench again: {}", cmd.exec());
+    let malloc = (
+        "GLIBC_TUNABLES",
+        "glibc.malloc.mmap_threshold=33554432:glibc.malloc.trim_threshold=1073741824",
+    );
+    if let Some(err) =
+        learner::startup::restart_with_defaults(&[learner::startup::ONE_COMPUTE_THREAD, malloc])
+    {
+        panic!("could not start the bench again: {err}");
     }
     benches();
     Criterion::default().configure_from_args().final_summary();

@@ -21,6 +21,7 @@ pub mod process;
 pub mod propensity;
 pub mod runner;
 pub mod setup;
+pub mod startup;
 pub mod tensors;
 pub mod update;
 
