@@ -14,6 +14,8 @@ pub mod checkpoint;
 pub mod encoding;
 pub mod error;
 pub mod eval;
+pub mod factored;
+pub mod kernels;
 pub mod model;
 pub mod ops;
 pub mod policy;

@@ -20,6 +20,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::adam::Adam;
 use crate::batch::{Batch, Relabel, Tables};
+use crate::factored::Factored;
 use crate::model::{ContextShape, Dims, Groups, Head, ModelConfig, QNet, RESIDUAL};
 use crate::tensors::{Extra, save_vars, vars_bytes};
 
@@ -118,6 +119,9 @@ impl Default for LearnerConfig {
     }
 }
 
+/// Each variable's gradient, by name.
+pub type Gradients = HashMap<String, Vec<f32>>;
+
 /// The learner: θ, θ⁻, the optimiser and the update.
 pub struct Learner {
     cfg: LearnerConfig,
@@ -130,6 +134,12 @@ pub struct Learner {
     opt: Adam,
     rng: rand::rngs::SmallRng,
     updates: u64,
+    /// The hand-written factored update, for the networks it covers
+    /// (`None`: candle's autograd).
+    factored: Option<Factored>,
+    /// Counts writes of θ⁻, so that the factored update knows when its
+    /// copies of θ⁻'s weights are stale.
+    target_epoch: u64,
 }
 
 /// Initialises every variable from a seeded generator (PyTorch's default
@@ -200,6 +210,7 @@ impl Learner {
                 ..Default::default()
             },
         )?;
+        let factored = Factored::new(dims, &cfg.model, &online_vars, &target_vars);
         let mut learner = Learner {
             cfg,
             dims,
@@ -211,6 +222,8 @@ impl Learner {
             opt,
             rng: rand::rngs::SmallRng::seed_from_u64(seed ^ 0x5EED),
             updates: 0,
+            factored,
+            target_epoch: 0,
         };
         learner.sync_target()?;
         Ok(learner)
@@ -254,6 +267,7 @@ impl Learner {
         for (name, var) in online.iter() {
             target[name].set(var.as_tensor())?;
         }
+        self.target_epoch += 1;
         Ok(())
     }
 
@@ -381,8 +395,66 @@ impl Learner {
                 / self.cfg.lr_decay as f64;
             self.opt.set_learning_rate(self.cfg.lr / (1.0 + t));
         }
+        if let Some(f) = self.factored.as_mut().filter(|_| b.compact) {
+            let loss = f.loss_and_grads(
+                b,
+                self.cfg.gamma as f32,
+                self.cfg.huber,
+                self.cfg.bound_targets,
+                self.target_epoch,
+            )?;
+            self.opt.step_with(f.names(), f.grads())?;
+            self.updates += 1;
+            if self.updates % self.cfg.target_sync.max(1) == 0 {
+                self.sync_target()?;
+            }
+            return Ok(loss);
+        }
         let loss = self.row_losses(b)?.mean_all()?;
         self.descend(&loss)
+    }
+
+    /// Whether [`Learner::step`] takes the hand-written factored update
+    /// ([`crate::factored`]) for compact batches.
+    pub fn is_factored(&self) -> bool {
+        self.factored.is_some()
+    }
+
+    /// The mean TD loss of `b` and its gradient by each of θ's variables
+    /// by candle's autograd, as `step` would descend it without the
+    /// factored update. For tests and checks.
+    pub fn autograd_loss_and_grads(&self, b: &Batch) -> Result<(f32, Gradients)> {
+        let loss = self.row_losses(b)?.mean_all()?;
+        let grads = loss.backward()?;
+        let mut out = HashMap::new();
+        for (name, var) in self.online_vars.data().lock().expect("var map lock").iter() {
+            if let Some(g) = grads.get(var) {
+                out.insert(name.clone(), g.flatten_all()?.to_vec1::<f32>()?);
+            }
+        }
+        Ok((loss.to_scalar::<f32>()?, out))
+    }
+
+    /// The mean TD loss of `b` and its gradients by the factored update
+    /// (`None` where the network or the batch is not one it covers).
+    pub fn factored_loss_and_grads(&mut self, b: &Batch) -> Result<Option<(f32, Gradients)>> {
+        let Some(f) = self.factored.as_mut().filter(|_| b.compact) else {
+            return Ok(None);
+        };
+        let loss = f.loss_and_grads(
+            b,
+            self.cfg.gamma as f32,
+            self.cfg.huber,
+            self.cfg.bound_targets,
+            self.target_epoch,
+        )?;
+        let grads = f
+            .names()
+            .iter()
+            .cloned()
+            .zip(f.grads().iter().cloned())
+            .collect();
+        Ok(Some((loss, grads)))
     }
 
     /// One adaptation step (eq. 6): the TD loss on the new data, plus the
@@ -559,6 +631,7 @@ impl Learner {
                 var.set(t)?;
             }
         }
+        self.target_epoch += 1;
         self.opt.restore(tensors, adam_steps)?;
         self.updates = updates;
         // The sampling goes on from a stream of its own.
