@@ -238,6 +238,9 @@ pub struct Factored {
     online_t: Transposed,
     target_t: Transposed,
     target_epoch: Option<u64>,
+    /// The target epoch and the class encodings θ⁻'s scale and shift in
+    /// `pass_target` are of.
+    target_mods_of: Option<(Option<u64>, Vec<f32>)>,
     grads: Vec<Vec<f32>>,
     obs_s: Sparse,
     obs_next: Sparse,
@@ -246,6 +249,8 @@ pub struct Factored {
     gi_target: Vec<f32>,
     gh: Vec<f32>,
     h: Vec<f32>,
+    /// z of s and of s' under θ, stacked.
+    z_online: Vec<f32>,
     pass_s: Pass,
     pass_next: Pass,
     pass_target: Pass,
@@ -326,6 +331,7 @@ impl Factored {
             online_t: Transposed::default(),
             target_t: Transposed::default(),
             target_epoch: None,
+            target_mods_of: None,
             grads,
             obs_s: Sparse::default(),
             obs_next: Sparse::default(),
@@ -334,6 +340,7 @@ impl Factored {
             gi_target: Vec::new(),
             gh: Vec::new(),
             h: Vec::new(),
+            z_online: Vec::new(),
             pass_s: Pass::default(),
             pass_next: Pass::default(),
             pass_target: Pass::default(),
@@ -451,48 +458,64 @@ impl Factored {
         Ok(())
     }
 
-    /// The GRU over each transition's window `offset..offset + L` of the
-    /// L + 1 steps whose input products are `gi`, from a zero state; the
-    /// tape when `tape` is given. Writes z to `z`.
+    /// The GRU over each transition's windows `offsets[k]..offsets[k] + L`
+    /// of the L + 1 steps whose input products are `gi`, from a zero
+    /// state, all windows in one product a step: z of window k for
+    /// transition i at row k·n + i of `z`. With `tape`, window 0's tape.
     #[allow(clippy::too_many_arguments)]
     fn gru(
         c: Ctx,
         n: usize,
         p: &View<'_>,
         gi: &[f32],
-        offset: usize,
+        offsets: &[usize],
         gh: &mut Vec<f32>,
         h: &mut Vec<f32>,
         z: &mut Vec<f32>,
         mut tape: Option<&mut Tape>,
     ) {
         let (hid, g3) = (c.hidden, 3 * c.hidden);
+        let rows = offsets.len() * n;
         let (w_hh, b_hh) = (p.p[c.at + 1], p.p[c.at + 3]);
-        let state = zeroed(h, n * hid);
-        let next = sized(z, n * hid);
+        let state = zeroed(h, rows * hid);
+        let next = sized(z, rows * hid);
         if let Some(t) = tape.as_deref_mut() {
             sized(&mut t.h, c.len * n * hid);
             sized(&mut t.ruc, c.len * n * g3);
             sized(&mut t.gh, c.len * n * g3);
         }
-        let gh = sized(gh, n * g3);
+        let gh = sized(gh, rows * g3);
         for t in 0..c.len {
             fill_rows(gh, b_hh);
-            gemm((n, g3, hid), gh, g3, true, (state, hid, 1), (w_hh, 1, hid));
-            let step = GruStep {
-                gi: &gi[(offset + t) * g3..],
-                gi_stride: (c.len + 1) * g3,
+            gemm(
+                (rows, g3, hid),
                 gh,
-                h: state,
-                hidden: hid,
-            };
-            match tape.as_deref_mut() {
-                Some(tp) => {
-                    tp.h[t * n * hid..][..n * hid].copy_from_slice(state);
-                    tp.gh[t * n * g3..][..n * g3].copy_from_slice(gh);
-                    kernels::gru_step(step, next, Some(&mut tp.ruc[t * n * g3..][..n * g3]));
+                g3,
+                true,
+                (state, hid, 1),
+                (w_hh, 1, hid),
+            );
+            for (k, &offset) in offsets.iter().enumerate() {
+                let (hs, ghs) = (
+                    &state[k * n * hid..][..n * hid],
+                    &gh[k * n * g3..][..n * g3],
+                );
+                let step = GruStep {
+                    gi: &gi[(offset + t) * g3..],
+                    gi_stride: (c.len + 1) * g3,
+                    gh: ghs,
+                    h: hs,
+                    hidden: hid,
+                };
+                let out = &mut next[k * n * hid..][..n * hid];
+                match tape.as_deref_mut().filter(|_| k == 0) {
+                    Some(tp) => {
+                        tp.h[t * n * hid..][..n * hid].copy_from_slice(hs);
+                        tp.gh[t * n * g3..][..n * g3].copy_from_slice(ghs);
+                        kernels::gru_step(step, out, Some(&mut tp.ruc[t * n * g3..][..n * g3]));
+                    }
+                    None => kernels::gru_step(step, out, None),
                 }
-                None => kernels::gru_step(step, next, None),
             }
             state.copy_from_slice(next);
         }
@@ -571,46 +594,24 @@ impl Factored {
     fn pass(&mut self, which: Which, p: &View<'_>, b: &Batch, classes: usize) {
         let spec = &self.spec;
         let n = b.transitions;
-        let (pass, gi, offset, wt, obs) = match which {
-            Which::OnlineS => (
-                &mut self.pass_s,
-                &self.gi_online,
-                0,
-                &self.online_t,
-                &self.obs_s,
-            ),
-            Which::OnlineNext => (
-                &mut self.pass_next,
-                &self.gi_online,
-                1,
-                &self.online_t,
-                &self.obs_next,
-            ),
-            Which::TargetNext => (
-                &mut self.pass_target,
-                &self.gi_target,
-                1,
-                &self.target_t,
-                &self.obs_next,
-            ),
+        let (pass, wt, obs) = match which {
+            Which::OnlineS => (&mut self.pass_s, &self.online_t, &self.obs_s),
+            Which::OnlineNext => (&mut self.pass_next, &self.online_t, &self.obs_next),
+            Which::TargetNext => (&mut self.pass_target, &self.target_t, &self.obs_next),
         };
-        if let Some(c) = spec.ctx {
-            let tape = matches!(which, Which::OnlineS).then_some(&mut self.tape);
-            Factored::gru(
-                c,
-                n,
-                p,
-                gi,
-                offset,
-                &mut self.gh,
-                &mut self.h,
-                &mut pass.z,
-                tape,
-            );
-        }
         Factored::trunk(spec, p, wt, obs, n, pass);
-        if !matches!(which, Which::OnlineNext) {
-            Factored::modulation(spec, p, &b.encodings, classes, pass);
+        match which {
+            // θ's scale and shift are those of s.
+            Which::OnlineNext => {}
+            Which::OnlineS => Factored::modulation(spec, p, &b.encodings, classes, pass),
+            // θ⁻'s change only when θ⁻ is written.
+            Which::TargetNext => {
+                let key = (self.target_epoch, &b.encodings);
+                if self.target_mods_of.as_ref().map(|(e, enc)| (*e, enc)) != Some(key) {
+                    Factored::modulation(spec, p, &b.encodings, classes, pass);
+                    self.target_mods_of = Some((self.target_epoch, b.encodings.clone()));
+                }
+            }
         }
     }
 
@@ -642,6 +643,35 @@ impl Factored {
     ) -> Result<()> {
         let classes = b.encodings.len() / self.spec.enc.max(1);
         self.input_products(o, t);
+        if let Some(c) = self.spec.ctx {
+            // z for s and s' under θ (with the tape for s), z' under θ⁻.
+            let n = b.transitions;
+            Factored::gru(
+                c,
+                n,
+                o,
+                &self.gi_online,
+                &[0, 1],
+                &mut self.gh,
+                &mut self.h,
+                &mut self.z_online,
+                Some(&mut self.tape),
+            );
+            let zs = &self.z_online;
+            sized(&mut self.pass_s.z, n * c.hidden).copy_from_slice(&zs[..n * c.hidden]);
+            sized(&mut self.pass_next.z, n * c.hidden).copy_from_slice(&zs[n * c.hidden..]);
+            Factored::gru(
+                c,
+                n,
+                t,
+                &self.gi_target,
+                &[1],
+                &mut self.gh,
+                &mut self.h,
+                &mut self.pass_target.z,
+                None,
+            );
+        }
         self.pass(Which::OnlineS, o, b, classes);
         self.pass(Which::OnlineNext, o, b, classes);
         self.pass(Which::TargetNext, t, b, classes);

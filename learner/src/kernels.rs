@@ -134,27 +134,61 @@ impl RowSel {
 }
 
 simd! {
-    /// Appends the nonzero entries of `row` to `idx`/`val`.
+    /// Appends the nonzero entries of `row` to `idx`/`val`: eight at a
+    /// time, skipping those all zero, the others compacted without
+    /// branches.
     pub fn nonzeros(row: &[f32], idx: &mut Vec<u32>, val: &mut Vec<f32>) {
-        let mut at = 0u32;
-        for chunk in row.chunks(8) {
-            if chunk.iter().any(|&v| v != 0.0) {
-                for (j, &v) in chunk.iter().enumerate() {
-                    if v != 0.0 {
-                        idx.push(at + j as u32);
-                        val.push(v);
-                    }
-                }
+        let start = idx.len();
+        idx.resize(start + row.len(), 0);
+        val.resize(start + row.len(), 0.0);
+        let (out_i, out_v) = (&mut idx[start..], &mut val[start..]);
+        let mut k = 0;
+        for (c, chunk) in row.chunks(8).enumerate() {
+            let mut any = false;
+            for &v in chunk {
+                any |= v != 0.0;
             }
-            at += chunk.len() as u32;
+            if !any {
+                continue;
+            }
+            for (j, &v) in chunk.iter().enumerate() {
+                out_i[k] = (c * 8 + j) as u32;
+                out_v[k] = v;
+                k += usize::from(v != 0.0);
+            }
         }
+        idx.truncate(start + k);
+        val.truncate(start + k);
     }
 }
 
+/// `y[k] += Σ_j s[rows_k]_j · wt[j]` for each selected row k, `wt` a
+/// matrix of rows `out` wide (a product with a transposed weight).
+pub fn spmm(s: SparseRows<'_>, rows: RowSel, wt: &[f32], out: usize, y: &mut [f32]) {
+    assert!(y.len() >= rows.count * out);
+    if rows.count > 0 {
+        let last = rows.first + (rows.count - 1) * rows.stride;
+        assert!(last + 1 < s.ptr.len());
+        let (a, b) = (s.ptr[rows.first], s.ptr[last + 1]);
+        let cols = wt.len() / out.max(1);
+        assert!(
+            s.idx[a..b].iter().all(|&j| (j as usize) < cols),
+            "spmm: a column past the weight"
+        );
+    }
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU has AVX2; every row's columns index rows of `wt`
+        // (checked above) and `y` holds every selected row.
+        unsafe { avx::spmm(s, rows, wt, out, y) };
+        return;
+    }
+    spmm_base(s, rows, wt, out, y);
+}
+
 simd! {
-    /// `y[k] += Σ_j s[rows_k]_j · wt[j]` for each selected row k, `wt` a
-    /// matrix of rows `out` wide (a product with a transposed weight).
-    pub fn spmm(s: SparseRows<'_>, rows: RowSel, wt: &[f32], out: usize, y: &mut [f32]) {
+    /// [`spmm`] without intrinsics.
+    fn spmm_base(s: SparseRows<'_>, rows: RowSel, wt: &[f32], out: usize, y: &mut [f32]) {
         for (k, y) in y.chunks_exact_mut(out).take(rows.count).enumerate() {
             let i = rows.first + k * rows.stride;
             let (a, b) = (s.ptr[i], s.ptr[i + 1]);
@@ -386,7 +420,268 @@ simd! {
 mod avx {
     use std::arch::x86_64::*;
 
-    use super::{FilmRows, lanes, pos};
+    use super::{FilmGrads, FilmRows, RowSel, SparseRows, huber_term, lanes, modulate, pos};
+
+    /// [`super::spmm`], a block of 64 outputs at a time held in registers
+    /// over the row's entries, added in the same order.
+    ///
+    /// # Safety
+    /// The CPU has AVX2; the rows' columns index rows of `wt`, and `y`
+    /// holds `rows.count` rows of `out`.
+    #[target_feature(enable = "avx2")]
+    pub(super) unsafe fn spmm(
+        s: SparseRows<'_>,
+        rows: RowSel,
+        wt: &[f32],
+        out: usize,
+        y: &mut [f32],
+    ) {
+        let full = out / 64 * 64;
+        let (w, yp) = (wt.as_ptr(), y.as_mut_ptr());
+        for k in 0..rows.count {
+            let i = rows.first + k * rows.stride;
+            let (a, b) = (s.ptr[i], s.ptr[i + 1]);
+            let (idx, val) = (&s.idx[a..b], &s.val[a..b]);
+            // SAFETY: row k of y and row j of wt hold `out` values, and
+            // o + 64 ≤ full ≤ out.
+            unsafe {
+                let yk = yp.add(k * out);
+                for o in (0..full).step_by(64) {
+                    let mut acc: [__m256; 8] =
+                        std::array::from_fn(|l| _mm256_loadu_ps(yk.add(o + 8 * l)));
+                    for (&j, &v) in idx.iter().zip(val) {
+                        let (wj, vv) = (w.add(j as usize * out + o), _mm256_set1_ps(v));
+                        for (l, acc) in acc.iter_mut().enumerate() {
+                            *acc = _mm256_add_ps(
+                                *acc,
+                                _mm256_mul_ps(vv, _mm256_loadu_ps(wj.add(8 * l))),
+                            );
+                        }
+                    }
+                    for (l, acc) in acc.iter().enumerate() {
+                        _mm256_storeu_ps(yk.add(o + 8 * l), *acc);
+                    }
+                }
+                let eights = out / 8 * 8;
+                for o in (full..eights).step_by(8) {
+                    let mut acc = _mm256_loadu_ps(yk.add(o));
+                    for (&j, &v) in idx.iter().zip(val) {
+                        let wj = _mm256_loadu_ps(w.add(j as usize * out + o));
+                        acc = _mm256_add_ps(acc, _mm256_mul_ps(_mm256_set1_ps(v), wj));
+                    }
+                    _mm256_storeu_ps(yk.add(o), acc);
+                }
+                for o in eights..out {
+                    let mut acc = *yk.add(o);
+                    for (&j, &v) in idx.iter().zip(val) {
+                        acc += v * *w.add(j as usize * out + o);
+                    }
+                    *yk.add(o) = acc;
+                }
+            }
+        }
+    }
+
+    /// [`super::film_loss_rows`].
+    ///
+    /// # Safety
+    /// The CPU has AVX2 and FMA.
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn film_loss_rows(
+        f: FilmRows<'_>,
+        action: &[u32],
+        y: &[f32],
+        (huber, weight): (f32, f32),
+        u: &mut [f32],
+        g: FilmGrads<'_>,
+    ) -> f64 {
+        let n = u.len();
+        let full = n / 8 * 8;
+        let mut loss = 0f64;
+        let zero = _mm256_setzero_ps();
+        for r in 0..y.len() {
+            let (t, c, a) = (
+                f.transition[r] as usize,
+                f.class[r] as usize,
+                action[r] as usize,
+            );
+            let m = &f.mods[c * 2 * n..][..2 * n];
+            let (h, scale, shift) = (&f.h[t * n..][..n], &m[..n], &m[n..]);
+            let w = &f.w[a * n..][..n];
+            modulate(h, scale, shift, u);
+            let mut acc = zero;
+            for o in (0..full).step_by(8) {
+                // SAFETY: o + 8 ≤ n, the length of u and w.
+                unsafe {
+                    let p = _mm256_mul_ps(
+                        _mm256_loadu_ps(u.as_ptr().add(o)),
+                        _mm256_loadu_ps(w.as_ptr().add(o)),
+                    );
+                    acc = _mm256_add_ps(acc, p);
+                }
+            }
+            let mut lane = [0f32; 8];
+            // SAFETY: `lane` holds eight floats.
+            unsafe { _mm256_storeu_ps(lane.as_mut_ptr(), acc) };
+            let mut rest = 0.0;
+            for j in full..n {
+                rest += u[j] * w[j];
+            }
+            let (term, gq) = huber_term(f.b[a] + (lanes(lane) + rest), y[r], huber, weight);
+            loss += term;
+            g.db[a] += gq;
+            let dh = &mut g.dh[t * n..][..n];
+            let (ds, dt) = g.dmods[c * 2 * n..][..2 * n].split_at_mut(n);
+            let dw = &mut g.dw[a * n..][..n];
+            let gv = _mm256_set1_ps(gq);
+            for o in (0..full).step_by(8) {
+                // SAFETY: o + 8 ≤ n, the length of every slice here.
+                unsafe {
+                    let uo = _mm256_loadu_ps(u.as_ptr().add(o));
+                    let on = _mm256_cmp_ps::<_CMP_GT_OQ>(uo, zero);
+                    let du =
+                        _mm256_and_ps(_mm256_mul_ps(gv, _mm256_loadu_ps(w.as_ptr().add(o))), on);
+                    let add = |p: *mut f32, v: __m256| {
+                        _mm256_storeu_ps(p, _mm256_add_ps(_mm256_loadu_ps(p), v))
+                    };
+                    add(
+                        dh.as_mut_ptr().add(o),
+                        _mm256_mul_ps(du, _mm256_loadu_ps(scale.as_ptr().add(o))),
+                    );
+                    add(
+                        ds.as_mut_ptr().add(o),
+                        _mm256_mul_ps(du, _mm256_loadu_ps(h.as_ptr().add(o))),
+                    );
+                    add(dt.as_mut_ptr().add(o), du);
+                    add(dw.as_mut_ptr().add(o), _mm256_mul_ps(gv, uo));
+                }
+            }
+            for j in full..n {
+                let du = if u[j] > 0.0 { gq * w[j] } else { 0.0 };
+                dh[j] += du * scale[j];
+                ds[j] += du * h[j];
+                dt[j] += du;
+                dw[j] += gq * u[j];
+            }
+        }
+        loss
+    }
+
+    /// The transpose of eight rows of eight.
+    #[target_feature(enable = "avx2")]
+    #[inline]
+    fn t8(r: [__m256; 8]) -> [__m256; 8] {
+        let t0 = _mm256_unpacklo_ps(r[0], r[1]);
+        let t1 = _mm256_unpackhi_ps(r[0], r[1]);
+        let t2 = _mm256_unpacklo_ps(r[2], r[3]);
+        let t3 = _mm256_unpackhi_ps(r[2], r[3]);
+        let t4 = _mm256_unpacklo_ps(r[4], r[5]);
+        let t5 = _mm256_unpackhi_ps(r[4], r[5]);
+        let t6 = _mm256_unpacklo_ps(r[6], r[7]);
+        let t7 = _mm256_unpackhi_ps(r[6], r[7]);
+        let u0 = _mm256_shuffle_ps::<0x44>(t0, t2);
+        let u1 = _mm256_shuffle_ps::<0xEE>(t0, t2);
+        let u2 = _mm256_shuffle_ps::<0x44>(t1, t3);
+        let u3 = _mm256_shuffle_ps::<0xEE>(t1, t3);
+        let u4 = _mm256_shuffle_ps::<0x44>(t4, t6);
+        let u5 = _mm256_shuffle_ps::<0xEE>(t4, t6);
+        let u6 = _mm256_shuffle_ps::<0x44>(t5, t7);
+        let u7 = _mm256_shuffle_ps::<0xEE>(t5, t7);
+        [
+            _mm256_permute2f128_ps::<0x20>(u0, u4),
+            _mm256_permute2f128_ps::<0x20>(u1, u5),
+            _mm256_permute2f128_ps::<0x20>(u2, u6),
+            _mm256_permute2f128_ps::<0x20>(u3, u7),
+            _mm256_permute2f128_ps::<0x31>(u0, u4),
+            _mm256_permute2f128_ps::<0x31>(u1, u5),
+            _mm256_permute2f128_ps::<0x31>(u2, u6),
+            _mm256_permute2f128_ps::<0x31>(u3, u7),
+        ]
+    }
+
+    /// `dst (cols × rows) [+]= srcᵀ` (`src` rows × cols, row stride
+    /// `stride`), by blocks of eight by eight.
+    ///
+    /// # Safety
+    /// The CPU has AVX2; `(rows − 1) · stride + cols ≤ src.len()` and
+    /// `rows · cols ≤ dst.len()`.
+    #[target_feature(enable = "avx2")]
+    pub(super) unsafe fn transpose(
+        src: &[f32],
+        rows: usize,
+        cols: usize,
+        stride: usize,
+        dst: &mut [f32],
+        add: bool,
+    ) {
+        let (rf, cf) = (rows / 8 * 8, cols / 8 * 8);
+        let (s, d) = (src.as_ptr(), dst.as_mut_ptr());
+        for r0 in (0..rf).step_by(8) {
+            for c0 in (0..cf).step_by(8) {
+                // SAFETY: rows r0..r0 + 8 < rows and columns c0..c0 + 8 ≤
+                // cols of src, and the same block of dst, transposed.
+                unsafe {
+                    let rows8 =
+                        std::array::from_fn(|k| _mm256_loadu_ps(s.add((r0 + k) * stride + c0)));
+                    for (k, v) in t8(rows8).into_iter().enumerate() {
+                        let at = d.add((c0 + k) * rows + r0);
+                        let v = if add {
+                            _mm256_add_ps(_mm256_loadu_ps(at), v)
+                        } else {
+                            v
+                        };
+                        _mm256_storeu_ps(at, v);
+                    }
+                }
+            }
+        }
+        // The edges.
+        for r in 0..rows {
+            let from = if r < rf { cf } else { 0 };
+            for c in from..cols {
+                let v = src[r * stride + c];
+                let o = &mut dst[c * rows + r];
+                *o = if add { *o + v } else { v };
+            }
+        }
+    }
+
+    /// `dst[r · stride + c] += src[c · rows + r]` by blocks of eight.
+    ///
+    /// # Safety
+    /// The CPU has AVX2; `(rows − 1) · stride + cols ≤ dst.len()` and
+    /// `rows · cols ≤ src.len()`.
+    #[target_feature(enable = "avx2")]
+    pub(super) unsafe fn add_transposed(
+        src: &[f32],
+        rows: usize,
+        cols: usize,
+        dst: &mut [f32],
+        stride: usize,
+    ) {
+        let (rf, cf) = (rows / 8 * 8, cols / 8 * 8);
+        let (s, d) = (src.as_ptr(), dst.as_mut_ptr());
+        for r0 in (0..rf).step_by(8) {
+            for c0 in (0..cf).step_by(8) {
+                // SAFETY: src's rows c0..c0 + 8 < cols at r0..r0 + 8 ≤
+                // rows, and dst's rows r0..r0 + 8 at c0..c0 + 8 ≤ cols.
+                unsafe {
+                    let block =
+                        std::array::from_fn(|k| _mm256_loadu_ps(s.add((c0 + k) * rows + r0)));
+                    for (k, v) in t8(block).into_iter().enumerate() {
+                        let at = d.add((r0 + k) * stride + c0);
+                        _mm256_storeu_ps(at, _mm256_add_ps(_mm256_loadu_ps(at), v));
+                    }
+                }
+            }
+        }
+        for r in 0..rows {
+            let from = if r < rf { cf } else { 0 };
+            for c in from..cols {
+                dst[r * stride + c] += src[c * rows + r];
+            }
+        }
+    }
 
     /// [`super::film_q_rows`] for four actions.
     #[target_feature(enable = "avx2,fma")]
@@ -445,13 +740,44 @@ pub struct FilmGrads<'a> {
     pub db: &'a mut [f32],
 }
 
+/// The rows' Huber loss, forward and back: each row's Q-value for its
+/// `action`, its loss against `y` (threshold `huber`), and, with each
+/// row's loss weighed by `weight`, the derivatives added into `g`.
+/// Returns the summed loss; `u` is scratch (width).
+#[allow(clippy::too_many_arguments)]
+pub fn film_loss_rows(
+    f: FilmRows<'_>,
+    action: &[u32],
+    y: &[f32],
+    huber: f32,
+    weight: f32,
+    u: &mut [f32],
+    g: FilmGrads<'_>,
+) -> f64 {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+        // SAFETY: the CPU has the features `avx::film_loss_rows` is
+        // compiled for.
+        return unsafe { avx::film_loss_rows(f, action, y, (huber, weight), u, g) };
+    }
+    film_loss_rows_base(f, action, y, huber, weight, u, g)
+}
+
+/// One row's loss term and its weighed derivative by the Q-value `q`.
+#[inline(always)]
+fn huber_term(q: f32, y: f32, huber: f32, weight: f32) -> (f64, f32) {
+    let d = q - y;
+    let quad = d.abs().min(huber);
+    (
+        (0.5 * quad * quad + huber * (d.abs() - quad)) as f64,
+        d.clamp(-huber, huber) * weight,
+    )
+}
+
 simd! {
-    /// The rows' Huber loss, forward and back: each row's Q-value for its
-    /// `action`, its loss against `y` (threshold `huber`), and, with each
-    /// row's loss weighed by `weight`, the derivatives added into `g`.
-    /// Returns the summed loss; `u` is scratch (width).
+    /// [`film_loss_rows`] without intrinsics.
     #[allow(clippy::too_many_arguments)]
-    pub fn film_loss_rows(
+    fn film_loss_rows_base(
         f: FilmRows<'_>,
         action: &[u32],
         y: &[f32],
@@ -468,10 +794,8 @@ simd! {
             let (h, scale, shift) = (&f.h[t * n..][..n], &m[..n], &m[n..]);
             modulate(h, scale, shift, u);
             let w = &f.w[a * n..][..n];
-            let d = f.b[a] + dot_lanes(u, w) - y[r];
-            let quad = d.abs().min(huber);
-            loss += (0.5 * quad * quad + huber * (d.abs() - quad)) as f64;
-            let gq = d.clamp(-huber, huber) * weight;
+            let (term, gq) = huber_term(f.b[a] + dot_lanes(u, w), y[r], huber, weight);
+            loss += term;
             g.db[a] += gq;
             let u = &u[..n];
             let dh = &mut g.dh[t * n..][..n];
@@ -627,43 +951,53 @@ simd! {
 /// `dst (cols × rows) = srcᵀ` for `src` a `rows × cols` block read with
 /// row stride `stride`.
 pub fn transpose(src: &[f32], rows: usize, cols: usize, stride: usize, dst: &mut [f32]) {
-    const B: usize = 8;
-    if rows == 0 || cols == 0 {
-        return;
-    }
-    assert!((rows - 1) * stride + cols <= src.len() && rows * cols <= dst.len());
-    for r0 in (0..rows).step_by(B) {
-        let rn = B.min(rows - r0);
-        for c0 in (0..cols).step_by(B) {
-            let cn = B.min(cols - c0);
-            for r in 0..rn {
-                let row = &src[(r0 + r) * stride + c0..][..cn];
-                for (c, &v) in row.iter().enumerate() {
-                    dst[(c0 + c) * rows + r0 + r] = v;
-                }
-            }
-        }
-    }
+    transpose_into(src, rows, cols, stride, dst, false);
 }
 
 /// `dst[r · stride + c] += src[c · rows + r]`: adds the transpose of the
 /// `cols × rows` matrix `src` to a `rows × cols` block of stride `stride`.
 pub fn add_transposed(src: &[f32], rows: usize, cols: usize, dst: &mut [f32], stride: usize) {
-    const B: usize = 8;
     if rows == 0 || cols == 0 {
         return;
     }
     assert!((rows - 1) * stride + cols <= dst.len() && rows * cols <= src.len());
-    for r0 in (0..rows).step_by(B) {
-        let rn = B.min(rows - r0);
-        for c0 in (0..cols).step_by(B) {
-            let cn = B.min(cols - c0);
-            for r in 0..rn {
-                let row = &mut dst[(r0 + r) * stride + c0..][..cn];
-                for (c, v) in row.iter_mut().enumerate() {
-                    *v += src[(c0 + c) * rows + r0 + r];
-                }
-            }
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU has AVX2; the extents are checked above.
+        unsafe { avx::add_transposed(src, rows, cols, dst, stride) };
+        return;
+    }
+    for r in 0..rows {
+        let row = &mut dst[r * stride..][..cols];
+        for (c, v) in row.iter_mut().enumerate() {
+            *v += src[c * rows + r];
+        }
+    }
+}
+
+/// [`transpose`]; `add` adds into `dst` instead.
+fn transpose_into(
+    src: &[f32],
+    rows: usize,
+    cols: usize,
+    stride: usize,
+    dst: &mut [f32],
+    add: bool,
+) {
+    if rows == 0 || cols == 0 {
+        return;
+    }
+    assert!((rows - 1) * stride + cols <= src.len() && rows * cols <= dst.len());
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU has AVX2; the extents are checked above.
+        unsafe { avx::transpose(src, rows, cols, stride, dst, add) };
+        return;
+    }
+    for r in 0..rows {
+        for (c, &v) in src[r * stride..][..cols].iter().enumerate() {
+            let d = &mut dst[c * rows + r];
+            *d = if add { *d + v } else { v };
         }
     }
 }
@@ -703,6 +1037,152 @@ mod tests {
         let mut back = vec![0f32; k * n];
         add_transposed(&bt, k, n, &mut back, n);
         assert_eq!(back, b);
+    }
+
+    /// The AVX product and the portable one give the same bits.
+    #[test]
+    fn sparse_products_are_the_same_on_every_path() {
+        for out in [96, 256, 70, 5] {
+            let cols = 13;
+            let wt: Vec<f32> = (0..cols * out).map(|i| ((i as f32) * 0.37).sin()).collect();
+            let mut rows = Vec::new();
+            let (mut ptr, mut idx, mut val) = (vec![0], Vec::new(), Vec::new());
+            for r in 0..6 {
+                let row: Vec<f32> = (0..cols)
+                    .map(|j| {
+                        if (j + r) % 3 == 0 {
+                            j as f32 - 2.5
+                        } else {
+                            0.0
+                        }
+                    })
+                    .collect();
+                nonzeros(&row, &mut idx, &mut val);
+                ptr.push(idx.len());
+                rows.push(row);
+            }
+            let s = SparseRows {
+                ptr: &ptr,
+                idx: &idx,
+                val: &val,
+            };
+            let sel = RowSel {
+                first: 1,
+                stride: 2,
+                count: 3,
+            };
+            let y0: Vec<f32> = (0..3 * out).map(|i| i as f32 * 0.01).collect();
+            let (mut fast, mut base) = (y0.clone(), y0.clone());
+            spmm(s, sel, &wt, out, &mut fast);
+            spmm_base(s, sel, &wt, out, &mut base);
+            assert_eq!(fast, base, "{out} outputs");
+            for k in 0..3 {
+                let row = &rows[1 + 2 * k];
+                for o in 0..out {
+                    let want: f32 =
+                        y0[k * out + o] + (0..cols).map(|j| row[j] * wt[j * out + o]).sum::<f32>();
+                    assert!((fast[k * out + o] - want).abs() < 1e-4);
+                }
+            }
+        }
+    }
+
+    /// The AVX rows and the portable rows give the same bits.
+    #[test]
+    fn film_rows_are_the_same_on_every_path() {
+        let (width, transitions, classes) = (37, 3, 2);
+        let v = |n: usize, k: f32| -> Vec<f32> {
+            (0..n).map(|i| ((i as f32 + k) * 0.71).sin()).collect()
+        };
+        let (h, mods, w, b) = (
+            v(transitions * width, 1.0),
+            v(classes * 2 * width, 2.0),
+            v(4 * width, 3.0),
+            v(4, 4.0),
+        );
+        let (transition, class) = (vec![0, 1, 2, 1, 0], vec![1, 0, 1, 1, 0]);
+        let f = FilmRows {
+            h: &h,
+            mods: &mods,
+            w: &w,
+            b: &b,
+            transition: &transition,
+            class: &class,
+        };
+        let mut u = vec![0f32; width];
+        let (mut fast, mut base) = (vec![0f32; 20], vec![0f32; 20]);
+        film_q_rows(f, &mut u, &mut fast);
+        film_q_rows_base(f, &mut u, &mut base);
+        assert_eq!(fast, base);
+        // The loss rows too, losses and derivatives.
+        let (action, y) = (vec![0, 3, 1, 2, 3], vec![0.5, -1.0, 2.0, 0.0, 9.0]);
+        let grads = |base: bool| {
+            let (mut dh, mut dm, mut dw, mut db) = (
+                vec![0f32; transitions * width],
+                vec![0f32; classes * 2 * width],
+                vec![0f32; 4 * width],
+                vec![0f32; 4],
+            );
+            let g = FilmGrads {
+                dh: &mut dh,
+                dmods: &mut dm,
+                dw: &mut dw,
+                db: &mut db,
+            };
+            let mut u = vec![0f32; width];
+            let loss = if base {
+                film_loss_rows_base(f, &action, &y, 1.0, 0.2, &mut u, g)
+            } else {
+                film_loss_rows(f, &action, &y, 1.0, 0.2, &mut u, g)
+            };
+            (loss, dh, dm, dw, db)
+        };
+        let (ours, theirs) = (grads(false), grads(true));
+        assert_eq!(ours, theirs);
+        assert!(ours.0 > 0.0 && ours.2.iter().any(|&v| v != 0.0));
+        // And one by hand.
+        let row = |t: usize, c: usize, a: usize| -> f32 {
+            let m = &mods[c * 2 * width..];
+            b[a] + (0..width)
+                .map(|j| (h[t * width + j] * m[j] + m[width + j]).max(0.0) * w[a * width + j])
+                .sum::<f32>()
+        };
+        for r in 0..5 {
+            for a in 0..4 {
+                let want = row(transition[r] as usize, class[r] as usize, a);
+                assert!((fast[r * 4 + a] - want).abs() < 1e-5, "row {r} action {a}");
+            }
+        }
+    }
+
+    #[test]
+    fn transposes_of_blocks_and_edges_are_the_scalar_ones() {
+        for (rows, cols, stride) in [
+            (8, 8, 8),
+            (37, 29, 31),
+            (96, 254, 254),
+            (3, 17, 20),
+            (16, 5, 5),
+        ] {
+            let src: Vec<f32> = (0..(rows - 1) * stride + cols).map(|i| i as f32).collect();
+            let mut want = vec![0f32; rows * cols];
+            for r in 0..rows {
+                for c in 0..cols {
+                    want[c * rows + r] = src[r * stride + c];
+                }
+            }
+            let mut got = vec![f32::NAN; rows * cols];
+            transpose(&src, rows, cols, stride, &mut got);
+            assert_eq!(got, want, "{rows} × {cols}");
+            // Back, added to a block of stride `stride`.
+            let mut back = vec![1f32; (rows - 1) * stride + cols];
+            add_transposed(&want, rows, cols, &mut back, stride);
+            for r in 0..rows {
+                for c in 0..cols {
+                    assert_eq!(back[r * stride + c], src[r * stride + c] + 1.0);
+                }
+            }
+        }
     }
 
     #[test]
