@@ -65,6 +65,13 @@ fn q_values_on_a_corridor_match_the_closed_form() {
     let cfg = LearnerConfig {
         gamma,
         lr: 2e-3,
+        // The step size halves every 1,000 updates from update 5,000: at a
+        // constant 2e-3 the Q-values' last digits wander with the float
+        // rounding of the updates (a TD error of 1e-4 on values near 1),
+        // and the worst cell's error at 10,000 updates ranged 0.001–0.04
+        // over seeds; with the decay it is under 0.003 on each of ten.
+        lr_decay_after: 5_000,
+        lr_decay: 1_000,
         batch_size: 64,
         target_sync: 50,
         model: ModelConfig {

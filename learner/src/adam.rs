@@ -111,6 +111,7 @@ impl Adam {
         let p = &self.params;
         AdamStep {
             beta: (p.beta1 as f32, p.beta2 as f32),
+            one_minus: ((1.0 - p.beta1) as f32, (1.0 - p.beta2) as f32),
             scale: (
                 (1.0 / (1.0 - p.beta1.powi(self.step_t as i32))) as f32,
                 (1.0 / (1.0 - p.beta2.powi(self.step_t as i32))) as f32,

@@ -918,6 +918,9 @@ simd! {
 pub struct AdamStep {
     /// β₁, β₂.
     pub beta: (f32, f32),
+    /// 1 − β₁, 1 − β₂, each rounded from its f64 value as candle rounds
+    /// its scalars (1 − 0.999 in f32 arithmetic is 1.3e-5 off).
+    pub one_minus: (f32, f32),
     /// 1 / (1 − β₁ᵗ), 1 / (1 − β₂ᵗ).
     pub scale: (f32, f32),
     /// The learning rate.
@@ -933,7 +936,7 @@ simd! {
     /// `v`, as candle-nn's `AdamW` computes it.
     pub fn adam(p: &mut [f32], m: &mut [f32], v: &mut [f32], g: &[f32], k: AdamStep) {
         let (b1, b2) = k.beta;
-        let (c1, c2) = (1.0 - b1, 1.0 - b2);
+        let (c1, c2) = k.one_minus;
         let n = p.len();
         let (m, v, g) = (&mut m[..n], &mut v[..n], &g[..n]);
         for i in 0..n {

@@ -36,8 +36,15 @@ pub struct TrainConfig {
     pub replay_capacity: usize,
     /// Environment steps before the first update. Default 1,000.
     pub learning_starts: u64,
-    /// Environment steps per update. Default 1.
+    /// Environment steps per update. Default 1. The replay ratio (updates
+    /// per environment step) is `replay_ratio / train_every`.
     pub train_every: u64,
+    /// Updates per environment step once learning starts, as Reverb's
+    /// samples per insert (to a thousandth). Default 1.0, LPOPL's and the
+    /// paper's one update a step. Below 1 the learner makes fewer updates
+    /// than the actors take steps, so more actors make a run faster until
+    /// the cores run out; above 1 each transition is replayed more often.
+    pub replay_ratio: f64,
     /// ε at the start. Default 1.0.
     pub epsilon_start: f64,
     /// ε after `epsilon_steps`. Default 0.3: with less, the sensor agent
@@ -177,6 +184,7 @@ impl Default for TrainConfig {
             replay_capacity: 25_000,
             learning_starts: 1_000,
             train_every: 1,
+            replay_ratio: 1.0,
             epsilon_start: 1.0,
             epsilon_end: 0.3,
             epsilon_steps: 5_000,
@@ -257,6 +265,10 @@ impl TrainConfig {
                 "replay_capacity must be at least 1",
             ),
             (self.train_every == 0, "train_every must be at least 1"),
+            (
+                !(self.replay_ratio.is_finite() && (0.001..=1000.0).contains(&self.replay_ratio)),
+                "replay_ratio must be between 0.001 and 1000",
+            ),
             (self.eval_every == 0, "eval_every must be at least 1"),
             (
                 self.max_episode_steps == 0,
@@ -380,10 +392,17 @@ impl TrainConfig {
     pub fn schedule(&self) -> replay::shard::Limiter {
         replay::shard::Limiter {
             learning_starts: self.learning_starts,
-            train_every: self.train_every,
+            ratio: self.replay_ratio(),
             max_lead: 0,
             total: self.steps,
         }
+    }
+
+    /// Updates per environment step: `replay_ratio` (to a thousandth) over
+    /// `train_every`, as an exact fraction.
+    pub fn replay_ratio(&self) -> replay::shard::Ratio {
+        let thousandths = (self.replay_ratio * 1000.0).round().max(1.0) as u64;
+        replay::shard::Ratio::new(thousandths, 1000 * self.train_every.max(1))
     }
 
     /// How the environments run and the curriculum moves.

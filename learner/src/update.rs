@@ -96,6 +96,11 @@ pub struct LearnerConfig {
     /// Which sub-tasks a transition updates. Default `all` (eq. 4); the
     /// others are the baselines'.
     pub relabel: Relabel,
+    /// Whether the `film` network's update is computed by hand, factored
+    /// ([`crate::factored`]; its loss and gradients are candle's to 1e-5,
+    /// several times faster). Default true; false takes candle's
+    /// autograd, the reference. Other networks always take candle's.
+    pub factored: bool,
     /// The network.
     pub model: ModelConfig,
 }
@@ -114,6 +119,7 @@ impl Default for LearnerConfig {
             huber: 1.0,
             bound_targets: true,
             relabel: Relabel::All,
+            factored: true,
             model: ModelConfig::default(),
         }
     }
@@ -210,7 +216,10 @@ impl Learner {
                 ..Default::default()
             },
         )?;
-        let factored = Factored::new(dims, &cfg.model, &online_vars, &target_vars);
+        let factored = cfg
+            .factored
+            .then(|| Factored::new(dims, &cfg.model, &online_vars, &target_vars))
+            .flatten();
         let mut learner = Learner {
             cfg,
             dims,

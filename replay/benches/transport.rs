@@ -10,7 +10,7 @@ use std::time::Duration;
 
 use criterion::{Criterion, Throughput, criterion_group, criterion_main};
 use replay::Transition;
-use replay::shard::{Limiter, Shard};
+use replay::shard::{Limiter, Ratio, Shard};
 use replay::shm::{Backpressure, Channel, Receiver, Sender, remove_shm};
 
 const PER_ITER: u64 = 65_536;
@@ -26,7 +26,7 @@ fn ingest(c: &mut Criterion) {
         1 << 20,
         Limiter {
             learning_starts: u64::MAX / 2,
-            train_every: 1,
+            ratio: Ratio::every(1),
             max_lead: 1,
             total: u64::MAX / 4,
         },

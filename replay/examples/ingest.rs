@@ -12,7 +12,7 @@
 use std::time::{Duration, Instant};
 
 use replay::Transition;
-use replay::shard::{Limiter, Shard};
+use replay::shard::{Limiter, Ratio, Shard};
 use replay::shm::{Backpressure, Channel, Receiver, Sender, remove_shm};
 
 fn main() {
@@ -33,7 +33,7 @@ fn main() {
         1 << 20,
         Limiter {
             learning_starts: u64::MAX / 2,
-            train_every: 1,
+            ratio: Ratio::every(1),
             max_lead: 1,
             total,
         },

@@ -4,7 +4,8 @@
 //! sample-to-insert limiter does).
 //!
 //! The in-process runner makes its first update after `learning_starts`
-//! environment steps and one more every `train_every` steps. The shard
+//! environment steps, then updates at the replay ratio: `batches` every
+//! `per` steps ([`Ratio`], Reverb's samples per insert). The shard
 //! lets the learner sample exactly that many batches for what it has
 //! inserted ([`Limiter::due`]), and stops taking transitions once the
 //! learner is more than `max_lead` batches behind, so the actors block
@@ -32,13 +33,51 @@ pub enum ResumeError {
     },
 }
 
+/// Batches per transition as a fraction: `batches` every `per`
+/// transitions.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Ratio {
+    /// Batches...
+    pub batches: u64,
+    /// ...per this many transitions.
+    pub per: u64,
+}
+
+impl Ratio {
+    /// One batch every `steps` transitions.
+    pub fn every(steps: u64) -> Ratio {
+        Ratio {
+            batches: 1,
+            per: steps.max(1),
+        }
+    }
+
+    /// `batches` per `per`, in lowest terms.
+    pub fn new(batches: u64, per: u64) -> Ratio {
+        let (mut a, mut b) = (batches, per.max(1));
+        while b != 0 {
+            (a, b) = (b, a % b);
+        }
+        let g = a.max(1);
+        Ratio {
+            batches: batches / g,
+            per: per.max(1) / g,
+        }
+    }
+
+    /// Batches per transition.
+    pub fn value(&self) -> f64 {
+        self.batches as f64 / self.per.max(1) as f64
+    }
+}
+
 /// The update schedule a shard enforces.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Limiter {
     /// Transitions before the first batch.
     pub learning_starts: u64,
-    /// Transitions per batch after that.
-    pub train_every: u64,
+    /// Batches per transition after that: the replay ratio.
+    pub ratio: Ratio,
     /// Batches the learner may fall behind before inserts wait.
     pub max_lead: u64,
     /// The run's length: transitions beyond it are refused.
@@ -52,7 +91,8 @@ impl Limiter {
         if inserted < self.learning_starts.max(1) {
             0
         } else {
-            (inserted - self.learning_starts.max(1) + 1) / self.train_every.max(1)
+            (inserted - self.learning_starts.max(1) + 1) * self.ratio.batches
+                / self.ratio.per.max(1)
         }
     }
 
@@ -292,7 +332,7 @@ mod tests {
             total in 0u64..200,
             batches in prop::collection::vec((0u32..2, 0u64..5, 1usize..=BATCH, any::<u64>()), 0..12),
         ) {
-            let limiter = Limiter { learning_starts: u64::MAX / 2, train_every: 1, max_lead: 1, total };
+            let limiter = Limiter { learning_starts: u64::MAX / 2, ratio: Ratio::every(1), max_lead: 1, total };
             let (mut by_one, mut by_batch) = (Shard::new(capacity, limiter), Shard::new(capacity, limiter));
             let mut sent = [0u64; 2];
             for (actor, back, len, bits) in batches {
@@ -337,14 +377,14 @@ mod tests {
     }
 
     /// The limiter's schedule is the in-process runner's: its loop makes
-    /// an update after every `train_every` steps once `learning_starts`
+    /// an update after every `every` steps once `learning_starts`
     /// have been taken.
     #[test]
     fn the_schedule_is_the_in_process_runners() {
         for (starts, every) in [(1000, 1), (5, 3), (0, 2), (1, 1)] {
             let l = Limiter {
                 learning_starts: starts,
-                train_every: every,
+                ratio: Ratio::every(every),
                 max_lead: 4,
                 total: 5000,
             };
@@ -366,11 +406,33 @@ mod tests {
         }
     }
 
+    /// At a ratio of b batches per p transitions, ⌊n · b / p⌋ are due
+    /// after n transitions past the start: two a step, one every two, and
+    /// three every four, exactly.
+    #[test]
+    fn a_replay_ratio_serves_its_batches_per_transition() {
+        for (b, p) in [(2, 1), (1, 2), (3, 4), (1000, 1000), (500, 1000)] {
+            let l = Limiter {
+                learning_starts: 10,
+                ratio: Ratio::new(b, p),
+                max_lead: 4,
+                total: 5000,
+            };
+            assert_eq!(l.due(9), 0);
+            for n in [10u64, 11, 13, 1009] {
+                assert_eq!(l.due(n), (n - 9) * b / p, "{b}/{p} at {n}");
+            }
+        }
+        assert_eq!(Ratio::new(500, 1000), Ratio::new(1, 2));
+        assert_eq!(Ratio::new(1000, 3000), Ratio::every(3));
+        assert_eq!(Ratio::new(3, 4).value(), 0.75);
+    }
+
     #[test]
     fn a_resumed_shard_holds_the_replay_and_goes_on_with_the_schedule() {
         let l = Limiter {
             learning_starts: 10,
-            train_every: 1,
+            ratio: Ratio::every(1),
             max_lead: 3,
             total: 100,
         };
@@ -420,7 +482,7 @@ mod tests {
     fn inserts_wait_for_a_slow_learner_and_stop_at_the_end() {
         let l = Limiter {
             learning_starts: 10,
-            train_every: 1,
+            ratio: Ratio::every(1),
             max_lead: 3,
             total: 20,
         };
@@ -457,7 +519,7 @@ mod tests {
     fn repeats_are_ignored_and_gaps_counted() {
         let l = Limiter {
             learning_starts: 1,
-            train_every: 1,
+            ratio: Ratio::every(1),
             max_lead: 100,
             total: 100,
         };

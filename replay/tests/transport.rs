@@ -12,7 +12,7 @@ use std::process::Command;
 use std::time::{Duration, Instant};
 
 use replay::Transition;
-use replay::shard::{Limiter, Shard};
+use replay::shard::{Limiter, Ratio, Shard};
 use replay::shm::{Backpressure, Channel, Receiver, Sender, cleanup_dead, remove_shm};
 
 const N: u64 = 20_000;
@@ -192,7 +192,7 @@ fn two_actor_processes_arrive_exactly_once_in_order() {
         (2 * N) as usize,
         Limiter {
             learning_starts: 1,
-            train_every: 1,
+            ratio: Ratio::every(1),
             max_lead: u64::MAX / 4,
             total: 2 * N,
         },

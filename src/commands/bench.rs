@@ -38,7 +38,9 @@ pub struct Args {
     json: bool,
     /// Only these measurements (comma-separated: env, actor, transport,
     /// learner, train), and only their figures (what `cargo bench --bench
-    /// service` repeats for its statistics).
+    /// service` repeats for its statistics); `scaling` (never by default)
+    /// is its own table: train runs with 1, 2 and 4 actors at replay
+    /// ratios 1, 0.25 and 0.01.
     #[arg(long, value_delimiter = ',')]
     only: Vec<String>,
     /// (internal) Be the actor-side process of a transport measurement:
@@ -379,15 +381,24 @@ fn transport_rates(dir: &Path, ipc_count: u64, grpc_count: u64) -> Result<[f64; 
     Ok(out)
 }
 
-/// A short `mqmt train` with 2 actors: (env steps/s, median weight
-/// broadcast latency in ms, the learner's updates/s once learning began).
-fn train_rates(dir: &Path, steps: u64) -> Result<[f64; 3], CliError> {
-    let run = dir.join("train");
+/// A short `mqmt train` with `actors` actors at `replay_ratio` updates per
+/// environment step: (env steps/s, median weight broadcast latency in ms,
+/// the learner's updates/s once learning began, env steps/s then).
+fn train_rates(
+    dir: &Path,
+    steps: u64,
+    actors: usize,
+    replay_ratio: f64,
+) -> Result<[f64; 4], CliError> {
+    let run = dir.join(format!("train-{actors}-{replay_ratio}"));
     std::fs::create_dir_all(&run).map_err(anyhow::Error::from)?;
     let config = run.join("bench.toml");
     std::fs::write(
         &config,
-        format!("learning_starts = {}\neval_every = {steps}\n", steps / 2),
+        format!(
+            "learning_starts = {}\neval_every = {steps}\nreplay_ratio = {replay_ratio}\n",
+            steps / 2
+        ),
     )
     .map_err(anyhow::Error::from)?;
     let out = run.join("out");
@@ -399,7 +410,7 @@ fn train_rates(dir: &Path, steps: u64) -> Result<[f64; 3], CliError> {
             "--steps",
             &steps_s,
             "--actors",
-            "2",
+            &actors.to_string(),
             "--adapt-steps",
             "20",
             "--config",
@@ -449,8 +460,14 @@ fn train_rates(dir: &Path, steps: u64) -> Result<[f64; 3], CliError> {
     let t = after(" updates in ");
     // "... then E env steps/s and U updates/s ..."
     let paced = after(" env steps/s and ");
+    let paced_env = line
+        .split(" env steps/s and ")
+        .next()
+        .and_then(|head| head.rsplit(' ').next())
+        .and_then(|w| w.parse().ok())
+        .unwrap_or(f64::NAN);
     let mut latencies: Vec<f64> = Vec::new();
-    for i in 0..2 {
+    for i in 0..actors {
         let text =
             std::fs::read_to_string(job.join(format!("actor-{i}.latency"))).unwrap_or_default();
         latencies.extend(
@@ -461,7 +478,26 @@ fn train_rates(dir: &Path, steps: u64) -> Result<[f64; 3], CliError> {
         );
     }
     let median = mqmt::lpopl::percentile(&mut latencies, 50.0);
-    Ok([n / t, median, paced])
+    Ok([n / t, median, paced, paced_env])
+}
+
+/// Env steps/s and updates/s once learning began, for 1, 2 and 4 actors
+/// at three replay ratios: with fewer updates than steps the actors' steps
+/// add up until the cores run out.
+fn scaling(dir: &Path, steps: u64) -> Result<String, CliError> {
+    let mut table = String::from(
+        "| replay ratio | actors | env steps/s once learning began | updates/s | weight broadcast ms (median) |\n| --- | --- | --- | --- | --- |\n",
+    );
+    for ratio in [1.0, 0.25, 0.01] {
+        for actors in [1, 2, 4] {
+            eprintln!("bench: {actors} actors at replay ratio {ratio}");
+            let [_, broadcast, updates, env] = train_rates(dir, steps, actors, ratio)?;
+            table.push_str(&format!(
+                "| {ratio} | {actors} | {env:.0} | {updates:.1} | {broadcast:.2} |\n"
+            ));
+        }
+    }
+    Ok(table)
 }
 
 pub fn run(args: &Args) -> CliResult {
@@ -472,14 +508,22 @@ pub fn run(args: &Args) -> CliResult {
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).map_err(anyhow::Error::from)?;
     let q = args.quick;
-    const PARTS: [&str; 5] = ["env", "actor", "transport", "learner", "train"];
+    const PARTS: [&str; 6] = ["env", "actor", "transport", "learner", "train", "scaling"];
     if let Some(bad) = args.only.iter().find(|p| !PARTS.contains(&p.as_str())) {
         return Err(CliError::Input(format!(
             "--only {bad}: use {}",
             PARTS.join(", ")
         )));
     }
-    let runs = |part: &str| args.only.is_empty() || args.only.iter().any(|p| p == part);
+    let runs = |part: &str| {
+        (args.only.is_empty() && part != "scaling") || args.only.iter().any(|p| p == part)
+    };
+    if runs("scaling") {
+        // Its own table, not part of the figures.
+        let table = scaling(&dir, if q { 4_000 } else { 12_000 });
+        let _ = std::fs::remove_dir_all(&dir);
+        return super::emit(&table?);
+    }
     let (setup, cfg) = home()?;
     let say = |what: &str| {
         if !args.json {
@@ -527,7 +571,9 @@ pub fn run(args: &Args) -> CliResult {
     };
     let [train, broadcast, paced] = if runs("train") {
         say("a short train run with 2 actors");
-        train_rates(&dir, if q { 2_000 } else { 6_000 })?
+        let [env, broadcast, paced, _] =
+            train_rates(&dir, if q { 2_000 } else { 6_000 }, 2, cfg.replay_ratio)?;
+        [env, broadcast, paced]
     } else {
         [nan; 3]
     };

@@ -46,7 +46,7 @@ pub fn run(args: &Args) -> CliResult {
     );
     let limiter = Limiter {
         learning_starts: cfg.learning_starts.div_ceil(hosts),
-        train_every: cfg.train_every,
+        ratio: cfg.replay_ratio(),
         max_lead: args.max_lead.unwrap_or(cfg.service.max_lead).max(1),
         total: cfg.steps,
     };
