@@ -39,6 +39,7 @@ fn q_values_on_a_corridor_match_the_closed_form() {
         encoding: &encoding,
         chains: None,
         compact: false,
+        dense_context: true,
         features: Features::new(world.obs_dim(), world.feature_table()),
     };
 

@@ -11,7 +11,10 @@
 //! each next to an sgemm of its trunk's layer shapes (transitions × in →
 //! out, forward only) in the same run. The printed line gives the update's
 //! GFLOP/s from the layer shapes (`flops_per_update`: forward 2·rows·in·out
-//! per layer, backward twice that) and its share of the sgemm's rate.
+//! per layer, backward twice that) and its share of the sgemm's rate. The
+//! count is nominal, the dense unfactored update's: the factored update of
+//! the sensor cases does a fraction of it (sparse inputs, shared GRU
+//! windows), so its share can pass 100 %.
 //!
 //! It runs as `mqmt`'s processes do: one compute thread, and glibc's
 //! allocator keeping freed memory. A long-running `mqmt` gets the latter by

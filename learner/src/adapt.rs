@@ -170,6 +170,7 @@ impl OwnedTables {
             encoding: &self.encoding,
             chains: None,
             compact: false,
+            dense_context: true,
             // The caller's: the tables of D_meta read its own.
             features: Features::new(0, &[]),
         }

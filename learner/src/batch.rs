@@ -30,6 +30,12 @@ pub struct Tables<'a> {
     /// update reads nothing else. [`Learner::batch_on`](crate::Learner::batch_on)
     /// sets it from the network's head.
     pub compact: bool,
+    /// Lay out the context windows densely ([`Batch::context`],
+    /// [`Batch::next_context`]): what candle's path reads. The factored
+    /// update reads a compact batch's sparse rows ([`Batch::sparse`])
+    /// instead, so [`Learner::batch_for_step`](crate::Learner::batch_for_step)
+    /// turns this off for it.
+    pub dense_context: bool,
 }
 
 /// One batch of (transition, sub-task) rows, laid out for the network.
@@ -70,6 +76,63 @@ pub struct Batch {
     pub context: Vec<f32>,
     /// Context sequences for s', per transition.
     pub next_context: Vec<f32>,
+    /// A compact batch's inputs as sparse rows (what the factored update
+    /// reads): the observations of s, then of s', then each transition's
+    /// context steps (`context_len` + 1 of them: the window of s, then the
+    /// step of s itself, which ends the window of s'), each its nonzero
+    /// entries; `None` for a full batch.
+    pub sparse: Option<SparseRows>,
+}
+
+/// Rows of nonzero entries: row i's columns `idx` and values `val` from
+/// `ptr[i]` to `ptr[i + 1]`.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct SparseRows {
+    /// Where each row starts (rows + 1).
+    pub ptr: Vec<usize>,
+    /// The entries' columns.
+    pub idx: Vec<u32>,
+    /// Their values.
+    pub val: Vec<f32>,
+}
+
+impl SparseRows {
+    fn new() -> SparseRows {
+        SparseRows {
+            ptr: vec![0],
+            ..SparseRows::default()
+        }
+    }
+
+    /// Appends a row of `row`'s nonzero entries.
+    pub fn push(&mut self, row: &[f32]) {
+        crate::kernels::nonzeros(row, &mut self.idx, &mut self.val);
+        self.ptr.push(self.idx.len());
+    }
+
+    /// Appends a context step as [`context_seq`] lays it out: cell
+    /// features `row`, then a one-hot of `actions` for `action`, then the
+    /// `reward`.
+    fn push_step(&mut self, row: &[f32], actions: usize, action: usize, reward: f32) {
+        crate::kernels::nonzeros(row, &mut self.idx, &mut self.val);
+        self.idx.push((row.len() + action) as u32);
+        self.val.push(1.0);
+        if reward != 0.0 {
+            self.idx.push((row.len() + actions) as u32);
+            self.val.push(reward);
+        }
+        self.ptr.push(self.idx.len());
+    }
+
+    /// Appends an empty row (a step before the episode's start).
+    fn push_empty(&mut self) {
+        self.ptr.push(self.idx.len());
+    }
+
+    /// Rows held.
+    pub fn rows(&self) -> usize {
+        self.ptr.len().saturating_sub(1)
+    }
 }
 
 /// Writes the context sequence that ends just before `slot` (or with it,
@@ -207,13 +270,57 @@ impl Batch {
                 b.class.push(shown.0);
                 b.next_class.push(shown2.0);
             }
-            if context.len > 0 {
+            if context.len > 0 && tables.dense_context {
                 context_seq(ring, features, slot, context, false, &mut b.context);
                 context_seq(ring, features, slot, context, true, &mut b.next_context);
             }
         }
+        if compact {
+            b.sparse = Some(sparse_rows(ring, slots, features, context));
+        }
         b
     }
+}
+
+/// The sparse rows of a compact batch ([`Batch::sparse`]): the first
+/// `context.obs` features of each transition's s and s', then its context
+/// steps, oldest first, empty before the episode's start.
+fn sparse_rows(
+    ring: &impl Store,
+    slots: &[usize],
+    features: Features<'_>,
+    context: ContextShape,
+) -> SparseRows {
+    let d = context.obs;
+    let mut rows = SparseRows::new();
+    for &slot in slots {
+        let t = ring.get(slot);
+        rows.push(&features.row(t.cell)[..d.min(features.dim())]);
+    }
+    for &slot in slots {
+        let t = ring.get(slot);
+        rows.push(&features.row(t.next_cell)[..d.min(features.dim())]);
+    }
+    if context.len > 0 {
+        let mut history: Vec<usize> = Vec::with_capacity(context.len);
+        for &slot in slots {
+            history.clear();
+            history.extend(ring.history(slot, context.len));
+            for _ in history.len()..context.len {
+                rows.push_empty();
+            }
+            for &s in history.iter().rev().chain(std::iter::once(&slot)) {
+                let t = ring.get(s);
+                rows.push_step(
+                    &features.row(t.cell)[..d],
+                    context.actions,
+                    t.action as usize,
+                    t.reward,
+                );
+            }
+        }
+    }
+    rows
 }
 
 /// Which sub-tasks a sampled transition teaches.
@@ -267,6 +374,7 @@ mod tests {
             encoding: &enc,
             chains: None,
             compact: false,
+            dense_context: true,
             features: Features::new(1, &table),
         };
         let mut ring = Ring::new(4);
@@ -314,6 +422,7 @@ mod tests {
             encoding: &enc,
             chains: None,
             compact: false,
+            dense_context: true,
             features: Features::new(1, &table),
         };
         let root = st.roots()[0];

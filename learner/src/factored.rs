@@ -1,5 +1,7 @@
-//! The `film` network's update computed by hand, factored (issue: a
-//! learner fast enough for sensor observations).
+//! The `film` network's update computed by hand, factored: the default
+//! network needs many cheap updates, and candle's per-op cost and dense
+//! products over mostly-zero inputs made each one several times dearer
+//! than its arithmetic.
 //!
 //! What candle's autograd does row by row, or op by op, this does once per
 //! thing it depends on:
@@ -9,7 +11,8 @@
 //!   hold it (z for s and z' for s' overlap in all but one step), and the
 //!   input is sparse (a window of 0/1 cells, a one-hot action), so the
 //!   products over it add only the weight rows of its nonzero entries;
-//! - per class: the task network's scale and shift;
+//! - per class: the task network's scale and shift (θ⁻'s kept until θ⁻
+//!   is written);
 //! - per (transition, sub-task) row only the modulation and the output
 //!   row of the action taken, forward and back in one pass over the row,
 //!   with no rows × width matrix in memory.
@@ -421,6 +424,9 @@ impl Factored {
     /// s and that of s' share all but one step, so transition i's L + 1
     /// steps are kept once (rows i·(L+1) + t).
     fn sparse_inputs(&mut self, b: &Batch) -> Result<()> {
+        if let Some(rows) = &b.sparse {
+            return self.take_sparse(b, rows);
+        }
         let spec = &self.spec;
         self.obs_s.clear();
         self.obs_next.clear();
@@ -454,6 +460,45 @@ impl Factored {
                 }
                 self.steps.push(&w2[window - c.step..]);
             }
+        }
+        Ok(())
+    }
+
+    /// The batch's own sparse rows ([`Batch::sparse`]), checked against
+    /// the network's shape.
+    fn take_sparse(&mut self, b: &Batch, rows: &crate::batch::SparseRows) -> Result<()> {
+        let spec = &self.spec;
+        let n = b.transitions;
+        let steps = spec.ctx.map_or(0, |c| n * (c.len + 1));
+        if rows.rows() != 2 * n + steps || rows.ptr.windows(2).any(|w| w[0] > w[1]) {
+            candle_core::bail!("factored update: the batch's sparse rows do not fit the network");
+        }
+        let widest = |from: usize, to: usize| {
+            rows.idx[rows.ptr[from]..rows.ptr[to]]
+                .iter()
+                .max()
+                .map_or(0, |&j| j as usize + 1)
+        };
+        let step = spec.ctx.map_or(0, |c| c.step);
+        if widest(0, 2 * n) > spec.core || widest(2 * n, 2 * n + steps) > step {
+            candle_core::bail!("factored update: a sparse row has a column past its input");
+        }
+        for (into, range) in [
+            (&mut self.obs_s, 0..n),
+            (&mut self.obs_next, n..2 * n),
+            (&mut self.steps, 2 * n..2 * n + steps),
+        ] {
+            into.clear();
+            let base = rows.ptr[range.start];
+            into.idx
+                .extend_from_slice(&rows.idx[base..rows.ptr[range.end]]);
+            into.val
+                .extend_from_slice(&rows.val[base..rows.ptr[range.end]]);
+            into.ptr.extend(
+                rows.ptr[range.start + 1..=range.end]
+                    .iter()
+                    .map(|p| p - base),
+            );
         }
         Ok(())
     }

@@ -2,12 +2,15 @@
 //! slices: a bounds-checked call of the `gemm` crate (the matrix product
 //! candle itself uses), and the element-wise loops, each compiled twice and
 //! picked at run time: for AVX2 where the CPU has it, and for the base
-//! target. Both forms do the same operations in the same order (no fused
-//! multiply-add), so a result does not depend on the CPU it ran on.
+//! target; where the compiler does not vectorise a loop well by itself, the
+//! AVX2 form is written with intrinsics. Every pair does the same
+//! operations in the same lanes and order (no fused multiply-add), so these
+//! loops' results do not depend on the CPU (`gemm`'s own kernels do, in
+//! their last bits).
 //!
 //! The workspace's only `unsafe` is here: the `gemm` call, after its
-//! operands' extents are checked against the slices, and the call of a
-//! function compiled for AVX2, after the CPU is checked for it.
+//! operands' extents are checked against the slices, and the calls of
+//! functions compiled for AVX2, after the CPU is checked for it.
 
 #![allow(unsafe_code)]
 

@@ -529,6 +529,7 @@ impl Setup {
             encoding: &self.encoding,
             chains: self.chains.as_ref(),
             compact: false,
+            dense_context: true,
             features: self.features(),
         }
     }

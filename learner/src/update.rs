@@ -549,10 +549,29 @@ impl Learner {
     /// Samples a batch from `ring` and takes one gradient step. `None`
     /// while the ring is empty.
     pub fn update(&mut self, ring: &Ring, tables: &Tables<'_>) -> Result<Option<f32>> {
-        match self.sample_batch(ring, tables) {
-            Some(batch) => self.step(&batch).map(Some),
-            None => Ok(None),
+        if ring.is_empty() {
+            return Ok(None);
         }
+        let mut slots = Vec::new();
+        ring.sample(&mut self.rng, self.cfg.batch_size, &mut slots);
+        let batch = self.batch_for_step(ring, &slots, tables);
+        self.step(&batch).map(Some)
+    }
+
+    /// [`Learner::batch_on`] for [`Learner::step`] alone: under the
+    /// factored update, without the dense context windows it does not read
+    /// (candle's paths, adaptation among them, need [`Learner::batch_on`]'s).
+    pub fn batch_for_step(
+        &mut self,
+        ring: &impl Store,
+        slots: &[usize],
+        tables: &Tables<'_>,
+    ) -> Batch {
+        let tables = Tables {
+            dense_context: tables.dense_context && !self.is_factored(),
+            ..*tables
+        };
+        self.batch_on(ring, slots, &tables)
     }
 
     /// Q-values (rows × actions, row-major) of the online network for rows
@@ -1121,6 +1140,7 @@ mod tests {
             encoding: &enc,
             chains: None,
             compact,
+            dense_context: true,
             features: Features::new(3, &table),
         };
         let mut ring = Ring::new(16);

@@ -93,7 +93,18 @@ fn the_factored_update_gives_the_row_by_row_loss_and_gradients() {
     assert!(!full.compact && full.rows == compact.rows && full.rows == 24 * all.len());
     let (loss_rows, grads_rows) = l.autograd_loss_and_grads(&full).unwrap();
     let (loss_compact, _) = l.autograd_loss_and_grads(&compact).unwrap();
-    let (loss, grads) = l.factored_loss_and_grads(&compact).unwrap().unwrap();
+    // What `step` gets: the sparse rows and no dense windows.
+    let for_step = l.batch_for_step(&ring, &slots, &tables);
+    assert!(for_step.context.is_empty() && for_step.sparse == compact.sparse);
+    let (loss, grads) = l.factored_loss_and_grads(&for_step).unwrap().unwrap();
+    // From the dense windows alone (no sparse rows), the same.
+    let dense_only = Batch {
+        sparse: None,
+        ..compact.clone()
+    };
+    let (loss_dense, grads_dense) = l.factored_loss_and_grads(&dense_only).unwrap().unwrap();
+    assert_eq!(loss_dense, loss);
+    assert_eq!(grads_dense, grads);
     assert!(loss_rows > 1e-4, "a loss to compare: {loss_rows}");
     assert!(
         (loss - loss_rows).abs() <= 1e-5 * loss_rows.abs().max(1.0),
@@ -122,6 +133,53 @@ fn the_factored_update_gives_the_row_by_row_loss_and_gradients() {
             "{name}: max difference {diff}, largest {scale}"
         );
     }
+}
+
+/// A compact batch's sparse rows are its dense rows' nonzero entries: the
+/// observations of s and s', then each transition's window of s and the
+/// step that ends the window of s'.
+#[test]
+fn a_compact_batch_holds_its_inputs_as_sparse_rows() {
+    let cfg = TrainConfig {
+        learner: LearnerConfig {
+            batch_size: 12,
+            ..LearnerConfig::default()
+        },
+        ..TrainConfig::default()
+    };
+    let setup = setup(&cfg);
+    let ring = ring(&setup);
+    let tables = setup.tables();
+    let mut l = Learner::new(setup.dims(), cfg.learner.clone(), 1).unwrap();
+    // Slots at and near episodes' starts: padded windows.
+    let slots = [0, 1, 2, 39, 40, 41, 45, 100, 301, 302, 550, 599];
+    let b = l.batch_on(&ring, &slots, &tables);
+    let rows = b.sparse.as_ref().unwrap();
+    let (obs, shape) = (setup.dims().obs, l.context_shape());
+    let (len, step) = (shape.len, shape.step());
+    let mut dense: Vec<Vec<f32>> = Vec::new();
+    dense.extend(b.x.chunks(obs).map(|r| r[..shape.obs].to_vec()));
+    dense.extend(b.next_x.chunks(obs).map(|r| r[..shape.obs].to_vec()));
+    for (w, w2) in b
+        .context
+        .chunks(len * step)
+        .zip(b.next_context.chunks(len * step))
+    {
+        dense.extend(w.chunks(step).map(<[f32]>::to_vec));
+        dense.push(w2[(len - 1) * step..].to_vec());
+    }
+    assert_eq!(rows.rows(), dense.len());
+    let mut padded = 0;
+    for (i, row) in dense.iter().enumerate() {
+        let (a, z) = (rows.ptr[i], rows.ptr[i + 1]);
+        let mut back = vec![0f32; row.len()];
+        for (&j, &v) in rows.idx[a..z].iter().zip(&rows.val[a..z]) {
+            back[j as usize] = v;
+        }
+        assert_eq!(&back, row, "row {i}");
+        padded += usize::from(a == z);
+    }
+    assert!(padded > 0, "some windows start before their episode");
 }
 
 /// Ten factored steps and ten of candle's from the same start end at the

@@ -175,7 +175,7 @@ impl Training<'_, '_, '_> {
                     self.weights.end();
                 }
                 let (sample, rows) = rebuild(self.setup, &batch)?;
-                let b = learner.batch_on(&sample, &rows, &tables);
+                let b = learner.batch_for_step(&sample, &rows, &tables);
                 run.loss_sum += learner.step(&b)? as f64;
                 run.loss_n += 1;
                 if learner.updates() % self.weights.every == 0 {
@@ -353,8 +353,7 @@ impl Training<'_, '_, '_> {
     }
 
     /// What the closing figures read: the actors' own speed while the
-    /// replay fills, and the paced speed after (one update per
-    /// `train_every` steps).
+    /// replay fills, and the paced speed after (at the replay ratio).
     fn closing_line(&self, learner: &Learner, run: &Run) {
         let secs = run.start.elapsed().as_secs_f64();
         let inserted = run.inserted;
