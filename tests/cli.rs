@@ -890,3 +890,53 @@ fn bench_measures_every_path_and_reports_its_keys() {
         assert!(x.is_finite() && x > 0.0, "{k} = {x}");
     }
 }
+
+/// A role process whose spawner is already gone when it starts (its
+/// parent is not the pid the spawner gave it) exits at once with code 3,
+/// rather than living on under init: a worker killed just after spawning
+/// an actor had left the actor running, retrying a learner that was gone.
+#[test]
+fn a_role_started_after_its_parent_died_exits_at_once() {
+    let started = std::time::Instant::now();
+    let out = Command::new(env!("CARGO_BIN_EXE_mqmt"))
+        .args([
+            "actor",
+            "--job-dir",
+            "/nonexistent",
+            "--service",
+            "mqmt/none",
+            "--learner",
+            "127.0.0.1:1",
+        ])
+        // Not this process's parent: the test's own pid is.
+        .env("MQMT_PARENT_PID", "1")
+        .output()
+        .unwrap();
+    assert_eq!(
+        out.status.code(),
+        Some(3),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(started.elapsed() < std::time::Duration::from_secs(5));
+    // With the right parent it goes on, and fails on its job directory.
+    let out = Command::new(env!("CARGO_BIN_EXE_mqmt"))
+        .args([
+            "actor",
+            "--job-dir",
+            "/nonexistent",
+            "--service",
+            "mqmt/none",
+            "--learner",
+            "127.0.0.1:1",
+        ])
+        .env("MQMT_PARENT_PID", std::process::id().to_string())
+        .output()
+        .unwrap();
+    assert_ne!(
+        out.status.code(),
+        Some(3),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}

@@ -148,6 +148,8 @@ pub fn follow(
             let spawned = std::fs::File::create(log).and_then(|f| {
                 std::process::Command::new(exe)
                     .args(&argv)
+                    // Its parent, for `exit_with_parent`.
+                    .env("MQMT_PARENT_PID", std::process::id().to_string())
                     .stdin(Stdio::null())
                     .stdout(f.try_clone()?)
                     .stderr(f)

@@ -83,10 +83,23 @@ pub fn endpoint(url: &str, tls: &ClientTls) -> Result<Endpoint, super::CliError>
     )?)
 }
 
+/// The environment variable a spawning process sets to its pid, so that
+/// a child it started can tell its parent died before the child looked.
+pub const PARENT_PID: &str = "MQMT_PARENT_PID";
+
 /// Exits this process when the one that started it is gone (the worker
-/// kills its children when it stops, but not when it is killed).
+/// kills its children when it stops, but not when it is killed). The
+/// parent is the `MQMT_PARENT_PID` the spawner set where there is one:
+/// a parent killed while this process was starting has already left it
+/// to init, which its own parent id would not show.
 pub fn exit_with_parent() {
-    let parent = std::os::unix::process::parent_id();
+    let parent = std::env::var(PARENT_PID)
+        .ok()
+        .and_then(|p| p.parse::<u32>().ok())
+        .unwrap_or_else(std::os::unix::process::parent_id);
+    if std::os::unix::process::parent_id() != parent {
+        std::process::exit(3);
+    }
     std::thread::spawn(move || {
         loop {
             std::thread::sleep(Duration::from_millis(500));

@@ -148,6 +148,7 @@ async fn supervise_worker(args: &Args, url: &str, i: u32) {
     let mut crashes = 0u32;
     loop {
         let mut cmd = tokio::process::Command::new(&exe);
+        cmd.env(super::grpc::PARENT_PID, std::process::id().to_string());
         cmd.args([
             "worker",
             "--server",

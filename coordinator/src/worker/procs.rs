@@ -35,6 +35,9 @@ impl Proc {
         let file = std::fs::File::create(log)?;
         let child = Command::new(exe)
             .args(args)
+            // Its parent, for `exit_with_parent`: it may be killed before
+            // the child starts.
+            .env("MQMT_PARENT_PID", std::process::id().to_string())
             .stdin(Stdio::null())
             .stdout(file.try_clone()?)
             .stderr(file)
