@@ -404,14 +404,8 @@ impl Learner {
                 / self.cfg.lr_decay as f64;
             self.opt.set_learning_rate(self.cfg.lr / (1.0 + t));
         }
-        if let Some(f) = self.factored.as_mut().filter(|_| b.compact) {
-            let loss = f.loss_and_grads(
-                b,
-                self.cfg.gamma as f32,
-                self.cfg.huber,
-                self.cfg.bound_targets,
-                self.target_epoch,
-            )?;
+        if let Some(loss) = self.factored_loss(b)? {
+            let f = self.factored.as_ref().expect("the factored update ran");
             self.opt.step_with(f.names(), f.grads())?;
             self.updates += 1;
             if self.updates % self.cfg.target_sync.max(1) == 0 {
@@ -421,6 +415,22 @@ impl Learner {
         }
         let loss = self.row_losses(b)?.mean_all()?;
         self.descend(&loss)
+    }
+
+    /// The factored update's loss of `b`, its gradients left in the
+    /// factored state; `None` where it does not cover the network or batch.
+    fn factored_loss(&mut self, b: &Batch) -> Result<Option<f32>> {
+        let Some(f) = self.factored.as_mut().filter(|_| b.compact) else {
+            return Ok(None);
+        };
+        f.loss_and_grads(
+            b,
+            self.cfg.gamma as f32,
+            self.cfg.huber,
+            self.cfg.bound_targets,
+            self.target_epoch,
+        )
+        .map(Some)
     }
 
     /// Whether [`Learner::step`] takes the hand-written factored update
@@ -447,16 +457,10 @@ impl Learner {
     /// The mean TD loss of `b` and its gradients by the factored update
     /// (`None` where the network or the batch is not one it covers).
     pub fn factored_loss_and_grads(&mut self, b: &Batch) -> Result<Option<(f32, Gradients)>> {
-        let Some(f) = self.factored.as_mut().filter(|_| b.compact) else {
+        let Some(loss) = self.factored_loss(b)? else {
             return Ok(None);
         };
-        let loss = f.loss_and_grads(
-            b,
-            self.cfg.gamma as f32,
-            self.cfg.huber,
-            self.cfg.bound_targets,
-            self.target_epoch,
-        )?;
+        let f = self.factored.as_ref().expect("the factored update ran");
         let grads = f
             .names()
             .iter()
