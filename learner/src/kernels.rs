@@ -361,7 +361,7 @@ fn tanh(x: f32) -> f32 {
     1.0 - 2.0 / (exp(2.0 * x) + 1.0)
 }
 
-/// The FiLM head's rows: row r is relu(h[t_r] · scale[c_r] + shift[c_r])
+/// The FiLM head's rows: row r is `relu(h[t_r] · scale[c_r] + shift[c_r])`
 /// through the output layer `w` (actions × width), `b`.
 #[derive(Clone, Copy, Debug)]
 pub struct FilmRows<'a> {
