@@ -62,7 +62,7 @@ impl Default for ActingConfig {
 /// training success rate passes p_succ after a minimum of steps, or after
 /// a maximum.
 #[derive(Clone, Debug)]
-struct Curriculum {
+pub struct Curriculum {
     tasks: usize,
     current: usize,
     steps: u64,
@@ -71,7 +71,8 @@ struct Curriculum {
 }
 
 impl Curriculum {
-    fn new(tasks: usize) -> Curriculum {
+    /// Starts at task 0 of `tasks`.
+    pub fn new(tasks: usize) -> Curriculum {
         Curriculum {
             tasks,
             current: 0,
@@ -81,14 +82,21 @@ impl Curriculum {
         }
     }
 
-    fn record_step(&mut self, cfg: &ActingConfig, n: u64) {
+    /// The task being trained.
+    pub fn current(&self) -> usize {
+        self.current
+    }
+
+    /// Counts `n` steps on the current task.
+    pub fn record_step(&mut self, cfg: &ActingConfig, n: u64) {
         self.steps += n;
         if self.steps >= cfg.curriculum_max_steps {
             self.advance();
         }
     }
 
-    fn record_episode(&mut self, cfg: &ActingConfig, success: bool) {
+    /// Counts an episode of the current task that ended.
+    pub fn record_episode(&mut self, cfg: &ActingConfig, success: bool) {
         self.episodes += 1;
         self.hits += success as u64;
         let rate = self.hits as f64 / self.episodes as f64;

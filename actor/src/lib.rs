@@ -41,5 +41,5 @@ pub mod acting;
 pub mod explore;
 pub mod process;
 
-pub use acting::{Acting, ActingConfig, Policy, argmax, transition};
+pub use acting::{Acting, ActingConfig, Curriculum, Policy, argmax, transition};
 pub use explore::{Exploration, apex_epsilon};

@@ -33,6 +33,30 @@ pub struct TaskResult {
     pub normalized: f64,
 }
 
+impl TaskResult {
+    /// Task `i` of `setup`, finished in `steps` moves (`None`: not
+    /// finished), scored against its optimum at `setup.metric_gamma`.
+    pub fn of(setup: &Setup, i: usize, steps: Option<usize>) -> TaskResult {
+        let gamma = setup.metric_gamma;
+        let task = &setup.tasks.tasks[i];
+        let discounted_return = steps.map_or(0.0, |k| gamma.powi(k as i32 - 1));
+        let optimal_steps = setup.optimal[i];
+        let normalized = match (optimal_steps, steps) {
+            (Some(best), Some(_)) => discounted_return / gamma.powi(best as i32 - 1),
+            _ => 0.0,
+        };
+        TaskResult {
+            name: task.name.clone(),
+            formula: ltl::print(&setup.arena, task.formula),
+            success: steps.is_some(),
+            steps,
+            discounted_return,
+            optimal_steps,
+            normalized,
+        }
+    }
+}
+
 /// How near a network's Q-values are to the exact ones for one sub-task,
 /// over the free cells where not every action is as good.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -122,7 +146,6 @@ pub fn evaluate(setup: &Setup, learner: &Learner, max_steps: u32) -> Result<Vec<
         learner,
         inputs: &mut inputs,
     };
-    let gamma = setup.metric_gamma;
     for t in 1..=max_steps as usize {
         let q = greedy.q_values(&envs, &last, &ring)?;
         let actions: Vec<u8> = q
@@ -144,33 +167,10 @@ pub fn evaluate(setup: &Setup, learner: &Learner, max_steps: u32) -> Result<Vec<
             break;
         }
     }
-    Ok(setup
-        .tasks
-        .tasks
+    Ok(finished
         .iter()
         .enumerate()
-        .map(|(i, task)| {
-            let (success, k) = finished[i].unwrap_or((false, max_steps as usize));
-            let discounted_return = if success {
-                gamma.powi(k as i32 - 1)
-            } else {
-                0.0
-            };
-            let optimal_steps = setup.optimal[i];
-            let normalized = match optimal_steps {
-                Some(best) if success => discounted_return / gamma.powi(best as i32 - 1),
-                _ => 0.0,
-            };
-            TaskResult {
-                name: task.name.clone(),
-                formula: ltl::print(&setup.arena, task.formula),
-                success,
-                steps: success.then_some(k),
-                discounted_return,
-                optimal_steps,
-                normalized,
-            }
-        })
+        .map(|(i, f)| TaskResult::of(setup, i, f.filter(|f| f.0).map(|f| f.1)))
         .collect())
 }
 

@@ -15,6 +15,7 @@ pub mod encoding;
 pub mod error;
 pub mod eval;
 pub mod factored;
+pub mod hrl;
 pub mod kernels;
 pub mod model;
 pub mod ops;

@@ -19,13 +19,11 @@ pub struct Args {
     /// Seeds per algorithm (0, 1, ...).
     #[arg(long, default_value_t = 5)]
     seeds: u64,
-    /// Comma-separated: mqmt, lpopl-rs, lpopl-rs-context, mqmt-no-shaping, dqn, mql, and
-    /// untrained (MQMT's network never updated: the architecture's prior alone).
-    #[arg(
-        long,
-        default_value = "mqmt,lpopl-rs,lpopl-rs-context,mqmt-no-shaping,dqn,mql,untrained"
-    )]
-    algorithms: String,
+    /// Comma-separated, of mqmt, lpopl-rs, lpopl-rs-context, mqmt-no-shaping, dqn, mql,
+    /// e-ldgba, hrl-l and untrained (MQMT's network never updated: the architecture's prior
+    /// alone). Default: all of them.
+    #[arg(long)]
+    algorithms: Option<String>,
     /// Training steps per cell (default: 20,000 on the home suites, LPOPL's 100,000 on craft).
     #[arg(long)]
     train_steps: Option<u64>,
@@ -61,7 +59,9 @@ fn list<T>(
 
 pub fn run(args: &Args) -> CliResult {
     let suite = Suite::parse(&args.suite).map_err(|e| CliError::Input(format!("--suite: {e}")))?;
-    let mut algorithms = list("algorithms", &args.algorithms, Algorithm::parse)?;
+    let all = mqmt::experiment::ALGORITHMS.join(",");
+    let names = args.algorithms.as_deref().unwrap_or(&all);
+    let mut algorithms = list("algorithms", names, Algorithm::parse)?;
     algorithms.sort();
     algorithms.dedup();
     let lengths = match &args.lengths {

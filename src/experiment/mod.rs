@@ -141,13 +141,15 @@ impl Suite {
 }
 
 /// The algorithms, as `--algorithms` takes them.
-pub const ALGORITHMS: [&str; 7] = [
+pub const ALGORITHMS: [&str; 9] = [
     "mqmt",
     "lpopl-rs",
     "lpopl-rs-context",
     "mqmt-no-shaping",
     "dqn",
     "mql",
+    "e-ldgba",
+    "hrl-l",
     "untrained",
 ];
 
@@ -164,13 +166,28 @@ pub enum Algorithm {
     LpoplRsContext,
     /// MQMT without shaping (the base reward only).
     MqmtNoShaping,
-    /// One DQN per task on the features ⊕ one-hot automaton state, learning
-    /// only from the acted-on state (LPOPL's dqn-l); a new task gets a new
-    /// network.
+    /// One DQN per task on the product of the observation with the task's
+    /// progression state (a one-hot of it), the base reward, learning only
+    /// from the acted-on state (LPOPL's dqn-l), every schedule scaled to
+    /// its own share of the steps; a new task gets a new network.
     Dqn,
-    /// Meta-Q-Learning: the whole task formula encoded, reward only on
-    /// completion, no decomposition; the context and MQL's adaptation.
+    /// Meta-Q-Learning: one context-conditioned Q for every task, told the
+    /// progressed formula (so that the task's state is observed), the base
+    /// reward, learning only from the acted-on task, no sharing between
+    /// sub-tasks; MQL's propensity-weighted adaptation.
     Mql,
+    /// Automaton-based RL on the product with each task's automaton (for
+    /// co-safe tasks the progression DFA): one network per task as `dqn`,
+    /// but every transition updates all of that task's automaton states
+    /// (their rewards read off the automaton), with no sharing across
+    /// tasks.
+    ELdgba,
+    /// LPOPL's hierarchical baseline: an option per proposition ("reach
+    /// p", learned together on the base reward) and per task a tabular
+    /// meta-controller that picks the next option the automaton allows
+    /// ([`learner::hrl`]); myopic. Its options are fine-tuned, and new
+    /// meta-controllers learned, on new tasks.
+    HrlL,
     /// MQMT's network as initialised, never updated: what the
     /// architecture's prior scores alone (a reference, not a method).
     Untrained,
@@ -186,6 +203,8 @@ impl Algorithm {
             "mqmt-no-shaping" => Algorithm::MqmtNoShaping,
             "dqn" => Algorithm::Dqn,
             "mql" => Algorithm::Mql,
+            "e-ldgba" => Algorithm::ELdgba,
+            "hrl-l" => Algorithm::HrlL,
             "untrained" => Algorithm::Untrained,
             other => {
                 return Err(format!(
@@ -202,8 +221,8 @@ impl Algorithm {
     }
 
     /// Whether each task gets its own network.
-    fn per_task(self) -> bool {
-        self == Algorithm::Dqn
+    pub fn per_task(self) -> bool {
+        matches!(self, Algorithm::Dqn | Algorithm::ELdgba)
     }
 
     /// The settings it trains and adapts with, from the study's.
@@ -235,7 +254,21 @@ impl Algorithm {
             }
             Algorithm::Mql => {
                 t.shaping = false;
-                t.learner.relabel = Relabel::Whole;
+                t.learner.relabel = Relabel::Acting;
+                ungated(&mut t);
+            }
+            Algorithm::HrlL => {
+                t.shaping = false;
+                t.learner.relabel = Relabel::All;
+                t.learner.model.context_len = 0;
+                ungated(&mut t);
+                plain_fine_tuning(&mut a);
+            }
+            Algorithm::ELdgba => {
+                t.shaping = false;
+                t.encoding = EncodingKind::OneHot;
+                t.learner.relabel = Relabel::All;
+                t.learner.model.context_len = 0;
                 ungated(&mut t);
             }
         }
@@ -376,11 +409,159 @@ fn join_per_task(runs: Vec<Vec<Metrics>>) -> Vec<Metrics> {
         .collect()
 }
 
+/// `cfg` run for `steps` instead of `cfg.steps`, every schedule counted in
+/// steps or updates scaled by the same factor: a per-task network given a
+/// twelfth of the steps starts learning, stops exploring and decays its
+/// step size a twelfth of the way in, as the shared network does over the
+/// whole run. Tests come every `eval_every` steps.
+pub fn own_share(cfg: &TrainConfig, steps: u64, eval_every: u64) -> TrainConfig {
+    let f = steps as f64 / cfg.steps.max(1) as f64;
+    // 0 (off, for lr_decay) stays 0; anything else stays at least 1.
+    let scale = |n: u64| match n {
+        0 => 0,
+        n => ((n as f64 * f).round() as u64).max(1),
+    };
+    let mut c = cfg.clone();
+    c.steps = steps.max(1);
+    c.eval_every = eval_every.max(1);
+    c.learning_starts = scale(cfg.learning_starts);
+    c.epsilon_steps = scale(cfg.epsilon_steps);
+    c.curriculum_min_steps = scale(cfg.curriculum_min_steps);
+    c.curriculum_max_steps = scale(cfg.curriculum_max_steps);
+    c.learner.lr_decay = scale(cfg.learner.lr_decay);
+    c.learner.lr_decay_after = scale(cfg.learner.lr_decay_after);
+    c
+}
+
 /// The subset of `tasks` holding only task `i`.
 fn only(tasks: &TaskSet, i: usize) -> TaskSet {
     TaskSet {
         tasks: vec![tasks.tasks[i].clone()],
     }
+}
+
+/// A world to train or adapt on: a map and its tasks, parsed.
+pub struct World {
+    /// The formulas' arena.
+    pub arena: Arena,
+    /// The map.
+    pub grid: GridMap,
+    /// The tasks.
+    pub tasks: TaskSet,
+}
+
+impl World {
+    /// Parses a map and a task file (names for the errors).
+    pub fn parse(map_name: &str, map: &str, tasks_name: &str, tasks: &str) -> Result<World> {
+        let mut arena = Arena::new();
+        let (grid, tasks) = parse_world(&mut arena, map_name, map, tasks_name, tasks)?;
+        Ok(World { arena, grid, tasks })
+    }
+}
+
+/// What an algorithm's training leaves: its tests and, for a network
+/// shared by the tasks, its checkpoint (what adaptation starts from).
+pub struct Trained {
+    /// The algorithm.
+    pub algorithm: Algorithm,
+    /// A row per greedy test, the untrained network's first.
+    pub metrics: Vec<Metrics>,
+    /// The checkpoint; `None` for the per-task algorithms, which start
+    /// each new task from scratch.
+    pub checkpoint: Option<PathBuf>,
+    /// The propositions' feature layout, which a new map's world keeps.
+    pub props: Vec<String>,
+}
+
+/// Trains `alg` on `world` with `tcfg` (the algorithm's settings, from
+/// [`Algorithm::configs`]), keeping its checkpoint in `dir`.
+pub fn train_algorithm(
+    alg: Algorithm,
+    world: World,
+    tcfg: &TrainConfig,
+    dir: &Path,
+) -> Result<Trained> {
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let World { arena, grid, tasks } = world;
+    let props = layout(&grid, &arena, &tasks);
+    let n = tasks.tasks.len() as u64;
+    if alg.per_task() {
+        let cfg = own_share(tcfg, tcfg.steps / n, tcfg.eval_every / n);
+        let mut runs = Vec::new();
+        for i in 0..tasks.tasks.len() {
+            let setup = Setup::new(arena.clone(), only(&tasks, i), grid.clone(), &props, &cfg)?;
+            runs.push(train(&setup, &cfg, |_| {})?.metrics);
+        }
+        return Ok(Trained {
+            algorithm: alg,
+            metrics: join_per_task(runs),
+            checkpoint: None,
+            props,
+        });
+    }
+    let setup = Setup::new(arena, tasks, grid, &props, tcfg)?;
+    let path = dir.join("checkpoint.safetensors");
+    let trained = if alg == Algorithm::HrlL {
+        // The checkpoint is of the options' network, on their world.
+        let (options, trained) = learner::hrl::train(&setup, tcfg)?;
+        save_checkpoint(&path, &options.setup, tcfg, &props, tcfg.steps, &trained)?;
+        trained
+    } else {
+        let trained = train(&setup, tcfg, |_| {})?;
+        save_checkpoint(&path, &setup, tcfg, &props, tcfg.steps, &trained)?;
+        trained
+    };
+    Ok(Trained {
+        algorithm: alg,
+        metrics: trained.metrics,
+        checkpoint: Some(path),
+        props,
+    })
+}
+
+/// Adapts what [`train_algorithm`] left to `world`'s tasks with `acfg`
+/// (the algorithm's adaptation settings); `tcfg` is what it trained with.
+/// Returns a row per test, the zero-shot one first.
+pub fn adapt_algorithm(
+    trained: &Trained,
+    world: World,
+    tcfg: &TrainConfig,
+    acfg: &AdaptConfig,
+) -> Result<Vec<Metrics>> {
+    let World { arena, grid, tasks } = world;
+    Ok(match &trained.checkpoint {
+        None => {
+            // A new network per unseen task, from scratch, on the
+            // training's schedules scaled to its share of the steps.
+            let n = tasks.tasks.len() as u64;
+            let cfg = TrainConfig {
+                seed: acfg.seed,
+                ..own_share(tcfg, acfg.steps / n, acfg.eval_every / n)
+            };
+            let mut runs = Vec::new();
+            for i in 0..tasks.tasks.len() {
+                let setup = Setup::new(
+                    arena.clone(),
+                    only(&tasks, i),
+                    grid.clone(),
+                    &trained.props,
+                    &cfg,
+                )?;
+                // From the untrained network's test at step 0 on.
+                runs.push(train(&setup, &cfg, |_| {})?.metrics);
+            }
+            join_per_task(runs)
+        }
+        Some(path) => {
+            let ck = load_checkpoint(path)?;
+            let setup = Setup::new(arena, tasks, grid, &ck.props, &ck.config)?;
+            if trained.algorithm == Algorithm::HrlL {
+                learner::hrl::adapt(&setup, ck, acfg)?.metrics
+            } else {
+                adapt(&setup, ck, acfg, |_| {})?.run.metrics
+            }
+        }
+    })
 }
 
 /// Runs one cell: trains (and adapts) and returns what it keeps.
@@ -392,7 +573,6 @@ fn run_cell(
     steps: u64,
     dir: &Path,
 ) -> Result<Cell> {
-    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     let (mut tcfg, mut acfg) = alg.configs(&study.train, &study.adapt);
     tcfg.seed = seed;
     tcfg.steps = if alg == Algorithm::Untrained {
@@ -402,30 +582,9 @@ fn run_cell(
     };
     acfg.seed = seed;
     let (map_name, map_text, tasks_name, tasks_text) = study.suite.training(map);
-    let mut arena = Arena::new();
-    let (grid, tasks) = parse_world(&mut arena, &map_name, map_text, tasks_name, tasks_text)?;
-    let props = layout(&grid, &arena, &tasks);
+    let world = World::parse(&map_name, map_text, tasks_name, tasks_text)?;
     let clock = Instant::now();
-    let n = tasks.tasks.len();
-    let (train_rows, checkpoint) = if alg.per_task() {
-        let mut runs = Vec::new();
-        for i in 0..n {
-            let cfg = TrainConfig {
-                steps: (steps / n as u64).max(1),
-                eval_every: (tcfg.eval_every / n as u64).max(1),
-                ..tcfg.clone()
-            };
-            let setup = Setup::new(arena.clone(), only(&tasks, i), grid.clone(), &props, &cfg)?;
-            runs.push(train(&setup, &cfg, |_| {})?.metrics);
-        }
-        (join_per_task(runs), None)
-    } else {
-        let setup = Setup::new(arena, tasks, grid, &props, &tcfg)?;
-        let trained = train(&setup, &tcfg, |_| {})?;
-        let path = dir.join("checkpoint.safetensors");
-        save_checkpoint(&path, &setup, &tcfg, &props, steps, &trained)?;
-        (trained.metrics, Some(path))
-    };
+    let trained = train_algorithm(alg, world, &tcfg, dir)?;
     let train_seconds = clock.elapsed().as_secs_f64();
     let mut cell = Cell {
         algorithm: alg.name().to_string(),
@@ -433,7 +592,7 @@ fn run_cell(
         map,
         train_steps: steps,
         train_seconds,
-        train_curve: curve(&train_rows),
+        train_curve: curve(&trained.metrics),
         adapt_seconds: 0.0,
         adapt_curve: Vec::new(),
         tasks: Vec::new(),
@@ -445,31 +604,8 @@ fn run_cell(
         return Ok(cell);
     };
     let clock = Instant::now();
-    let mut arena = Arena::new();
-    let (grid, tasks) = parse_world(&mut arena, "home-25", new_map, new_name, new_text)?;
-    let rows = match checkpoint {
-        None => {
-            // A new network per unseen task, from scratch.
-            let n = tasks.tasks.len();
-            let cfg = TrainConfig {
-                steps: (acfg.steps / n as u64).max(1),
-                eval_every: (acfg.eval_every / n as u64).max(1),
-                ..acfg.run_config(&tcfg)
-            };
-            let mut runs = Vec::new();
-            for i in 0..n {
-                let setup = Setup::new(arena.clone(), only(&tasks, i), grid.clone(), &props, &cfg)?;
-                // From the untrained network's test at step 0 on.
-                runs.push(train(&setup, &cfg, |_| {})?.metrics);
-            }
-            join_per_task(runs)
-        }
-        Some(path) => {
-            let ck = load_checkpoint(&path)?;
-            let setup = Setup::new(arena, tasks, grid, &ck.props, &ck.config)?;
-            adapt(&setup, ck, &acfg, |_| {})?.run.metrics
-        }
-    };
+    let world = World::parse("home-25", new_map, new_name, new_text)?;
+    let rows = adapt_algorithm(&trained, world, &tcfg, &acfg)?;
     cell.adapt_seconds = clock.elapsed().as_secs_f64();
     cell.adapt_curve = curve(&rows);
     if let Some(last) = rows.last() {

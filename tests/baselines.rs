@@ -1,0 +1,110 @@
+//! Each baseline learns what it is built for, through the same code the
+//! experiment harness runs: a low score in a study is then the algorithm's
+//! and not its set-up's. `dqn` and `e-ldgba` (a network per task on the
+//! product with the task's automaton) solve a two-goal task on a small
+//! map; `mql` (one context-conditioned Q, told the progressed formula)
+//! learns a two-goal task, which it could not while it saw only the
+//! task's whole formula; `hrl-l` solves single-goal tasks with one option
+//! each. Each against its untrained floor.
+
+use learner::adapt::AdaptConfig;
+use learner::{LearnerConfig, Metrics, ModelConfig, TrainConfig};
+use mqmt::experiment::{Algorithm, World, train_algorithm};
+
+/// A small open map: a random walk finds a then b within an episode
+/// often enough for the base reward alone.
+const MAP: &str = "A...b\n.....\na...c\n";
+
+fn world(tasks: &str) -> World {
+    World::parse("small.map", MAP, "small.ltl", tasks).unwrap()
+}
+
+/// Short runs of a small network: 4,000 steps, learning from 200,
+/// exploring for 2,000.
+fn settings(context: bool) -> (TrainConfig, AdaptConfig) {
+    let train = TrainConfig {
+        steps: 4_000,
+        learning_starts: 200,
+        epsilon_steps: 2_000,
+        eval_every: 1_000,
+        max_episode_steps: 50,
+        eval_max_steps: 50,
+        learner: LearnerConfig {
+            batch_size: 32,
+            model: ModelConfig {
+                hidden: vec![64, 64],
+                context_len: if context { 4 } else { 0 },
+                context_dim: if context { 16 } else { 0 },
+                ..Default::default()
+            },
+            ..Default::default()
+        },
+        ..Default::default()
+    };
+    (train, AdaptConfig::default())
+}
+
+fn last(rows: &[Metrics]) -> &Metrics {
+    rows.last().expect("a run has tests")
+}
+
+fn solved(m: &Metrics) -> bool {
+    m.eval.iter().all(|r| r.success)
+}
+
+#[test]
+fn dqn_and_e_ldgba_each_solve_a_two_goal_task() {
+    for alg in [Algorithm::Dqn, Algorithm::ELdgba] {
+        let (base, adapt) = settings(false);
+        let (cfg, _) = alg.configs(&base, &adapt);
+        let dir = tempfile::tempdir().unwrap();
+        let trained = train_algorithm(alg, world("ab: F(a & F b)\n"), &cfg, dir.path()).unwrap();
+        let rows = &trained.metrics;
+        assert!(!solved(&rows[0]), "{}: the floor {:?}", alg.name(), rows[0]);
+        let end = last(rows);
+        assert!(
+            solved(end),
+            "{} after {} steps: {end:?}",
+            alg.name(),
+            end.step
+        );
+        let r = &end.eval[0];
+        assert!(
+            r.steps <= r.optimal_steps.map(|k| k + 2),
+            "{}: {r:?}",
+            alg.name()
+        );
+        assert!(trained.checkpoint.is_none(), "a network per task");
+    }
+}
+
+#[test]
+fn mql_learns_a_two_goal_task_from_the_progressed_formula() {
+    let alg = Algorithm::Mql;
+    let (base, adapt) = settings(true);
+    let (tcfg, _) = alg.configs(&base, &adapt);
+    let dir = tempfile::tempdir().unwrap();
+    let trained = train_algorithm(alg, world("ab: F(a & F b)\n"), &tcfg, dir.path()).unwrap();
+    assert!(!solved(&trained.metrics[0]), "{:?}", trained.metrics[0]);
+    let end = last(&trained.metrics);
+    assert!(solved(end), "{end:?}");
+    assert!(trained.checkpoint.is_some(), "one network for every task");
+}
+
+#[test]
+fn hrl_l_solves_single_goal_tasks_and_orders_its_options() {
+    let alg = Algorithm::HrlL;
+    let (base, adapt) = settings(false);
+    let (cfg, _) = alg.configs(&base, &adapt);
+    let dir = tempfile::tempdir().unwrap();
+    let tasks = "a: F a\nb: F b\nc: F c\nab: F(a & F b)\n";
+    let trained = train_algorithm(alg, world(tasks), &cfg, dir.path()).unwrap();
+    let rows = &trained.metrics;
+    assert!(!solved(&rows[0]), "the floor {:?}", rows[0]);
+    let end = last(rows);
+    assert!(solved(end), "after {} steps: {end:?}", end.step);
+    // A single goal is one option: as short as the optimum, or nearly.
+    for r in &end.eval[..3] {
+        assert!(r.steps <= r.optimal_steps.map(|k| k + 2), "{r:?}");
+    }
+}
