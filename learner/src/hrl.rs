@@ -128,7 +128,8 @@ impl Options {
 
     /// The options worth taking in sub-task `s` at a cell labelled
     /// `label`: not already true there, and moving `s` on without
-    /// falsifying it; every option not true there when none does.
+    /// falsifying it; every option not true there when none does, and
+    /// every option when all are (one proposition, standing on it).
     fn valid(&self, real: &Setup, s: SubtaskId, label: LabelId) -> Vec<usize> {
         let table = real.world.subtasks();
         let open: Vec<usize> = (0..self.len())
@@ -142,7 +143,11 @@ impl Options {
                 next != s && next != SubtaskId::FALSE
             })
             .collect();
-        if useful.is_empty() { open } else { useful }
+        match (useful.is_empty(), open.is_empty()) {
+            (false, _) => useful,
+            (true, false) => open,
+            (true, true) => (0..self.len()).collect(),
+        }
     }
 }
 
@@ -442,4 +447,27 @@ pub fn evaluate(
         results.push(TaskResult::of(real, i, steps));
     }
     Ok(results)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn an_option_is_always_offered_even_standing_on_the_only_proposition() {
+        let map = world::GridMap::parse("m.map", "A.a\n").unwrap();
+        let mut arena = ltl::Arena::new();
+        let tasks = TaskSet::parse(&mut arena, "t.ltl", "a: F a\n").unwrap();
+        let props = crate::layout(&map, &arena, &tasks);
+        let cfg = TrainConfig::default();
+        let real = Setup::new(arena, tasks, map, &props, &cfg).unwrap();
+        let options = Options::new(&real, &cfg).unwrap();
+        assert_eq!(options.len(), 1);
+        let root = real.world.roots()[0];
+        let on_a = real.world.label(2);
+        let off_a = real.world.label(0);
+        assert!(options.reached(&real, 0, on_a) && !options.reached(&real, 0, off_a));
+        assert_eq!(options.valid(&real, root, off_a), [0]);
+        assert_eq!(options.valid(&real, root, on_a), [0]);
+    }
 }
