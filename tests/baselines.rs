@@ -9,7 +9,7 @@
 
 use learner::adapt::AdaptConfig;
 use learner::{LearnerConfig, Metrics, ModelConfig, TrainConfig};
-use mqmt::experiment::{Algorithm, World, train_algorithm};
+use mqmt::experiment::{Algorithm, Trained, World, train_algorithm};
 
 /// A small open map: a random walk finds a then b within an episode
 /// often enough for the base reward alone.
@@ -52,13 +52,20 @@ fn solved(m: &Metrics) -> bool {
     m.eval.iter().all(|r| r.success)
 }
 
+/// `alg` trained on `tasks` with [`settings`] (and its context or not);
+/// the folder holds its checkpoint.
+fn trained(alg: Algorithm, tasks: &str, context: bool) -> (tempfile::TempDir, Trained) {
+    let (base, adapt) = settings(context);
+    let (cfg, _) = alg.configs(&base, &adapt);
+    let dir = tempfile::tempdir().unwrap();
+    let trained = train_algorithm(alg, world(tasks), &cfg, dir.path()).unwrap();
+    (dir, trained)
+}
+
 #[test]
 fn dqn_and_e_ldgba_each_solve_a_two_goal_task() {
     for alg in [Algorithm::Dqn, Algorithm::ELdgba] {
-        let (base, adapt) = settings(false);
-        let (cfg, _) = alg.configs(&base, &adapt);
-        let dir = tempfile::tempdir().unwrap();
-        let trained = train_algorithm(alg, world("ab: F(a & F b)\n"), &cfg, dir.path()).unwrap();
+        let (_dir, trained) = trained(alg, "ab: F(a & F b)\n", false);
         let rows = &trained.metrics;
         assert!(!solved(&rows[0]), "{}: the floor {:?}", alg.name(), rows[0]);
         let end = last(rows);
@@ -80,11 +87,7 @@ fn dqn_and_e_ldgba_each_solve_a_two_goal_task() {
 
 #[test]
 fn mql_learns_a_two_goal_task_from_the_progressed_formula() {
-    let alg = Algorithm::Mql;
-    let (base, adapt) = settings(true);
-    let (tcfg, _) = alg.configs(&base, &adapt);
-    let dir = tempfile::tempdir().unwrap();
-    let trained = train_algorithm(alg, world("ab: F(a & F b)\n"), &tcfg, dir.path()).unwrap();
+    let (_dir, trained) = trained(Algorithm::Mql, "ab: F(a & F b)\n", true);
     assert!(!solved(&trained.metrics[0]), "{:?}", trained.metrics[0]);
     let end = last(&trained.metrics);
     assert!(solved(end), "{end:?}");
@@ -93,12 +96,8 @@ fn mql_learns_a_two_goal_task_from_the_progressed_formula() {
 
 #[test]
 fn hrl_l_solves_single_goal_tasks_and_orders_its_options() {
-    let alg = Algorithm::HrlL;
-    let (base, adapt) = settings(false);
-    let (cfg, _) = alg.configs(&base, &adapt);
-    let dir = tempfile::tempdir().unwrap();
     let tasks = "a: F a\nb: F b\nc: F c\nab: F(a & F b)\n";
-    let trained = train_algorithm(alg, world(tasks), &cfg, dir.path()).unwrap();
+    let (_dir, trained) = trained(Algorithm::HrlL, tasks, false);
     let rows = &trained.metrics;
     assert!(!solved(&rows[0]), "the floor {:?}", rows[0]);
     let end = last(rows);

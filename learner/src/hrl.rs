@@ -198,11 +198,18 @@ fn key(real: &Setup, task: usize, cell: u32, s: SubtaskId) -> Key {
     (task as u32, cell, real.world.label(cell).0, s.0)
 }
 
-/// The option network's Q-values for option `k` at `cell`.
-fn option_q(options: &Options, learner: &Learner, cell: u32, k: usize) -> Result<Vec<f32>> {
-    let mut x = Vec::new();
-    options.setup.push_input(cell, options.class(k), &mut x);
-    Ok(learner.q_values(&x, 1, &[])?)
+/// The option network's Q-values for option `k` at `cell`, its input
+/// row built in `x` (reused from step to step).
+fn option_q(
+    options: &Options,
+    learner: &Learner,
+    cell: u32,
+    k: usize,
+    x: &mut Vec<f32>,
+) -> Result<Vec<f32>> {
+    x.clear();
+    options.setup.push_input(cell, options.class(k), x);
+    Ok(learner.q_values(x, 1, &[])?)
 }
 
 /// Trains HRL-L on `setup`'s tasks from a fresh network and fresh
@@ -283,6 +290,7 @@ pub fn run(
     let (mut loss_sum, mut loss_n) = (0.0f64, 0u64);
     let (mut clock, mut updates_at_clock) = (Instant::now(), learner.updates());
     let mut out = Steps::default();
+    let mut x = Vec::new();
     let mut running: Option<Running> = None;
     let floor = test(real, options, &learner, meta, cfg, 0, cfg.epsilon_start)?;
     progress(&floor);
@@ -306,7 +314,7 @@ pub fn run(
                 steps: 0,
             }
         });
-        let q = option_q(options, &learner, cell, run.option)?;
+        let q = option_q(options, &learner, cell, run.option, &mut x)?;
         let action = if rng.random::<f64>() < eps {
             rng.random_range(0..NUM_ACTIONS) as u8
         } else {
@@ -417,6 +425,7 @@ pub fn evaluate(
 ) -> Result<Vec<TaskResult>> {
     let world = &real.world;
     let mut rng = SmallRng::seed_from_u64(0x7E57);
+    let mut x = Vec::new();
     let mut results = Vec::new();
     for i in 0..real.tasks.tasks.len() {
         let mut cell = world.start();
@@ -431,7 +440,7 @@ pub fn evaluate(
                     *option.insert(meta.best(key(real, i, cell, s), &valid, &mut rng))
                 }
             };
-            let a = argmax(&option_q(options, learner, cell, k)?);
+            let a = argmax(&option_q(options, learner, cell, k, &mut x)?);
             cell = world.next_cell(cell, a);
             let label = world.label(cell);
             s = world.subtasks().step(s, label);

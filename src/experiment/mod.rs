@@ -433,6 +433,23 @@ pub fn own_share(cfg: &TrainConfig, steps: u64, eval_every: u64) -> TrainConfig 
     c
 }
 
+/// A network per task of `tasks`, each trained from scratch with `cfg`;
+/// their tests joined on a step count over all tasks.
+fn train_per_task(
+    arena: &Arena,
+    tasks: &TaskSet,
+    grid: &GridMap,
+    props: &[String],
+    cfg: &TrainConfig,
+) -> Result<Vec<Metrics>> {
+    let mut runs = Vec::new();
+    for i in 0..tasks.tasks.len() {
+        let setup = Setup::new(arena.clone(), only(tasks, i), grid.clone(), props, cfg)?;
+        runs.push(train(&setup, cfg, |_| {})?.metrics);
+    }
+    Ok(join_per_task(runs))
+}
+
 /// The subset of `tasks` holding only task `i`.
 fn only(tasks: &TaskSet, i: usize) -> TaskSet {
     TaskSet {
@@ -487,14 +504,9 @@ pub fn train_algorithm(
     let n = tasks.tasks.len() as u64;
     if alg.per_task() {
         let cfg = own_share(tcfg, tcfg.steps / n, tcfg.eval_every / n);
-        let mut runs = Vec::new();
-        for i in 0..tasks.tasks.len() {
-            let setup = Setup::new(arena.clone(), only(&tasks, i), grid.clone(), &props, &cfg)?;
-            runs.push(train(&setup, &cfg, |_| {})?.metrics);
-        }
         return Ok(Trained {
             algorithm: alg,
-            metrics: join_per_task(runs),
+            metrics: train_per_task(&arena, &tasks, &grid, &props, &cfg)?,
             checkpoint: None,
             props,
         });
@@ -538,19 +550,8 @@ pub fn adapt_algorithm(
                 seed: acfg.seed,
                 ..own_share(tcfg, acfg.steps / n, acfg.eval_every / n)
             };
-            let mut runs = Vec::new();
-            for i in 0..tasks.tasks.len() {
-                let setup = Setup::new(
-                    arena.clone(),
-                    only(&tasks, i),
-                    grid.clone(),
-                    &trained.props,
-                    &cfg,
-                )?;
-                // From the untrained network's test at step 0 on.
-                runs.push(train(&setup, &cfg, |_| {})?.metrics);
-            }
-            join_per_task(runs)
+            // From the untrained network's test at step 0 on.
+            train_per_task(&arena, &tasks, &grid, &trained.props, &cfg)?
         }
         Some(path) => {
             let ck = load_checkpoint(path)?;
