@@ -521,11 +521,11 @@ fn a_job_survives_its_actors_shard_and_learner_killed_at_random_moments() {
     const EVERY: u64 = 250;
     let dir = temp_dir("chaos");
     let serve = Serve::start(&dir, 1, None);
-    // The six kills land in its first few hundred updates, and a restart
-    // takes seconds: the job is long enough that its actors are still
-    // running at the last kill (at 2,000 steps they once had finished
-    // their share before it).
-    let job = submit_home_with(&serve, &dir, 4000, &format!("checkpoint_every = {EVERY}\n"));
+    // Six kills, each up to 2.8 s into the life of a process that takes
+    // seconds to restart: the job is long enough that its processes are
+    // still running at the last kill (a 4,000-step job once ended before
+    // it on a loaded 2-core machine, leaving no learner to kill).
+    let job = submit_home_with(&serve, &dir, 12000, &format!("checkpoint_every = {EVERY}\n"));
     let mut seed = std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
         .unwrap()
