@@ -5,11 +5,14 @@
 //! map; `mql` (one context-conditioned Q, told the progressed formula)
 //! learns a two-goal task, which it could not while it saw only the
 //! task's whole formula; `hrl-l` solves single-goal tasks with one option
-//! each. Each against its untrained floor.
+//! each; `gnn-prog` learns a two-goal task through its pre-trained graph
+//! network; `mqmt` and `mql` adapt to a new task with eq. 6's default
+//! proximal weight. Each against its untrained floor.
 
 use learner::adapt::AdaptConfig;
+use learner::graph::GnnConfig;
 use learner::{LearnerConfig, Metrics, ModelConfig, TrainConfig};
-use mqmt::experiment::{Algorithm, Trained, World, train_algorithm};
+use mqmt::experiment::{Algorithm, Trained, World, adapt_algorithm, train_algorithm};
 
 /// A small open map: a random walk finds a then b within an episode
 /// often enough for the base reward alone.
@@ -55,7 +58,14 @@ fn solved(m: &Metrics) -> bool {
 /// `alg` trained on `tasks` with [`settings`] (and its context or not);
 /// the folder holds its checkpoint.
 fn trained(alg: Algorithm, tasks: &str, context: bool) -> (tempfile::TempDir, Trained) {
-    let (base, adapt) = settings(context);
+    let (mut base, adapt) = settings(context);
+    // A small graph network, briefly pre-trained, for the map's three
+    // propositions.
+    base.learner.model.gnn = (alg == Algorithm::GnnProg).then_some(GnnConfig {
+        props: 4,
+        pretrain_steps: 3_000,
+        ..Default::default()
+    });
     let (cfg, _) = alg.configs(&base, &adapt);
     let dir = tempfile::tempdir().unwrap();
     let trained = train_algorithm(alg, world(tasks), &cfg, dir.path()).unwrap();
@@ -105,5 +115,41 @@ fn hrl_l_solves_single_goal_tasks_and_orders_its_options() {
     // A single goal is one option: as short as the optimum, or nearly.
     for r in &end.eval[..3] {
         assert!(r.steps <= r.optimal_steps.map(|k| k + 2), "{r:?}");
+    }
+}
+
+#[test]
+fn gnn_prog_learns_a_two_goal_task_through_its_pretrained_graph_network() {
+    let (dir, trained) = trained(Algorithm::GnnProg, "ab: F(a & F b)\n", false);
+    assert!(!solved(&trained.metrics[0]), "{:?}", trained.metrics[0]);
+    let end = last(&trained.metrics);
+    assert!(solved(end), "{end:?}");
+    let pre: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("pretrain.json")).unwrap())
+            .unwrap();
+    assert!(
+        pre["accuracy"].as_f64().unwrap() > pre["floor"].as_f64().unwrap() + 0.3,
+        "{pre}"
+    );
+}
+
+/// Trained on `F(a & F b)`, each adapts to `F(c & F b)` (a new first goal)
+/// in 2,000 steps with eq. 6 at its default proximal weight.
+#[test]
+fn mqmt_and_mql_adapt_to_a_new_task_with_the_default_proximal_weight() {
+    for alg in [Algorithm::Mqmt, Algorithm::Mql] {
+        let (_dir, trained) = trained(alg, "ab: F(a & F b)\n", true);
+        let (base, adapt) = settings(true);
+        let (tcfg, acfg) = alg.configs(
+            &base,
+            &AdaptConfig {
+                steps: 2_000,
+                eval_every: 500,
+                ..adapt
+            },
+        );
+        let rows = adapt_algorithm(&trained, world("cb: F(c & F b)\n"), &tcfg, &acfg).unwrap();
+        assert!(!solved(&rows[0]), "{}: zero-shot {:?}", alg.name(), rows[0]);
+        assert!(solved(last(&rows)), "{}: {:?}", alg.name(), last(&rows));
     }
 }

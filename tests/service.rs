@@ -525,7 +525,12 @@ fn a_job_survives_its_actors_shard_and_learner_killed_at_random_moments() {
     // seconds to restart: the job is long enough that its processes are
     // still running at the last kill (a 4,000-step job once ended before
     // it on a loaded 2-core machine, leaving no learner to kill).
-    let job = submit_home_with(&serve, &dir, 12000, &format!("checkpoint_every = {EVERY}\n"));
+    let job = submit_home_with(
+        &serve,
+        &dir,
+        12000,
+        &format!("checkpoint_every = {EVERY}\n"),
+    );
     let mut seed = std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
         .unwrap()

@@ -59,10 +59,14 @@ pub struct AdaptConfig {
     /// Transitions of D_meta per update; 0 drops the β-weighted term
     /// (plain fine-tuning on D_new). Default 32.
     pub meta_batch: usize,
-    /// The proximal term's η = scale · (1 − ESS): 1 as eq. 6 prints it
+    /// The proximal term's η = scale · (1 − ESS); 1 is eq. 6 as printed
     /// (the text's two halves of (1 − ESS)/2, eq. 8 and its new-data
-    /// twin, add up to the same); 0 drops the term. Default 1.
+    /// twin, add up to the same); 0 drops the term. Default 0.01: summed
+    /// over every weight, (1 − ESS) outweighs TD losses of about 1e-3 and
+    /// keeps θ at θ_meta (docs/model.md, "The proximal weight's scale").
     pub eta_scale: f64,
+    /// Where the proximal term goes. Default `joint` (eq. 6 as printed).
+    pub proximal: Proximal,
     /// Updates between refits of the propensity model. Default 100.
     pub refit_every: u64,
     /// Transitions drawn from each side to fit it. Default 512.
@@ -72,6 +76,20 @@ pub struct AdaptConfig {
     pub propensity_obs: bool,
     /// The logistic regression and β's clip and floor.
     pub propensity: PropensityConfig,
+}
+
+/// Where the adaptation's proximal term η‖θ − θ_meta‖² goes.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Proximal {
+    /// Eq. 6 as printed: one step on TD(D_new) + β·TD(D_meta) + η‖θ − θ_meta‖².
+    #[default]
+    Joint,
+    /// Meta-Q-Learning's code (`mql.py`, `do_training`): a step on
+    /// TD(D_new) alone, then one on β·TD(D_meta) + η‖θ − θ_meta‖², so the
+    /// term holds back only what the old data teach; without D_meta there
+    /// is no proximal term.
+    Split,
 }
 
 impl Default for AdaptConfig {
@@ -87,7 +105,8 @@ impl Default for AdaptConfig {
             p_succ: 0.95,
             eval_every: 100,
             meta_batch: 32,
-            eta_scale: 1.0,
+            eta_scale: 0.01,
+            proximal: Proximal::Joint,
             refit_every: 100,
             propensity_samples: 512,
             propensity_obs: false,
@@ -468,7 +487,17 @@ impl Adapter {
                 self.state.eta = self.cfg.eta_scale;
             }
             let old = old.as_ref().map(|(b, w)| (b, w.as_slice()));
-            Ok(learner.adapt_step(&new, old, Some((&self.anchor, self.state.eta)))?)
+            let prox = Some((&self.anchor, self.state.eta));
+            Ok(match self.cfg.proximal {
+                Proximal::Joint => learner.adapt_step(Some(&new), old, prox)?,
+                Proximal::Split => {
+                    let loss = learner.adapt_step(Some(&new), None, None)?;
+                    match old {
+                        Some(old) => loss + learner.adapt_step(None, Some(old), prox)?,
+                        None => loss,
+                    }
+                }
+            })
         })();
         self.meta = meta;
         self.updates += 1;

@@ -223,6 +223,27 @@ impl Encoding {
         Encoding { dim, rows }
     }
 
+    /// Each class's syntax tree as a row for the graph network
+    /// ([`crate::graph::tree_row`]), its propositions placed by their
+    /// position in the feature layout's `props`.
+    pub fn graph(
+        subtasks: &Subtasks,
+        arena: &Arena,
+        props: &[String],
+        gnn: &crate::graph::GnnConfig,
+    ) -> Result<Encoding, String> {
+        let dim = gnn.dim();
+        let slot = |p: ltl::PropId| props.iter().position(|n| n == arena.prop_name(p));
+        let mut rows = Vec::with_capacity(subtasks.num_classes() * dim);
+        for s in (0..subtasks.num_classes() as u32).map(SubtaskId) {
+            let f = subtasks.formula(s);
+            let row = crate::graph::tree_row(arena, f, gnn, &slot)
+                .map_err(|e| format!("sub-task {}: {e}", ltl::print(arena, f)))?;
+            rows.extend(row);
+        }
+        Ok(Encoding { dim, rows })
+    }
+
     /// The encoding length.
     pub fn dim(&self) -> usize {
         self.dim

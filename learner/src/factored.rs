@@ -67,7 +67,11 @@ struct Spec {
 
 impl Spec {
     fn new(dims: Dims, cfg: &ModelConfig) -> Option<Spec> {
-        if cfg.head != Head::Film || !cfg.joint.is_empty() || cfg.hidden.is_empty() {
+        if cfg.head != Head::Film
+            || !cfg.joint.is_empty()
+            || cfg.hidden.is_empty()
+            || cfg.gnn.is_some()
+        {
             return None;
         }
         let mut names = Vec::new();

@@ -15,6 +15,7 @@ pub mod encoding;
 pub mod error;
 pub mod eval;
 pub mod factored;
+pub mod graph;
 pub mod hrl;
 pub mod kernels;
 pub mod model;
@@ -46,7 +47,7 @@ pub use model::{
 };
 pub use policy::{Inputs, Net, OwnedNet};
 pub use propensity::{Propensity, PropensityConfig, ess};
-pub use runner::{Trained, UpdateFn, train};
+pub use runner::{Trained, UpdateFn, train, train_from};
 pub use setup::{EncodingKind, ServiceConfig, Setup, SetupError, TrainConfig, layout, move_values};
 pub use tensors::{Extra, load_bytes, load_file, read_metadata, save_vars};
 pub use update::{Learner, LearnerConfig, flops_per_update};

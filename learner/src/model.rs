@@ -5,6 +5,7 @@
 use candle_core::{D, Module, Result, Tensor};
 use candle_nn::VarBuilder;
 
+use crate::graph::{Gnn, GnnConfig};
 use crate::ops::{Gru, Linear, film_rows, linear, sum_mid};
 use serde::{Deserialize, Serialize};
 
@@ -65,6 +66,10 @@ pub struct ModelConfig {
     /// modulated trunk and the actions' outputs (they run once per
     /// transition and sub-task). Default none.
     pub joint: Vec<usize>,
+    /// Under the `film` head, a graph network over the sub-task's syntax
+    /// tree in place of the task network's encoding input (GNN_prog; the
+    /// run's `encoding` must be `graph`). Default none.
+    pub gnn: Option<GnnConfig>,
 }
 
 /// How the gated head weighs a row's three-goal chains.
@@ -143,6 +148,7 @@ impl Default for ModelConfig {
             sensed: false,
             film_hidden: 64,
             joint: Vec::new(),
+            gnn: None,
         }
     }
 }
@@ -324,6 +330,9 @@ struct Film {
     task: [Linear; 2],
     /// Modulated units → ... → one output per action.
     joint: Vec<Linear>,
+    /// The graph network the encoding rows (syntax trees) go through
+    /// first, under GNN_prog.
+    gnn: Option<Gnn>,
 }
 
 /// How a batch's rows share their work: the rows of one transition share
@@ -420,8 +429,20 @@ impl QNet {
             candle_core::bail!("the film head needs a hidden layer and a film_hidden width");
         }
         let (layers, width) = stack(QNet::input_width(&dims, cfg), &cfg.hidden, "q", &vb)?;
+        let gnn = match cfg.gnn {
+            Some(g) if g.dim() != dims.enc => {
+                candle_core::bail!(
+                    "the graph network reads trees of {}, not {}",
+                    g.dim(),
+                    dims.enc
+                )
+            }
+            Some(g) => Some(Gnn::new(g, vb.pp("gnn"))?),
+            None => None,
+        };
+        let task_input = cfg.gnn.map_or(dims.enc, |g| g.hidden);
         let task = [
-            linear(dims.enc, cfg.film_hidden, vb.pp("film0"))?,
+            linear(task_input, cfg.film_hidden, vb.pp("film0"))?,
             linear(cfg.film_hidden, 2 * width, vb.pp("film1"))?,
         ];
         let (mut joint, width) = stack(width, &cfg.joint, "joint", &vb)?;
@@ -433,7 +454,7 @@ impl QNet {
             residual: None,
             trunk: None,
             gru,
-            film: Some(Film { task, joint }),
+            film: Some(Film { task, joint, gnn }),
             cfg: cfg.clone(),
             dims,
         })
@@ -495,6 +516,14 @@ impl QNet {
         // Scale 1 + s, so an untrained task network leaves the trunk's
         // units as they are.
         let modulation = |enc: &Tensor| -> Result<(Tensor, Tensor)> {
+            let embedded;
+            let enc = match &film.gnn {
+                Some(gnn) => {
+                    embedded = gnn.forward(enc)?;
+                    &embedded
+                }
+                None => enc,
+            };
             let mods = t1.forward(&t0.forward(enc)?.relu()?)?;
             Ok((
                 (mods.narrow(1, 0, width)? + 1.0)?,
@@ -800,6 +829,7 @@ mod tests {
             sensed: false,
             film_hidden: 64,
             joint: vec![],
+            gnn: None,
         };
         let mut vars = VarMap::new();
         let dev = Device::Cpu;
@@ -919,6 +949,7 @@ mod tests {
             sensed: false,
             film_hidden: 64,
             joint: vec![],
+            gnn: None,
         };
         let mut vars = VarMap::new();
         let dev = Device::Cpu;
@@ -1001,6 +1032,7 @@ mod tests {
                 sensed: false,
                 film_hidden: 64,
                 joint: vec![],
+                gnn: None,
             };
             let vars = VarMap::new();
             let dev = Device::Cpu;

@@ -28,12 +28,18 @@ pub type UpdateFn<'a> = dyn FnMut(&mut Learner, &Ring, &Tables<'_>) -> Result<Op
 /// Trains on `setup` with `cfg` from a fresh network; `progress` is told
 /// after every test. The first test is the untrained network's, at step
 /// 0: the floor every later score is read against.
-pub fn train(
+pub fn train(setup: &Setup, cfg: &TrainConfig, progress: impl FnMut(&Metrics)) -> Result<Trained> {
+    let learner = Learner::new(setup.dims(), cfg.learner.clone(), cfg.seed)?;
+    train_from(setup, cfg, learner, progress)
+}
+
+/// [`train`] from `learner` as it is (a network with pre-trained parts).
+pub fn train_from(
     setup: &Setup,
     cfg: &TrainConfig,
+    learner: Learner,
     mut progress: impl FnMut(&Metrics),
 ) -> Result<Trained> {
-    let learner = Learner::new(setup.dims(), cfg.learner.clone(), cfg.seed)?;
     let floor = Metrics::before_any_step(setup, &learner, cfg)?;
     progress(&floor);
     let mut trained = run(

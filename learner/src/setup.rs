@@ -235,6 +235,9 @@ pub enum SetupError {
     /// The map and tasks make no world.
     #[error(transparent)]
     World(#[from] world::WorldError),
+    /// A sub-task cannot be encoded as the settings ask.
+    #[error("{0}")]
+    Encoding(String),
 }
 
 impl TrainConfig {
@@ -358,11 +361,16 @@ impl TrainConfig {
                 self.service.shard_timeout_secs == 0,
                 "service.shard_timeout_secs must be at least 1",
             ),
+            (
+                (self.encoding == EncodingKind::Graph)
+                    != (self.learner.model.gnn.is_some() && self.learner.model.head == Head::Film),
+                "encoding = \"graph\" goes with learner.model.gnn under the film head",
+            ),
         ];
-        match checks.iter().find(|(bad, _)| *bad) {
-            Some((_, why)) => Err(why.to_string()),
-            None => Ok(()),
+        if let Some((_, why)) = checks.iter().find(|(bad, _)| *bad) {
+            return Err(why.to_string());
         }
+        self.learner.model.gnn.map_or(Ok(()), |g| g.validate())
     }
 
     /// The `gains` encoding's depth (see [`TrainConfig::encoding_depth`]).
@@ -475,6 +483,11 @@ impl Setup {
                 cfg.encoding_depth(),
             ),
             EncodingKind::OneHot => Encoding::one_hot(world.subtasks()),
+            EncodingKind::Graph => {
+                let gnn = cfg.learner.model.gnn.unwrap_or_default();
+                Encoding::graph(world.subtasks(), &arena, props, &gnn)
+                    .map_err(SetupError::Encoding)?
+            }
         };
         let optimal = (0..formulas.len())
             .map(|i| optimum(&world, i, world.start()).map(|o| o.steps))
@@ -563,6 +576,9 @@ pub enum EncodingKind {
     Gains,
     /// One entry per sub-task class.
     OneHot,
+    /// The sub-task's syntax tree, for the graph network
+    /// (`learner.model.gnn`; GNN_prog).
+    Graph,
 }
 
 /// The hidden width of the network that learns a sensor observation's

@@ -152,7 +152,7 @@ pub struct Learner {
 /// uniform ±1/√fan_in), so the same seed gives the same network; candle's
 /// CPU initialiser cannot be seeded. `context_dim` is the context GRU's
 /// hidden size.
-fn seed_vars(vars: &VarMap, context_dim: usize, seed: u64) -> Result<()> {
+pub(crate) fn seed_vars(vars: &VarMap, context_dim: usize, seed: u64) -> Result<()> {
     let data = vars.data().lock().expect("var map lock");
     let mut names: Vec<&String> = data.keys().collect();
     names.sort();
@@ -470,18 +470,22 @@ impl Learner {
         Ok(Some((loss, grads)))
     }
 
-    /// One adaptation step (eq. 6): the TD loss on the new data, plus the
-    /// β-weighted TD loss on old data (`betas`, one per transition of
-    /// `meta`), plus η ‖θ − θ_meta‖² towards `anchor`. Returns the loss.
+    /// One adaptation step (eq. 6): the TD loss on the new data (if any),
+    /// plus the β-weighted TD loss on old data (`betas`, one per
+    /// transition of `meta`), plus η ‖θ − θ_meta‖² towards `anchor`.
+    /// Returns the loss.
     pub fn adapt_step(
         &mut self,
-        new: &Batch,
+        new: Option<&Batch>,
         meta: Option<(&Batch, &[f32])>,
         anchor: Option<(&HashMap<String, Tensor>, f64)>,
     ) -> Result<f32> {
         // A constant rate, whatever training's schedule left Adam at.
         self.opt.set_learning_rate(self.cfg.lr);
-        let mut loss = self.row_losses(new)?.mean_all()?;
+        let mut loss = match new {
+            Some(new) => self.row_losses(new)?.mean_all()?,
+            None => Tensor::zeros((), DType::F32, &self.device)?,
+        };
         if let Some((b, betas)) = meta {
             let per_row: Vec<f32> = b.transition.iter().map(|&t| betas[t as usize]).collect();
             let w = Tensor::from_vec(per_row, b.rows, &self.device)?;
@@ -671,6 +675,24 @@ impl Learner {
         Ok(())
     }
 
+    /// Sets the variables of θ (and θ⁻) that `tensors` names, leaving the
+    /// rest as they are (a pre-trained part of the network); returns how
+    /// many it set.
+    pub fn load_matching(&mut self, tensors: &HashMap<String, Tensor>) -> Result<usize> {
+        let mut set = 0;
+        {
+            let data = self.online_vars.data().lock().expect("var map lock");
+            for (name, var) in data.iter() {
+                if let Some(t) = tensors.get(name) {
+                    var.set(t)?;
+                    set += 1;
+                }
+            }
+        }
+        self.sync_target()?;
+        Ok(set)
+    }
+
     /// Loads θ (and θ⁻) from a file written by [`Learner::save`].
     pub fn load_weights(&mut self, tensors: &HashMap<String, Tensor>) -> Result<()> {
         {
@@ -780,6 +802,7 @@ mod tests {
                 sensed: false,
                 film_hidden: 64,
                 joint: vec![],
+                gnn: None,
             },
             // The hand-computed targets below use γ = 0.9.
             gamma: 0.9,
@@ -905,7 +928,7 @@ mod tests {
             let trained = bias(&l);
             // Adaptation steps at the constant lr, wherever training's
             // schedule left Adam.
-            l.adapt_step(&batch, None, None).unwrap();
+            l.adapt_step(Some(&batch), None, None).unwrap();
             ((trained - start) as f64, (bias(&l) - trained) as f64)
         };
         let ((decayed, adapt_decayed), (constant, adapt_constant)) = (moved(10, 0), moved(0, 0));
@@ -943,7 +966,8 @@ mod tests {
         let w = |l: &Learner| l.weights().unwrap()["q_out.weight"].clone();
         let w0 = w(&l);
         for _ in 0..100 {
-            l.adapt_step(&batch, None, Some((&anchor, 0.0))).unwrap();
+            l.adapt_step(Some(&batch), None, Some((&anchor, 0.0)))
+                .unwrap();
         }
         let unmoved = (w(&l) - &w0).unwrap().abs().unwrap().max_all().unwrap();
         assert!(
@@ -952,7 +976,8 @@ mod tests {
         );
         let before = distance(&l.weights().unwrap(), &anchor);
         for _ in 0..300 {
-            l.adapt_step(&batch, None, Some((&anchor, 1.0))).unwrap();
+            l.adapt_step(Some(&batch), None, Some((&anchor, 1.0)))
+                .unwrap();
         }
         let after = distance(&l.weights().unwrap(), &anchor);
         assert!(after < 0.3 * before, "{before} → {after}");
@@ -972,7 +997,7 @@ mod tests {
         let mut loss = 0.0;
         for _ in 0..200 {
             loss = l
-                .adapt_step(&batch, Some((&batch, &betas)), Some((&trained, eta)))
+                .adapt_step(Some(&batch), Some((&batch, &betas)), Some((&trained, eta)))
                 .unwrap();
         }
         assert!(loss < 1e-6, "the trained model fits: loss {loss}");
@@ -982,7 +1007,7 @@ mod tests {
         let (_, mut other) = regression(1e-2, &[3.0, 4.0]);
         other.reward = vec![0.0, 0.0];
         for _ in 0..200 {
-            l.adapt_step(&other, None, None).unwrap();
+            l.adapt_step(Some(&other), None, None).unwrap();
         }
         assert!(distance(&l.weights().unwrap(), &trained) > 0.1);
     }

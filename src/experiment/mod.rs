@@ -21,8 +21,10 @@ use serde::{Deserialize, Serialize};
 use world::GridMap;
 
 use learner::adapt::{AdaptConfig, adapt};
+use learner::graph::GnnConfig;
 use learner::{
-    EncodingKind, Metrics, Setup, TrainConfig, layout, load_checkpoint, save_checkpoint, train,
+    EncodingKind, Learner, Metrics, Setup, TrainConfig, layout, load_checkpoint, save_checkpoint,
+    train, train_from,
 };
 
 pub use report::write_study;
@@ -141,7 +143,7 @@ impl Suite {
 }
 
 /// The algorithms, as `--algorithms` takes them.
-pub const ALGORITHMS: [&str; 9] = [
+pub const ALGORITHMS: [&str; 10] = [
     "mqmt",
     "lpopl-rs",
     "lpopl-rs-context",
@@ -150,6 +152,7 @@ pub const ALGORITHMS: [&str; 9] = [
     "mql",
     "e-ldgba",
     "hrl-l",
+    "gnn-prog",
     "untrained",
 ];
 
@@ -188,6 +191,12 @@ pub enum Algorithm {
     /// ([`learner::hrl`]); myopic. Its options are fine-tuned, and new
     /// meta-controllers learned, on new tasks.
     HrlL,
+    /// LTL2Action's GNN_prog: the task is the progressed formula's syntax
+    /// tree, embedded by a graph network pre-trained in LTLBootcamp
+    /// ([`learner::graph`]) in place of the gains encoding, under the same
+    /// FiLM network; the base reward, learning only from the acted-on
+    /// task, no context; plain fine-tuning on new tasks.
+    GnnProg,
     /// MQMT's network as initialised, never updated: what the
     /// architecture's prior scores alone (a reference, not a method).
     Untrained,
@@ -205,6 +214,7 @@ impl Algorithm {
             "mql" => Algorithm::Mql,
             "e-ldgba" => Algorithm::ELdgba,
             "hrl-l" => Algorithm::HrlL,
+            "gnn-prog" => Algorithm::GnnProg,
             "untrained" => Algorithm::Untrained,
             other => {
                 return Err(format!(
@@ -262,6 +272,15 @@ impl Algorithm {
                 t.learner.relabel = Relabel::All;
                 t.learner.model.context_len = 0;
                 ungated(&mut t);
+                plain_fine_tuning(&mut a);
+            }
+            Algorithm::GnnProg => {
+                t.shaping = false;
+                t.encoding = EncodingKind::Graph;
+                t.learner.relabel = Relabel::Acting;
+                t.learner.model.context_len = 0;
+                t.learner.model.head = Head::Film;
+                t.learner.model.gnn.get_or_insert_with(Default::default);
                 plain_fine_tuning(&mut a);
             }
             Algorithm::ELdgba => {
@@ -511,12 +530,36 @@ pub fn train_algorithm(
             props,
         });
     }
+    // GNN_prog's graph network gets a slot per proposition of the layout
+    // (the bootcamp samples over every slot), unless the settings say.
+    let mut tcfg = tcfg.clone();
+    if alg == Algorithm::GnnProg
+        && let Some(gnn) = tcfg.learner.model.gnn.as_mut()
+        && gnn.props == GnnConfig::default().props
+    {
+        gnn.props = props.len().max(1);
+    }
+    let tcfg = &tcfg;
     let setup = Setup::new(arena, tasks, grid, &props, tcfg)?;
     let path = dir.join("checkpoint.safetensors");
     let trained = if alg == Algorithm::HrlL {
         // The checkpoint is of the options' network, on their world.
         let (options, trained) = learner::hrl::train(&setup, tcfg)?;
         save_checkpoint(&path, &options.setup, tcfg, &props, tcfg.steps, &trained)?;
+        trained
+    } else if alg == Algorithm::GnnProg {
+        let gnn = tcfg.learner.model.gnn.unwrap_or_default();
+        let pre = learner::graph::pretrain(&gnn, &Default::default(), tcfg.seed)
+            .map_err(learner::Error::from)?;
+        std::fs::write(
+            dir.join("pretrain.json"),
+            serde_json::json!({"steps": gnn.pretrain_steps, "floor": pre.floor, "accuracy": pre.accuracy})
+                .to_string(),
+        )?;
+        let mut net = Learner::new(setup.dims(), tcfg.learner.clone(), tcfg.seed)?;
+        net.load_matching(&pre.weights)?;
+        let trained = train_from(&setup, tcfg, net, |_| {})?;
+        save_checkpoint(&path, &setup, tcfg, &props, tcfg.steps, &trained)?;
         trained
     } else {
         let trained = train(&setup, tcfg, |_| {})?;

@@ -142,7 +142,6 @@ pub fn write_study(study: &Study, cells: &[Cell], out: &Path, wall_seconds: f64)
         wall_seconds / 60.0,
         study.workers
     );
-    report += "Not implemented yet: GNN_prog (the last of the paper's six baselines).\n\n";
     if study.algorithms.contains(&Algorithm::Untrained) {
         report += "`untrained` is MQMT's network as initialised and never updated (one environment step, no update in either phase): what the architecture's prior scores alone. A method scoring no better than it has learnt nothing the report can show.\n\n";
     }
