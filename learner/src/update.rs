@@ -697,14 +697,11 @@ impl Learner {
     pub fn load_weights(&mut self, tensors: &HashMap<String, Tensor>) -> Result<()> {
         {
             let data = self.online_vars.data().lock().expect("var map lock");
-            for (name, var) in data.iter() {
-                let Some(t) = tensors.get(name) else {
-                    candle_core::bail!("the checkpoint has no tensor '{name}'");
-                };
-                var.set(t)?;
+            if let Some(name) = data.keys().find(|name| !tensors.contains_key(*name)) {
+                candle_core::bail!("the checkpoint has no tensor '{name}'");
             }
         }
-        self.sync_target()
+        self.load_matching(tensors).map(|_| ())
     }
 }
 

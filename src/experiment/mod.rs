@@ -547,22 +547,21 @@ pub fn train_algorithm(
         let (options, trained) = learner::hrl::train(&setup, tcfg)?;
         save_checkpoint(&path, &options.setup, tcfg, &props, tcfg.steps, &trained)?;
         trained
-    } else if alg == Algorithm::GnnProg {
-        let gnn = tcfg.learner.model.gnn.unwrap_or_default();
-        let pre = learner::graph::pretrain(&gnn, &Default::default(), tcfg.seed)
-            .map_err(learner::Error::from)?;
-        std::fs::write(
-            dir.join("pretrain.json"),
-            serde_json::json!({"steps": gnn.pretrain_steps, "floor": pre.floor, "accuracy": pre.accuracy})
-                .to_string(),
-        )?;
-        let mut net = Learner::new(setup.dims(), tcfg.learner.clone(), tcfg.seed)?;
-        net.load_matching(&pre.weights)?;
-        let trained = train_from(&setup, tcfg, net, |_| {})?;
-        save_checkpoint(&path, &setup, tcfg, &props, tcfg.steps, &trained)?;
-        trained
     } else {
-        let trained = train(&setup, tcfg, |_| {})?;
+        let mut net = Learner::new(setup.dims(), tcfg.learner.clone(), tcfg.seed)?;
+        if alg == Algorithm::GnnProg {
+            // The graph network starts from its LTLBootcamp weights.
+            let gnn = tcfg.learner.model.gnn.unwrap_or_default();
+            let pre = learner::graph::pretrain(&gnn, &Default::default(), tcfg.seed)
+                .map_err(learner::Error::from)?;
+            std::fs::write(
+                dir.join("pretrain.json"),
+                serde_json::json!({"steps": gnn.pretrain_steps, "floor": pre.floor, "accuracy": pre.accuracy})
+                    .to_string(),
+            )?;
+            net.load_matching(&pre.weights)?;
+        }
+        let trained = train_from(&setup, tcfg, net, |_| {})?;
         save_checkpoint(&path, &setup, tcfg, &props, tcfg.steps, &trained)?;
         trained
     };
