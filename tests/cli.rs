@@ -770,6 +770,24 @@ fn an_experiment_writes_its_report_and_a_rerun_skips_finished_cells() {
         csv,
         "the same cells give the same figures"
     );
+    // A change of settings reruns the cells it touches.
+    let mut changed = args;
+    changed[changed.len() - 5] = "120";
+    assert_eq!(args[args.len() - 6], "--adapt-steps");
+    let third = mqmt(&changed);
+    let log = String::from_utf8_lossy(&third.stderr);
+    assert!(third.status.success(), "{log}");
+    assert_eq!(
+        log.matches("done before with other settings, run again")
+            .count(),
+        3,
+        "{log}"
+    );
+    let cell: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(dir.join("cells/dqn/train-240/seed-0/cell.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(cell["settings"]["adapt"]["steps"], 120, "{cell}");
     // Unknown names are refused with the list of known ones.
     let out = mqmt(&[
         "experiment",

@@ -7,7 +7,7 @@ use std::time::Instant;
 
 use learner::TrainConfig;
 use learner::adapt::AdaptConfig;
-use mqmt::experiment::{Algorithm, Study, Suite, run_study, write_study};
+use mqmt::experiment::{AdaptMap, Algorithm, Study, Suite, run_study, write_study};
 
 use super::{CliError, CliResult};
 
@@ -20,7 +20,7 @@ pub struct Args {
     #[arg(long, default_value_t = 5)]
     seeds: u64,
     /// Comma-separated, of mqmt, lpopl-rs, lpopl-rs-context, mqmt-no-shaping, dqn, mql,
-    /// e-ldgba, hrl-l and untrained (MQMT's network never updated: the architecture's prior
+    /// e-ldgba, hrl-l, gnn-prog and untrained (MQMT's network never updated: the architecture's prior
     /// alone). Default: all of them.
     #[arg(long)]
     algorithms: Option<String>,
@@ -30,6 +30,12 @@ pub struct Args {
     /// Adaptation steps per cell (home suites; default 2,000).
     #[arg(long)]
     adapt_steps: Option<u64>,
+    /// The craft maps the LPOPL suites run on, as a list such as `0,1,5` or a range `0-9`.
+    #[arg(long, default_value = "0-9")]
+    maps: String,
+    /// The map the home suites adapt on: `home-25` (the paper's) or `home-21` (the training map: the adaptation rule on new tasks alone).
+    #[arg(long, default_value = "home-25")]
+    adapt_map: String,
     /// Extra training lengths to adapt MQMT from, comma-separated (Fig. 3b/4b; the paper's: 10000,25000,75000,150000).
     #[arg(long)]
     lengths: Option<String>,
@@ -105,8 +111,17 @@ pub fn run(args: &Args) -> CliResult {
     let workers = args
         .workers
         .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+    let adapt_map = AdaptMap::parse(&args.adapt_map)
+        .map_err(|e| CliError::Input(format!("--adapt-map: {e}")))?;
+    let maps = if suite.adapts() {
+        vec![0]
+    } else {
+        super::lpopl::parse_maps(&args.maps)?
+    };
     let study = Study {
         suite,
+        maps,
+        adapt_map,
         seeds: args.seeds,
         algorithms,
         train,

@@ -35,7 +35,8 @@ pub struct Args {
     out: String,
 }
 
-fn parse_maps(text: &str) -> Result<Vec<usize>, CliError> {
+/// Reads `--maps`: a list such as `0,1,5` or a range `0-9`.
+pub(super) fn parse_maps(text: &str) -> Result<Vec<usize>, CliError> {
     let bad = || {
         CliError::Input(format!(
             "--maps {text}: use a list like 0,1,5 or a range like 0-9 (maps 0 to 9)"

@@ -115,29 +115,18 @@ impl Suite {
         }
     }
 
-    /// The unseen tasks and their map, for the home suites.
-    fn adaptation(self) -> Option<(&'static str, &'static str, &'static str)> {
+    /// The unseen tasks, for the home suites.
+    fn adaptation(self) -> Option<(&'static str, &'static str)> {
         match self {
             Suite::HomeSequential => Some((
-                HOME_25,
                 "home-sequential-unseen",
                 include_str!("../../tasks/home-sequential-unseen.ltl"),
             )),
             Suite::HomeInterleaving => Some((
-                HOME_25,
                 "home-interleaving-unseen",
                 include_str!("../../tasks/home-interleaving-unseen.ltl"),
             )),
             _ => None,
-        }
-    }
-
-    /// The maps a cell runs on.
-    fn maps(self) -> Vec<usize> {
-        if self.adapts() {
-            vec![0]
-        } else {
-            (0..10).collect()
         }
     }
 }
@@ -305,11 +294,58 @@ fn ungated(t: &mut TrainConfig) {
     }
 }
 
+/// The map a home study adapts on.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize)]
+pub enum AdaptMap {
+    /// The paper's: the larger home, with its rooms rearranged.
+    #[default]
+    #[serde(rename = "home-25")]
+    Home25,
+    /// The map the network trained on: what the adaptation rule does for
+    /// new tasks alone, with the moves already learned.
+    #[serde(rename = "home-21")]
+    Home21,
+}
+
+impl AdaptMap {
+    /// Reads a map's name.
+    pub fn parse(name: &str) -> Result<AdaptMap, String> {
+        match name {
+            "home-25" => Ok(AdaptMap::Home25),
+            "home-21" => Ok(AdaptMap::Home21),
+            other => Err(format!(
+                "unknown adaptation map '{other}': use home-25 or home-21"
+            )),
+        }
+    }
+
+    /// Its name.
+    pub fn name(self) -> &'static str {
+        match self {
+            AdaptMap::Home25 => "home-25",
+            AdaptMap::Home21 => "home-21",
+        }
+    }
+
+    /// The map's text.
+    fn text(self) -> &'static str {
+        match self {
+            AdaptMap::Home25 => HOME_25,
+            AdaptMap::Home21 => HOME_21,
+        }
+    }
+}
+
 /// A study's settings.
 #[derive(Clone, Debug)]
 pub struct Study {
     /// The worlds.
     pub suite: Suite,
+    /// The maps cells run on: LPOPL's craft maps (0–9), `[0]` for the
+    /// home suites.
+    pub maps: Vec<usize>,
+    /// Where the home suites adapt.
+    pub adapt_map: AdaptMap,
     /// Seeds 0..seeds.
     pub seeds: u64,
     /// The algorithms.
@@ -353,6 +389,13 @@ pub struct Cell {
     pub final_steps: Vec<Option<usize>>,
     /// Per task, the fewest steps possible.
     pub optimal_steps: Vec<Option<usize>>,
+    /// The settings the cell ran with, for people to read.
+    #[serde(default)]
+    pub settings: serde_json::Value,
+    /// A digest of [`Cell::settings`]' text: a resumed study reruns a cell
+    /// whose digest differs from what its settings are now.
+    #[serde(default)]
+    pub settings_digest: String,
 }
 
 impl Cell {
@@ -608,14 +651,14 @@ pub fn adapt_algorithm(
 }
 
 /// Runs one cell: trains (and adapts) and returns what it keeps.
-fn run_cell(
+/// A cell's training and adaptation settings: the study's, as its
+/// algorithm changes them, with the cell's seed and length.
+fn cell_configs(
     study: &Study,
     alg: Algorithm,
     seed: u64,
-    map: usize,
     steps: u64,
-    dir: &Path,
-) -> Result<Cell> {
+) -> (TrainConfig, AdaptConfig) {
     let (mut tcfg, mut acfg) = alg.configs(&study.train, &study.adapt);
     tcfg.seed = seed;
     tcfg.steps = if alg == Algorithm::Untrained {
@@ -624,6 +667,39 @@ fn run_cell(
         steps
     };
     acfg.seed = seed;
+    (tcfg, acfg)
+}
+
+/// What a cell records of its settings, and that record's digest
+/// (FNV-1a over its JSON text).
+fn cell_settings(
+    study: &Study,
+    tcfg: &TrainConfig,
+    acfg: &AdaptConfig,
+) -> (serde_json::Value, String) {
+    let value = serde_json::json!({
+        "suite": study.suite.name(),
+        "adapt_map": study.suite.adapts().then_some(study.adapt_map),
+        "train": tcfg,
+        "adapt": study.suite.adapts().then_some(acfg),
+    });
+    let text = value.to_string();
+    let digest = text.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| {
+        (h ^ b as u64).wrapping_mul(0x0100_0000_01b3)
+    });
+    (value, format!("{digest:016x}"))
+}
+
+fn run_cell(
+    study: &Study,
+    alg: Algorithm,
+    seed: u64,
+    map: usize,
+    steps: u64,
+    dir: &Path,
+) -> Result<Cell> {
+    let (tcfg, acfg) = cell_configs(study, alg, seed, steps);
+    let (settings, settings_digest) = cell_settings(study, &tcfg, &acfg);
     let (map_name, map_text, tasks_name, tasks_text) = study.suite.training(map);
     let world = World::parse(&map_name, map_text, tasks_name, tasks_text)?;
     let clock = Instant::now();
@@ -642,12 +718,15 @@ fn run_cell(
         task_success: Vec::new(),
         final_steps: Vec::new(),
         optimal_steps: Vec::new(),
+        settings,
+        settings_digest,
     };
-    let Some((new_map, new_name, new_text)) = study.suite.adaptation() else {
+    let Some((new_name, new_text)) = study.suite.adaptation() else {
         return Ok(cell);
     };
     let clock = Instant::now();
-    let world = World::parse("home-25", new_map, new_name, new_text)?;
+    let map = study.adapt_map;
+    let world = World::parse(map.name(), map.text(), new_name, new_text)?;
     let rows = adapt_algorithm(&trained, world, &tcfg, &acfg)?;
     cell.adapt_seconds = clock.elapsed().as_secs_f64();
     cell.adapt_curve = curve(&rows);
@@ -687,7 +766,7 @@ fn cell_dir(
 pub fn run_study(study: &Study, out: &Path, log: impl Fn(&str) + Sync) -> Result<Vec<Cell>> {
     let mut jobs: Vec<(Algorithm, u64, usize, u64)> = Vec::new();
     for &alg in &study.algorithms {
-        for map in study.suite.maps() {
+        for &map in &study.maps {
             for seed in 0..study.seeds {
                 jobs.push((alg, seed, map, study.train.steps));
             }
@@ -715,15 +794,23 @@ pub fn run_study(study: &Study, out: &Path, log: impl Fn(&str) + Sync) -> Result
                         };
                         let dir = cell_dir(out, alg, seed, map, steps, study.suite);
                         let done = dir.join("cell.json");
-                        let cell = match std::fs::read_to_string(&done)
+                        let (tcfg, acfg) = cell_configs(study, alg, seed, steps);
+                        let (_, digest) = cell_settings(study, &tcfg, &acfg);
+                        let before = std::fs::read_to_string(&done)
                             .ok()
-                            .and_then(|t| serde_json::from_str::<Cell>(&t).ok())
-                        {
-                            Some(cell) => {
+                            .and_then(|t| serde_json::from_str::<Cell>(&t).ok());
+                        let cell = match before {
+                            Some(cell) if cell.settings_digest == digest => {
                                 log(&format!("{}: done before, skipped", dir.display()));
                                 cell
                             }
-                            None => {
+                            stale => {
+                                if stale.is_some() {
+                                    log(&format!(
+                                        "{}: done before with other settings, run again",
+                                        dir.display()
+                                    ));
+                                }
                                 let cell = run_cell(study, alg, seed, map, steps, &dir)
                                     .with_context(|| format!("cell {}", dir.display()))?;
                                 // Written last, and atomically: its presence
@@ -775,6 +862,8 @@ mod tests {
             task_success: success.iter().map(|r| r.to_vec()).collect(),
             final_steps: vec![Some(3), None],
             optimal_steps: vec![Some(3), Some(4)],
+            settings: serde_json::Value::Null,
+            settings_digest: String::new(),
         }
     }
 

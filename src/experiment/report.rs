@@ -126,11 +126,20 @@ pub fn write_study(study: &Study, cells: &[Cell], out: &Path, wall_seconds: f64)
         study.train.steps,
         if suite.adapts() {
             format!(
-                ", then {} adaptation steps on the unseen tasks (home-25)",
-                study.adapt.steps
+                ", then {} adaptation steps on the unseen tasks ({})",
+                study.adapt.steps,
+                study.adapt_map.name()
             )
         } else {
-            " per map (maps 0–9)".to_string()
+            format!(
+                " per map (maps {})",
+                study
+                    .maps
+                    .iter()
+                    .map(|m| m.to_string())
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            )
         },
         study
             .algorithms
@@ -182,8 +191,9 @@ pub fn write_study(study: &Study, cells: &[Cell], out: &Path, wall_seconds: f64)
         out,
         "adaptation",
         &format!(
-            "{}: adaptation to unseen tasks on home-25 (Fig. 3a/4a)",
-            suite.name()
+            "{}: adaptation to unseen tasks on {} (Fig. 3a/4a)",
+            suite.name(),
+            study.adapt_map.name()
         ),
         &adaptation,
     )?;
