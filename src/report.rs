@@ -22,6 +22,18 @@ pub struct Series {
 
 /// A chart of values in [0, 1] against environment steps.
 pub fn step_chart(out: &Path, title: &str, y_desc: &str, series: &[Series]) -> Result<()> {
+    step_chart_marked(out, title, y_desc, series, None)
+}
+
+/// [`step_chart`] with a vertical line at `mark`'s step, named by its text
+/// (the adaptation's learning period, say).
+pub fn step_chart_marked(
+    out: &Path,
+    title: &str,
+    y_desc: &str,
+    series: &[Series],
+    mark: Option<(u64, &str)>,
+) -> Result<()> {
     crate::render::fonts();
     let err = |e: &dyn std::fmt::Display| anyhow!("drawing {}: {e}", out.display());
     let root = BitMapBackend::new(out, (900, 520)).into_drawing_area();
@@ -53,7 +65,8 @@ pub fn step_chart(out: &Path, title: &str, y_desc: &str, series: &[Series]) -> R
         let color = s.color;
         // Each line is drawn wider than the ones after it, so that lines
         // that coincide (a run at 1.0 throughout) all stay in sight.
-        let width = 2 + 2 * (series.len() - 1 - i) as u32;
+        // From 2 to 8 pixels, however many lines there are.
+        let width = 2 + (6 * (series.len() - 1 - i) / series.len().max(2).saturating_sub(1)) as u32;
         if !s.band.is_empty() {
             let outline: Vec<(u64, f64)> = s
                 .band
@@ -86,6 +99,22 @@ pub fn step_chart(out: &Path, title: &str, y_desc: &str, series: &[Series]) -> R
                 )))
                 .map_err(|e| err(&e))?;
         }
+    }
+    if let Some((step, text)) = mark {
+        let grey = RGBColor(90, 90, 90);
+        chart
+            .draw_series(std::iter::once(PathElement::new(
+                vec![(step, 0.0), (step, 1.05)],
+                grey.stroke_width(1),
+            )))
+            .map_err(|e| err(&e))?;
+        chart
+            .draw_series(std::iter::once(Text::new(
+                text.to_string(),
+                (step, 1.03),
+                ("sans-serif", 13).into_font().color(&grey),
+            )))
+            .map_err(|e| err(&e))?;
     }
     chart
         .configure_series_labels()

@@ -788,6 +788,25 @@ fn an_experiment_writes_its_report_and_a_rerun_skips_finished_cells() {
     )
     .unwrap();
     assert_eq!(cell["settings"]["adapt"]["steps"], 120, "{cell}");
+    // --report-only takes the cells as they are, and runs none.
+    std::fs::remove_file(dir.join("report.md")).unwrap();
+    let mut only = args.to_vec();
+    only.push("--report-only");
+    let fourth = mqmt(&only);
+    let log = String::from_utf8_lossy(&fourth.stderr);
+    assert!(fourth.status.success(), "{log}");
+    assert!(
+        !log.contains("run again") && dir.join("report.md").exists(),
+        "{log}"
+    );
+    only[6] = "mqmt";
+    assert_eq!(only[5], "--algorithms");
+    let fifth = mqmt(&only);
+    let log = String::from_utf8_lossy(&fifth.stderr);
+    assert!(
+        !fifth.status.success() && log.contains("not run yet"),
+        "{log}"
+    );
     // Unknown names are refused with the list of known ones.
     let out = mqmt(&[
         "experiment",

@@ -33,6 +33,10 @@ pub struct Args {
     /// The craft maps the LPOPL suites run on, as a list such as `0,1,5` or a range `0-9`.
     #[arg(long, default_value = "0-9")]
     maps: String,
+    /// Run no cell: write the figures and the report from the cells already finished under
+    /// `--out`, whatever settings they record.
+    #[arg(long)]
+    report_only: bool,
     /// The map the home suites adapt on: `home-25` (the paper's) or `home-21` (the training map: the adaptation rule on new tasks alone).
     #[arg(long, default_value = "home-25")]
     adapt_map: String,
@@ -128,6 +132,7 @@ pub fn run(args: &Args) -> CliResult {
         adapt,
         lengths,
         workers,
+        report_only: args.report_only,
     };
     let out = PathBuf::from(&args.out);
     std::fs::create_dir_all(&out)

@@ -359,6 +359,9 @@ pub struct Study {
     pub lengths: Vec<u64>,
     /// Cells run at once.
     pub workers: usize,
+    /// Run nothing: take every finished cell as it is, whatever settings
+    /// it records, and only write the figures and the report.
+    pub report_only: bool,
 }
 
 /// What a finished cell keeps.
@@ -803,6 +806,13 @@ pub fn run_study(study: &Study, out: &Path, log: impl Fn(&str) + Sync) -> Result
                             Some(cell) if cell.settings_digest == digest => {
                                 log(&format!("{}: done before, skipped", dir.display()));
                                 cell
+                            }
+                            Some(cell) if study.report_only => cell,
+                            None if study.report_only => {
+                                return Err(anyhow!(
+                                    "{}: not run yet; run the study without --report-only",
+                                    dir.display()
+                                ));
                             }
                             stale => {
                                 if stale.is_some() {

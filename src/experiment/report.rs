@@ -8,7 +8,7 @@ use anyhow::{Context, Result};
 use plotters::style::RGBColor;
 
 use super::{Algorithm, Cell, Study};
-use crate::report::{Series, step_chart};
+use crate::report::{Series, step_chart_marked};
 
 /// Mean and (population) standard deviation.
 fn mean_sd(values: &[f64]) -> (f64, f64) {
@@ -28,18 +28,32 @@ fn mean_sd_text(cells: &[&Cell], f: &dyn Fn(&Cell) -> Option<f64>) -> String {
 }
 
 /// Writes `<stem>.csv` and `<stem>.png` of the named curves.
-fn figure(out: &Path, stem: &str, title: &str, curves: &[Named]) -> Result<()> {
+fn figure(
+    out: &Path,
+    stem: &str,
+    title: &str,
+    curves: &[Named],
+    mark: Option<(u64, &str)>,
+) -> Result<()> {
     write_curves_csv(&out.join(format!("{stem}.csv")), curves)?;
-    chart(&out.join(format!("{stem}.png")), title, curves)
+    chart(&out.join(format!("{stem}.png")), title, curves, mark)
 }
 
-const COLORS: [RGBColor; 6] = [
-    RGBColor(200, 40, 40),
-    RGBColor(40, 90, 200),
-    RGBColor(30, 150, 70),
-    RGBColor(230, 140, 20),
-    RGBColor(120, 60, 170),
-    RGBColor(90, 90, 90),
+/// The paper's learning period on new tasks, in adaptation steps.
+const LEARNING_PERIOD: u64 = 100;
+
+/// Ten colours that stay apart (Tableau's ten), one per algorithm.
+const COLORS: [RGBColor; 10] = [
+    RGBColor(214, 39, 40),
+    RGBColor(31, 119, 180),
+    RGBColor(44, 160, 44),
+    RGBColor(255, 127, 14),
+    RGBColor(148, 103, 189),
+    RGBColor(140, 86, 75),
+    RGBColor(227, 119, 194),
+    RGBColor(23, 190, 207),
+    RGBColor(188, 189, 34),
+    RGBColor(127, 127, 127),
 ];
 
 /// A curve of (step, mean, sd) per test.
@@ -89,7 +103,7 @@ fn write_curves_csv(path: &Path, by_alg: &[Named]) -> Result<()> {
     Ok(())
 }
 
-fn chart(path: &Path, title: &str, by_alg: &[Named]) -> Result<()> {
+fn chart(path: &Path, title: &str, by_alg: &[Named], mark: Option<(u64, &str)>) -> Result<()> {
     let series: Vec<Series> = by_alg
         .iter()
         .enumerate()
@@ -103,7 +117,7 @@ fn chart(path: &Path, title: &str, by_alg: &[Named]) -> Result<()> {
                 .collect(),
         })
         .collect();
-    step_chart(path, title, "mean normalised reward", &series)
+    step_chart_marked(path, title, "mean normalised reward", &series, mark)
 }
 
 /// Writes the study's CSVs, plots and `report.md`; returns the report.
@@ -121,7 +135,7 @@ pub fn write_study(study: &Study, cells: &[Cell], out: &Path, wall_seconds: f64)
     };
     let mut report = format!("# MQMT experiment: {}\n\n", suite.name());
     report += &format!(
-        "{} seeds; {} training steps{}; algorithms run: {}. Cells run: {}; this invocation took {:.1} min of wall time on {} worker(s).\n\n",
+        "{} seeds; {} training steps{}; algorithms run: {}. Cells: {}, {:.1} min of work summed over them; {}.\n\n",
         study.seeds,
         study.train.steps,
         if suite.adapts() {
@@ -148,8 +162,20 @@ pub fn write_study(study: &Study, cells: &[Cell], out: &Path, wall_seconds: f64)
             .collect::<Vec<_>>()
             .join(", "),
         cells.len(),
-        wall_seconds / 60.0,
-        study.workers
+        cells
+            .iter()
+            .map(|c| c.train_seconds + c.adapt_seconds)
+            .sum::<f64>()
+            / 60.0,
+        if study.report_only {
+            "this report was written from the finished cells (`--report-only`)".to_string()
+        } else {
+            format!(
+                "this invocation took {:.1} min of wall time on {} worker(s)",
+                wall_seconds / 60.0,
+                study.workers
+            )
+        }
     );
     if study.algorithms.contains(&Algorithm::Untrained) {
         report += "`untrained` is MQMT's network as initialised and never updated (one environment step, no update in either phase): what the architecture's prior scores alone. A method scoring no better than it has learnt nothing the report can show.\n\n";
@@ -164,6 +190,7 @@ pub fn write_study(study: &Study, cells: &[Cell], out: &Path, wall_seconds: f64)
         "training",
         &format!("{}: training (mean ± sd over seeds)", suite.name()),
         &training,
+        None,
     )?;
     if !suite.adapts() {
         report += "| algorithm | runs | final training score (mean ± sd) | train min/run |\n| --- | --- | --- | --- |\n";
@@ -196,6 +223,7 @@ pub fn write_study(study: &Study, cells: &[Cell], out: &Path, wall_seconds: f64)
             study.adapt_map.name()
         ),
         &adaptation,
+        Some((LEARNING_PERIOD, "the 100-step learning period")),
     )?;
     report += "## Adaptation to the unseen tasks (Fig. 3a/4a)\n\nMean normalised discounted reward of the greedy test on the unseen tasks, mean ± sd over seeds. Zero-shot is θ_meta before any new data; 100 steps is the paper's learning period; AUC is the mean over the adaptation curve.\n\n";
     report += "| algorithm | seeds | training score | zero-shot | after 100 steps | final | AUC | train min | adapt min |\n| --- | --- | --- | --- | --- | --- | --- | --- | --- |\n";
@@ -208,7 +236,7 @@ pub fn write_study(study: &Study, cells: &[Cell], out: &Path, wall_seconds: f64)
             cs.len(),
             stat(&|c| c.train_curve.last().map(|p| p.1)),
             stat(&|c| c.adapt_at(0)),
-            stat(&|c| c.adapt_at(100)),
+            stat(&|c| c.adapt_at(LEARNING_PERIOD)),
             stat(&|c| c.adapt_curve.last().map(|p| p.1)),
             stat(&|c| c.adapt_auc()),
             mean_sd(
@@ -289,7 +317,7 @@ pub fn write_study(study: &Study, cells: &[Cell], out: &Path, wall_seconds: f64)
                 "| {l} | {} | {} | {} | {} | {} |\n",
                 stat(&|c| c.train_curve.last().map(|p| p.1)),
                 stat(&|c| c.adapt_at(0)),
-                stat(&|c| c.adapt_at(100)),
+                stat(&|c| c.adapt_at(LEARNING_PERIOD)),
                 stat(&|c| c.adapt_curve.last().map(|p| p.1)),
                 stat(&|c| c.adapt_auc()),
             );
@@ -305,6 +333,7 @@ pub fn write_study(study: &Study, cells: &[Cell], out: &Path, wall_seconds: f64)
                 suite.name()
             ),
             &by_len,
+            Some((LEARNING_PERIOD, "the 100-step learning period")),
         )?;
         report += "\n![by training length](adaptation_by_training.png)\n";
     }
