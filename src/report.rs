@@ -151,6 +151,30 @@ fn learning_curve(rows: &[Metrics], out: &Path, title: &str) -> Result<()> {
     )
 }
 
+/// The most characters a chart's title holds at its font on a 900-pixel
+/// chart.
+const TITLE_CHARS: usize = 72;
+
+/// A run chart's title: `source`'s paths ("MAP with TASKS") named by their
+/// file names, and cut short with an ellipsis if it still would not fit.
+pub fn chart_title(what: &str, source: &str) -> String {
+    let name = |part: &str| {
+        Path::new(part.trim()).file_name().map_or_else(
+            || part.trim().to_string(),
+            |n| n.to_string_lossy().into_owned(),
+        )
+    };
+    let named: Vec<String> = source.split(" with ").map(name).collect();
+    let title = format!("MQMT {what} on {}", named.join(" with "));
+    if title.chars().count() <= TITLE_CHARS {
+        title
+    } else {
+        let mut cut: String = title.chars().take(TITLE_CHARS - 1).collect();
+        cut.push('…');
+        cut
+    }
+}
+
 /// The first test step at which the mean normalised reward reached `level`.
 pub fn first_reaching(rows: &[Metrics], level: f64) -> Option<u64> {
     rows.iter()
@@ -170,7 +194,7 @@ pub fn write_run(
     setup: &Setup,
     rows: &[Metrics],
 ) -> Result<()> {
-    learning_curve(rows, curve, &format!("MQMT {what} on {source}"))?;
+    learning_curve(rows, curve, &chart_title(what, source))?;
     let link = curve.file_name().map_or_else(
         || curve.display().to_string(),
         |n| n.to_string_lossy().into_owned(),
@@ -255,6 +279,24 @@ fn write_report(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_chart_title_names_files_and_fits() {
+        let t = chart_title(
+            "training",
+            "/very/long/checkout/path/data/lpopl-craft/map_0.txt with /very/long/checkout/path/data/lpopl-craft/sequence.ltl",
+        );
+        assert_eq!(t, "MQMT training on map_0.txt with sequence.ltl");
+        assert_eq!(
+            chart_title("adaptation", "home-25 with home-sequential-unseen"),
+            "MQMT adaptation on home-25 with home-sequential-unseen"
+        );
+        let long = chart_title("training", &format!("{}.map with t.ltl", "m".repeat(200)));
+        assert!(
+            long.chars().count() <= TITLE_CHARS && long.ends_with('…'),
+            "{long}"
+        );
+    }
 
     fn series(name: &str, color: RGBColor, points: Vec<(u64, f64)>) -> Series {
         Series {

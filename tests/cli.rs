@@ -977,3 +977,69 @@ fn a_role_started_after_its_parent_died_exits_at_once() {
         String::from_utf8_lossy(&out.stderr)
     );
 }
+
+#[test]
+fn a_server_beyond_loopback_needs_a_token_or_insecure() {
+    let dir = common::Scratch::new("protected");
+    let data = dir.join("data").display().to_string();
+    let run = |args: &[&str]| {
+        Command::new(env!("CARGO_BIN_EXE_mqmt"))
+            .args(args)
+            .env_remove("MQMT_TOKEN")
+            .output()
+            .unwrap()
+    };
+    let serve = [
+        "serve",
+        "--listen",
+        "0.0.0.0:0",
+        "--local-workers",
+        "0",
+        "--data",
+        &data,
+    ];
+    let out = run(&serve);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(
+        err.contains("0.0.0.0:0") && err.contains("--insecure") && err.contains("--token-file"),
+        "{err}"
+    );
+    assert!(
+        !dir.join("data").exists(),
+        "refused before it touched anything"
+    );
+    let out = run(&["worker", "--advertise", "10.0.0.7", "--work", &data]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(
+        err.contains("10.0.0.7") && err.contains("--insecure"),
+        "{err}"
+    );
+    // With --insecure, or with a token, it serves.
+    for extra in [&["--insecure"][..], &[]] {
+        let ready = dir.join("ready");
+        let _ = std::fs::remove_file(&ready);
+        let token = dir.join("token");
+        std::fs::write(&token, "secret\n").unwrap();
+        let mut cmd = Command::new(env!("CARGO_BIN_EXE_mqmt"));
+        cmd.args(serve)
+            .args(["--ready-file", ready.to_str().unwrap()])
+            .args(extra);
+        if extra.is_empty() {
+            cmd.args(["--token-file", token.to_str().unwrap()]);
+        }
+        let mut child = cmd.env_remove("MQMT_TOKEN").spawn().unwrap();
+        let clock = std::time::Instant::now();
+        while !ready.exists() && clock.elapsed() < std::time::Duration::from_secs(60) {
+            assert!(
+                child.try_wait().unwrap().is_none(),
+                "serve {extra:?} exited"
+            );
+            std::thread::sleep(std::time::Duration::from_millis(50));
+        }
+        assert!(ready.exists(), "serve {extra:?} never listened");
+        child.kill().unwrap();
+        child.wait().unwrap();
+    }
+}

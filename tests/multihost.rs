@@ -195,6 +195,8 @@ fn a_job_runs_across_three_hosts_and_survives_its_shard_learner_and_worker_dying
             &data,
             "--local-workers",
             "0",
+            // The hosts are namespaces of this machine: no token here.
+            "--insecure",
         ],
         &dir.join("serve.log"),
     );
@@ -212,6 +214,7 @@ fn a_job_runs_across_three_hosts_and_survives_its_shard_learner_and_worker_dying
                 server,
                 "--advertise",
                 "10.231.0.1",
+                "--insecure",
                 "--learner-port",
                 port,
                 "--work",
@@ -249,6 +252,7 @@ fn a_job_runs_across_three_hosts_and_survives_its_shard_learner_and_worker_dying
                 server,
                 "--advertise",
                 addr,
+                "--insecure",
                 "--shard-port",
                 "50061",
                 "--actors",

@@ -20,6 +20,43 @@ pub struct TokenArgs {
     pub token_file: Option<String>,
 }
 
+/// Refuses a server that anyone beyond this machine could reach with no
+/// token, unless `insecure` says so on purpose (Redis's protected mode).
+/// `what` names the server and `addr` where it listens, for the message.
+pub fn refuse_unprotected(
+    what: &str,
+    addr: &str,
+    token: &Option<String>,
+    insecure: bool,
+) -> Result<(), super::CliError> {
+    if token.is_some() || is_loopback(addr) {
+        return Ok(());
+    }
+    if insecure {
+        tracing::warn!("{what} {addr}: serving beyond loopback with no token (--insecure)");
+        return Ok(());
+    }
+    Err(super::CliError::Input(format!(
+        "{what} {addr}: this address is reachable beyond this machine and no token is set, \
+         so anyone who can reach it could submit, cancel and download jobs. Set a token \
+         (--token-file FILE, or MQMT_TOKEN) and give it to every client and worker, listen \
+         on 127.0.0.1, or pass --insecure to serve without one"
+    )))
+}
+
+/// Whether `addr` (`host:port`, or a bare host) is on loopback only.
+fn is_loopback(addr: &str) -> bool {
+    if let Ok(sa) = addr.parse::<std::net::SocketAddr>() {
+        return sa.ip().is_loopback();
+    }
+    let host = addr.rsplit_once(':').map_or(addr, |(h, _)| h);
+    let host = host.trim_start_matches('[').trim_end_matches(']');
+    match host.parse::<std::net::IpAddr>() {
+        Ok(ip) => ip.is_loopback(),
+        Err(_) => host.eq_ignore_ascii_case("localhost"),
+    }
+}
+
 impl TokenArgs {
     /// The token, if one is configured.
     pub fn token(&self) -> Result<Option<String>, super::CliError> {
@@ -164,5 +201,36 @@ impl HealthArgs {
             }
         });
         Ok(Some(reporter))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn only_loopback_addresses_are_safe_without_a_token() {
+        for a in [
+            "127.0.0.1:50051",
+            "[::1]:1",
+            "localhost:50051",
+            "127.1.2.3:0",
+        ] {
+            assert!(is_loopback(a), "{a}");
+        }
+        for a in [
+            "0.0.0.0:50051",
+            "[::]:1",
+            "10.0.0.1:5",
+            "mqmt.example:50051",
+            "10.0.0.1",
+        ] {
+            assert!(!is_loopback(a), "{a}");
+        }
+        assert!(refuse_unprotected("serve --listen", "0.0.0.0:1", &None, false).is_err());
+        assert!(refuse_unprotected("serve --listen", "0.0.0.0:1", &None, true).is_ok());
+        assert!(
+            refuse_unprotected("serve --listen", "0.0.0.0:1", &Some("t".into()), false).is_ok()
+        );
     }
 }

@@ -236,6 +236,7 @@ pub fn run(args: &Args) -> CliResult {
         max_restarts: 3,
         prefix: prefix.clone(),
         token: grpc::TokenArgs::default(),
+        insecure: false,
         tls: grpc::ServerTls::default(),
         health: grpc::HealthArgs::default(),
         job_defaults: None,

@@ -40,6 +40,9 @@ pub struct Args {
     pub prefix: String,
     #[command(flatten)]
     pub token: grpc::TokenArgs,
+    /// Serve beyond loopback with no token (refused without this flag).
+    #[arg(long)]
+    pub insecure: bool,
     #[command(flatten)]
     pub tls: grpc::ServerTls,
     #[command(flatten)]
@@ -196,6 +199,12 @@ async fn supervise_worker(args: &Args, url: &str, i: u32) {
 pub fn run(args: &Args) -> CliResult {
     let rt = tokio::runtime::Runtime::new().map_err(anyhow::Error::from)?;
     let _in_role = tracing::info_span!("serve").entered();
+    grpc::refuse_unprotected(
+        "serve --listen",
+        &args.listen,
+        &args.token.token()?,
+        args.insecure,
+    )?;
     rt.block_on(async {
         let listener = grpc::bind(&args.listen).await?;
         // SIGTERM (Kubernetes) or ^C: stop taking calls, finish the open

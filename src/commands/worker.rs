@@ -59,6 +59,10 @@ pub struct Args {
     pub max_restarts: u32,
     #[command(flatten)]
     pub token: grpc::TokenArgs,
+    /// With `--advertise`, serve the learner and the shard beyond loopback
+    /// with no token (refused without this flag).
+    #[arg(long)]
+    pub insecure: bool,
     #[command(flatten)]
     pub tls: grpc::ClientTls,
     #[command(flatten)]
@@ -127,6 +131,9 @@ pub async fn serve_jobs(
     use tracing::Instrument;
     let config = args.config(json_logs)?;
     let token = args.token.token()?;
+    if !args.advertise.is_empty() {
+        grpc::refuse_unprotected("worker --advertise", &args.advertise, &token, args.insecure)?;
+    }
     let probe = args.health.start().await?;
     let span = tracing::info_span!("worker", host = %config.host);
     coordinator::worker::run(config, token, probe, shutdown)
