@@ -1043,3 +1043,54 @@ fn a_server_beyond_loopback_needs_a_token_or_insecure() {
         child.wait().unwrap();
     }
 }
+
+#[test]
+fn a_run_keeps_each_test_on_disk_while_it_runs() {
+    let dir = common::Scratch::new("live-metrics");
+    let map = scratch("live.map", b"XXXXXXX\nXa....X\nX..A..X\nX....bX\nXXXXXXX\n");
+    let tasks = scratch("live.ltl", b"ab: F(a & F b)\n");
+    let cfg = scratch("live.toml", b"eval_every = 100\n");
+    let mut child = Command::new(env!("CARGO_BIN_EXE_mqmt"))
+        .args(["train", "--inprocess", "--steps", "10000000", "--config"])
+        .arg(&cfg)
+        .args([
+            "--map",
+            map.to_str().unwrap(),
+            "--tasks",
+            tasks.to_str().unwrap(),
+        ])
+        .args(["--out", dir.to_str().unwrap()])
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let csv = dir.join("metrics.csv");
+    let clock = std::time::Instant::now();
+    let rows = loop {
+        let text = std::fs::read_to_string(&csv).unwrap_or_default();
+        // Whole lines only: the last may be half written as we read.
+        let whole = &text[..text.rfind('\n').map_or(0, |i| i + 1)];
+        let rows: Vec<String> = whole.lines().map(str::to_string).collect();
+        if rows.len() >= 4 || clock.elapsed() > std::time::Duration::from_secs(120) {
+            break rows;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(100));
+    };
+    assert!(
+        child.try_wait().unwrap().is_none(),
+        "the run is still going"
+    );
+    child.kill().unwrap();
+    child.wait().unwrap();
+    assert!(rows.len() >= 4, "{rows:?}");
+    assert!(rows[0].starts_with("step,epsilon,loss") && rows[0].ends_with("normalized_ab"));
+    // Whole rows only, one test each, in step order from the untrained one.
+    let steps: Vec<u64> = rows[1..]
+        .iter()
+        .map(|r| {
+            assert_eq!(r.split(',').count(), rows[0].split(',').count(), "{r}");
+            r.split(',').next().unwrap().parse().unwrap()
+        })
+        .collect();
+    assert_eq!(steps[0], 0, "{steps:?}");
+    assert!(steps.windows(2).all(|w| w[0] < w[1]), "{steps:?}");
+}

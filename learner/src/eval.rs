@@ -297,6 +297,15 @@ pub struct WriteError {
 
 fn write_rows(path: &Path, names: &[String], rows: &[Metrics]) -> std::io::Result<()> {
     let mut f = std::io::BufWriter::new(std::fs::File::create(path)?);
+    write_header(&mut f, names)?;
+    for m in rows {
+        write_row(&mut f, m)?;
+    }
+    f.flush()?;
+    Ok(())
+}
+
+fn write_header(f: &mut impl Write, names: &[String]) -> std::io::Result<()> {
     write!(
         f,
         "step,epsilon,loss,updates,updates_per_sec,mean_normalized,success_rate"
@@ -304,24 +313,61 @@ fn write_rows(path: &Path, names: &[String], rows: &[Metrics]) -> std::io::Resul
     for n in names {
         write!(f, ",success_{n},normalized_{n}")?;
     }
-    writeln!(f)?;
-    for m in rows {
-        write!(
-            f,
-            "{},{:.4},{:.6},{},{:.1},{:.4},{:.4}",
-            m.step,
-            m.epsilon,
-            m.loss,
-            m.updates,
-            m.updates_per_sec,
-            m.mean_normalized(),
-            m.success_rate()
-        )?;
-        for r in &m.eval {
-            write!(f, ",{},{:.4}", r.success as u8, r.normalized)?;
-        }
-        writeln!(f)?;
+    writeln!(f)
+}
+
+fn write_row(f: &mut impl Write, m: &Metrics) -> std::io::Result<()> {
+    write!(
+        f,
+        "{},{:.4},{:.6},{},{:.1},{:.4},{:.4}",
+        m.step,
+        m.epsilon,
+        m.loss,
+        m.updates,
+        m.updates_per_sec,
+        m.mean_normalized(),
+        m.success_rate()
+    )?;
+    for r in &m.eval {
+        write!(f, ",{},{:.4}", r.success as u8, r.normalized)?;
     }
-    f.flush()?;
-    Ok(())
+    writeln!(f)
+}
+
+/// A `metrics.csv` written as a run goes: the header when it is created,
+/// then each greedy test's row, flushed at once, so a run that dies keeps
+/// every test it made. The file's text is what [`write_metrics`] writes.
+pub struct MetricsLog {
+    path: std::path::PathBuf,
+    file: std::fs::File,
+}
+
+impl MetricsLog {
+    /// Creates (or empties) `path` and writes the header for tasks `names`.
+    pub fn create(path: &Path, names: &[String]) -> std::result::Result<MetricsLog, WriteError> {
+        let written = |source| WriteError {
+            path: path.to_path_buf(),
+            source,
+        };
+        let mut file = std::fs::File::create(path).map_err(written)?;
+        let mut head = Vec::new();
+        write_header(&mut head, names).map_err(written)?;
+        file.write_all(&head).map_err(written)?;
+        Ok(MetricsLog {
+            path: path.to_path_buf(),
+            file,
+        })
+    }
+
+    /// Appends one test's row and flushes it.
+    pub fn append(&mut self, m: &Metrics) -> std::result::Result<(), WriteError> {
+        let mut row = Vec::new();
+        write_row(&mut row, m)
+            .and_then(|()| self.file.write_all(&row))
+            .and_then(|()| self.file.flush())
+            .map_err(|source| WriteError {
+                path: self.path.clone(),
+                source,
+            })
+    }
 }

@@ -38,8 +38,8 @@ pub use checkpoint::{
 pub use encoding::{Chain, ChainValues, Encoding, chains, encoding_dim};
 pub use error::Error;
 pub use eval::{
-    Metrics, SubtaskFit, TaskResult, WriteError, against_optimum, evaluate, greedy_path,
-    write_metrics,
+    Metrics, MetricsLog, SubtaskFit, TaskResult, WriteError, against_optimum, evaluate,
+    greedy_path, write_metrics,
 };
 pub use model::{
     ChainWeights, ContextShape, Dims, GateInputs, Groups, Head, ModelConfig, MoveValues, QNet,

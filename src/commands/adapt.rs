@@ -5,7 +5,7 @@
 use std::path::PathBuf;
 
 use learner::adapt::{AdaptConfig, adapt};
-use learner::out_paths;
+use learner::{MetricsLog, out_paths};
 
 use super::eval::setup_for_checkpoint;
 use super::{CliError, CliResult};
@@ -80,8 +80,15 @@ pub fn run(args: &Args) -> CliResult {
         cfg.steps,
         cfg.seed
     );
+    let (ck_path, csv) = out_paths(&out);
+    // Each test's row is on disk as soon as it is measured.
+    let mut log = MetricsLog::create(&csv, &setup.task_names()).map_err(anyhow::Error::from)?;
+    let mut log_error = None;
     let bar = super::step_bar(cfg.steps)?;
     let adapted = adapt(&setup, ck, &cfg, |m| {
+        if log_error.is_none() {
+            log_error = log.append(m).err();
+        }
         bar.set_position(m.step);
         bar.set_message(format!(
             "normalised {:.3}  success {:.0}%",
@@ -90,7 +97,9 @@ pub fn run(args: &Args) -> CliResult {
         ));
     })?;
     bar.finish();
-    let (ck_path, csv) = out_paths(&out);
+    if let Some(e) = log_error {
+        return Err(CliError::Other(e.into()));
+    }
     let metrics = &adapted.run.metrics;
     adapted.save(&setup, &ck_path, &csv)?;
     let curve = out.join("curve.png");

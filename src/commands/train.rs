@@ -5,7 +5,9 @@
 use std::path::{Path, PathBuf};
 
 use ::world::GridMap;
-use learner::{Setup, TrainConfig, layout, out_paths, save_checkpoint, train, write_metrics};
+use learner::{
+    MetricsLog, Setup, TrainConfig, layout, out_paths, save_checkpoint, train, write_metrics,
+};
 use ltl::{Arena, TaskSet};
 
 use super::{CliError, CliResult, load_map, load_tasks};
@@ -127,8 +129,15 @@ pub fn run(args: &Args) -> CliResult {
         cfg.steps,
         cfg.seed
     );
+    let (ck, csv) = out_paths(&out);
+    // Each test's row is on disk as soon as it is measured.
+    let mut log = MetricsLog::create(&csv, &setup.task_names()).map_err(anyhow::Error::from)?;
+    let mut log_error = None;
     let bar = super::step_bar(cfg.steps)?;
     let trained = train(&setup, &cfg, |m| {
+        if log_error.is_none() {
+            log_error = log.append(m).err();
+        }
         bar.set_position(m.step);
         bar.set_message(format!(
             "normalised {:.3}  success {:.0}%  loss {:.4}  {:.0} upd/s",
@@ -139,7 +148,9 @@ pub fn run(args: &Args) -> CliResult {
         ));
     })?;
     bar.finish();
-    let (ck, csv) = out_paths(&out);
+    if let Some(e) = log_error {
+        return Err(CliError::Other(e.into()));
+    }
     save_checkpoint(&ck, &setup, &cfg, &props, cfg.steps, &trained)?;
     write_metrics(&csv, &setup.task_names(), &trained.metrics)?;
     let curve = out.join("curve.png");
