@@ -296,11 +296,33 @@ pub async fn follow(client: &mut CoordinatorClient<Authed>, id: &str) -> Result<
         .await
         .map_err(|s| status_error("watch", s))?
         .into_inner();
-    let bar = super::step_bar(0)?;
+    let bars = indicatif::MultiProgress::new();
+    let bar = bars.add(super::step_bar(0)?);
+    // Under the bar: the greedy tests so far, and each task's latest score.
+    let tests_line = super::text_line(&bars)?;
+    let tasks_line = super::text_line(&bars)?;
+    let mut tests: Vec<f64> = Vec::new();
+    let mut tests_phase = String::new();
     let mut phase = String::new();
     while let Some(event) = stream.next().await {
         let event = event.map_err(|s| status_error("watch", s))?;
         match event.kind {
+            Some(job_event::Kind::Evaluation(e)) => {
+                if e.phase != tests_phase {
+                    tests_phase = e.phase.clone();
+                    tests.clear();
+                }
+                tests.push(e.mean_normalized);
+                tests_line.set_message(format!(
+                    "{} tests {}  {:.3}",
+                    e.phase,
+                    super::sparkline(&tests, 60),
+                    e.mean_normalized
+                ));
+                tasks_line.set_message(super::task_scores(
+                    e.tasks.iter().map(|t| (t.name.as_str(), t.normalized)),
+                ));
+            }
             Some(job_event::Kind::Progress(p)) => {
                 if p.phase != phase {
                     phase = p.phase.clone();
@@ -330,7 +352,7 @@ pub async fn follow(client: &mut CoordinatorClient<Authed>, id: &str) -> Result<
                         format!(" ({})", s.reason)
                     }
                 );
-                bar.suspend(|| eprintln!("{line}"));
+                bars.suspend(|| eprintln!("{line}"));
             }
             Some(job_event::Kind::Checkpoint(c)) => {
                 let line = format!(
@@ -340,16 +362,18 @@ pub async fn follow(client: &mut CoordinatorClient<Authed>, id: &str) -> Result<
                     c.size,
                     &c.sha256[..c.sha256.len().min(12)]
                 );
-                bar.suspend(|| eprintln!("{line}"));
+                bars.suspend(|| eprintln!("{line}"));
             }
             Some(job_event::Kind::Notice(n)) => {
                 let line = format!("{id}: {}: {}", n.source, n.message);
-                bar.suspend(|| eprintln!("{line}"));
+                bars.suspend(|| eprintln!("{line}"));
             }
             _ => {}
         }
     }
     bar.finish_and_clear();
+    tests_line.finish_and_clear();
+    tasks_line.finish_and_clear();
     Ok(client
         .get_job(mqmt_proto::v1::GetJobRequest {
             job_id: id.to_string(),

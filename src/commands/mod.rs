@@ -100,6 +100,43 @@ pub fn step_bar(steps: u64) -> Result<indicatif::ProgressBar, CliError> {
     Ok(bar)
 }
 
+/// The last `width` of `values` (each in [0, 1]) as a line of block
+/// characters, low `▁` to high `█`: the greedy tests so far at a glance.
+pub fn sparkline(values: &[f64], width: usize) -> String {
+    const BLOCKS: [char; 8] = ['▁', '▂', '▃', '▄', '▅', '▆', '▇', '█'];
+    let start = values.len().saturating_sub(width);
+    values[start..]
+        .iter()
+        .map(|v| {
+            let v = if v.is_finite() {
+                v.clamp(0.0, 1.0)
+            } else {
+                0.0
+            };
+            BLOCKS[((v * 7.0).round() as usize).min(7)]
+        })
+        .collect()
+}
+
+/// Each task's latest normalised reward, `name score` pairs on one line.
+pub fn task_scores<'a>(tasks: impl IntoIterator<Item = (&'a str, f64)>) -> String {
+    tasks
+        .into_iter()
+        .map(|(name, v)| format!("{name} {v:.2}"))
+        .collect::<Vec<_>>()
+        .join("  ")
+}
+
+/// A line of text under a progress bar (a bar with no bar, only its
+/// message).
+pub fn text_line(bars: &indicatif::MultiProgress) -> Result<indicatif::ProgressBar, CliError> {
+    let line = bars.add(indicatif::ProgressBar::new(0));
+    line.set_style(
+        indicatif::ProgressStyle::with_template("{wide_msg}").map_err(anyhow::Error::from)?,
+    );
+    Ok(line)
+}
+
 /// Writes a command's output. A reader that went away (`| head`) is not an
 /// error and must not be a panic, as `println!` would make it.
 pub fn emit(text: &str) -> CliResult {
@@ -258,4 +295,21 @@ pub fn alphabet(
         }
     };
     alphabet.map_err(|e| CliError::Input(e.to_string()))
+}
+
+#[cfg(test)]
+mod sparkline_tests {
+    use super::*;
+
+    #[test]
+    fn a_sparkline_shows_the_last_tests_low_to_high() {
+        assert_eq!(sparkline(&[0.0, 0.5, 1.0], 10), "▁▅█");
+        assert_eq!(sparkline(&[0.0, 0.0, 1.0, 1.0], 2), "██");
+        assert_eq!(sparkline(&[f64::NAN, 2.0, -1.0], 3), "▁█▁");
+        assert_eq!(sparkline(&[], 5), "");
+        assert_eq!(
+            task_scores([("water", 1.0), ("care", 0.456)]),
+            "water 1.00  care 0.46"
+        );
+    }
 }
