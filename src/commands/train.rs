@@ -5,9 +5,7 @@
 use std::path::{Path, PathBuf};
 
 use ::world::GridMap;
-use learner::{
-    MetricsLog, Setup, TrainConfig, layout, out_paths, save_checkpoint, train, write_metrics,
-};
+use learner::{MetricsLog, Setup, TrainConfig, layout, out_paths, save_checkpoint, train};
 use ltl::{Arena, TaskSet};
 
 use super::{CliError, CliResult, load_map, load_tasks};
@@ -151,8 +149,8 @@ pub fn run(args: &Args) -> CliResult {
     if let Some(e) = log_error {
         return Err(CliError::Other(e.into()));
     }
+    // `metrics.csv` is complete: every test went through the log.
     save_checkpoint(&ck, &setup, &cfg, &props, cfg.steps, &trained)?;
-    write_metrics(&csv, &setup.task_names(), &trained.metrics)?;
     let curve = out.join("curve.png");
     let report = out.join("report.md");
     mqmt::report::write_run(

@@ -653,7 +653,6 @@ pub fn adapt_algorithm(
     })
 }
 
-/// Runs one cell: trains (and adapts) and returns what it keeps.
 /// A cell's training and adaptation settings: the study's, as its
 /// algorithm changes them, with the cell's seed and length.
 fn cell_configs(
@@ -693,6 +692,29 @@ fn cell_settings(
     (value, format!("{digest:016x}"))
 }
 
+/// What a cell runs with: its settings ([`cell_configs`]) and their record
+/// ([`cell_settings`]).
+struct CellPlan {
+    tcfg: TrainConfig,
+    acfg: AdaptConfig,
+    settings: serde_json::Value,
+    digest: String,
+}
+
+impl CellPlan {
+    fn new(study: &Study, alg: Algorithm, seed: u64, steps: u64) -> CellPlan {
+        let (tcfg, acfg) = cell_configs(study, alg, seed, steps);
+        let (settings, digest) = cell_settings(study, &tcfg, &acfg);
+        CellPlan {
+            tcfg,
+            acfg,
+            settings,
+            digest,
+        }
+    }
+}
+
+/// Runs one cell: trains (and adapts) and returns what it keeps.
 fn run_cell(
     study: &Study,
     alg: Algorithm,
@@ -700,9 +722,14 @@ fn run_cell(
     map: usize,
     steps: u64,
     dir: &Path,
+    plan: CellPlan,
 ) -> Result<Cell> {
-    let (tcfg, acfg) = cell_configs(study, alg, seed, steps);
-    let (settings, settings_digest) = cell_settings(study, &tcfg, &acfg);
+    let CellPlan {
+        tcfg,
+        acfg,
+        settings,
+        digest: settings_digest,
+    } = plan;
     let (map_name, map_text, tasks_name, tasks_text) = study.suite.training(map);
     let world = World::parse(&map_name, map_text, tasks_name, tasks_text)?;
     let clock = Instant::now();
@@ -797,13 +824,12 @@ pub fn run_study(study: &Study, out: &Path, log: impl Fn(&str) + Sync) -> Result
                         };
                         let dir = cell_dir(out, alg, seed, map, steps, study.suite);
                         let done = dir.join("cell.json");
-                        let (tcfg, acfg) = cell_configs(study, alg, seed, steps);
-                        let (_, digest) = cell_settings(study, &tcfg, &acfg);
+                        let plan = CellPlan::new(study, alg, seed, steps);
                         let before = std::fs::read_to_string(&done)
                             .ok()
                             .and_then(|t| serde_json::from_str::<Cell>(&t).ok());
                         let cell = match before {
-                            Some(cell) if cell.settings_digest == digest => {
+                            Some(cell) if cell.settings_digest == plan.digest => {
                                 log(&format!("{}: done before, skipped", dir.display()));
                                 cell
                             }
@@ -821,7 +847,7 @@ pub fn run_study(study: &Study, out: &Path, log: impl Fn(&str) + Sync) -> Result
                                         dir.display()
                                     ));
                                 }
-                                let cell = run_cell(study, alg, seed, map, steps, &dir)
+                                let cell = run_cell(study, alg, seed, map, steps, &dir, plan)
                                     .with_context(|| format!("cell {}", dir.display()))?;
                                 // Written last, and atomically: its presence
                                 // means the cell is finished.
