@@ -144,6 +144,7 @@ async fn load(addr: &str, pid: u32, length: Duration) -> String {
                     .watch_job(WatchJobRequest {
                         job_id: id,
                         after_seq: 0,
+                        history_only: false,
                     })
                     .await
                 {

@@ -272,6 +272,7 @@ async fn answer(c: &mut CoordinatorClient<Channel>, call: &Call, job: &str) -> (
             .watch_job(WatchJobRequest {
                 job_id: j.clone(),
                 after_seq: 0,
+                history_only: false,
             })
             .await
             .map(|_| ()),

@@ -68,7 +68,7 @@ fn trained(alg: Algorithm, tasks: &str, context: bool) -> (tempfile::TempDir, Tr
     });
     let (cfg, _) = alg.configs(&base, &adapt);
     let dir = tempfile::tempdir().unwrap();
-    let trained = train_algorithm(alg, world(tasks), &cfg, dir.path()).unwrap();
+    let trained = train_algorithm(alg, world(tasks), &cfg, dir.path(), &mut |_| {}).unwrap();
     (dir, trained)
 }
 
@@ -148,7 +148,14 @@ fn mqmt_and_mql_adapt_to_a_new_task_with_the_default_proximal_weight() {
                 ..adapt
             },
         );
-        let rows = adapt_algorithm(&trained, world("cb: F(c & F b)\n"), &tcfg, &acfg).unwrap();
+        let rows = adapt_algorithm(
+            &trained,
+            world("cb: F(c & F b)\n"),
+            &tcfg,
+            &acfg,
+            &mut |_| {},
+        )
+        .unwrap();
         assert!(!solved(&rows[0]), "{}: zero-shot {:?}", alg.name(), rows[0]);
         assert!(solved(last(&rows)), "{}: {:?}", alg.name(), last(&rows));
     }

@@ -1093,4 +1093,7 @@ fn a_run_keeps_each_test_on_disk_while_it_runs() {
         .collect();
     assert_eq!(steps[0], 0, "{steps:?}");
     assert!(steps.windows(2).all(|w| w[0] < w[1]), "{steps:?}");
+    // TensorBoard's reader finds the same tests in the event file.
+    let said = common::tensorboard_agrees(&dir, &[("train", &csv)], true);
+    assert!(said.contains("train: "), "{said}");
 }

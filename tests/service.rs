@@ -233,8 +233,16 @@ fn a_job_runs_end_to_end_and_its_checkpoint_evaluates() {
     // An actor crashes (killed as soon as it starts): the worker restarts
     // it and the job still succeeds.
     let killed = kill_an_actor_of(&job);
+    let watched = dir.join("watched");
     let out = mqmt_with(
-        &["watch", "--server", &serve.url, &job],
+        &[
+            "watch",
+            "--server",
+            &serve.url,
+            &job,
+            "--events",
+            watched.to_str().unwrap(),
+        ],
         Some(&token),
         Some(&ca),
     );
@@ -248,6 +256,50 @@ fn a_job_runs_end_to_end_and_its_checkpoint_evaluates() {
         .join(&job)
         .join(format!("actor-{killed}.1.log"));
     assert!(restarted.exists(), "no restart of actor {killed}");
+    // Every test, live in the learner's folder, as `watch --events` wrote
+    // it and as `download --events` fetches it: TensorBoard reads the
+    // same scalars as the CSVs hold.
+    let learner_dir = dir.join("data/work/worker-0").join(&job).join("out");
+    let learner_csv = learner_dir.join("train-metrics.csv");
+    let fetched = dir.join("fetched");
+    let out = mqmt_with(
+        &[
+            "download",
+            "--server",
+            &serve.url,
+            &job,
+            "--events",
+            fetched.to_str().unwrap(),
+        ],
+        Some(&token),
+        Some(&ca),
+    );
+    assert!(out.status.success(), "{}", text(&out));
+    for run in [&watched, &fetched] {
+        assert_eq!(
+            std::fs::read_to_string(run.join("metrics.csv")).unwrap(),
+            std::fs::read_to_string(&learner_csv).unwrap(),
+            "{}",
+            run.display()
+        );
+        let said = common::tensorboard_agrees(
+            run,
+            &[
+                ("train", &run.join("metrics.csv")),
+                ("adapt", &run.join("adapt-metrics.csv")),
+            ],
+            false,
+        );
+        assert!(said.contains("adapt: "), "{said}");
+    }
+    common::tensorboard_agrees(
+        &learner_dir,
+        &[
+            ("train", &learner_csv),
+            ("adapt", &learner_dir.join("adapt-metrics.csv")),
+        ],
+        false,
+    );
     // Version 1 is the trained model, version 2 the adapted one.
     let ck = dir.join("train.safetensors");
     let out = mqmt_with(
@@ -989,6 +1041,7 @@ async fn coordinator_codes(ch: Channel, token: Option<&str>) -> Vec<(&'static st
             c.watch_job(WatchJobRequest {
                 job_id: id.clone(),
                 after_seq: 0,
+                history_only: false,
             })
             .await
             .map(|_| tonic::Code::Ok),
@@ -1501,4 +1554,165 @@ fn the_service_and_the_in_process_runner_reach_comparable_scores() {
         (50.0..=200.0).contains(&adapt_updates),
         "{adapt_updates} adaptation updates in 200 steps"
     );
+}
+
+/// A port free now on loopback.
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+/// One sample of a scrape.
+#[derive(Debug)]
+struct Sample {
+    name: String,
+    labels: serde_json::Map<String, serde_json::Value>,
+    value: f64,
+}
+
+/// `GET /metrics` at `addr`, parsed by the Python Prometheus client's
+/// OpenMetrics parser (which refuses a malformed exposition).
+fn scrape(addr: &str) -> Vec<Sample> {
+    use std::io::{Read, Write};
+    let mut s = std::net::TcpStream::connect(addr).unwrap();
+    write!(s, "GET /metrics HTTP/1.0\r\nHost: {addr}\r\n\r\n").unwrap();
+    let mut reply = String::new();
+    s.read_to_string(&mut reply).unwrap();
+    let (head, body) = reply.split_once("\r\n\r\n").unwrap();
+    assert!(
+        head.starts_with("HTTP/1.0 200") || head.starts_with("HTTP/1.1 200"),
+        "{head}"
+    );
+    assert!(head.contains("application/openmetrics-text"), "{head}");
+    let mut py = Command::new("python3")
+        .arg(format!("{ROOT}/tests/py/prom_parse.py"))
+        .stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("python3 with prometheus-client (.ci/run installs it)");
+    py.stdin.take().unwrap().write_all(body.as_bytes()).unwrap();
+    let out = py.wait_with_output().unwrap();
+    assert!(
+        out.status.success(),
+        "the parser refused the exposition: {}\n{body}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8(out.stdout)
+        .unwrap()
+        .lines()
+        .map(|l| {
+            let v: serde_json::Value = serde_json::from_str(l).unwrap();
+            Sample {
+                name: v["name"].as_str().unwrap().to_string(),
+                labels: v["labels"].as_object().unwrap().clone(),
+                value: v["value"].as_f64().unwrap(),
+            }
+        })
+        .collect()
+}
+
+/// The sum of `name`'s samples whose labels include `with`.
+fn total(samples: &[Sample], name: &str, with: &[(&str, &str)]) -> f64 {
+    samples
+        .iter()
+        .filter(|s| s.name == name)
+        .filter(|s| {
+            with.iter()
+                .all(|(k, v)| s.labels.get(*k).and_then(|x| x.as_str()) == Some(*v))
+        })
+        .map(|s| s.value)
+        .sum()
+}
+
+#[test]
+fn a_job_on_the_local_service_exposes_prometheus_metrics() {
+    let dir = temp_dir("metrics");
+    let addr = format!("127.0.0.1:{}", free_port());
+    let serve = Serve::start_with(&dir, 1, None, &["--metrics-listen", &addr]);
+    let job = submit_home(&serve, &dir, 6000);
+    let of_job = [("job", job.as_str())];
+    let clock = Instant::now();
+    let first = loop {
+        let s = scrape(&addr);
+        if total(&s, "mqmt_learner_updates_total", &of_job) > 0.0 {
+            break s;
+        }
+        assert!(
+            clock.elapsed() < Duration::from_secs(120),
+            "no learner series: {s:?}"
+        );
+        std::thread::sleep(Duration::from_millis(200));
+    };
+    // The coordinator's, the worker's and every role's series, in one
+    // exposition, with job and role labels.
+    assert_eq!(total(&first, "mqmt_jobs", &[("state", "running")]), 1.0);
+    assert_eq!(total(&first, "mqmt_coordinator_workers", &[]), 1.0);
+    assert_eq!(
+        total(&first, "mqmt_worker_jobs_running", &[("worker", "local-0")]),
+        1.0
+    );
+    for role in ["learner", "replay", "actor"] {
+        assert!(
+            first.iter().any(
+                |s| s.labels.get("role").and_then(|r| r.as_str()) == Some(role)
+                    && s.labels.get("job").and_then(|j| j.as_str()) == Some(job.as_str())
+            ),
+            "no {role} series"
+        );
+    }
+    std::thread::sleep(Duration::from_secs(3));
+    let second = scrape(&addr);
+    for name in [
+        "mqmt_learner_updates_total",
+        "mqmt_learner_batches_total",
+        "mqmt_shard_transitions_in_total",
+        "mqmt_shard_batches_served_total",
+        "mqmt_actor_env_steps_total",
+    ] {
+        let (a, b) = (total(&first, name, &of_job), total(&second, name, &of_job));
+        assert!(b > a, "{name} did not move: {a} then {b}");
+    }
+    assert!(total(&second, "mqmt_learner_weight_versions_total", &of_job) >= 1.0);
+    assert!(total(&second, "mqmt_learner_broadcast_seconds_count", &of_job) >= 1.0);
+    assert!(total(&second, "mqmt_shard_capacity", &of_job) > 0.0);
+    let out = mqmt(&["watch", "--server", &serve.url, &job], None);
+    assert!(out.status.success(), "{}", text(&out));
+    // What the job's events say at its end, beside the last counts.
+    let events = dir.join("events");
+    let out = mqmt(
+        &[
+            "download",
+            "--server",
+            &serve.url,
+            &job,
+            "--events",
+            events.to_str().unwrap(),
+        ],
+        None,
+    );
+    assert!(out.status.success(), "{}", text(&out));
+    let updates = last_value(&events.join("metrics.csv"), "updates");
+    let clock = Instant::now();
+    let last = loop {
+        let s = scrape(&addr);
+        if total(&s, "mqmt_jobs", &[("state", "succeeded")]) == 1.0
+            && total(&s, "mqmt_learner_updates_total", &of_job) >= updates
+        {
+            break s;
+        }
+        assert!(
+            clock.elapsed() < Duration::from_secs(8),
+            "the end never showed: {s:?}"
+        );
+        std::thread::sleep(Duration::from_millis(200));
+    };
+    assert_eq!(total(&last, "mqmt_jobs", &[("state", "running")]), 0.0);
+    assert_eq!(total(&last, "mqmt_learner_updates_total", &of_job), updates);
+    let inserted = total(&last, "mqmt_shard_transitions_in_total", &of_job);
+    assert!(inserted >= 6000.0, "{inserted}");
+    assert!(total(&last, "mqmt_actor_env_steps_total", &of_job) >= inserted);
 }

@@ -11,9 +11,9 @@ use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use mqmt_proto::transport;
 use mqmt_proto::v1::WatchWeightsRequest;
 use mqmt_proto::v1::learner_client::LearnerClient;
+use mqmt_proto::{metrics, transport};
 use replay::Ring;
 use replay::shm::{Backpressure, Channel, Sender, ShmError};
 use tokio_stream::StreamExt;
@@ -332,6 +332,13 @@ where
         .map(LatencyLog::open)
         .transpose()?;
     let (mut applied, mut steps) = (false, 0u64);
+    let counted_steps =
+        metrics::counter("mqmt_actor_env_steps", "Environment steps this actor took.");
+    let blocked = metrics::seconds_counter(
+        "mqmt_actor_blocked_seconds",
+        "Seconds this actor's sends waited on the replay shard (back-pressure).",
+    );
+    let mut blocked_counted = Duration::ZERO;
     let wait_start = Instant::now();
     let mut acting_since: Option<Instant> = None;
     loop {
@@ -384,5 +391,11 @@ where
             return Err(e.into());
         }
         steps += cfg.acting.envs as u64;
+        counted_steps.inc_by(cfg.acting.envs as u64);
+        let waited = sender.blocked();
+        if waited > blocked_counted {
+            blocked.inc_by((waited - blocked_counted).as_secs_f64());
+            blocked_counted = waited;
+        }
     }
 }

@@ -293,6 +293,24 @@ impl Store {
         Ok(ids)
     }
 
+    /// How many jobs are in each state that has any.
+    pub fn counts(&self) -> Result<Vec<(JobState, u64)>> {
+        let db = self.reader();
+        let mut stmt = db.prepare_cached("SELECT state, COUNT(*) FROM jobs GROUP BY state")?;
+        let rows = stmt
+            .query_map([], |r| Ok((r.get::<_, i32>(0)?, r.get::<_, i64>(1)?)))?
+            .collect::<rusqlite::Result<Vec<_>>>()?;
+        Ok(rows
+            .into_iter()
+            .map(|(s, n)| {
+                (
+                    JobState::try_from(s).unwrap_or(JobState::Unspecified),
+                    n as u64,
+                )
+            })
+            .collect())
+    }
+
     /// The oldest queued job, if any.
     pub fn next_queued(&self) -> Result<Option<String>> {
         let db = self.reader();

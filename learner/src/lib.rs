@@ -14,6 +14,7 @@ pub mod checkpoint;
 pub mod encoding;
 pub mod error;
 pub mod eval;
+pub mod events;
 pub mod factored;
 pub mod graph;
 pub mod hrl;
@@ -41,6 +42,7 @@ pub use eval::{
     Metrics, MetricsLog, SubtaskFit, TaskResult, WriteError, against_optimum, evaluate,
     greedy_path, write_metrics,
 };
+pub use events::{EventLog, RunLog};
 pub use model::{
     ChainWeights, ContextShape, Dims, GateInputs, Groups, Head, ModelConfig, MoveValues, QNet,
     Sensed,

@@ -4,6 +4,7 @@
 //! announcing and dialling addresses with or without TLS ([`transport`]).
 
 pub mod auth;
+pub mod metrics;
 pub mod transport;
 
 /// Messages and the coordinator, learner and replay services.

@@ -162,6 +162,7 @@ pub async fn run(
         });
     }
     ready()?;
+    tokio::spawn(export(shared.clone(), shutdown.clone()));
     let span = tracing::Span::current();
     let service = ReplayService {
         shared,
@@ -336,6 +337,60 @@ impl Replay for ReplayService {
             due: shard.due(),
             full_at_unix_us: self.shared.full_at_us.load(Ordering::SeqCst),
         }))
+    }
+}
+
+/// Puts the shard's counts into its Prometheus series (`mqmt_shard_*`)
+/// every second until `stop`.
+async fn export(shared: Arc<Shared>, stop: CancellationToken) {
+    use mqmt_proto::metrics;
+    let counter =
+        |name: &str, help: &str| (metrics::counter(name, help), std::cell::Cell::new(0u64));
+    let inserted = counter(
+        "mqmt_shard_transitions_in",
+        "Transitions the shard has taken in.",
+    );
+    let served = counter(
+        "mqmt_shard_batches_served",
+        "Sampled batches the shard has served.",
+    );
+    let duplicates = counter(
+        "mqmt_shard_duplicates",
+        "Transitions that came twice (an actor's batch sent again), kept once.",
+    );
+    let gaps = counter(
+        "mqmt_shard_gaps",
+        "Transitions missing from an actor's sequence (lost on the way).",
+    );
+    let dropped = counter(
+        "mqmt_shard_dropped",
+        "Batches actors dropped for a full queue (only with drop back-pressure).",
+    );
+    let stored = metrics::gauge("mqmt_shard_stored", "Transitions in the shard's ring.");
+    let capacity = metrics::gauge("mqmt_shard_capacity", "The ring's capacity in transitions.");
+    let occupancy = metrics::gauge("mqmt_shard_occupancy", "The ring's fill, from 0 to 1.");
+    loop {
+        let (s, len, cap) = {
+            let shard = shared.lock();
+            (shard.stats(), shard.ring().len(), shard.ring().capacity())
+        };
+        for ((c, last), now) in [
+            (&inserted, s.inserted),
+            (&served, s.sampled),
+            (&duplicates, s.duplicates),
+            (&gaps, s.lost),
+            (&dropped, s.dropped),
+        ] {
+            c.inc_by(now.saturating_sub(last.get()));
+            last.set(now.max(last.get()));
+        }
+        stored.set(len as f64);
+        capacity.set(cap as f64);
+        occupancy.set(len as f64 / cap.max(1) as f64);
+        tokio::select! {
+            () = tokio::time::sleep(Duration::from_secs(1)) => {}
+            () = stop.cancelled() => return,
+        }
     }
 }
 

@@ -160,6 +160,7 @@ pub struct Sender {
     batch: WireBatch,
     next_seq: u64,
     dropped: u64,
+    blocked: Duration,
 }
 
 impl Sender {
@@ -198,7 +199,14 @@ impl Sender {
             batch: WireBatch::empty(actor),
             next_seq: 0,
             dropped: 0,
+            blocked: Duration::ZERO,
         })
+    }
+
+    /// How long sends have waited for the shard to take a batch
+    /// (back-pressure, or no subscriber yet).
+    pub fn blocked(&self) -> Duration {
+        self.blocked
     }
 
     /// Batches dropped so far (only under [`Backpressure::Drop`]).
@@ -263,6 +271,9 @@ impl Sender {
             }
             std::thread::sleep(pause);
             pause = (pause * 2).min(Duration::from_millis(20));
+        }
+        if let Some(start) = start {
+            self.blocked += start.elapsed();
         }
         self.batch.len = 0;
         Ok(())

@@ -63,6 +63,8 @@ pub struct Args {
     latency_log: Option<String>,
     #[command(flatten)]
     token: grpc::TokenArgs,
+    #[command(flatten)]
+    metrics: grpc::MetricsArgs,
 }
 
 pub fn run(args: &Args) -> CliResult {
@@ -125,8 +127,22 @@ pub fn run(args: &Args) -> CliResult {
         job = %dir.dir.file_name().unwrap_or_default().to_string_lossy()
     );
     let _in_role = role.enter();
+    let (job, index) = (
+        dir.dir
+            .file_name()
+            .unwrap_or_default()
+            .to_string_lossy()
+            .to_string(),
+        args.index.to_string(),
+    );
+    rt.block_on(args.metrics.start(
+        &[("role", "actor"), ("job", &job), ("actor", &index)],
+        mqmt_proto::metrics::no_children(),
+        shutdown.clone(),
+    ))?;
     let outcome =
         ::actor::process::run(&config, &setup.world, &mut net, &host.channel(), &shutdown);
+    args.metrics.finish();
     drop(_in_role);
     drop(_entered);
     rt.shutdown_timeout(std::time::Duration::from_secs(1));

@@ -5,7 +5,7 @@
 use std::path::PathBuf;
 
 use learner::adapt::{AdaptConfig, adapt};
-use learner::{MetricsLog, out_paths};
+use learner::{RunLog, out_paths};
 
 use super::eval::setup_for_checkpoint;
 use super::{CliError, CliResult};
@@ -81,13 +81,13 @@ pub fn run(args: &Args) -> CliResult {
         cfg.seed
     );
     let (ck_path, csv) = out_paths(&out);
-    // Each test's row is on disk as soon as it is measured.
-    let mut log = MetricsLog::create(&csv, &setup.task_names()).map_err(anyhow::Error::from)?;
+    // Each test's row and scalars are on disk as soon as it is measured.
+    let mut log = RunLog::create("adapt", &csv, &out).map_err(anyhow::Error::from)?;
     let mut log_error = None;
     let bar = super::step_bar(cfg.steps)?;
     let adapted = adapt(&setup, ck, &cfg, |m| {
         if log_error.is_none() {
-            log_error = log.append(m).err();
+            log_error = log.record(m).err();
         }
         bar.set_position(m.step);
         bar.set_message(format!(

@@ -11,6 +11,7 @@ use mqmt_proto::v1::{
 use tokio_stream::StreamExt;
 
 use super::grpc::{self, Authed};
+use super::joblog::JobLog;
 use super::{CliError, CliResult, emit};
 
 /// Where the coordinator is, and the token.
@@ -249,6 +250,10 @@ fn job_json(j: &Job) -> serde_json::Value {
 pub struct WatchArgs {
     /// The job.
     job: String,
+    /// Also write its tests here as they come: each phase's metrics CSV
+    /// and TensorBoard event files (`tensorboard --logdir DIR`).
+    #[arg(long, value_name = "DIR")]
+    events: Option<String>,
     #[command(flatten)]
     conn: Conn,
 }
@@ -286,12 +291,18 @@ pub fn result_table(job: &Job) -> String {
     out
 }
 
-/// Follows a job to its end with a progress bar; returns it.
-pub async fn follow(client: &mut CoordinatorClient<Authed>, id: &str) -> Result<Job, CliError> {
+/// Follows a job to its end with a progress bar, writing its tests into
+/// `log` when there is one; returns it.
+pub async fn follow(
+    client: &mut CoordinatorClient<Authed>,
+    id: &str,
+    mut log: Option<&mut JobLog>,
+) -> Result<Job, CliError> {
     let mut stream = client
         .watch_job(WatchJobRequest {
             job_id: id.to_string(),
             after_seq: 0,
+            history_only: false,
         })
         .await
         .map_err(|s| status_error("watch", s))?
@@ -306,6 +317,9 @@ pub async fn follow(client: &mut CoordinatorClient<Authed>, id: &str) -> Result<
     let mut phase = String::new();
     while let Some(event) = stream.next().await {
         let event = event.map_err(|s| status_error("watch", s))?;
+        if let Some(log) = log.as_deref_mut() {
+            log.event(&event)?;
+        }
         match event.kind {
             Some(job_event::Kind::Evaluation(e)) => {
                 if e.phase != tests_phase {
@@ -388,7 +402,12 @@ pub fn watch(args: &WatchArgs) -> Result<u8, CliError> {
     let rt = runtime()?;
     let _entered = rt.enter();
     let mut client = args.conn.client()?;
-    let job = rt.block_on(follow(&mut client, &args.job))?;
+    let mut log = args
+        .events
+        .as_ref()
+        .map(|d| JobLog::create(Path::new(d)))
+        .transpose()?;
+    let job = rt.block_on(follow(&mut client, &args.job, log.as_mut()))?;
     emit(&result_table(&job))?;
     let state = job.state();
     emit(&format!(
@@ -433,9 +452,13 @@ pub struct DownloadArgs {
     /// The checkpoint version (default: the newest).
     #[arg(long, default_value_t = 0)]
     version: u32,
-    /// Where to write it.
-    #[arg(long)]
-    out: String,
+    /// Where to write the checkpoint.
+    #[arg(long, required_unless_present = "events")]
+    out: Option<String>,
+    /// Write the job's tests so far into DIR instead: each phase's
+    /// metrics CSV and TensorBoard event files.
+    #[arg(long, value_name = "DIR", conflicts_with_all = ["out", "version"])]
+    events: Option<String>,
     #[command(flatten)]
     conn: Conn,
 }
@@ -463,11 +486,47 @@ pub fn download(args: &DownloadArgs) -> CliResult {
     let rt = runtime()?;
     let _entered = rt.enter();
     let mut client = args.conn.client()?;
+    if let Some(dir) = &args.events {
+        let mut log = JobLog::create(Path::new(dir))?;
+        let tests = rt.block_on(history(&mut client, &args.job, &mut log))?;
+        let files: Vec<String> = log
+            .written()
+            .iter()
+            .map(|p| p.display().to_string())
+            .collect();
+        return emit(&format!("{tests} tests: {}\n", files.join(", ")));
+    }
+    let out = args.out.as_deref().unwrap_or_default();
     let sha = rt.block_on(download_to(
         &mut client,
         &args.job,
         args.version,
-        Path::new(&args.out),
+        Path::new(out),
     ))?;
-    emit(&format!("{} (sha256 {sha})\n", args.out))
+    emit(&format!("{out} (sha256 {sha})\n"))
+}
+
+/// Writes a job's history so far into `log`; returns how many tests it
+/// held.
+async fn history(
+    client: &mut CoordinatorClient<Authed>,
+    id: &str,
+    log: &mut JobLog,
+) -> Result<usize, CliError> {
+    let mut stream = client
+        .watch_job(WatchJobRequest {
+            job_id: id.to_string(),
+            after_seq: 0,
+            history_only: true,
+        })
+        .await
+        .map_err(|s| status_error("download", s))?
+        .into_inner();
+    let mut tests = 0;
+    while let Some(event) = stream.next().await {
+        let event = event.map_err(|s| status_error("download", s))?;
+        tests += matches!(event.kind, Some(job_event::Kind::Evaluation(_))) as usize;
+        log.event(&event)?;
+    }
+    Ok(tests)
 }

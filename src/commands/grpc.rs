@@ -234,3 +234,83 @@ mod tests {
         );
     }
 }
+
+/// Where a process's Prometheus series go.
+#[derive(clap::Args, Clone, Debug, Default)]
+pub struct MetricsArgs {
+    /// Serve Prometheus metrics (OpenMetrics text) at
+    /// `http://ADDR/metrics`, over plain HTTP and without the token: a
+    /// worker's include those of the roles it runs, `mqmt serve`'s those
+    /// of its local workers.
+    #[arg(long, env = "MQMT_METRICS_LISTEN", value_name = "ADDR")]
+    pub metrics_listen: Option<String>,
+    /// Rewrite FILE with this process's series every second (how a
+    /// worker's roles hand theirs to it).
+    #[arg(long, value_name = "FILE")]
+    pub metrics_file: Option<String>,
+    /// A label every series of this process carries (repeatable).
+    #[arg(long, value_name = "KEY=VALUE")]
+    pub metrics_label: Vec<String>,
+}
+
+impl MetricsArgs {
+    /// Whether the series go anywhere.
+    pub fn enabled(&self) -> bool {
+        self.metrics_listen.is_some() || self.metrics_file.is_some()
+    }
+
+    /// Labels this process's series (`defaults`, then `--metrics-label`
+    /// over them), and starts serving or writing them (with `children`'s
+    /// merged in) until `shutdown`. Call it from a runtime, before the
+    /// process registers any series.
+    pub async fn start(
+        &self,
+        defaults: &[(&str, &str)],
+        children: mqmt_proto::metrics::Children,
+        shutdown: tokio_util::sync::CancellationToken,
+    ) -> Result<(), super::CliError> {
+        let mut labels = mqmt_proto::metrics::labels(defaults);
+        for l in &self.metrics_label {
+            let (k, v) = l
+                .split_once('=')
+                .filter(|(k, _)| {
+                    !k.is_empty()
+                        && k.chars().all(|c| c.is_ascii_alphanumeric() || c == '_')
+                        && !k.starts_with(|c: char| c.is_ascii_digit())
+                })
+                .ok_or_else(|| {
+                    super::CliError::Input(format!(
+                        "--metrics-label {l}: expected KEY=VALUE with KEY of letters, digits and _"
+                    ))
+                })?;
+            labels.retain(|(key, _)| key != k);
+            labels.push((k.to_string(), v.to_string()));
+        }
+        mqmt_proto::metrics::init(&labels);
+        if let Some(addr) = &self.metrics_listen {
+            let listener = bind(addr).await?;
+            let (children, shutdown) = (children.clone(), shutdown.clone());
+            tokio::spawn(async move {
+                if let Err(e) = mqmt_proto::metrics::serve(listener, children, shutdown).await {
+                    tracing::error!("metrics server: {e}");
+                }
+            });
+        }
+        if let Some(file) = &self.metrics_file {
+            tokio::spawn(mqmt_proto::metrics::write_every(
+                file.into(),
+                children,
+                shutdown,
+            ));
+        }
+        Ok(())
+    }
+
+    /// Writes the `--metrics-file` a last time, as a role ends: its final
+    /// counts reach the worker.
+    pub fn finish(&self) {
+        if let Some(file) = &self.metrics_file {
+            mqmt_proto::metrics::write_now(Path::new(file), &[]);
+        }
+    }
+}

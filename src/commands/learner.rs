@@ -57,6 +57,8 @@ pub struct Args {
     token: grpc::TokenArgs,
     #[command(flatten)]
     tls: grpc::ClientTls,
+    #[command(flatten)]
+    metrics: grpc::MetricsArgs,
 }
 
 /// Runs the learner; its exit code says how it ended (0 done, 3
@@ -120,10 +122,16 @@ pub fn run(args: &Args) -> Result<u8, CliError> {
     let shutdown = grpc::shutdown_on_signals();
     let role = tracing::info_span!("learner", job = %args.job);
     let _in_role = role.enter();
+    rt.block_on(args.metrics.start(
+        &[("role", "learner"), ("job", &args.job)],
+        mqmt_proto::metrics::no_children(),
+        shutdown.clone(),
+    ))?;
     let listener = rt.block_on(grpc::bind(&args.listen))?;
     let addr = listener.local_addr().map_err(anyhow::Error::from)?;
     grpc::announce(args.ready_file.as_deref(), addr).map_err(|e| CliError::Other(e.into()))?;
     let outcome = learner::process::run(config, setup, listener, shutdown);
+    args.metrics.finish();
     // A blocking task left in the runtime (a name lookup) must not hold
     // the exit past the worker's grace.
     drop(_in_role);

@@ -6,7 +6,7 @@
 use std::path::{Path, PathBuf};
 
 use ::world::GridMap;
-use learner::{Metrics, Setup, TaskResult, layout};
+use learner::{Metrics, Setup, layout};
 use ltl::{Arena, TaskSet};
 use mqmt_proto::v1::coordinator_client::CoordinatorClient;
 use mqmt_proto::v1::{
@@ -17,6 +17,7 @@ use tokio_stream::StreamExt;
 use super::client::{download_to, follow, read_text as read, result_table, status_error};
 use super::grpc::{self, Authed};
 use super::job::{settings, validate};
+use super::joblog::{JobLog, metrics_of};
 use super::train::{Args, HOME_ADAPT_MAP, HOME_ADAPT_TASKS, HOME_MAP, HOME_TASKS};
 use super::{CliError, CliResult, emit};
 
@@ -90,26 +91,7 @@ fn rows(events: &[Evaluation], phase: &str) -> Vec<Metrics> {
     events
         .iter()
         .filter(|e| e.phase == phase)
-        .map(|e| Metrics {
-            step: e.env_steps,
-            epsilon: e.epsilon.unwrap_or(f64::NAN),
-            loss: e.loss.unwrap_or(f64::NAN),
-            updates: e.updates.unwrap_or(0),
-            updates_per_sec: e.updates_per_sec.unwrap_or(f64::NAN),
-            eval: e
-                .tasks
-                .iter()
-                .map(|t| TaskResult {
-                    name: t.name.clone(),
-                    formula: t.formula.clone(),
-                    success: t.success,
-                    steps: t.success.then_some(t.steps as usize),
-                    discounted_return: t.discounted_return,
-                    optimal_steps: Some(t.optimal_steps as usize),
-                    normalized: t.normalized,
-                })
-                .collect(),
-        })
+        .map(metrics_of)
         .collect()
 }
 
@@ -132,7 +114,8 @@ fn setup_of(
     Ok(Setup::new(arena, tasks, map, &props, cfg)?)
 }
 
-/// Writes the metrics, plots and reports of a finished job into `out`.
+/// Writes the plots and reports of a finished job into `out` (its
+/// metrics CSVs are there already, written as the tests came).
 fn write_outputs(
     out: &Path,
     spec: &JobSpec,
@@ -148,11 +131,10 @@ fn write_outputs(
         None,
         &cfg,
     )?;
-    let phases = [("train", "metrics.csv", "curve.png", "report.md")];
-    for (phase, csv, png, md) in phases {
+    let phases = [("train", "curve.png", "report.md")];
+    for (phase, png, md) in phases {
         let r = rows(events, phase);
         let source = format!("{} with {}", spec.map_name, spec.tasks_name);
-        learner::write_metrics(&out.join(csv), &train.task_names(), &r)?;
         mqmt::report::write_run(
             &out.join(png),
             &out.join(md),
@@ -162,7 +144,7 @@ fn write_outputs(
             &train,
             &r,
         )?;
-        written.extend([out.join(csv), out.join(png), out.join(md)]);
+        written.extend([out.join(png), out.join(md)]);
     }
     if !spec.adapt_map_text.is_empty() {
         let props = layout(&train.map, &train.arena, &train.tasks);
@@ -177,7 +159,6 @@ fn write_outputs(
         )?;
         let r = rows(events, "adapt");
         let source = format!("{} with {}", spec.adapt_map_name, spec.adapt_tasks_name);
-        learner::write_metrics(&out.join("adapt-metrics.csv"), &setup.task_names(), &r)?;
         mqmt::report::write_run(
             &out.join("adapt-curve.png"),
             &out.join("adapt-report.md"),
@@ -187,11 +168,7 @@ fn write_outputs(
             &setup,
             &r,
         )?;
-        written.extend([
-            out.join("adapt-metrics.csv"),
-            out.join("adapt-curve.png"),
-            out.join("adapt-report.md"),
-        ]);
+        written.extend([out.join("adapt-curve.png"), out.join("adapt-report.md")]);
     }
     Ok(written)
 }
@@ -204,6 +181,7 @@ async fn evaluations(
         .watch_job(WatchJobRequest {
             job_id: id.to_string(),
             after_seq: 0,
+            history_only: false,
         })
         .await
         .map_err(|s| status_error("watch", s))?
@@ -239,6 +217,7 @@ pub fn run(args: &Args) -> CliResult {
         insecure: false,
         tls: grpc::ServerTls::default(),
         health: grpc::HealthArgs::default(),
+        metrics: grpc::MetricsArgs::default(),
         job_defaults: None,
         workers_tls_ca: None,
     };
@@ -285,14 +264,19 @@ pub fn run(args: &Args) -> CliResult {
                 )
             }
         );
-        let done: Job = follow(&mut client, &job.id).await?;
         let out = match &args.out {
             Some(o) => PathBuf::from(o),
-            None => runs.join(&done.id),
+            None => runs.join(&job.id),
         };
-        std::fs::create_dir_all(&out)
-            .map_err(|e| CliError::Input(format!("{}: cannot create: {e}", out.display())))?;
-        let mut written = Vec::new();
+        // Each test's row and scalars are on disk as it comes:
+        // `tensorboard --logdir runs/` shows the curves while it runs.
+        let mut log = JobLog::create(&out)?;
+        eprintln!(
+            "metrics and TensorBoard events go to {} as the job runs",
+            out.display()
+        );
+        let done: Job = follow(&mut client, &job.id, Some(&mut log)).await?;
+        let mut written = log.written();
         // The newest checkpoint of each phase (the periodic ones before
         // it stay in the service's store).
         for (phase, name) in [

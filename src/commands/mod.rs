@@ -10,6 +10,7 @@ pub mod eval;
 pub mod experiment;
 pub mod grpc;
 pub mod job;
+pub mod joblog;
 pub mod learner;
 pub mod local;
 pub mod lpopl;

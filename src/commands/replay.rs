@@ -30,6 +30,8 @@ pub struct Args {
     resume: Option<String>,
     #[command(flatten)]
     token: grpc::TokenArgs,
+    #[command(flatten)]
+    metrics: grpc::MetricsArgs,
 }
 
 pub fn run(args: &Args) -> CliResult {
@@ -93,8 +95,21 @@ pub fn run(args: &Args) -> CliResult {
         job = %dir.dir.file_name().unwrap_or_default().to_string_lossy()
     );
     let _entered = role.enter();
-    rt.block_on(async move {
+    let job = dir
+        .dir
+        .file_name()
+        .unwrap_or_default()
+        .to_string_lossy()
+        .to_string();
+    let served = rt.block_on(async {
         let shutdown = grpc::shutdown_on_signals();
+        args.metrics
+            .start(
+                &[("role", "replay"), ("job", &job)],
+                mqmt_proto::metrics::no_children(),
+                shutdown.clone(),
+            )
+            .await?;
         let listener = grpc::bind(&args.listen).await?;
         let addr = listener.local_addr().map_err(anyhow::Error::from)?;
         let ready = || grpc::announce(args.ready_file.as_deref(), addr);
@@ -107,5 +122,7 @@ pub fn run(args: &Args) -> CliResult {
                 )),
                 e => CliError::Other(e.into()),
             })
-    })
+    });
+    args.metrics.finish();
+    served
 }

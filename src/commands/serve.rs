@@ -47,6 +47,8 @@ pub struct Args {
     pub tls: grpc::ServerTls,
     #[command(flatten)]
     pub health: grpc::HealthArgs,
+    #[command(flatten)]
+    pub metrics: grpc::MetricsArgs,
     /// A TOML file of settings every job starts from (the keys of `mqmt
     /// train --config`, and `[adapt]`); a job's own settings override them
     /// key by key.
@@ -86,6 +88,18 @@ pub async fn serve(
     };
     let blobs = Blobs::open(&data.join("checkpoints"))
         .map_err(|e| CliError::Other(anyhow::anyhow!("{e}")))?;
+    // The coordinator's series, with those of its local workers (each
+    // writes `work/worker-<i>.prom`, its roles' merged in).
+    let metrics_stop = tokio_util::sync::CancellationToken::new();
+    let _stop_metrics = metrics_stop.clone().drop_guard();
+    let work = data.join("work");
+    args.metrics
+        .start(
+            &[("role", "coordinator")],
+            Arc::new(move || mqmt_proto::metrics::files_under(&work)),
+            metrics_stop,
+        )
+        .await?;
     let service = Service::new(
         Arc::new(store),
         Arc::new(blobs),
@@ -177,8 +191,13 @@ async fn supervise_worker(args: &Args, url: &str, i: u32) {
             "MQMT_SHARD_PORT",
             "MQMT_LEARNER_PORT",
             "MQMT_HEALTH_LISTEN",
+            "MQMT_METRICS_LISTEN",
         ] {
             cmd.env_remove(var);
+        }
+        if args.metrics.enabled() {
+            let file = work.with_extension("prom");
+            cmd.args(["--metrics-file", &file.display().to_string()]);
         }
         if let Some(f) = &args.token.token_file {
             cmd.args(["--token-file", f]);

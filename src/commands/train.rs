@@ -5,7 +5,7 @@
 use std::path::{Path, PathBuf};
 
 use ::world::GridMap;
-use learner::{MetricsLog, Setup, TrainConfig, layout, out_paths, save_checkpoint, train};
+use learner::{RunLog, Setup, TrainConfig, layout, out_paths, save_checkpoint, train};
 use ltl::{Arena, TaskSet};
 
 use super::{CliError, CliResult, load_map, load_tasks};
@@ -128,13 +128,13 @@ pub fn run(args: &Args) -> CliResult {
         cfg.seed
     );
     let (ck, csv) = out_paths(&out);
-    // Each test's row is on disk as soon as it is measured.
-    let mut log = MetricsLog::create(&csv, &setup.task_names()).map_err(anyhow::Error::from)?;
+    // Each test's row and scalars are on disk as soon as it is measured.
+    let mut log = RunLog::create("train", &csv, &out).map_err(anyhow::Error::from)?;
     let mut log_error = None;
     let bar = super::step_bar(cfg.steps)?;
     let trained = train(&setup, &cfg, |m| {
         if log_error.is_none() {
-            log_error = log.append(m).err();
+            log_error = log.record(m).err();
         }
         bar.set_position(m.step);
         bar.set_message(format!(

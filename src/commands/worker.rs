@@ -67,6 +67,8 @@ pub struct Args {
     pub tls: grpc::ClientTls,
     #[command(flatten)]
     pub health: grpc::HealthArgs,
+    #[command(flatten)]
+    pub metrics: grpc::MetricsArgs,
 }
 
 impl Args {
@@ -118,6 +120,7 @@ impl Args {
             external_actors: self.external_actors.clone(),
             max_restarts: self.max_restarts,
             log_format: json_logs.then(|| "json".to_string()),
+            metrics: self.metrics.enabled(),
         })
     }
 }
@@ -135,6 +138,15 @@ pub async fn serve_jobs(
         grpc::refuse_unprotected("worker --advertise", &args.advertise, &token, args.insecure)?;
     }
     let probe = args.health.start().await?;
+    // Its own series, with those its roles write in their jobs' folders.
+    let work = config.work.clone();
+    args.metrics
+        .start(
+            &[("worker", &config.host)],
+            std::sync::Arc::new(move || mqmt_proto::metrics::files_under(&work)),
+            shutdown.clone(),
+        )
+        .await?;
     let span = tracing::info_span!("worker", host = %config.host);
     coordinator::worker::run(config, token, probe, shutdown)
         .instrument(span)

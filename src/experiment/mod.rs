@@ -15,7 +15,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{Context, Result, anyhow};
-use learner::{Head, Relabel};
+use learner::{Head, Relabel, RunLog};
 use ltl::{Arena, TaskSet};
 use serde::{Deserialize, Serialize};
 use world::GridMap;
@@ -556,12 +556,15 @@ pub struct Trained {
 }
 
 /// Trains `alg` on `world` with `tcfg` (the algorithm's settings, from
-/// [`Algorithm::configs`]), keeping its checkpoint in `dir`.
+/// [`Algorithm::configs`]), keeping its checkpoint in `dir`. `tests` sees
+/// each greedy test: as it is made where one network trains, at the end
+/// for the per-task and hierarchical algorithms.
 pub fn train_algorithm(
     alg: Algorithm,
     world: World,
     tcfg: &TrainConfig,
     dir: &Path,
+    tests: &mut dyn FnMut(&Metrics),
 ) -> Result<Trained> {
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     let World { arena, grid, tasks } = world;
@@ -569,9 +572,11 @@ pub fn train_algorithm(
     let n = tasks.tasks.len() as u64;
     if alg.per_task() {
         let cfg = own_share(tcfg, tcfg.steps / n, tcfg.eval_every / n);
+        let metrics = train_per_task(&arena, &tasks, &grid, &props, &cfg)?;
+        metrics.iter().for_each(&mut *tests);
         return Ok(Trained {
             algorithm: alg,
-            metrics: train_per_task(&arena, &tasks, &grid, &props, &cfg)?,
+            metrics,
             checkpoint: None,
             props,
         });
@@ -592,6 +597,7 @@ pub fn train_algorithm(
         // The checkpoint is of the options' network, on their world.
         let (options, trained) = learner::hrl::train(&setup, tcfg)?;
         save_checkpoint(&path, &options.setup, tcfg, &props, tcfg.steps, &trained)?;
+        trained.metrics.iter().for_each(&mut *tests);
         trained
     } else {
         let mut net = Learner::new(setup.dims(), tcfg.learner.clone(), tcfg.seed)?;
@@ -607,7 +613,7 @@ pub fn train_algorithm(
             )?;
             net.load_matching(&pre.weights)?;
         }
-        let trained = train_from(&setup, tcfg, net, |_| {})?;
+        let trained = train_from(&setup, tcfg, net, |m| tests(m))?;
         save_checkpoint(&path, &setup, tcfg, &props, tcfg.steps, &trained)?;
         trained
     };
@@ -621,15 +627,18 @@ pub fn train_algorithm(
 
 /// Adapts what [`train_algorithm`] left to `world`'s tasks with `acfg`
 /// (the algorithm's adaptation settings); `tcfg` is what it trained with.
-/// Returns a row per test, the zero-shot one first.
+/// Returns a row per test, the zero-shot one first; `tests` sees each as
+/// [`train_algorithm`]'s does.
 pub fn adapt_algorithm(
     trained: &Trained,
     world: World,
     tcfg: &TrainConfig,
     acfg: &AdaptConfig,
+    tests: &mut dyn FnMut(&Metrics),
 ) -> Result<Vec<Metrics>> {
     let World { arena, grid, tasks } = world;
-    Ok(match &trained.checkpoint {
+    let mut live = false;
+    let rows = match &trained.checkpoint {
         None => {
             // A new network per unseen task, from scratch, on the
             // training's schedules scaled to its share of the steps.
@@ -647,10 +656,15 @@ pub fn adapt_algorithm(
             if trained.algorithm == Algorithm::HrlL {
                 learner::hrl::adapt(&setup, ck, acfg)?.metrics
             } else {
-                adapt(&setup, ck, acfg, |_| {})?.run.metrics
+                live = true;
+                adapt(&setup, ck, acfg, |m| tests(m))?.run.metrics
             }
         }
-    })
+    };
+    if !live {
+        rows.iter().for_each(tests);
+    }
+    Ok(rows)
 }
 
 /// A cell's training and adaptation settings: the study's, as its
@@ -733,7 +747,32 @@ fn run_cell(
     let (map_name, map_text, tasks_name, tasks_text) = study.suite.training(map);
     let world = World::parse(&map_name, map_text, tasks_name, tasks_text)?;
     let clock = Instant::now();
-    let trained = train_algorithm(alg, world, &tcfg, dir)?;
+    // Each cell is a TensorBoard run of its own (`tensorboard --logdir
+    // <study>/cells` sets the algorithms and seeds side by side).
+    // A cell run again starts its event files afresh.
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    for entry in std::fs::read_dir(dir)?.flatten() {
+        if entry
+            .file_name()
+            .to_string_lossy()
+            .starts_with("events.out.tfevents.")
+        {
+            std::fs::remove_file(entry.path())?;
+        }
+    }
+    let mut failed = None;
+    let record = |failed: &mut Option<learner::WriteError>, log: &mut RunLog, m: &Metrics| {
+        if failed.is_none() {
+            *failed = log.record(m).err();
+        }
+    };
+    let mut log = RunLog::create("train", &dir.join("metrics.csv"), dir)?;
+    let trained = train_algorithm(alg, world, &tcfg, dir, &mut |m| {
+        record(&mut failed, &mut log, m)
+    })?;
+    if let Some(e) = failed.take() {
+        return Err(e.into());
+    }
     let train_seconds = clock.elapsed().as_secs_f64();
     let mut cell = Cell {
         algorithm: alg.name().to_string(),
@@ -757,7 +796,13 @@ fn run_cell(
     let clock = Instant::now();
     let map = study.adapt_map;
     let world = World::parse(map.name(), map.text(), new_name, new_text)?;
-    let rows = adapt_algorithm(&trained, world, &tcfg, &acfg)?;
+    let mut log = RunLog::create("adapt", &dir.join("adapt-metrics.csv"), dir)?;
+    let rows = adapt_algorithm(&trained, world, &tcfg, &acfg, &mut |m| {
+        record(&mut failed, &mut log, m)
+    })?;
+    if let Some(e) = failed {
+        return Err(e.into());
+    }
     cell.adapt_seconds = clock.elapsed().as_secs_f64();
     cell.adapt_curve = curve(&rows);
     if let Some(last) = rows.last() {

@@ -186,3 +186,37 @@ pub fn signal(pid: impl std::fmt::Display, signal: &str) -> bool {
         .status()
         .is_ok_and(|s| s.success())
 }
+
+/// Checks a run folder's TensorBoard event files against its metrics CSVs
+/// with TensorBoard's own reader (`tests/py/tb_check.py`; `.ci/run`
+/// installs the `tensorboard` package). `phases` pairs each phase with its
+/// CSV; with `prefix` the events may stop short of the CSV's last row.
+/// Returns what the script printed.
+pub fn tensorboard_agrees(
+    dir: &std::path::Path,
+    phases: &[(&str, &std::path::Path)],
+    prefix: bool,
+) -> String {
+    let mut cmd = std::process::Command::new("python3");
+    cmd.arg(concat!(env!("CARGO_MANIFEST_DIR"), "/tests/py/tb_check.py"))
+        .arg(dir);
+    for (phase, csv) in phases {
+        cmd.arg(format!("{phase}={}", csv.display()));
+    }
+    if prefix {
+        cmd.arg("--prefix");
+    }
+    let out = cmd
+        .output()
+        .expect("python3 with tensorboard (.ci/run installs it)");
+    let said = format!(
+        "{}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(
+        out.status.success(),
+        "TensorBoard's reader disagrees: {said}"
+    );
+    said
+}

@@ -62,6 +62,33 @@ pub type Validator = dyn Fn(&mut JobSpec) -> std::result::Result<(), String> + S
 /// The heartbeat period workers are told to keep.
 pub const HEARTBEAT: Duration = Duration::from_millis(1000);
 
+/// The coordinator's Prometheus series: jobs by state, and the workers it
+/// hears; registered once in a process.
+fn counters() -> &'static (
+    prometheus_client::metrics::family::Family<
+        mqmt_proto::metrics::Labels,
+        mqmt_proto::metrics::FGauge,
+    >,
+    mqmt_proto::metrics::FGauge,
+) {
+    static C: std::sync::OnceLock<(
+        prometheus_client::metrics::family::Family<
+            mqmt_proto::metrics::Labels,
+            mqmt_proto::metrics::FGauge,
+        >,
+        mqmt_proto::metrics::FGauge,
+    )> = std::sync::OnceLock::new();
+    C.get_or_init(|| {
+        (
+            mqmt_proto::metrics::gauge_family("mqmt_jobs", "Jobs in the store, by state."),
+            mqmt_proto::metrics::gauge(
+                "mqmt_coordinator_workers",
+                "Workers whose heartbeats the coordinator hears.",
+            ),
+        )
+    })
+}
+
 /// The coordinator.
 pub struct Service {
     store: Arc<Store>,
@@ -102,10 +129,29 @@ impl Service {
         if tokio::runtime::Handle::try_current().is_err() {
             return;
         }
+        let (jobs, workers) = counters();
         tokio::spawn(async move {
             loop {
                 tokio::time::sleep(HEARTBEAT).await;
+                if let Ok(counts) = store.counts() {
+                    for state in [
+                        JobState::Queued,
+                        JobState::Running,
+                        JobState::Succeeded,
+                        JobState::Failed,
+                        JobState::Cancelled,
+                    ] {
+                        let n = counts.iter().find(|c| c.0 == state).map_or(0, |c| c.1);
+                        let name = state.as_str_name().trim_start_matches("JOB_STATE_");
+                        jobs.get_or_create(&mqmt_proto::metrics::labels(&[(
+                            "state",
+                            &name.to_ascii_lowercase(),
+                        )]))
+                        .set(n as f64);
+                    }
+                }
                 let mut l = live.lock().unwrap_or_else(|p| p.into_inner());
+                workers.set(l.workers.len() as f64);
                 let dead: Vec<String> = l
                     .workers
                     .iter()
@@ -273,6 +319,9 @@ impl Coordinator for Service {
                 }
                 if fetched == 256 {
                     continue;
+                }
+                if req.history_only {
+                    return;
                 }
                 match store.get(&req.job_id) {
                     Ok(job) if is_final(job.state()) => {

@@ -66,6 +66,33 @@ pub struct Config {
     /// The log format its roles are given (`--log-format`), when not the
     /// default.
     pub log_format: Option<String>,
+    /// Whether its roles write their Prometheus series into the job's
+    /// folder (`--metrics-file`), for this worker to serve with its own.
+    pub metrics: bool,
+}
+
+/// What the worker counts for Prometheus (`mqmt_worker_*`).
+pub(crate) struct Counters {
+    pub(crate) running: mqmt_proto::metrics::FGauge,
+    pub(crate) restarts: prometheus_client::metrics::family::Family<
+        mqmt_proto::metrics::Labels,
+        prometheus_client::metrics::counter::Counter,
+    >,
+}
+
+/// The worker's series, registered on first use.
+pub(crate) fn counters() -> &'static Counters {
+    static C: std::sync::OnceLock<Counters> = std::sync::OnceLock::new();
+    C.get_or_init(|| Counters {
+        running: mqmt_proto::metrics::gauge(
+            "mqmt_worker_jobs_running",
+            "Jobs (or hosts' parts of jobs) this worker runs now.",
+        ),
+        restarts: mqmt_proto::metrics::counter_family(
+            "mqmt_worker_restarts",
+            "Processes of a job started again after one died, by job and role.",
+        ),
+    })
 }
 
 /// Why a worker stopped other than being asked to.
@@ -259,6 +286,22 @@ async fn run_job(
     shutdown: &CancellationToken,
 ) -> Outcome {
     let role = a.role();
+    // Counted while it runs; its restart series go with it.
+    struct Running(String);
+    impl Drop for Running {
+        fn drop(&mut self) {
+            let c = counters();
+            c.running.dec();
+            for role in ["learner", "replay", "actor"] {
+                c.restarts.remove(&mqmt_proto::metrics::labels(&[
+                    ("job", &self.0),
+                    ("role", role),
+                ]));
+            }
+        }
+    }
+    counters().running.inc();
+    let _running = Running(a.job_id.clone());
     let Some(spec) = a.spec else {
         return Outcome::Failed(Failure::Assignment("the assignment had no spec".into()));
     };

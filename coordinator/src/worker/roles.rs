@@ -171,12 +171,63 @@ impl JobCtx<'_> {
         }
         a.extend(self.token_args.clone());
         a.extend(self.log_flags());
+        a.extend(self.metrics_flags(role));
         a
+    }
+
+    /// `--metrics-file` in the job's folder and the labels of `role`'s
+    /// series, when this worker serves metrics.
+    fn metrics_flags(&self, role: Role<'_>) -> Vec<String> {
+        if !self.cfg.metrics {
+            return Vec::new();
+        }
+        let (name, extra) = match role {
+            Role::Replay { .. } => ("replay".to_string(), None),
+            Role::Learner { .. } => ("learner".to_string(), None),
+            Role::Actor { i, first, .. } => (format!("actor-{i}"), Some(first + i)),
+        };
+        let kind = name.split('-').next().unwrap_or_default().to_string();
+        let mut a = vec![
+            "--metrics-file".into(),
+            self.job
+                .dir
+                .join(format!("{name}.prom"))
+                .display()
+                .to_string(),
+            "--metrics-label".into(),
+            format!("job={}", self.id),
+            "--metrics-label".into(),
+            format!("role={kind}"),
+        ];
+        if !self.cfg.host.is_empty() {
+            a.extend([
+                "--metrics-label".into(),
+                format!("worker={}", self.cfg.host),
+            ]);
+        }
+        if let Some(index) = extra {
+            a.extend(["--metrics-label".into(), format!("actor={index}")]);
+        }
+        a
+    }
+
+    /// Counts a start of `role` that follows an earlier one of this job.
+    fn restarted(&self, role: &str) {
+        super::counters()
+            .restarts
+            .get_or_create(&mqmt_proto::metrics::labels(&[
+                ("job", &self.id),
+                ("role", role),
+            ]))
+            .inc();
     }
 
     /// Starts the replay shard on `port`; returns it and its address.
     pub(super) async fn shard(&self, port: u16, log: &Path) -> Result<(Proc, String), Failure> {
-        let _ = std::fs::remove_file(self.ready("replay"));
+        // Its address file is there when it ran before in this job.
+        if std::fs::remove_file(self.ready("replay")).is_ok() {
+            self.restarted("replay");
+        }
         let a = self.argv(Role::Replay { port });
         let mut p = Proc::spawn("replay shard", &a, log).map_err(|source| Failure::Spawn {
             what: "starting the replay shard".into(),
@@ -202,7 +253,9 @@ impl JobCtx<'_> {
         log: &Path,
         port: Option<u16>,
     ) -> Result<(Proc, String), Failure> {
-        let _ = std::fs::remove_file(self.ready("learner"));
+        if std::fs::remove_file(self.ready("learner")).is_ok() {
+            self.restarted("learner");
+        }
         let a = self.argv(Role::Learner {
             replay,
             port: port.unwrap_or(self.cfg.learner_port),
@@ -241,7 +294,10 @@ impl JobCtx<'_> {
         });
         let log = match generation {
             0 => self.log(&format!("actor-{i}")),
-            g => self.job.dir.join(format!("actor-{i}.{g}.log")),
+            g => {
+                self.restarted("actor");
+                self.job.dir.join(format!("actor-{i}.{g}.log"))
+            }
         };
         let name = format!("actor {i}");
         match &self.cfg.external_actors {
@@ -336,6 +392,7 @@ mod tests {
             prefix: "mqmt_".into(),
             external_actors: None,
             max_restarts: 3,
+            metrics: true,
             log_format: log.map(String::from),
         }
     }

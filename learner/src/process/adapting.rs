@@ -7,7 +7,7 @@ use std::time::Instant;
 
 use mqmt_proto::v1::{Progress, report_request};
 
-use super::report::{Reporter, evaluation};
+use super::report::Reporter;
 use super::{AdaptJob, Error, Stop};
 use crate::adapt;
 use crate::checkpoint::setup_for;
@@ -54,7 +54,7 @@ pub(crate) fn adapt_phase(
             shards: Vec::new(),
         };
         let sent = reporter
-            .send(report_request::Kind::Evaluation(evaluation("adapt", m)))
+            .evaluated("adapt", m)
             .and_then(|c| Ok(c | reporter.send(report_request::Kind::Progress(progress))?));
         match sent {
             Ok(c) => cancelled = c,

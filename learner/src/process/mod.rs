@@ -34,6 +34,7 @@ use crate::{
     AdaptConfig, Learner, Metrics, ResumePoint, Setup, TrainConfig, Trained, save_checkpoint,
     save_learner,
 };
+use mqmt_proto::metrics;
 
 /// Written in the job's `out/` once `train.safetensors` is uploaded:
 /// training is over, and a learner started again adapts from it.
@@ -225,6 +226,8 @@ pub fn run(
         rt: rt.clone(),
         client: CoordinatorClient::new(coordinator),
         job: cfg.job.clone(),
+        out: cfg.out.clone(),
+        logs: Default::default(),
     };
     std::fs::create_dir_all(&cfg.out).map_err(|e| Error::io(&cfg.out, e))?;
     let resume = match &cfg.start {
@@ -502,4 +505,53 @@ fn train_and_upload(
     let mark = out.join(TRAINED_MARK);
     std::fs::write(&mark, b"").map_err(|e| Error::io(&mark, e))?;
     Ok(ck)
+}
+
+/// What the learner process counts for Prometheus (`mqmt_learner_*`).
+pub(crate) struct Counters {
+    pub(crate) updates: prometheus_client::metrics::counter::Counter,
+    pub(crate) batches: prometheus_client::metrics::counter::Counter,
+    pub(crate) waited:
+        prometheus_client::metrics::counter::Counter<f64, std::sync::atomic::AtomicU64>,
+    pub(crate) published: prometheus_client::metrics::counter::Counter,
+    pub(crate) broadcast: prometheus_client::metrics::histogram::Histogram,
+    pub(crate) env_steps: metrics::FGauge,
+    pub(crate) score: prometheus_client::metrics::family::Family<metrics::Labels, metrics::FGauge>,
+    pub(crate) loss: metrics::FGauge,
+}
+
+/// The learner's series, registered on first use.
+pub(crate) fn counters() -> &'static Counters {
+    static C: std::sync::OnceLock<Counters> = std::sync::OnceLock::new();
+    C.get_or_init(|| Counters {
+        updates: metrics::counter("mqmt_learner_updates", "Gradient updates made."),
+        batches: metrics::counter(
+            "mqmt_learner_batches",
+            "Sampled batches taken from the replay shards.",
+        ),
+        waited: metrics::seconds_counter(
+            "mqmt_learner_batch_wait_seconds",
+            "Seconds the learner waited for a sampled batch.",
+        ),
+        published: metrics::counter(
+            "mqmt_learner_weight_versions",
+            "Weight versions published to the actors.",
+        ),
+        broadcast: metrics::seconds_histogram(
+            "mqmt_learner_broadcast_seconds",
+            "From a weight version's publication to its last chunk queued on an actor's stream.",
+        ),
+        env_steps: metrics::gauge(
+            "mqmt_learner_env_steps",
+            "Environment steps the replay shards have taken in, as the learner knows.",
+        ),
+        score: metrics::gauge_family(
+            "mqmt_learner_mean_normalized",
+            "The newest greedy test's mean normalised reward, by phase.",
+        ),
+        loss: metrics::gauge(
+            "mqmt_learner_loss",
+            "The mean TD loss since the previous test.",
+        ),
+    })
 }

@@ -13,7 +13,7 @@ use sha2::Digest;
 
 use super::Error;
 use super::weights::CHUNK;
-use crate::Metrics;
+use crate::{Metrics, RunLog, WriteError};
 
 /// The sha256 of `bytes` in hex: what the coordinator files a checkpoint
 /// under and checks it by.
@@ -29,6 +29,10 @@ pub(crate) struct Reporter {
     pub(crate) rt: tokio::runtime::Handle,
     pub(crate) client: CoordinatorClient<Authed>,
     pub(crate) job: String,
+    /// The job's folder on this host: each phase's tests go to
+    /// `<phase>-metrics.csv` and an event file there as they are made.
+    pub(crate) out: std::path::PathBuf,
+    pub(crate) logs: std::collections::BTreeMap<String, Option<RunLog>>,
 }
 
 impl Reporter {
@@ -46,6 +50,43 @@ impl Reporter {
                 Error::Coordinator(format!("the coordinator refused a report: {}", s.message()))
             })?;
         Ok(resp.into_inner().cancelled)
+    }
+
+    /// Reports a greedy test of `phase` and records it in the job's
+    /// folder; returns whether the job was cancelled. The coordinator's
+    /// events are the record of the job: a folder that cannot be written
+    /// is a warning, and its log stops.
+    pub(crate) fn evaluated(&mut self, phase: &str, m: &Metrics) -> Result<bool, Error> {
+        self.log(phase, |log| log.record(m));
+        let c = super::counters();
+        c.score
+            .get_or_create(&mqmt_proto::metrics::labels(&[("phase", phase)]))
+            .set(m.mean_normalized());
+        if !m.loss.is_nan() {
+            c.loss.set(m.loss);
+        }
+        self.send(report_request::Kind::Evaluation(evaluation(phase, m)))
+    }
+
+    /// Puts the tests a resumed run had made into its `metrics.csv` (the
+    /// earlier event file holds their scalars).
+    pub(crate) fn resumed(&mut self, phase: &str, rows: &[Metrics]) {
+        self.log(phase, |log| log.continue_from(rows));
+    }
+
+    fn log(&mut self, phase: &str, write: impl FnOnce(&mut RunLog) -> Result<(), WriteError>) {
+        let out = &self.out;
+        let slot = self.logs.entry(phase.to_string()).or_insert_with(|| {
+            RunLog::create(phase, &out.join(format!("{phase}-metrics.csv")), out)
+                .map_err(|e| tracing::warn!("{e}; no live metrics for the {phase} phase"))
+                .ok()
+        });
+        if let Some(log) = slot
+            && let Err(e) = write(log)
+        {
+            tracing::warn!("{e}; no more live metrics for the {phase} phase");
+            *slot = None;
+        }
     }
 
     /// Tells the job's events something, as the learner.

@@ -13,7 +13,7 @@ use tokio_util::sync::CancellationToken;
 
 use super::Stop;
 use super::feeds::{Source, rebuild};
-use super::report::{Reporter, evaluation};
+use super::report::Reporter;
 use super::weights::{Published, WeightsTx};
 use crate::{Learner, Metrics, ResumePoint, Setup, TrainConfig, evaluate};
 
@@ -66,6 +66,7 @@ impl Broadcast {
             return Ok(());
         };
         self.version += 1;
+        super::counters().published.inc();
         let bytes = learner.weights_bytes()?;
         self.bytes = bytes.len();
         tx.send_replace(Some(Arc::new(Published {
@@ -166,6 +167,7 @@ impl Training<'_, '_, '_> {
             }
             if let Some(batch) = self.next_batch(learner, &mut run, &limiter)? {
                 self.source.feeds.count(batch.instance, 0, 1);
+                super::counters().batches.inc();
                 run.inserted = run.inserted.max(self.source.feeds.total());
                 if run.inserted >= self.cfg.steps {
                     // Every transition of the run is in: the actors' weight
@@ -178,6 +180,7 @@ impl Training<'_, '_, '_> {
                 let b = learner.batch_for_step(&sample, &rows, &tables);
                 run.loss_sum += learner.step(&b)? as f64;
                 run.loss_n += 1;
+                super::counters().updates.inc();
                 if learner.updates() % self.weights.every == 0 {
                     self.weights.publish(learner)?;
                 }
@@ -212,17 +215,13 @@ impl Training<'_, '_, '_> {
         let (metrics, inserted, next_eval) = match resumed {
             // Going on from a checkpoint: its tests are this run's so far.
             Some(p) if !p.metrics.is_empty() => {
+                self.reporter.resumed("train", &p.metrics);
                 let next = after(p.metrics.last().map_or(0, |m| m.step));
                 (p.metrics, p.inserted, next)
             }
             _ => {
                 let first = Metrics::before_any_step(self.setup, learner, cfg)?;
-                if self
-                    .reporter
-                    .send(report_request::Kind::Evaluation(evaluation(
-                        "train", &first,
-                    )))?
-                {
+                if self.reporter.evaluated("train", &first)? {
                     return Err(Stop::Cancelled);
                 }
                 (vec![first], 0u64, after(0))
@@ -267,7 +266,11 @@ impl Training<'_, '_, '_> {
             }
             return Ok(None);
         }
+        let waited = Instant::now();
         let got = self.source.next()?;
+        super::counters()
+            .waited
+            .inc_by(waited.elapsed().as_secs_f64());
         if got.is_some() || run.inserted < self.cfg.steps {
             run.idle_since = None;
         } else if run.idle_since.get_or_insert_with(Instant::now).elapsed() > Duration::from_secs(2)
@@ -286,6 +289,7 @@ impl Training<'_, '_, '_> {
     /// The greedy test at the run's next test step, reported with the
     /// progress since the last.
     fn test(&mut self, learner: &Learner, run: &mut Run) -> Result<(), Stop> {
+        super::counters().env_steps.set(run.inserted as f64);
         let step = run.next_eval;
         run.next_eval = next_test(step, self.cfg.eval_every, self.cfg.steps);
         let secs = run.clock.elapsed().as_secs_f64().max(1e-9);
@@ -313,9 +317,7 @@ impl Training<'_, '_, '_> {
         };
         run.clock = Instant::now();
         (run.updates_at_clock, run.steps_at_clock) = (learner.updates(), run.inserted);
-        let cancelled = self
-            .reporter
-            .send(report_request::Kind::Evaluation(evaluation("train", &m)))?
+        let cancelled = self.reporter.evaluated("train", &m)?
             | self
                 .reporter
                 .send(report_request::Kind::Progress(progress))?;
@@ -329,6 +331,7 @@ impl Training<'_, '_, '_> {
 
     /// Progress between tests, about once a second.
     fn progress(&mut self, learner: &Learner, run: &mut Run) -> Result<(), Stop> {
+        super::counters().env_steps.set(run.inserted as f64);
         run.last_report = Instant::now();
         let secs = run.start.elapsed().as_secs_f64().max(1e-9);
         let last = run.metrics.last();

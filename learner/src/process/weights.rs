@@ -77,6 +77,8 @@ impl LearnerRpc for LearnerService {
                             return;
                         }
                     }
+                    let queued_us = (mqmt_proto::transport::now_us() - w.at_us).max(0);
+                    super::counters().broadcast.observe(queued_us as f64 / 1e6);
                 }
                 // The sender dropping ends the stream.
                 if rx.changed().await.is_err() {

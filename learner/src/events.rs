@@ -1,0 +1,294 @@
+//! TensorBoard event files, written as a run goes: `tensorboard --logdir
+//! runs/` shows a running job's curves. A small writer on `prost`: an
+//! event file is a sequence of TFRecords (a little-endian length, its
+//! masked CRC-32C, the bytes, their masked CRC-32C), each an `Event`
+//! protocol buffer; the first names the file version, the others carry
+//! scalar summaries.
+//!
+//! [`RunLog`] keeps a phase's `metrics.csv` and its scalars together, so
+//! that both hold every greedy test the moment it is measured.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::{SystemTime, UNIX_EPOCH};
+
+use crate::{Metrics, MetricsLog, WriteError};
+
+/// `tensorflow.Event`, with the fields a scalar log uses.
+#[derive(Clone, PartialEq, prost::Message)]
+struct Event {
+    #[prost(double, tag = "1")]
+    wall_time: f64,
+    #[prost(int64, tag = "2")]
+    step: i64,
+    #[prost(string, optional, tag = "3")]
+    file_version: Option<String>,
+    #[prost(message, optional, tag = "5")]
+    summary: Option<Summary>,
+}
+
+/// `tensorflow.Summary`.
+#[derive(Clone, PartialEq, prost::Message)]
+struct Summary {
+    #[prost(message, repeated, tag = "1")]
+    value: Vec<SummaryValue>,
+}
+
+/// `tensorflow.Summary.Value`, a scalar one.
+#[derive(Clone, PartialEq, prost::Message)]
+struct SummaryValue {
+    #[prost(string, tag = "1")]
+    tag: String,
+    #[prost(float, optional, tag = "2")]
+    simple_value: Option<f32>,
+}
+
+/// CRC-32C (Castagnoli), as TFRecord frames use it.
+fn crc32c(bytes: &[u8]) -> u32 {
+    const POLY: u32 = 0x82f6_3b78;
+    const TABLE: [u32; 256] = {
+        let mut table = [0u32; 256];
+        let mut i = 0;
+        while i < 256 {
+            let mut c = i as u32;
+            let mut k = 0;
+            while k < 8 {
+                c = if c & 1 == 1 { (c >> 1) ^ POLY } else { c >> 1 };
+                k += 1;
+            }
+            table[i] = c;
+            i += 1;
+        }
+        table
+    };
+    !bytes.iter().fold(!0u32, |c, &b| {
+        TABLE[((c ^ b as u32) & 0xff) as usize] ^ (c >> 8)
+    })
+}
+
+/// The CRC as TFRecord stores it: rotated and offset, so that a CRC of
+/// bytes holding CRCs stays strong.
+fn masked_crc(bytes: &[u8]) -> u32 {
+    crc32c(bytes).rotate_right(15).wrapping_add(0xa282_ead8)
+}
+
+/// One TFRecord around `data`.
+fn record(data: &[u8]) -> Vec<u8> {
+    let len = (data.len() as u64).to_le_bytes();
+    let mut out = Vec::with_capacity(data.len() + 16);
+    out.extend_from_slice(&len);
+    out.extend_from_slice(&masked_crc(&len).to_le_bytes());
+    out.extend_from_slice(data);
+    out.extend_from_slice(&masked_crc(data).to_le_bytes());
+    out
+}
+
+/// Seconds since the Unix epoch, now.
+pub fn now() -> f64 {
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map_or(0.0, |d| d.as_secs_f64())
+}
+
+/// An event file of scalars, each event flushed as it is written.
+pub struct EventLog {
+    path: PathBuf,
+    file: std::fs::File,
+}
+
+impl EventLog {
+    /// Creates a new event file in `dir` (creating the folder), named as
+    /// TensorBoard expects (`events.out.tfevents.<time>.<host>.<pid>.<n>`):
+    /// a run that starts again adds a file beside the old ones.
+    pub fn create(dir: &Path) -> Result<EventLog, WriteError> {
+        let failed = |path: &Path| {
+            let path = path.to_path_buf();
+            move |source| WriteError { path, source }
+        };
+        std::fs::create_dir_all(dir).map_err(failed(dir))?;
+        let host = std::fs::read_to_string("/etc/hostname")
+            .ok()
+            .map(|h| h.trim().to_string())
+            .filter(|h| !h.is_empty() && h.chars().all(|c| c.is_ascii_alphanumeric() || c == '-'))
+            .unwrap_or_else(|| "mqmt".into());
+        let wall = now();
+        let mut n = 0;
+        let (file, path) = loop {
+            let path = dir.join(format!(
+                "events.out.tfevents.{}.{host}.{}.{n}",
+                wall as u64,
+                std::process::id()
+            ));
+            match std::fs::OpenOptions::new()
+                .write(true)
+                .create_new(true)
+                .open(&path)
+            {
+                Ok(f) => break (f, path),
+                Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => n += 1,
+                Err(e) => return Err(failed(&path)(e)),
+            }
+        };
+        let mut log = EventLog { path, file };
+        log.write(&Event {
+            wall_time: wall,
+            step: 0,
+            file_version: Some("brain.Event:2".into()),
+            summary: None,
+        })?;
+        Ok(log)
+    }
+
+    /// Where it writes.
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    fn write(&mut self, event: &Event) -> Result<(), WriteError> {
+        let bytes = record(&prost::Message::encode_to_vec(event));
+        self.file
+            .write_all(&bytes)
+            .and_then(|()| self.file.flush())
+            .map_err(|source| WriteError {
+                path: self.path.clone(),
+                source,
+            })
+    }
+
+    /// Writes `values` (tag, value) at `step` and `wall_time` (seconds
+    /// since the epoch) as one event; NaN values are left out.
+    pub fn scalars(
+        &mut self,
+        step: u64,
+        wall_time: f64,
+        values: &[(String, f64)],
+    ) -> Result<(), WriteError> {
+        let value = values
+            .iter()
+            .filter(|(_, v)| !v.is_nan())
+            .map(|(tag, v)| SummaryValue {
+                tag: tag.clone(),
+                simple_value: Some(*v as f32),
+            })
+            .collect();
+        self.write(&Event {
+            wall_time,
+            step: step as i64,
+            file_version: None,
+            summary: Some(Summary { value }),
+        })
+    }
+}
+
+/// The scalars of one greedy test under `phase` (`train`, `adapt`):
+/// `<phase>/mean_normalized`, `success_rate`, `loss`, `epsilon`,
+/// `updates_per_sec`, `env_steps_per_sec` (when given) and
+/// `<phase>/task/<name>`, each task's normalised reward.
+pub fn scalars_of(phase: &str, m: &Metrics, env_steps_per_sec: Option<f64>) -> Vec<(String, f64)> {
+    let mut out = vec![
+        (format!("{phase}/mean_normalized"), m.mean_normalized()),
+        (format!("{phase}/success_rate"), m.success_rate()),
+        (format!("{phase}/loss"), m.loss),
+        (format!("{phase}/epsilon"), m.epsilon),
+        (format!("{phase}/updates_per_sec"), m.updates_per_sec),
+    ];
+    if let Some(r) = env_steps_per_sec {
+        out.push((format!("{phase}/env_steps_per_sec"), r));
+    }
+    out.extend(
+        m.eval
+            .iter()
+            .map(|r| (format!("{phase}/task/{}", r.name), r.normalized)),
+    );
+    out
+}
+
+/// One phase of a run as it goes: its `metrics.csv` (created with the
+/// header of the first test's tasks) and its scalars in an event file.
+pub struct RunLog {
+    phase: String,
+    csv_path: PathBuf,
+    csv: Option<MetricsLog>,
+    events: EventLog,
+    /// The previous test's step and wall time, for env steps/s.
+    last: Option<(u64, f64)>,
+}
+
+impl RunLog {
+    /// A log of `phase` writing `csv` and an event file in `events_dir`.
+    pub fn create(phase: &str, csv: &Path, events_dir: &Path) -> Result<RunLog, WriteError> {
+        Ok(RunLog {
+            phase: phase.to_string(),
+            csv_path: csv.to_path_buf(),
+            csv: None,
+            events: EventLog::create(events_dir)?,
+            last: None,
+        })
+    }
+
+    /// The event file it writes.
+    pub fn events_path(&self) -> &Path {
+        self.events.path()
+    }
+
+    /// Writes the tests a run made before it started again into the
+    /// `metrics.csv` (created afresh), and not into the event file: the
+    /// earlier run's event file holds their scalars.
+    pub fn continue_from(&mut self, rows: &[Metrics]) -> Result<(), WriteError> {
+        let Some(first) = rows.first() else {
+            return Ok(());
+        };
+        let names: Vec<String> = first.eval.iter().map(|r| r.name.clone()).collect();
+        let mut csv = MetricsLog::create(&self.csv_path, &names)?;
+        for m in rows {
+            csv.append(m)?;
+        }
+        self.csv = Some(csv);
+        Ok(())
+    }
+
+    /// Records a test made now.
+    pub fn record(&mut self, m: &Metrics) -> Result<(), WriteError> {
+        self.record_at(m, now())
+    }
+
+    /// Records a test made at `wall_time` (seconds since the epoch).
+    pub fn record_at(&mut self, m: &Metrics, wall_time: f64) -> Result<(), WriteError> {
+        if self.csv.is_none() {
+            let names: Vec<String> = m.eval.iter().map(|r| r.name.clone()).collect();
+            self.csv = Some(MetricsLog::create(&self.csv_path, &names)?);
+        }
+        if let Some(csv) = self.csv.as_mut() {
+            csv.append(m)?;
+        }
+        let rate = self
+            .last
+            .filter(|&(step, wall)| m.step > step && wall_time > wall)
+            .map(|(step, wall)| (m.step - step) as f64 / (wall_time - wall));
+        self.last = Some((m.step, wall_time));
+        self.events
+            .scalars(m.step, wall_time, &scalars_of(&self.phase, m, rate))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn crc32c_matches_its_check_value() {
+        // The CRC-32C catalogue's check value, and RFC 3720's 32 zero bytes.
+        assert_eq!(crc32c(b"123456789"), 0xe306_9283);
+        assert_eq!(crc32c(&[0u8; 32]), 0x8a91_36aa);
+    }
+
+    #[test]
+    fn a_record_frames_its_bytes_with_their_length_and_crcs() {
+        let r = record(b"abc");
+        assert_eq!(r.len(), 8 + 4 + 3 + 4);
+        assert_eq!(&r[..8], &3u64.to_le_bytes());
+        assert_eq!(&r[8..12], &masked_crc(&3u64.to_le_bytes()).to_le_bytes());
+        assert_eq!(&r[12..15], b"abc");
+        assert_eq!(&r[15..], &masked_crc(b"abc").to_le_bytes());
+    }
+}
