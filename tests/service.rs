@@ -1576,6 +1576,11 @@ struct Sample {
 /// `GET /metrics` at `addr`, parsed by the Python Prometheus client's
 /// OpenMetrics parser (which refuses a malformed exposition).
 fn scrape(addr: &str) -> Vec<Sample> {
+    scrape_text(addr).1
+}
+
+/// [`scrape`], with the exposition's text.
+fn scrape_text(addr: &str) -> (String, Vec<Sample>) {
     use std::io::{Read, Write};
     let mut s = std::net::TcpStream::connect(addr).unwrap();
     write!(s, "GET /metrics HTTP/1.0\r\nHost: {addr}\r\n\r\n").unwrap();
@@ -1601,7 +1606,7 @@ fn scrape(addr: &str) -> Vec<Sample> {
         "the parser refused the exposition: {}\n{body}",
         String::from_utf8_lossy(&out.stderr)
     );
-    String::from_utf8(out.stdout)
+    let samples = String::from_utf8(out.stdout)
         .unwrap()
         .lines()
         .map(|l| {
@@ -1612,7 +1617,8 @@ fn scrape(addr: &str) -> Vec<Sample> {
                 value: v["value"].as_f64().unwrap(),
             }
         })
-        .collect()
+        .collect();
+    (body.to_string(), samples)
 }
 
 /// The sum of `name`'s samples whose labels include `with`.
@@ -1634,7 +1640,7 @@ fn a_job_on_the_local_service_exposes_prometheus_metrics() {
     let addr = format!("127.0.0.1:{}", free_port());
     let serve = Serve::start_with(&dir, 1, None, &["--metrics-listen", &addr]);
     let job = submit_home(&serve, &dir, 6000);
-    let of_job = [("job", job.as_str())];
+    let of_job = [("job_id", job.as_str())];
     let clock = Instant::now();
     let first = loop {
         let s = scrape(&addr);
@@ -1659,13 +1665,39 @@ fn a_job_on_the_local_service_exposes_prometheus_metrics() {
         assert!(
             first.iter().any(
                 |s| s.labels.get("role").and_then(|r| r.as_str()) == Some(role)
-                    && s.labels.get("job").and_then(|j| j.as_str()) == Some(job.as_str())
+                    && s.labels.get("job_id").and_then(|j| j.as_str()) == Some(job.as_str())
             ),
             "no {role} series"
         );
     }
     std::thread::sleep(Duration::from_secs(3));
-    let second = scrape(&addr);
+    let (exposition, second) = scrape_text(&addr);
+    // Every series the Grafana dashboard plots is one the service exports.
+    let dashboard = std::fs::read_to_string(format!("{ROOT}/deploy/grafana/mqmt.json")).unwrap();
+    let mut plotted: Vec<&str> = dashboard
+        .match_indices("mqmt_")
+        .map(|(i, _)| {
+            let rest = &dashboard[i..];
+            let end = rest
+                .find(|c: char| !(c.is_ascii_alphanumeric() || c == '_'))
+                .unwrap_or(rest.len());
+            &rest[..end]
+        })
+        .filter(|n| n.len() > "mqmt_".len() && *n != "mqmt_overview")
+        .collect();
+    plotted.sort();
+    plotted.dedup();
+    assert!(plotted.len() >= 10, "{plotted:?}");
+    for name in plotted {
+        let family = ["_total", "_bucket", "_count", "_sum"]
+            .iter()
+            .find_map(|s| name.strip_suffix(s))
+            .unwrap_or(name);
+        assert!(
+            exposition.contains(&format!("# TYPE {family} ")),
+            "the dashboard plots {name}, which no one exports"
+        );
+    }
     for name in [
         "mqmt_learner_updates_total",
         "mqmt_learner_batches_total",

@@ -136,7 +136,7 @@ pub fn run(args: &Args) -> CliResult {
         args.index.to_string(),
     );
     rt.block_on(args.metrics.start(
-        &[("role", "actor"), ("job", &job), ("actor", &index)],
+        &[("role", "actor"), ("job_id", &job), ("actor", &index)],
         mqmt_proto::metrics::no_children(),
         shutdown.clone(),
     ))?;

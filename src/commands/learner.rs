@@ -123,7 +123,7 @@ pub fn run(args: &Args) -> Result<u8, CliError> {
     let role = tracing::info_span!("learner", job = %args.job);
     let _in_role = role.enter();
     rt.block_on(args.metrics.start(
-        &[("role", "learner"), ("job", &args.job)],
+        &[("role", "learner"), ("job_id", &args.job)],
         mqmt_proto::metrics::no_children(),
         shutdown.clone(),
     ))?;

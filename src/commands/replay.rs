@@ -105,7 +105,7 @@ pub fn run(args: &Args) -> CliResult {
         let shutdown = grpc::shutdown_on_signals();
         args.metrics
             .start(
-                &[("role", "replay"), ("job", &job)],
+                &[("role", "replay"), ("job_id", &job)],
                 mqmt_proto::metrics::no_children(),
                 shutdown.clone(),
             )

@@ -294,13 +294,21 @@ async fn run_job(
             c.running.dec();
             for role in ["learner", "replay", "actor"] {
                 c.restarts.remove(&mqmt_proto::metrics::labels(&[
-                    ("job", &self.0),
+                    ("job_id", &self.0),
                     ("role", role),
                 ]));
             }
         }
     }
-    counters().running.inc();
+    let c = counters();
+    c.running.inc();
+    // At 0 from the start, so that the first restart is an increase.
+    for role in ["learner", "replay", "actor"] {
+        c.restarts.get_or_create(&mqmt_proto::metrics::labels(&[
+            ("job_id", &a.job_id),
+            ("role", role),
+        ]));
+    }
     let _running = Running(a.job_id.clone());
     let Some(spec) = a.spec else {
         return Outcome::Failed(Failure::Assignment("the assignment had no spec".into()));

@@ -195,7 +195,7 @@ impl JobCtx<'_> {
                 .display()
                 .to_string(),
             "--metrics-label".into(),
-            format!("job={}", self.id),
+            format!("job_id={}", self.id),
             "--metrics-label".into(),
             format!("role={kind}"),
         ];
@@ -216,7 +216,7 @@ impl JobCtx<'_> {
         super::counters()
             .restarts
             .get_or_create(&mqmt_proto::metrics::labels(&[
-                ("job", &self.id),
+                ("job_id", &self.id),
                 ("role", role),
             ]))
             .inc();
@@ -485,5 +485,18 @@ mod tests {
             Some("/w/j-1/actor-1.latency")
         );
         assert_eq!(value(&actor, "--service"), Some("mqmt/j-1/1"));
+        // Each role writes its Prometheus series into the job's folder,
+        // labelled with the job, its role and (an actor) its index.
+        assert_eq!(value(&actor, "--metrics-file"), Some("/w/j-1/actor-1.prom"));
+        let labels: Vec<&str> = actor
+            .windows(2)
+            .filter(|w| w[0] == "--metrics-label")
+            .map(|w| w[1].as_str())
+            .collect();
+        assert_eq!(labels, ["job_id=j-1", "role=actor", "worker=h", "actor=3"]);
+        assert_eq!(
+            value(&c.argv(roles[1]), "--metrics-file"),
+            Some("/w/j-1/learner.prom")
+        );
     }
 }

@@ -29,6 +29,12 @@ spec:
     metadata:
       labels:
         app.kubernetes.io/name: mqmt-coordinator
+      annotations:
+        # Prometheus's usual pod discovery (see overlays/prometheus-operator
+        # for a PodMonitor instead).
+        prometheus.io/scrape: "true"
+        prometheus.io/port: "9090"
+        prometheus.io/path: /metrics
     spec:
       terminationGracePeriodSeconds: 30
       securityContext:
@@ -46,11 +52,14 @@ spec:
             - --token-file=/secrets/token
             - --job-defaults=/config/job-defaults.toml
             - --health-listen=0.0.0.0:8081
+            - --metrics-listen=0.0.0.0:9090
           ports:
             - name: grpc
               containerPort: 50051
             - name: health
               containerPort: 8081
+            - name: metrics
+              containerPort: 9090
           readinessProbe:
             grpc:
               port: 8081

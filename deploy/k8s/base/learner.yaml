@@ -18,6 +18,12 @@ spec:
     metadata:
       labels:
         app.kubernetes.io/name: mqmt-learner
+      annotations:
+        # Prometheus's usual pod discovery (see overlays/prometheus-operator
+        # for a PodMonitor instead).
+        prometheus.io/scrape: "true"
+        prometheus.io/port: "9090"
+        prometheus.io/path: /metrics
     spec:
       terminationGracePeriodSeconds: 60
       securityContext:
@@ -33,6 +39,7 @@ spec:
             - --learner-port=50052
             - --token-file=/secrets/token
             - --health-listen=0.0.0.0:8081
+            - --metrics-listen=0.0.0.0:9090
           env:
             - name: MQMT_SERVER
               valueFrom:
@@ -52,6 +59,8 @@ spec:
               containerPort: 50052
             - name: health
               containerPort: 8081
+            - name: metrics
+              containerPort: 9090
           readinessProbe:
             grpc:
               port: 8081

@@ -35,6 +35,12 @@ spec:
     metadata:
       labels:
         app.kubernetes.io/name: mqmt-rollout
+      annotations:
+        # Prometheus's usual pod discovery (see overlays/prometheus-operator
+        # for a PodMonitor instead).
+        prometheus.io/scrape: "true"
+        prometheus.io/port: "9090"
+        prometheus.io/path: /metrics
     spec:
       terminationGracePeriodSeconds: 30
       # One process namespace for the pod: the shard and its actors are
@@ -57,6 +63,7 @@ spec:
             - --shard-port=50061
             - --token-file=/secrets/token
             - --health-listen=0.0.0.0:8081
+            - --metrics-listen=0.0.0.0:9090
           env:
             - name: MQMT_SERVER
               valueFrom:
@@ -76,6 +83,8 @@ spec:
               containerPort: 50061
             - name: health
               containerPort: 8081
+            - name: metrics
+              containerPort: 9090
           readinessProbe:
             grpc:
               port: 8081
