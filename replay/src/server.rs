@@ -364,7 +364,7 @@ async fn export(shared: Arc<Shared>, stop: CancellationToken) {
     );
     let dropped = counter(
         "mqmt_shard_dropped",
-        "Batches actors dropped for a full queue (only with drop back-pressure).",
+        "Transitions refused because the run's length was already in.",
     );
     let stored = metrics::gauge("mqmt_shard_stored", "Transitions in the shard's ring.");
     let capacity = metrics::gauge("mqmt_shard_capacity", "The ring's capacity in transitions.");
