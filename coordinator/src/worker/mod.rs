@@ -304,7 +304,7 @@ async fn run_job(
     c.running.inc();
     // At 0 from the start, so that the first restart is an increase.
     for role in ["learner", "replay", "actor"] {
-        c.restarts.get_or_create(&mqmt_proto::metrics::labels(&[
+        let _ = c.restarts.get_or_create(&mqmt_proto::metrics::labels(&[
             ("job_id", &a.job_id),
             ("role", role),
         ]));
