@@ -140,7 +140,33 @@ pub fn run_all(
                             ..cfg.clone()
                         };
                         let setup = Setup::new(arena, tasks, map, &props, &run_cfg)?;
-                        let trained = train(&setup, &run_cfg, |_| {})?;
+                        // With a runs folder, each run's tests go to a
+                        // TensorBoard run of its own as they are made.
+                        let mut log = match runs_dir {
+                            Some(d) => {
+                                let dir = run_path(d, suite, m, seed).with_extension("");
+                                if dir.exists() {
+                                    std::fs::remove_dir_all(&dir)?;
+                                }
+                                Some(learner::RunLog::create(
+                                    "train",
+                                    &dir.join("metrics.csv"),
+                                    &dir,
+                                )?)
+                            }
+                            None => None,
+                        };
+                        let mut failed = None;
+                        let trained = train(&setup, &run_cfg, |r| {
+                            if let Some(log) = log.as_mut()
+                                && failed.is_none()
+                            {
+                                failed = log.record(r).err();
+                            }
+                        })?;
+                        if let Some(e) = failed {
+                            return Err(e.into());
+                        }
                         let curve: Curve = trained
                             .metrics
                             .iter()

@@ -689,6 +689,9 @@ fn the_lpopl_protocol_writes_percentile_curves() {
     let last = rows.last().unwrap();
     let loss: f64 = last[2].parse().unwrap();
     assert!(last[0] == "1100" && loss.is_finite() && loss > 0.0, "{run}");
+    // And a TensorBoard run of its own, with the same tests.
+    let tb = dir.join("runs/sequence_map5_seed0");
+    common::tensorboard_agrees(&tb, &[("train", &tb.join("metrics.csv"))], false);
     let summary = std::fs::read_to_string(dir.join("summary.md")).unwrap();
     assert!(
         summary.contains("| sequence | random maps 0–4 |")
@@ -760,6 +763,17 @@ fn an_experiment_writes_its_report_and_a_rerun_skips_finished_cells() {
     assert!(
         scores.len() >= 2 && scores.iter().all(|&v| v == scores[0]),
         "{scores:?}"
+    );
+    // Each cell is a TensorBoard run: training and adaptation scalars as
+    // its CSVs hold them.
+    let cell_dir = dir.join("cells/lpopl-rs/train-240/seed-0");
+    common::tensorboard_agrees(
+        &cell_dir,
+        &[
+            ("train", &cell_dir.join("metrics.csv")),
+            ("adapt", &cell_dir.join("adapt-metrics.csv")),
+        ],
+        false,
     );
     let second = mqmt(&args);
     let log = String::from_utf8_lossy(&second.stderr);
