@@ -68,7 +68,7 @@ fn trained(alg: Algorithm, tasks: &str, context: bool) -> (tempfile::TempDir, Tr
     });
     let (cfg, _) = alg.configs(&base, &adapt);
     let dir = tempfile::tempdir().unwrap();
-    let trained = train_algorithm(alg, world(tasks), &cfg, dir.path(), &mut |_| {}).unwrap();
+    let trained = train_algorithm(alg, world(tasks), &cfg, dir.path(), &mut |_, _| {}).unwrap();
     (dir, trained)
 }
 
@@ -153,7 +153,7 @@ fn mqmt_and_mql_adapt_to_a_new_task_with_the_default_proximal_weight() {
             world("cb: F(c & F b)\n"),
             &tcfg,
             &acfg,
-            &mut |_| {},
+            &mut |_, _| {},
         )
         .unwrap();
         assert!(!solved(&rows[0]), "{}: zero-shot {:?}", alg.name(), rows[0]);

@@ -681,6 +681,10 @@ fn a_job_survives_its_actors_shard_and_learner_killed_at_random_moments() {
             >= 2,
         "{shown}"
     );
+    // The learner's event files, from four runs of it, read as one run
+    // that holds each test once: what its metrics CSV holds.
+    let out = dir.join("data/work/worker-0").join(&job).join("out");
+    common::tensorboard_agrees(&out, &[("train", &out.join("train-metrics.csv"))], false);
     // The killed processes' nodes are gone from shared memory.
     let nodes: Vec<_> = std::fs::read_dir("/tmp/iceoryx2/nodes")
         .map(|d| {

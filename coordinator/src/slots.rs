@@ -150,6 +150,7 @@ pub fn follow(
                     .args(&argv)
                     // Its parent, for `exit_with_parent`.
                     .env("MQMT_PARENT_PID", std::process::id().to_string())
+                    .env_remove(mqmt_proto::metrics::LISTEN_ENV)
                     .stdin(Stdio::null())
                     .stdout(f.try_clone()?)
                     .stderr(f)

@@ -25,6 +25,18 @@ struct Event {
     file_version: Option<String>,
     #[prost(message, optional, tag = "5")]
     summary: Option<Summary>,
+    #[prost(message, optional, tag = "7")]
+    session_log: Option<SessionLog>,
+}
+
+/// `tensorflow.SessionLog`: a `START` at step s tells TensorBoard that
+/// the run started again there, and that what it read at steps ≥ s
+/// before is stale.
+#[derive(Clone, PartialEq, prost::Message)]
+struct SessionLog {
+    /// 1: START.
+    #[prost(int32, tag = "1")]
+    status: i32,
 }
 
 /// `tensorflow.Summary`.
@@ -97,10 +109,10 @@ pub struct EventLog {
 }
 
 impl EventLog {
-    /// Creates a new event file in `dir` (creating the folder), named as
-    /// TensorBoard expects (`events.out.tfevents.<time>.<host>.<pid>.<n>`):
-    /// a run that starts again adds a file beside the old ones.
-    pub fn create(dir: &Path) -> Result<EventLog, WriteError> {
+    /// Creates a new event file of `phase` in `dir` (creating the
+    /// folder), named as TensorBoard expects
+    /// (`events.out.tfevents.<time>.<host>.<pid>.<n>.<phase>`).
+    pub fn create(dir: &Path, phase: &str) -> Result<EventLog, WriteError> {
         let failed = |path: &Path| {
             let path = path.to_path_buf();
             move |source| WriteError { path, source }
@@ -115,7 +127,7 @@ impl EventLog {
         let mut n = 0;
         let (file, path) = loop {
             let path = dir.join(format!(
-                "events.out.tfevents.{}.{host}.{}.{n}",
+                "events.out.tfevents.{}.{host}.{}.{n}.{phase}",
                 wall as u64,
                 std::process::id()
             ));
@@ -135,6 +147,7 @@ impl EventLog {
             step: 0,
             file_version: Some("brain.Event:2".into()),
             summary: None,
+            session_log: None,
         })?;
         Ok(log)
     }
@@ -176,6 +189,19 @@ impl EventLog {
             step: step as i64,
             file_version: None,
             summary: Some(Summary { value }),
+            session_log: None,
+        })
+    }
+
+    /// Marks a run that started again at `step`: TensorBoard drops what
+    /// it read of steps ≥ `step` from the earlier files.
+    pub fn restart_at(&mut self, step: u64) -> Result<(), WriteError> {
+        self.write(&Event {
+            wall_time: now(),
+            step: step as i64,
+            file_version: None,
+            summary: None,
+            session_log: Some(SessionLog { status: 1 }),
         })
     }
 }
@@ -215,13 +241,60 @@ pub struct RunLog {
 }
 
 impl RunLog {
-    /// A log of `phase` writing `csv` and an event file in `events_dir`.
+    /// A log of a fresh run's `phase`, writing `csv` and an event file in
+    /// `events_dir`; the folder's earlier event files of the phase go (a
+    /// folder is one TensorBoard run).
     pub fn create(phase: &str, csv: &Path, events_dir: &Path) -> Result<RunLog, WriteError> {
+        if let Ok(entries) = std::fs::read_dir(events_dir) {
+            for e in entries.flatten() {
+                let name = e.file_name().to_string_lossy().to_string();
+                if name.starts_with("events.out.tfevents.") && name.ends_with(&format!(".{phase}"))
+                {
+                    std::fs::remove_file(e.path()).map_err(|source| WriteError {
+                        path: e.path(),
+                        source,
+                    })?;
+                }
+            }
+        }
         Ok(RunLog {
             phase: phase.to_string(),
             csv_path: csv.to_path_buf(),
             csv: None,
-            events: EventLog::create(events_dir)?,
+            events: EventLog::create(events_dir, phase)?,
+            last: None,
+        })
+    }
+
+    /// A log of a run of `phase` going on from a checkpoint whose tests
+    /// were `rows`: the CSV is written afresh with them, the earlier event
+    /// files stay (they hold their scalars, at the times they were made),
+    /// and a new one starts with a restart mark after the last of them,
+    /// so that TensorBoard drops the tests the earlier run made after its
+    /// checkpoint.
+    pub fn resume(
+        phase: &str,
+        csv: &Path,
+        events_dir: &Path,
+        rows: &[Metrics],
+    ) -> Result<RunLog, WriteError> {
+        let mut events = EventLog::create(events_dir, phase)?;
+        let mut log_csv = None;
+        if let Some(first) = rows.first() {
+            let names: Vec<String> = first.eval.iter().map(|r| r.name.clone()).collect();
+            let mut c = MetricsLog::create(csv, &names)?;
+            for m in rows {
+                c.append(m)?;
+            }
+            log_csv = Some(c);
+        }
+        let last = rows.last().map_or(0, |m| m.step);
+        events.restart_at(last + 1)?;
+        Ok(RunLog {
+            phase: phase.to_string(),
+            csv_path: csv.to_path_buf(),
+            csv: log_csv,
+            events,
             last: None,
         })
     }
@@ -231,20 +304,11 @@ impl RunLog {
         self.events.path()
     }
 
-    /// Writes the tests a run made before it started again into the
-    /// `metrics.csv` (created afresh), and not into the event file: the
-    /// earlier run's event file holds their scalars.
-    pub fn continue_from(&mut self, rows: &[Metrics]) -> Result<(), WriteError> {
-        let Some(first) = rows.first() else {
-            return Ok(());
-        };
-        let names: Vec<String> = first.eval.iter().map(|r| r.name.clone()).collect();
-        let mut csv = MetricsLog::create(&self.csv_path, &names)?;
-        for m in rows {
-            csv.append(m)?;
-        }
-        self.csv = Some(csv);
-        Ok(())
+    /// Records a test made earlier and handed over only now (a per-task
+    /// run's tests, joined at its end): its scalars carry no env steps/s,
+    /// which its wall time would not measure.
+    pub fn record_late(&mut self, m: &Metrics) -> Result<(), WriteError> {
+        self.write(m, now(), None)
     }
 
     /// Records a test made now.
@@ -254,6 +318,15 @@ impl RunLog {
 
     /// Records a test made at `wall_time` (seconds since the epoch).
     pub fn record_at(&mut self, m: &Metrics, wall_time: f64) -> Result<(), WriteError> {
+        let rate = self
+            .last
+            .filter(|&(step, wall)| m.step > step && wall_time > wall)
+            .map(|(step, wall)| (m.step - step) as f64 / (wall_time - wall));
+        self.last = Some((m.step, wall_time));
+        self.write(m, wall_time, rate)
+    }
+
+    fn write(&mut self, m: &Metrics, wall_time: f64, rate: Option<f64>) -> Result<(), WriteError> {
         if self.csv.is_none() {
             let names: Vec<String> = m.eval.iter().map(|r| r.name.clone()).collect();
             self.csv = Some(MetricsLog::create(&self.csv_path, &names)?);
@@ -261,11 +334,6 @@ impl RunLog {
         if let Some(csv) = self.csv.as_mut() {
             csv.append(m)?;
         }
-        let rate = self
-            .last
-            .filter(|&(step, wall)| m.step > step && wall_time > wall)
-            .map(|(step, wall)| (m.step - step) as f64 / (wall_time - wall));
-        self.last = Some((m.step, wall_time));
         self.events
             .scalars(m.step, wall_time, &scalars_of(&self.phase, m, rate))
     }

@@ -11,19 +11,19 @@
 //! by family ([`exposition`]); `mqmt serve` merges its local workers' the
 //! same way. A file older than [`FRESH`] (its process died) is left out.
 //!
-//! Every series carries the labels its process was given ([`init`]: job,
-//! role, worker, actor index): bounded by the jobs and processes running,
-//! never by steps or transitions.
+//! Every series carries the labels its process was given ([`init`]:
+//! `job_id`, `role`, `worker`, `actor`): bounded by the jobs and processes
+//! running, never by steps or transitions.
 
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex, OnceLock};
 use std::time::Duration;
 
 use prometheus_client::encoding::text::encode_registry;
-use prometheus_client::metrics::counter::Counter;
+pub use prometheus_client::metrics::counter::Counter;
 use prometheus_client::metrics::family::Family;
 use prometheus_client::metrics::gauge::Gauge;
-use prometheus_client::metrics::histogram::Histogram;
+pub use prometheus_client::metrics::histogram::Histogram;
 use prometheus_client::registry::{Metric, Registry};
 use tokio_util::sync::CancellationToken;
 
@@ -31,9 +31,20 @@ use tokio_util::sync::CancellationToken;
 pub type FGauge = Gauge<f64, std::sync::atomic::AtomicU64>;
 /// Label pairs of a family's series.
 pub type Labels = Vec<(String, String)>;
+/// A float counter, for seconds.
+pub type SecondsCounter = Counter<f64, std::sync::atomic::AtomicU64>;
+/// Counters by labels.
+pub type CounterFamily = Family<Labels, Counter>;
+/// Float gauges by labels.
+pub type GaugeFamily = Family<Labels, FGauge>;
 
-/// How long a process's file counts after it was last written.
-pub const FRESH: Duration = Duration::from_secs(10);
+/// How long a process's file counts after it was last written: long
+/// enough for a scrape every 15 s to see a role's final counts.
+pub const FRESH: Duration = Duration::from_secs(30);
+
+/// The environment variable of `--metrics-listen`, which a process's
+/// children must not inherit.
+pub const LISTEN_ENV: &str = "MQMT_METRICS_LISTEN";
 
 /// The content type of an OpenMetrics exposition.
 pub const CONTENT_TYPE: &str = "application/openmetrics-text; version=1.0.0; charset=utf-8";
@@ -68,7 +79,7 @@ pub fn counter(name: &str, help: &str) -> Counter {
 }
 
 /// A float counter (`<name>_total`), for seconds.
-pub fn seconds_counter(name: &str, help: &str) -> Counter<f64, std::sync::atomic::AtomicU64> {
+pub fn seconds_counter(name: &str, help: &str) -> SecondsCounter {
     register(name, help, Counter::default())
 }
 
@@ -78,12 +89,12 @@ pub fn gauge(name: &str, help: &str) -> FGauge {
 }
 
 /// Counters by labels.
-pub fn counter_family(name: &str, help: &str) -> Family<Labels, Counter> {
+pub fn counter_family(name: &str, help: &str) -> CounterFamily {
     register(name, help, Family::default())
 }
 
 /// Gauges by labels.
-pub fn gauge_family(name: &str, help: &str) -> Family<Labels, FGauge> {
+pub fn gauge_family(name: &str, help: &str) -> GaugeFamily {
     register(name, help, Family::default())
 }
 
@@ -129,9 +140,10 @@ fn fresh(files: &[PathBuf]) -> Vec<String> {
 /// text's samples of it. Families keep the order they were first seen in.
 pub fn merge(texts: &[String]) -> String {
     let mut order: Vec<String> = Vec::new();
-    let mut families: std::collections::HashMap<String, (Vec<String>, Vec<String>)> =
+    // Per family: the text its header came from, the header, the samples.
+    let mut families: std::collections::HashMap<String, (usize, Vec<String>, Vec<String>)> =
         Default::default();
-    for text in texts {
+    for (t, text) in texts.iter().enumerate() {
         let mut current: Option<String> = None;
         for line in text.lines() {
             if line.is_empty() || line == "# EOF" {
@@ -144,23 +156,23 @@ pub fn merge(texts: &[String]) -> String {
                 let name = rest.split(' ').next().unwrap_or_default().to_string();
                 let entry = families.entry(name.clone()).or_insert_with(|| {
                     order.push(name.clone());
-                    Default::default()
+                    (t, Vec::new(), Vec::new())
                 });
                 // A family's header once, from the first text with it.
-                if !entry.0.iter().any(|l| l == line) && entry.1.is_empty() {
-                    entry.0.push(line.to_string());
+                if entry.0 == t && !entry.1.iter().any(|l| l == line) {
+                    entry.1.push(line.to_string());
                 }
                 current = Some(name);
             } else if let Some(name) = &current
                 && let Some(entry) = families.get_mut(name)
             {
-                entry.1.push(line.to_string());
+                entry.2.push(line.to_string());
             }
         }
     }
     let mut out = String::new();
     for name in order {
-        let (head, samples) = &families[&name];
+        let (_, head, samples) = &families[&name];
         for l in head.iter().chain(samples) {
             out += l;
             out.push('\n');
@@ -242,7 +254,11 @@ pub async fn serve(
 /// Rewrites `path` (atomically) with this process's series and its
 /// children's.
 pub fn write_now(path: &Path, children: &[PathBuf]) {
-    let tmp = path.with_extension("prom.tmp");
+    // A name of its own per write: the periodic writer and a last write
+    // as the process ends may overlap.
+    static N: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+    let n = N.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    let tmp = path.with_extension(format!("prom.{}.{n}.tmp", std::process::id()));
     if std::fs::write(&tmp, exposition(children, false))
         .and_then(|()| std::fs::rename(&tmp, path))
         .is_err()
@@ -255,7 +271,9 @@ pub fn write_now(path: &Path, children: &[PathBuf]) {
 /// leaves it out once it is older than [`FRESH`].
 pub async fn write_every(path: PathBuf, children: Children, shutdown: CancellationToken) {
     loop {
-        write_now(&path, &children());
+        let (path, children) = (path.clone(), children.clone());
+        // File reads and writes, off the runtime's threads.
+        let _ = tokio::task::spawn_blocking(move || write_now(&path, &children())).await;
         tokio::select! {
             () = tokio::time::sleep(Duration::from_secs(1)) => {}
             () = shutdown.cancelled() => return,
@@ -275,6 +293,18 @@ mod tests {
         assert_eq!(
             m,
             "# HELP x_total X.\n# TYPE x_total counter\nx_total{job=\"a\"} 1\nx_total{job=\"b\"} 3\n# HELP y Y.\n# TYPE y gauge\ny 2\n"
+        );
+    }
+
+    #[test]
+    fn a_family_keeps_the_first_header_even_when_it_had_no_samples() {
+        // An empty family first (no series yet), then one whose help
+        // text differs (another version of the program).
+        let a = "# HELP r Restarts.\n# TYPE r counter\n";
+        let b = "# HELP r Restarts, by role.\n# TYPE r counter\nr_total{role=\"actor\"} 2\n";
+        assert_eq!(
+            merge(&[a.to_string(), b.to_string()]),
+            "# HELP r Restarts.\n# TYPE r counter\nr_total{role=\"actor\"} 2\n"
         );
     }
 }

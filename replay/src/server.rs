@@ -162,6 +162,7 @@ pub async fn run(
         });
     }
     ready()?;
+    let exported = shared.clone();
     tokio::spawn(export(shared.clone(), shutdown.clone()));
     let span = tracing::Span::current();
     let service = ReplayService {
@@ -186,7 +187,7 @@ pub async fn run(
             transport::incoming(listener),
             shutdown.clone().cancelled_owned(),
         );
-    tokio::select! {
+    let ended = tokio::select! {
         r = served => Ok(r?),
         // Asked to stop: refuse new calls, give open streams a moment.
         _ = async {
@@ -198,7 +199,10 @@ pub async fn run(
             // The ingest loop only ends by failing, or by panicking.
             Ok(Ok(())) | Err(_) => Err(Error::IngestStopped),
         },
-    }
+    };
+    // The last counts, for the process's last metrics.
+    Series::get().update(&exported);
+    ended
 }
 
 struct ReplayService {
@@ -340,53 +344,72 @@ impl Replay for ReplayService {
     }
 }
 
-/// Puts the shard's counts into its Prometheus series (`mqmt_shard_*`)
-/// every second until `stop`.
-async fn export(shared: Arc<Shared>, stop: CancellationToken) {
-    use mqmt_proto::metrics;
-    let counter =
-        |name: &str, help: &str| (metrics::counter(name, help), std::cell::Cell::new(0u64));
-    let inserted = counter(
-        "mqmt_shard_transitions_in",
-        "Transitions the shard has taken in.",
-    );
-    let served = counter(
-        "mqmt_shard_batches_served",
-        "Sampled batches the shard has served.",
-    );
-    let duplicates = counter(
-        "mqmt_shard_duplicates",
-        "Transitions that came twice (an actor's batch sent again), kept once.",
-    );
-    let gaps = counter(
-        "mqmt_shard_gaps",
-        "Transitions missing from an actor's sequence (lost on the way).",
-    );
-    let dropped = counter(
-        "mqmt_shard_dropped",
-        "Transitions refused because the run's length was already in.",
-    );
-    let stored = metrics::gauge("mqmt_shard_stored", "Transitions in the shard's ring.");
-    let capacity = metrics::gauge("mqmt_shard_capacity", "The ring's capacity in transitions.");
-    let occupancy = metrics::gauge("mqmt_shard_occupancy", "The ring's fill, from 0 to 1.");
-    loop {
+/// The shard's Prometheus series (`mqmt_shard_*`), registered once in a
+/// process, and the counts they were last set from.
+struct Series {
+    counters: [mqmt_proto::metrics::Counter; 5],
+    last: Mutex<[u64; 5]>,
+    stored: mqmt_proto::metrics::FGauge,
+    capacity: mqmt_proto::metrics::FGauge,
+    occupancy: mqmt_proto::metrics::FGauge,
+}
+
+impl Series {
+    fn get() -> &'static Series {
+        use mqmt_proto::metrics::{counter, gauge};
+        static S: std::sync::OnceLock<Series> = std::sync::OnceLock::new();
+        S.get_or_init(|| Series {
+            counters: [
+                counter(
+                    "mqmt_shard_transitions_in",
+                    "Transitions the shard has taken in.",
+                ),
+                counter(
+                    "mqmt_shard_batches_served",
+                    "Sampled batches the shard has served.",
+                ),
+                counter(
+                    "mqmt_shard_duplicates",
+                    "Transitions that came twice (an actor's batch sent again), kept once.",
+                ),
+                counter(
+                    "mqmt_shard_gaps",
+                    "Transitions missing from an actor's sequence (lost on the way).",
+                ),
+                counter(
+                    "mqmt_shard_dropped",
+                    "Transitions refused because the run's length was already in.",
+                ),
+            ],
+            last: Mutex::new([0; 5]),
+            stored: gauge("mqmt_shard_stored", "Transitions in the shard's ring."),
+            capacity: gauge("mqmt_shard_capacity", "The ring's capacity in transitions."),
+            occupancy: gauge("mqmt_shard_occupancy", "The ring's fill, from 0 to 1."),
+        })
+    }
+
+    /// Sets the series from the shard's counts now.
+    fn update(&self, shared: &Shared) {
         let (s, len, cap) = {
             let shard = shared.lock();
             (shard.stats(), shard.ring().len(), shard.ring().capacity())
         };
-        for ((c, last), now) in [
-            (&inserted, s.inserted),
-            (&served, s.sampled),
-            (&duplicates, s.duplicates),
-            (&gaps, s.lost),
-            (&dropped, s.dropped),
-        ] {
-            c.inc_by(now.saturating_sub(last.get()));
-            last.set(now.max(last.get()));
+        let now = [s.inserted, s.sampled, s.duplicates, s.lost, s.dropped];
+        let mut last = self.last.lock().unwrap_or_else(|p| p.into_inner());
+        for ((c, was), n) in self.counters.iter().zip(last.iter_mut()).zip(now) {
+            c.inc_by(n.saturating_sub(*was));
+            *was = n.max(*was);
         }
-        stored.set(len as f64);
-        capacity.set(cap as f64);
-        occupancy.set(len as f64 / cap.max(1) as f64);
+        self.stored.set(len as f64);
+        self.capacity.set(cap as f64);
+        self.occupancy.set(len as f64 / cap.max(1) as f64);
+    }
+}
+
+/// Updates the shard's series every second until `stop`.
+async fn export(shared: Arc<Shared>, stop: CancellationToken) {
+    loop {
+        Series::get().update(&shared);
         tokio::select! {
             () = tokio::time::sleep(Duration::from_secs(1)) => {}
             () = stop.cancelled() => return,

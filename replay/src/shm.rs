@@ -10,6 +10,8 @@
 //! ([`Backpressure::Drop`]). Nothing grows: an actor holds at most one
 //! batch of its own.
 
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
 use iceoryx2::port::update_connections::UpdateConnections;
@@ -161,6 +163,7 @@ pub struct Sender {
     next_seq: u64,
     dropped: u64,
     blocked: Duration,
+    waiting: Arc<AtomicU64>,
 }
 
 impl Sender {
@@ -174,16 +177,23 @@ impl Sender {
         let node = channel.node()?;
         let service = channel.open(&node)?;
         let builder = service.publisher_builder().max_loaned_samples(1);
+        // How long the send under way has waited for room in the shard's
+        // queue (nanoseconds; written only while it waits).
+        let waiting = Arc::new(AtomicU64::new(0));
         let publisher = match policy {
             // A shard that died with a full queue would hold a blocked
             // send forever: give up after the timeout.
             Backpressure::Block => builder
                 .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
-                .set_backpressure_handler(move |info: &iceoryx2::port::BackpressureInfo| {
-                    if info.elapsed_time > timeout {
-                        iceoryx2::port::BackpressureAction::DiscardDataAndFail
-                    } else {
-                        iceoryx2::port::BackpressureAction::Retry
+                .set_backpressure_handler({
+                    let waiting = waiting.clone();
+                    move |info: &iceoryx2::port::BackpressureInfo| {
+                        waiting.store(info.elapsed_time.as_nanos() as u64, Ordering::Relaxed);
+                        if info.elapsed_time > timeout {
+                            iceoryx2::port::BackpressureAction::DiscardDataAndFail
+                        } else {
+                            iceoryx2::port::BackpressureAction::Retry
+                        }
                     }
                 }),
             Backpressure::Drop => builder.backpressure_strategy(BackpressureStrategy::DiscardData),
@@ -200,11 +210,12 @@ impl Sender {
             next_seq: 0,
             dropped: 0,
             blocked: Duration::ZERO,
+            waiting,
         })
     }
 
-    /// How long sends have waited for the shard to take a batch
-    /// (back-pressure, or no subscriber yet).
+    /// How long sends have waited for the shard to take a batch: for room
+    /// in its full queue (back-pressure), or for it to subscribe.
     pub fn blocked(&self) -> Duration {
         self.blocked
     }
@@ -248,7 +259,12 @@ impl Sender {
         loop {
             let sample = self.publisher.loan_uninit().map_err(ipc)?;
             let sample = sample.write_payload(self.batch);
-            let reached = match sample.send() {
+            let sent = sample.send();
+            // Only a send that waited wrote it: one atomic read per batch.
+            if self.waiting.load(Ordering::Relaxed) > 0 {
+                self.blocked += Duration::from_nanos(self.waiting.swap(0, Ordering::Relaxed));
+            }
+            let reached = match sent {
                 Ok(n) => n,
                 Err(iceoryx2::port::SendError::UnableToDeliver) => {
                     return Err(ShmError::Stalled(self.timeout));
@@ -440,6 +456,53 @@ mod tests {
             s.join().unwrap();
         }
         assert_eq!(next, [N, N]);
+        drop(rx);
+        remove_shm(&channel.prefix);
+    }
+
+    #[test]
+    fn a_sender_counts_the_time_it_waits_on_a_full_queue() {
+        let channel = Channel {
+            prefix: format!("mqmtbp{}_", std::process::id()),
+            service: "test/backpressure".into(),
+        };
+        let rx = Receiver::new(&channel).unwrap();
+        let sender = {
+            let channel = channel.clone();
+            std::thread::spawn(move || {
+                let mut tx =
+                    Sender::new(&channel, 0, Backpressure::Block, Duration::from_secs(20)).unwrap();
+                let push = |tx: &mut Sender, n: usize| {
+                    for i in 0..n as u32 {
+                        tx.push(Transition {
+                            cell: i,
+                            ..Transition::default()
+                        })
+                        .unwrap();
+                    }
+                };
+                // As many batches as the queue holds: no wait.
+                push(&mut tx, QUEUE * BATCH);
+                let (before, at) = (tx.blocked(), Instant::now());
+                // One more waits until the shard takes some.
+                push(&mut tx, BATCH);
+                (before, tx.blocked() - before, at.elapsed())
+            })
+        };
+        // The shard takes nothing for 300 ms.
+        std::thread::sleep(Duration::from_millis(300));
+        let start = Instant::now();
+        let mut got = 0;
+        while got < QUEUE + 1 && start.elapsed() < Duration::from_secs(20) {
+            got += rx.drain(|_| {}).unwrap();
+        }
+        let (before, waited, took) = sender.join().unwrap();
+        assert!(before < Duration::from_millis(50), "{before:?}");
+        // What it counts is about how long the send took.
+        assert!(
+            waited > Duration::from_millis(150) && waited <= took,
+            "waited {waited:?} of {took:?}"
+        );
         drop(rx);
         remove_shm(&channel.prefix);
     }

@@ -137,6 +137,7 @@ pub fn run(args: &Args) -> CliResult {
     );
     rt.block_on(args.metrics.start(
         &[("role", "actor"), ("job_id", &job), ("actor", &index)],
+        &[],
         mqmt_proto::metrics::no_children(),
         shutdown.clone(),
     ))?;

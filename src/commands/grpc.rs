@@ -262,27 +262,48 @@ impl MetricsArgs {
     /// Labels this process's series (`defaults`, then `--metrics-label`
     /// over them), and starts serving or writing them (with `children`'s
     /// merged in) until `shutdown`. Call it from a runtime, before the
-    /// process registers any series.
+    /// process registers any series. `reserved` are the label keys this
+    /// process's own series use, which `--metrics-label` may not set.
     pub async fn start(
         &self,
         defaults: &[(&str, &str)],
+        reserved: &[&str],
         children: mqmt_proto::metrics::Children,
         shutdown: tokio_util::sync::CancellationToken,
     ) -> Result<(), super::CliError> {
-        let mut labels = mqmt_proto::metrics::labels(defaults);
+        // A value is written into the exposition as it is: no quote,
+        // backslash or line break.
+        let plain = |v: &str| !v.contains(['"', '\\', '\n', '\r']);
+        let mut labels: Vec<(String, String)> = defaults
+            .iter()
+            .map(|(k, v)| {
+                let v: String = v
+                    .chars()
+                    .map(|c| if plain(&c.to_string()) { c } else { '_' })
+                    .collect();
+                (k.to_string(), v)
+            })
+            .collect();
         for l in &self.metrics_label {
-            let (k, v) = l
-                .split_once('=')
-                .filter(|(k, _)| {
-                    !k.is_empty()
-                        && k.chars().all(|c| c.is_ascii_alphanumeric() || c == '_')
-                        && !k.starts_with(|c: char| c.is_ascii_digit())
-                })
-                .ok_or_else(|| {
-                    super::CliError::Input(format!(
-                        "--metrics-label {l}: expected KEY=VALUE with KEY of letters, digits and _"
-                    ))
-                })?;
+            let bad = |why: &str| super::CliError::Input(format!("--metrics-label {l}: {why}"));
+            let (k, v) = l.split_once('=').ok_or_else(|| bad("expected KEY=VALUE"))?;
+            if k.is_empty()
+                || !k.chars().all(|c| c.is_ascii_alphanumeric() || c == '_')
+                || k.starts_with(|c: char| c.is_ascii_digit())
+                || k.starts_with("__")
+            {
+                return Err(bad(
+                    "a key is letters, digits and _, not starting with a digit or __",
+                ));
+            }
+            if reserved.contains(&k) || ["le", "quantile"].contains(&k) {
+                return Err(bad(&format!("{k} is a label of this process's own series")));
+            }
+            if !plain(v) {
+                return Err(bad(
+                    "a value may not hold a quote, a backslash or a line break",
+                ));
+            }
             labels.retain(|(key, _)| key != k);
             labels.push((k.to_string(), v.to_string()));
         }

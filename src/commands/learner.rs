@@ -124,6 +124,7 @@ pub fn run(args: &Args) -> Result<u8, CliError> {
     let _in_role = role.enter();
     rt.block_on(args.metrics.start(
         &[("role", "learner"), ("job_id", &args.job)],
+        &["phase"],
         mqmt_proto::metrics::no_children(),
         shutdown.clone(),
     ))?;

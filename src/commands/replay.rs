@@ -106,6 +106,7 @@ pub fn run(args: &Args) -> CliResult {
         args.metrics
             .start(
                 &[("role", "replay"), ("job_id", &job)],
+                &[],
                 mqmt_proto::metrics::no_children(),
                 shutdown.clone(),
             )

@@ -96,6 +96,7 @@ pub async fn serve(
     args.metrics
         .start(
             &[("role", "coordinator")],
+            &["state"],
             Arc::new(move || mqmt_proto::metrics::files_under(&work)),
             metrics_stop,
         )

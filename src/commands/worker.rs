@@ -121,6 +121,7 @@ impl Args {
             max_restarts: self.max_restarts,
             log_format: json_logs.then(|| "json".to_string()),
             metrics: self.metrics.enabled(),
+            metrics_labels: self.metrics.metrics_label.clone(),
         })
     }
 }
@@ -143,6 +144,9 @@ pub async fn serve_jobs(
     args.metrics
         .start(
             &[("worker", &config.host)],
+            // Its restart series are by job and role; its roles' series
+            // carry job_id, role and actor.
+            &["job_id", "role", "actor"],
             std::sync::Arc::new(move || mqmt_proto::metrics::files_under(&work)),
             shutdown.clone(),
         )

@@ -557,14 +557,14 @@ pub struct Trained {
 
 /// Trains `alg` on `world` with `tcfg` (the algorithm's settings, from
 /// [`Algorithm::configs`]), keeping its checkpoint in `dir`. `tests` sees
-/// each greedy test: as it is made where one network trains, at the end
-/// for the per-task and hierarchical algorithms.
+/// each greedy test, and whether it sees it as it is made (one network
+/// trains) or at the end (the per-task and hierarchical algorithms).
 pub fn train_algorithm(
     alg: Algorithm,
     world: World,
     tcfg: &TrainConfig,
     dir: &Path,
-    tests: &mut dyn FnMut(&Metrics),
+    tests: &mut dyn FnMut(&Metrics, bool),
 ) -> Result<Trained> {
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     let World { arena, grid, tasks } = world;
@@ -573,7 +573,7 @@ pub fn train_algorithm(
     if alg.per_task() {
         let cfg = own_share(tcfg, tcfg.steps / n, tcfg.eval_every / n);
         let metrics = train_per_task(&arena, &tasks, &grid, &props, &cfg)?;
-        metrics.iter().for_each(&mut *tests);
+        metrics.iter().for_each(|m| tests(m, false));
         return Ok(Trained {
             algorithm: alg,
             metrics,
@@ -597,7 +597,7 @@ pub fn train_algorithm(
         // The checkpoint is of the options' network, on their world.
         let (options, trained) = learner::hrl::train(&setup, tcfg)?;
         save_checkpoint(&path, &options.setup, tcfg, &props, tcfg.steps, &trained)?;
-        trained.metrics.iter().for_each(&mut *tests);
+        trained.metrics.iter().for_each(|m| tests(m, false));
         trained
     } else {
         let mut net = Learner::new(setup.dims(), tcfg.learner.clone(), tcfg.seed)?;
@@ -613,7 +613,7 @@ pub fn train_algorithm(
             )?;
             net.load_matching(&pre.weights)?;
         }
-        let trained = train_from(&setup, tcfg, net, |m| tests(m))?;
+        let trained = train_from(&setup, tcfg, net, |m| tests(m, true))?;
         save_checkpoint(&path, &setup, tcfg, &props, tcfg.steps, &trained)?;
         trained
     };
@@ -634,7 +634,7 @@ pub fn adapt_algorithm(
     world: World,
     tcfg: &TrainConfig,
     acfg: &AdaptConfig,
-    tests: &mut dyn FnMut(&Metrics),
+    tests: &mut dyn FnMut(&Metrics, bool),
 ) -> Result<Vec<Metrics>> {
     let World { arena, grid, tasks } = world;
     let mut live = false;
@@ -657,12 +657,12 @@ pub fn adapt_algorithm(
                 learner::hrl::adapt(&setup, ck, acfg)?.metrics
             } else {
                 live = true;
-                adapt(&setup, ck, acfg, |m| tests(m))?.run.metrics
+                adapt(&setup, ck, acfg, |m| tests(m, true))?.run.metrics
             }
         }
     };
     if !live {
-        rows.iter().for_each(tests);
+        rows.iter().for_each(|m| tests(m, false));
     }
     Ok(rows)
 }
@@ -749,26 +749,22 @@ fn run_cell(
     let clock = Instant::now();
     // Each cell is a TensorBoard run of its own (`tensorboard --logdir
     // <study>/cells` sets the algorithms and seeds side by side).
-    // A cell run again starts its event files afresh.
-    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-    for entry in std::fs::read_dir(dir)?.flatten() {
-        if entry
-            .file_name()
-            .to_string_lossy()
-            .starts_with("events.out.tfevents.")
-        {
-            std::fs::remove_file(entry.path())?;
-        }
-    }
+    // A cell run again starts its event files afresh (RunLog::create).
     let mut failed = None;
-    let record = |failed: &mut Option<learner::WriteError>, log: &mut RunLog, m: &Metrics| {
-        if failed.is_none() {
-            *failed = log.record(m).err();
-        }
-    };
+    let record =
+        |failed: &mut Option<learner::WriteError>, log: &mut RunLog, m: &Metrics, live: bool| {
+            if failed.is_none() {
+                *failed = if live {
+                    log.record(m)
+                } else {
+                    log.record_late(m)
+                }
+                .err();
+            }
+        };
     let mut log = RunLog::create("train", &dir.join("metrics.csv"), dir)?;
-    let trained = train_algorithm(alg, world, &tcfg, dir, &mut |m| {
-        record(&mut failed, &mut log, m)
+    let trained = train_algorithm(alg, world, &tcfg, dir, &mut |m, live| {
+        record(&mut failed, &mut log, m, live)
     })?;
     if let Some(e) = failed.take() {
         return Err(e.into());
@@ -797,8 +793,8 @@ fn run_cell(
     let map = study.adapt_map;
     let world = World::parse(map.name(), map.text(), new_name, new_text)?;
     let mut log = RunLog::create("adapt", &dir.join("adapt-metrics.csv"), dir)?;
-    let rows = adapt_algorithm(&trained, world, &tcfg, &acfg, &mut |m| {
-        record(&mut failed, &mut log, m)
+    let rows = adapt_algorithm(&trained, world, &tcfg, &acfg, &mut |m, live| {
+        record(&mut failed, &mut log, m, live)
     })?;
     if let Some(e) = failed {
         return Err(e.into());

@@ -65,17 +65,11 @@ pub const HEARTBEAT: Duration = Duration::from_millis(1000);
 /// The coordinator's Prometheus series: jobs by state, and the workers it
 /// hears; registered once in a process.
 fn counters() -> &'static (
-    prometheus_client::metrics::family::Family<
-        mqmt_proto::metrics::Labels,
-        mqmt_proto::metrics::FGauge,
-    >,
+    mqmt_proto::metrics::GaugeFamily,
     mqmt_proto::metrics::FGauge,
 ) {
     static C: std::sync::OnceLock<(
-        prometheus_client::metrics::family::Family<
-            mqmt_proto::metrics::Labels,
-            mqmt_proto::metrics::FGauge,
-        >,
+        mqmt_proto::metrics::GaugeFamily,
         mqmt_proto::metrics::FGauge,
     )> = std::sync::OnceLock::new();
     C.get_or_init(|| {

@@ -69,15 +69,15 @@ pub struct Config {
     /// Whether its roles write their Prometheus series into the job's
     /// folder (`--metrics-file`), for this worker to serve with its own.
     pub metrics: bool,
+    /// The labels (`KEY=VALUE`) the worker's series carry, which its
+    /// roles' carry too.
+    pub metrics_labels: Vec<String>,
 }
 
 /// What the worker counts for Prometheus (`mqmt_worker_*`).
 pub(crate) struct Counters {
     pub(crate) running: mqmt_proto::metrics::FGauge,
-    pub(crate) restarts: prometheus_client::metrics::family::Family<
-        mqmt_proto::metrics::Labels,
-        prometheus_client::metrics::counter::Counter,
-    >,
+    pub(crate) restarts: mqmt_proto::metrics::CounterFamily,
 }
 
 /// The worker's series, registered on first use.

@@ -38,6 +38,9 @@ impl Proc {
             // Its parent, for `exit_with_parent`: it may be killed before
             // the child starts.
             .env("MQMT_PARENT_PID", std::process::id().to_string())
+            // The worker's own metrics address: a role binding it too
+            // would fail (roles get `--metrics-file`).
+            .env_remove(mqmt_proto::metrics::LISTEN_ENV)
             .stdin(Stdio::null())
             .stdout(file.try_clone()?)
             .stderr(file)

@@ -194,11 +194,16 @@ impl JobCtx<'_> {
                 .join(format!("{name}.prom"))
                 .display()
                 .to_string(),
+        ];
+        for l in &self.cfg.metrics_labels {
+            a.extend(["--metrics-label".into(), l.clone()]);
+        }
+        a.extend([
             "--metrics-label".into(),
             format!("job_id={}", self.id),
             "--metrics-label".into(),
             format!("role={kind}"),
-        ];
+        ]);
         if !self.cfg.host.is_empty() {
             a.extend([
                 "--metrics-label".into(),
@@ -393,6 +398,7 @@ mod tests {
             external_actors: None,
             max_restarts: 3,
             metrics: true,
+            metrics_labels: vec!["cluster=c1".into()],
             log_format: log.map(String::from),
         }
     }
@@ -493,7 +499,16 @@ mod tests {
             .filter(|w| w[0] == "--metrics-label")
             .map(|w| w[1].as_str())
             .collect();
-        assert_eq!(labels, ["job_id=j-1", "role=actor", "worker=h", "actor=3"]);
+        assert_eq!(
+            labels,
+            [
+                "cluster=c1",
+                "job_id=j-1",
+                "role=actor",
+                "worker=h",
+                "actor=3"
+            ]
+        );
         assert_eq!(
             value(&c.argv(roles[1]), "--metrics-file"),
             Some("/w/j-1/learner.prom")

@@ -138,7 +138,9 @@ pub(super) async fn run_rollout(
     if let Some(stats) = shard_stats(&replay_now, &ctx.token_args).await {
         notice(client, &ctx.id, &source, stats).await;
     }
-    replay.stop().await;
+    // Asked to stop, a shard whose streams have ended leaves at once, its
+    // final counts written.
+    replay.terminate(Duration::from_secs(3)).await;
     super::whole::clean_shm(ctx);
     // Free this host for the job's next run or another job.
     let _ = announce(client, ctx, worker, "leave", &replay_now).await;

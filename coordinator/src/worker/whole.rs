@@ -152,6 +152,11 @@ pub(super) async fn run_whole(
             break Outcome::Cancelled;
         }
     };
+    if matches!(outcome, Outcome::Succeeded) {
+        // The learner is gone, and with it the shard's last stream: asked
+        // to stop, the shard leaves at once, its final counts written.
+        whole.replay.terminate(Duration::from_secs(3)).await;
+    }
     whole.stop(ctx).await;
     outcome
 }

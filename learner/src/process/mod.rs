@@ -509,14 +509,13 @@ fn train_and_upload(
 
 /// What the learner process counts for Prometheus (`mqmt_learner_*`).
 pub(crate) struct Counters {
-    pub(crate) updates: prometheus_client::metrics::counter::Counter,
-    pub(crate) batches: prometheus_client::metrics::counter::Counter,
-    pub(crate) waited:
-        prometheus_client::metrics::counter::Counter<f64, std::sync::atomic::AtomicU64>,
-    pub(crate) published: prometheus_client::metrics::counter::Counter,
-    pub(crate) broadcast: prometheus_client::metrics::histogram::Histogram,
+    pub(crate) updates: metrics::Counter,
+    pub(crate) batches: metrics::Counter,
+    pub(crate) waited: metrics::SecondsCounter,
+    pub(crate) published: metrics::Counter,
+    pub(crate) broadcast: metrics::Histogram,
     pub(crate) env_steps: metrics::FGauge,
-    pub(crate) score: prometheus_client::metrics::family::Family<metrics::Labels, metrics::FGauge>,
+    pub(crate) score: metrics::GaugeFamily,
     pub(crate) loss: metrics::FGauge,
 }
 

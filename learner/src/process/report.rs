@@ -68,10 +68,14 @@ impl Reporter {
         self.send(report_request::Kind::Evaluation(evaluation(phase, m)))
     }
 
-    /// Puts the tests a resumed run had made into its `metrics.csv` (the
-    /// earlier event file holds their scalars).
+    /// Starts the phase's log of a run going on from a checkpoint whose
+    /// tests were `rows` ([`RunLog::resume`]).
     pub(crate) fn resumed(&mut self, phase: &str, rows: &[Metrics]) {
-        self.log(phase, |log| log.continue_from(rows));
+        let csv = self.out.join(format!("{phase}-metrics.csv"));
+        let log = RunLog::resume(phase, &csv, &self.out, rows)
+            .map_err(|e| tracing::warn!("{e}; no live metrics for the {phase} phase"))
+            .ok();
+        self.logs.insert(phase.to_string(), log);
     }
 
     fn log(&mut self, phase: &str, write: impl FnOnce(&mut RunLog) -> Result<(), WriteError>) {

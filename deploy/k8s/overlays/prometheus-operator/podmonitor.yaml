@@ -3,7 +3,9 @@
 # batches waited for, weight versions and broadcast latency; each shard's
 # transitions in, ring occupancy, batches served, duplicates and gaps; each
 # actor's env steps and back-pressure; restarts by role). Series carry
-# job, role, worker and actor labels; the pod's own labels are dropped.
+# job_id, role, worker and actor labels; with honorLabels they win over a
+# target label of the same name (the operator still adds namespace, pod
+# and container).
 apiVersion: monitoring.coreos.com/v1
 kind: PodMonitor
 metadata:
