@@ -684,7 +684,28 @@ fn a_job_survives_its_actors_shard_and_learner_killed_at_random_moments() {
     // The learner's event files, from four runs of it, read as one run
     // that holds each test once: what its metrics CSV holds.
     let out = dir.join("data/work/worker-0").join(&job).join("out");
-    common::tensorboard_agrees(&out, &[("train", &out.join("train-metrics.csv"))], false);
+    let learner_csv = out.join("train-metrics.csv");
+    common::tensorboard_agrees(&out, &[("train", &learner_csv)], false);
+    // And from the job's events, where each learner that went on from a
+    // checkpoint repeated the tests after it: the same, each step once.
+    let fetched = dir.join("fetched");
+    let got = mqmt(
+        &[
+            "download",
+            "--server",
+            &serve.url,
+            &job,
+            "--events",
+            fetched.to_str().unwrap(),
+        ],
+        None,
+    );
+    assert!(got.status.success(), "{}", text(&got));
+    assert_eq!(
+        std::fs::read_to_string(fetched.join("metrics.csv")).unwrap(),
+        std::fs::read_to_string(&learner_csv).unwrap()
+    );
+    common::tensorboard_agrees(&fetched, &[("train", &fetched.join("metrics.csv"))], false);
     // The killed processes' nodes are gone from shared memory.
     let nodes: Vec<_> = std::fs::read_dir("/tmp/iceoryx2/nodes")
         .map(|d| {

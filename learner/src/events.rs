@@ -238,6 +238,8 @@ pub struct RunLog {
     events: EventLog,
     /// The previous test's step and wall time, for env steps/s.
     last: Option<(u64, f64)>,
+    /// The tests so far, each step once.
+    rows: Vec<Metrics>,
 }
 
 impl RunLog {
@@ -263,6 +265,7 @@ impl RunLog {
             csv: None,
             events: EventLog::create(events_dir, phase)?,
             last: None,
+            rows: Vec::new(),
         })
     }
 
@@ -296,6 +299,7 @@ impl RunLog {
             csv: log_csv,
             events,
             last: None,
+            rows: rows.to_vec(),
         })
     }
 
@@ -326,7 +330,23 @@ impl RunLog {
         self.write(m, wall_time, rate)
     }
 
+    /// Appends a test. One at a step the log already holds means the run
+    /// started again from a checkpoint before it (a service job's learner
+    /// that died, seen from its events): the tests from that step on are
+    /// dropped from the CSV, rewritten, and from TensorBoard's view, by a
+    /// restart mark.
     fn write(&mut self, m: &Metrics, wall_time: f64, rate: Option<f64>) -> Result<(), WriteError> {
+        if self.rows.last().is_some_and(|r| r.step >= m.step) {
+            self.rows.retain(|r| r.step < m.step);
+            let names: Vec<String> = m.eval.iter().map(|r| r.name.clone()).collect();
+            let mut csv = MetricsLog::create(&self.csv_path, &names)?;
+            for r in &self.rows {
+                csv.append(r)?;
+            }
+            self.csv = Some(csv);
+            self.events.restart_at(m.step)?;
+        }
+        self.rows.push(m.clone());
         if self.csv.is_none() {
             let names: Vec<String> = m.eval.iter().map(|r| r.name.clone()).collect();
             self.csv = Some(MetricsLog::create(&self.csv_path, &names)?);
@@ -342,6 +362,78 @@ impl RunLog {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn test_at(step: u64, score: f64) -> Metrics {
+        Metrics {
+            step,
+            epsilon: 0.5,
+            loss: f64::NAN,
+            updates: step,
+            updates_per_sec: 1.0,
+            eval: vec![crate::TaskResult {
+                name: "a".into(),
+                formula: "F a".into(),
+                success: score > 0.0,
+                steps: None,
+                discounted_return: score,
+                optimal_steps: Some(1),
+                normalized: score,
+            }],
+        }
+    }
+
+    /// The events of an event file, its records' CRCs checked.
+    fn read_events(path: &Path) -> Vec<Event> {
+        let bytes = std::fs::read(path).unwrap();
+        let (mut at, mut out) = (0, Vec::new());
+        while at < bytes.len() {
+            let len = u64::from_le_bytes(bytes[at..at + 8].try_into().unwrap()) as usize;
+            let crc = u32::from_le_bytes(bytes[at + 8..at + 12].try_into().unwrap());
+            assert_eq!(crc, masked_crc(&bytes[at..at + 8]));
+            let data = &bytes[at + 12..at + 12 + len];
+            let crc = u32::from_le_bytes(bytes[at + 12 + len..at + 16 + len].try_into().unwrap());
+            assert_eq!(crc, masked_crc(data));
+            out.push(<Event as prost::Message>::decode(data).unwrap());
+            at += 16 + len;
+        }
+        out
+    }
+
+    #[test]
+    fn a_test_at_a_step_seen_before_is_a_restart_from_there() {
+        let dir = tempfile::tempdir().unwrap();
+        let csv = dir.path().join("m.csv");
+        let mut log = RunLog::create("train", &csv, dir.path()).unwrap();
+        for (step, score) in [(0, 0.0), (500, 0.1), (1000, 0.2), (500, 0.3), (1000, 0.4)] {
+            log.record_at(&test_at(step, score), 1e9 + step as f64)
+                .unwrap();
+        }
+        let text = std::fs::read_to_string(&csv).unwrap();
+        let scores: Vec<&str> = text.lines().skip(1).map(|l| &l[l.len() - 6..]).collect();
+        assert_eq!(scores, ["0.0000", "0.3000", "0.4000"], "{text}");
+        let events = read_events(log.events_path());
+        assert_eq!(events[0].file_version.as_deref(), Some("brain.Event:2"));
+        let restarts: Vec<i64> = events
+            .iter()
+            .filter(|e| e.session_log.as_ref().is_some_and(|l| l.status == 1))
+            .map(|e| e.step)
+            .collect();
+        assert_eq!(restarts, [500]);
+        // A fresh log of the phase in the folder replaces the file.
+        let again = RunLog::create("train", &csv, dir.path()).unwrap();
+        let files = std::fs::read_dir(dir.path())
+            .unwrap()
+            .filter(|e| {
+                e.as_ref()
+                    .unwrap()
+                    .file_name()
+                    .to_string_lossy()
+                    .contains("tfevents")
+            })
+            .count();
+        assert_eq!(files, 1);
+        drop(again);
+    }
 
     #[test]
     fn crc32c_matches_its_check_value() {
