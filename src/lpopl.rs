@@ -156,16 +156,13 @@ pub fn run_all(
                             }
                             None => None,
                         };
-                        let mut failed = None;
                         let trained = train(&setup, &run_cfg, |r| {
-                            if let Some(log) = log.as_mut()
-                                && failed.is_none()
-                            {
-                                failed = log.record(r).err();
+                            if let Some(log) = log.as_mut() {
+                                log.keep(r, true);
                             }
                         })?;
-                        if let Some(e) = failed {
-                            return Err(e.into());
+                        if let Some(log) = log.as_mut() {
+                            log.check()?;
                         }
                         let curve: Curve = trained
                             .metrics

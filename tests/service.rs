@@ -121,6 +121,23 @@ fn mqmt_with(args: &[&str], token_file: Option<&Path>, tls_ca: Option<&str>) -> 
     cmd.output().unwrap()
 }
 
+/// `mqmt download JOB --events DIR`, which must succeed.
+fn download_events(serve: &Serve, job: &str, dir: &Path, token: Option<&Path>, ca: Option<&str>) {
+    let out = mqmt_with(
+        &[
+            "download",
+            "--server",
+            &serve.url,
+            job,
+            "--events",
+            dir.to_str().unwrap(),
+        ],
+        token,
+        ca,
+    );
+    assert!(out.status.success(), "{}", text(&out));
+}
+
 fn text(o: &Output) -> String {
     format!(
         "{}{}",
@@ -262,19 +279,7 @@ fn a_job_runs_end_to_end_and_its_checkpoint_evaluates() {
     let learner_dir = dir.join("data/work/worker-0").join(&job).join("out");
     let learner_csv = learner_dir.join("train-metrics.csv");
     let fetched = dir.join("fetched");
-    let out = mqmt_with(
-        &[
-            "download",
-            "--server",
-            &serve.url,
-            &job,
-            "--events",
-            fetched.to_str().unwrap(),
-        ],
-        Some(&token),
-        Some(&ca),
-    );
-    assert!(out.status.success(), "{}", text(&out));
+    download_events(&serve, &job, &fetched, Some(&token), Some(&ca));
     for run in [&watched, &fetched] {
         assert_eq!(
             std::fs::read_to_string(run.join("metrics.csv")).unwrap(),
@@ -689,18 +694,7 @@ fn a_job_survives_its_actors_shard_and_learner_killed_at_random_moments() {
     // And from the job's events, where each learner that went on from a
     // checkpoint repeated the tests after it: the same, each step once.
     let fetched = dir.join("fetched");
-    let got = mqmt(
-        &[
-            "download",
-            "--server",
-            &serve.url,
-            &job,
-            "--events",
-            fetched.to_str().unwrap(),
-        ],
-        None,
-    );
-    assert!(got.status.success(), "{}", text(&got));
+    download_events(&serve, &job, &fetched, None, None);
     assert_eq!(
         std::fs::read_to_string(fetched.join("metrics.csv")).unwrap(),
         std::fs::read_to_string(&learner_csv).unwrap()
@@ -1740,18 +1734,7 @@ fn a_job_on_the_local_service_exposes_prometheus_metrics() {
     assert!(out.status.success(), "{}", text(&out));
     // What the job's events say at its end, beside the last counts.
     let events = dir.join("events");
-    let out = mqmt(
-        &[
-            "download",
-            "--server",
-            &serve.url,
-            &job,
-            "--events",
-            events.to_str().unwrap(),
-        ],
-        None,
-    );
-    assert!(out.status.success(), "{}", text(&out));
+    download_events(&serve, &job, &events, None, None);
     let updates = last_value(&events.join("metrics.csv"), "updates");
     let clock = Instant::now();
     let last = loop {

@@ -240,6 +240,9 @@ pub struct RunLog {
     last: Option<(u64, f64)>,
     /// The tests so far, each step once.
     rows: Vec<Metrics>,
+    /// The first write that failed in [`RunLog::keep`], for
+    /// [`RunLog::check`].
+    failed: Option<WriteError>,
 }
 
 impl RunLog {
@@ -266,6 +269,7 @@ impl RunLog {
             events: EventLog::create(events_dir, phase)?,
             last: None,
             rows: Vec::new(),
+            failed: None,
         })
     }
 
@@ -300,6 +304,7 @@ impl RunLog {
             events,
             last: None,
             rows: rows.to_vec(),
+            failed: None,
         })
     }
 
@@ -308,11 +313,36 @@ impl RunLog {
         self.events.path()
     }
 
+    /// The tests so far, each step once (what its CSV holds).
+    pub fn rows(&self) -> &[Metrics] {
+        &self.rows
+    }
+
     /// Records a test made earlier and handed over only now (a per-task
     /// run's tests, joined at its end): its scalars carry no env steps/s,
     /// which its wall time would not measure.
     pub fn record_late(&mut self, m: &Metrics) -> Result<(), WriteError> {
         self.write(m, now(), None)
+    }
+
+    /// Records a test from a run's callback, which cannot stop the run:
+    /// made now (`live`) or handed over late ([`RunLog::record_late`]).
+    /// After the first failure it writes nothing more and keeps the
+    /// failure for [`RunLog::check`].
+    pub fn keep(&mut self, m: &Metrics, live: bool) {
+        if self.failed.is_none() {
+            let written = if live {
+                self.record(m)
+            } else {
+                self.record_late(m)
+            };
+            self.failed = written.err();
+        }
+    }
+
+    /// The failure [`RunLog::keep`] kept, if any.
+    pub fn check(&mut self) -> Result<(), WriteError> {
+        self.failed.take().map_or(Ok(()), Err)
     }
 
     /// Records a test made now.

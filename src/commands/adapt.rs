@@ -83,12 +83,9 @@ pub fn run(args: &Args) -> CliResult {
     let (ck_path, csv) = out_paths(&out);
     // Each test's row and scalars are on disk as soon as it is measured.
     let mut log = RunLog::create("adapt", &csv, &out).map_err(anyhow::Error::from)?;
-    let mut log_error = None;
     let bar = super::step_bar(cfg.steps)?;
     let adapted = adapt(&setup, ck, &cfg, |m| {
-        if log_error.is_none() {
-            log_error = log.record(m).err();
-        }
+        log.keep(m, true);
         bar.set_position(m.step);
         bar.set_message(format!(
             "normalised {:.3}  success {:.0}%",
@@ -97,9 +94,7 @@ pub fn run(args: &Args) -> CliResult {
         ));
     })?;
     bar.finish();
-    if let Some(e) = log_error {
-        return Err(CliError::Other(e.into()));
-    }
+    log.check().map_err(|e| CliError::Other(e.into()))?;
     let metrics = &adapted.run.metrics;
     adapted.save(&setup, &ck_path, &csv)?;
     let curve = out.join("curve.png");

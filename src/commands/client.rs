@@ -291,6 +291,25 @@ pub fn result_table(job: &Job) -> String {
     out
 }
 
+/// A job's events from its first: its history, then (unless
+/// `history_only`) live to its end. `what` names the command in errors.
+async fn job_events(
+    client: &mut CoordinatorClient<Authed>,
+    id: &str,
+    history_only: bool,
+    what: &str,
+) -> Result<tonic::Streaming<mqmt_proto::v1::JobEvent>, CliError> {
+    Ok(client
+        .watch_job(WatchJobRequest {
+            job_id: id.to_string(),
+            after_seq: 0,
+            history_only,
+        })
+        .await
+        .map_err(|s| status_error(what, s))?
+        .into_inner())
+}
+
 /// Follows a job to its end with a progress bar, writing its tests into
 /// `log` when there is one; returns it.
 pub async fn follow(
@@ -298,15 +317,7 @@ pub async fn follow(
     id: &str,
     mut log: Option<&mut JobLog>,
 ) -> Result<Job, CliError> {
-    let mut stream = client
-        .watch_job(WatchJobRequest {
-            job_id: id.to_string(),
-            after_seq: 0,
-            history_only: false,
-        })
-        .await
-        .map_err(|s| status_error("watch", s))?
-        .into_inner();
+    let mut stream = job_events(client, id, false, "watch").await?;
     let bars = indicatif::MultiProgress::new();
     let bar = bars.add(super::step_bar(0)?);
     // Under the bar: the greedy tests so far, and each task's latest score.
@@ -513,15 +524,7 @@ async fn history(
     id: &str,
     log: &mut JobLog,
 ) -> Result<usize, CliError> {
-    let mut stream = client
-        .watch_job(WatchJobRequest {
-            job_id: id.to_string(),
-            after_seq: 0,
-            history_only: true,
-        })
-        .await
-        .map_err(|s| status_error("download", s))?
-        .into_inner();
+    let mut stream = job_events(client, id, true, "download").await?;
     let mut tests = 0;
     while let Some(event) = stream.next().await {
         let event = event.map_err(|s| status_error("download", s))?;

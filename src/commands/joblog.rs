@@ -80,6 +80,11 @@ impl JobLog {
             .map_err(|e| CliError::Input(e.to_string()))
     }
 
+    /// The tests of `phase` so far, each step once.
+    pub fn rows(&self, phase: &str) -> &[Metrics] {
+        self.phases.get(phase).map_or(&[], |log| log.rows())
+    }
+
     /// The files it has written.
     pub fn written(&self) -> Vec<PathBuf> {
         self.phases

@@ -6,18 +6,15 @@
 use std::path::{Path, PathBuf};
 
 use ::world::GridMap;
-use learner::{Metrics, Setup, layout};
+use learner::{Setup, layout};
 use ltl::{Arena, TaskSet};
 use mqmt_proto::v1::coordinator_client::CoordinatorClient;
-use mqmt_proto::v1::{
-    Evaluation, Job, JobSpec, JobState, SubmitJobRequest, WatchJobRequest, job_event,
-};
-use tokio_stream::StreamExt;
+use mqmt_proto::v1::{Job, JobSpec, JobState, SubmitJobRequest};
 
 use super::client::{download_to, follow, read_text as read, result_table, status_error};
-use super::grpc::{self, Authed};
+use super::grpc;
 use super::job::{settings, validate};
-use super::joblog::{JobLog, metrics_of};
+use super::joblog::JobLog;
 use super::train::{Args, HOME_ADAPT_MAP, HOME_ADAPT_TASKS, HOME_MAP, HOME_TASKS};
 use super::{CliError, CliResult, emit};
 
@@ -66,33 +63,24 @@ fn spec(args: &Args) -> Result<JobSpec, CliError> {
     Ok(spec)
 }
 
-/// The greedy tests of one phase, from the job's events, as metrics rows.
 /// Each phase's test before any update (the untrained network for
 /// training, θ_meta zero-shot for adaptation): the floor its result is
 /// read against.
-fn floors(events: &[Evaluation]) -> String {
+fn floors(log: &JobLog) -> String {
     let mut out = String::new();
     for (phase, what) in [
         ("train", "untrained network"),
         ("adapt", "zero-shot, before adapting"),
     ] {
-        if let Some(e) = events.iter().find(|e| e.phase == phase && e.env_steps == 0) {
+        if let Some(m) = log.rows(phase).iter().find(|m| m.step == 0) {
             out += &format!(
                 "{phase} at step 0 ({what}): mean normalised reward {:.3}, success {:.0}%\n",
-                e.mean_normalized,
-                100.0 * e.success_rate
+                m.mean_normalized(),
+                100.0 * m.success_rate()
             );
         }
     }
     out
-}
-
-fn rows(events: &[Evaluation], phase: &str) -> Vec<Metrics> {
-    events
-        .iter()
-        .filter(|e| e.phase == phase)
-        .map(metrics_of)
-        .collect()
 }
 
 fn setup_of(
@@ -116,11 +104,7 @@ fn setup_of(
 
 /// Writes the plots and reports of a finished job into `out` (its
 /// metrics CSVs are there already, written as the tests came).
-fn write_outputs(
-    out: &Path,
-    spec: &JobSpec,
-    events: &[Evaluation],
-) -> anyhow::Result<Vec<PathBuf>> {
+fn write_outputs(out: &Path, spec: &JobSpec, log: &JobLog) -> anyhow::Result<Vec<PathBuf>> {
     let (cfg, adapt_cfg) = settings(spec).map_err(|e| anyhow::anyhow!(e))?;
     let mut written = Vec::new();
     let train = setup_of(
@@ -133,7 +117,7 @@ fn write_outputs(
     )?;
     let phases = [("train", "curve.png", "report.md")];
     for (phase, png, md) in phases {
-        let r = rows(events, phase);
+        let r = log.rows(phase);
         let source = format!("{} with {}", spec.map_name, spec.tasks_name);
         mqmt::report::write_run(
             &out.join(png),
@@ -142,7 +126,7 @@ fn write_outputs(
             &source,
             &cfg,
             &train,
-            &r,
+            r,
         )?;
         written.extend([out.join(png), out.join(md)]);
     }
@@ -157,7 +141,7 @@ fn write_outputs(
             Some(&props),
             &run_cfg,
         )?;
-        let r = rows(events, "adapt");
+        let r = log.rows("adapt");
         let source = format!("{} with {}", spec.adapt_map_name, spec.adapt_tasks_name);
         mqmt::report::write_run(
             &out.join("adapt-curve.png"),
@@ -166,34 +150,11 @@ fn write_outputs(
             &source,
             &run_cfg,
             &setup,
-            &r,
+            r,
         )?;
         written.extend([out.join("adapt-curve.png"), out.join("adapt-report.md")]);
     }
     Ok(written)
-}
-
-async fn evaluations(
-    client: &mut CoordinatorClient<Authed>,
-    id: &str,
-) -> Result<Vec<Evaluation>, CliError> {
-    let mut stream = client
-        .watch_job(WatchJobRequest {
-            job_id: id.to_string(),
-            after_seq: 0,
-            history_only: false,
-        })
-        .await
-        .map_err(|s| status_error("watch", s))?
-        .into_inner();
-    let mut out = Vec::new();
-    while let Some(e) = stream.next().await {
-        if let Some(job_event::Kind::Evaluation(ev)) = e.map_err(|s| status_error("watch", s))?.kind
-        {
-            out.push(ev);
-        }
-    }
-    Ok(out)
 }
 
 pub fn run(args: &Args) -> CliResult {
@@ -290,9 +251,8 @@ pub fn run(args: &Args) -> CliResult {
             download_to(&mut client, &done.id, c.version, &path).await?;
             written.push(path);
         }
-        let events = evaluations(&mut client, &done.id).await?;
-        written.extend(write_outputs(&out, &spec, &events)?);
-        let floors = floors(&events);
+        written.extend(write_outputs(&out, &spec, &log)?);
+        let floors = floors(&log);
         let _ = stop.send(());
         let _ = server.await;
         Ok::<_, CliError>((done, written, out, floors))

@@ -130,12 +130,9 @@ pub fn run(args: &Args) -> CliResult {
     let (ck, csv) = out_paths(&out);
     // Each test's row and scalars are on disk as soon as it is measured.
     let mut log = RunLog::create("train", &csv, &out).map_err(anyhow::Error::from)?;
-    let mut log_error = None;
     let bar = super::step_bar(cfg.steps)?;
     let trained = train(&setup, &cfg, |m| {
-        if log_error.is_none() {
-            log_error = log.record(m).err();
-        }
+        log.keep(m, true);
         bar.set_position(m.step);
         bar.set_message(format!(
             "normalised {:.3}  success {:.0}%  loss {:.4}  {:.0} upd/s",
@@ -146,9 +143,7 @@ pub fn run(args: &Args) -> CliResult {
         ));
     })?;
     bar.finish();
-    if let Some(e) = log_error {
-        return Err(CliError::Other(e.into()));
-    }
+    log.check().map_err(|e| CliError::Other(e.into()))?;
     // `metrics.csv` is complete: every test went through the log.
     save_checkpoint(&ck, &setup, &cfg, &props, cfg.steps, &trained)?;
     let curve = out.join("curve.png");

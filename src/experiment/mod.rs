@@ -750,25 +750,9 @@ fn run_cell(
     // Each cell is a TensorBoard run of its own (`tensorboard --logdir
     // <study>/cells` sets the algorithms and seeds side by side).
     // A cell run again starts its event files afresh (RunLog::create).
-    let mut failed = None;
-    let record =
-        |failed: &mut Option<learner::WriteError>, log: &mut RunLog, m: &Metrics, live: bool| {
-            if failed.is_none() {
-                *failed = if live {
-                    log.record(m)
-                } else {
-                    log.record_late(m)
-                }
-                .err();
-            }
-        };
     let mut log = RunLog::create("train", &dir.join("metrics.csv"), dir)?;
-    let trained = train_algorithm(alg, world, &tcfg, dir, &mut |m, live| {
-        record(&mut failed, &mut log, m, live)
-    })?;
-    if let Some(e) = failed.take() {
-        return Err(e.into());
-    }
+    let trained = train_algorithm(alg, world, &tcfg, dir, &mut |m, live| log.keep(m, live))?;
+    log.check()?;
     let train_seconds = clock.elapsed().as_secs_f64();
     let mut cell = Cell {
         algorithm: alg.name().to_string(),
@@ -794,11 +778,9 @@ fn run_cell(
     let world = World::parse(map.name(), map.text(), new_name, new_text)?;
     let mut log = RunLog::create("adapt", &dir.join("adapt-metrics.csv"), dir)?;
     let rows = adapt_algorithm(&trained, world, &tcfg, &acfg, &mut |m, live| {
-        record(&mut failed, &mut log, m, live)
+        log.keep(m, live)
     })?;
-    if let Some(e) = failed {
-        return Err(e.into());
-    }
+    log.check()?;
     cell.adapt_seconds = clock.elapsed().as_secs_f64();
     cell.adapt_curve = curve(&rows);
     if let Some(last) = rows.last() {

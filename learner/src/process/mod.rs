@@ -494,12 +494,9 @@ fn train_and_upload(
         replay: newest(&replay, train.checkpoint_replay)?,
     };
     let ck = out.join("train.safetensors");
+    // `train-metrics.csv` is complete: every test went through the
+    // reporter's log.
     save_checkpoint(&ck, setup, train, &cfg.props, train.steps, &trained)?;
-    crate::write_metrics(
-        &out.join("train-metrics.csv"),
-        &setup.task_names(),
-        &trained.metrics,
-    )?;
     reporter.upload(&ck, "train", train.steps)?;
     // What a learner started again after this goes on from.
     let mark = out.join(TRAINED_MARK);
