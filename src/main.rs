@@ -7,6 +7,7 @@ mod commands;
 use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
+use job::roles::{LogFormat, Role};
 
 /// Training allocates and frees many small tensors per update; glibc's
 /// allocator gives their pages back and faults them in again (650,000 page
@@ -32,16 +33,6 @@ struct Cli {
     log_format: LogFormat,
     #[command(subcommand)]
     command: Command,
-}
-
-/// The log lines' format.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, clap::ValueEnum)]
-enum LogFormat {
-    /// Human-readable lines.
-    #[default]
-    Text,
-    /// One JSON object per line.
-    Json,
 }
 
 /// Logs go to standard error (standard output carries commands' results),
@@ -85,7 +76,7 @@ enum Command {
     /// Every hot path measured on this machine, in one run.
     Bench(commands::bench::Args),
     /// The coordinator: jobs over gRPC, kept in SQLite, run by workers.
-    Serve(commands::serve::Args),
+    Serve(job::roles::ServeArgs),
     /// Submit a job to a running `mqmt serve`; prints its id.
     Submit(commands::client::SubmitArgs),
     /// List the jobs of a running `mqmt serve`.
@@ -96,14 +87,9 @@ enum Command {
     Cancel(commands::client::CancelArgs),
     /// Download a job's checkpoint (its sha256 checked).
     Download(commands::client::DownloadArgs),
-    /// A worker: takes jobs from the coordinator and runs their processes.
-    Worker(commands::worker::Args),
-    /// Process role: a host's replay shard (iceoryx2 in, gRPC `Sample` out).
-    Replay(commands::replay::Args),
-    /// Process role: the learner (samples the shards, updates, broadcasts weights).
-    Learner(commands::learner::Args),
-    /// Process role: an actor (steps environments, publishes transitions).
-    Actor(commands::actor::Args),
+    /// The processes a worker starts (and the worker itself).
+    #[command(flatten)]
+    Role(Role),
 }
 
 /// One compute thread per process unless `RAYON_NUM_THREADS` says
@@ -141,15 +127,13 @@ fn main() -> ExitCode {
         },
         Command::Cancel(args) => commands::client::cancel(&args),
         Command::Download(args) => commands::client::download(&args),
-        Command::Worker(args) => {
-            commands::worker::run(&args, matches!(cli.log_format, LogFormat::Json))
-        }
-        Command::Replay(args) => commands::replay::run(&args),
-        Command::Learner(args) => match commands::learner::run(&args) {
+        Command::Role(Role::Worker(args)) => commands::worker::run(&args, cli.log_format),
+        Command::Role(Role::Replay(args)) => commands::replay::run(&args),
+        Command::Role(Role::Learner(args)) => match commands::learner::run(&args) {
             Ok(code) => return ExitCode::from(code),
             Err(e) => Err(e),
         },
-        Command::Actor(args) => commands::actor::run(&args),
+        Command::Role(Role::Actor(args)) => commands::actor::run(&args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

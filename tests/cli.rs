@@ -229,7 +229,7 @@ fn a_closed_stdout_is_not_a_panic() {
 
 #[test]
 fn render_draws_rooms_walls_and_the_optimal_path() {
-    use mqmt::render::{PATH, WALL, cell_center, image_size, prop_color};
+    use lab::render::{PATH, WALL, cell_center, image_size, prop_color};
     use world::{GridMap, World, WorldConfig, feature_props, optimum};
     let root = env!("CARGO_MANIFEST_DIR");
     let map_path = format!("{root}/maps/home-21.map");

@@ -2,9 +2,12 @@
 //! every transition in the replay, the simultaneous sub-task update must
 //! bring Q(s, a) for F b within 1e-2 of the shaped optimum.
 
-use learner::{Dims, Encoding, Learner, LearnerConfig, ModelConfig, Tables};
+use job::LearnerConfig;
+use learner::{Learner, Tables};
 use ltl::{Arena, SubtaskId};
+use net::{Dims, ModelConfig};
 use replay::{Features, Ring, Transition};
+use world::Encoding;
 use world::{GridMap, NUM_ACTIONS, World, WorldConfig, feature_props};
 
 /// Updates to run: the error is about 1.6e-2 after 6,000 and 1e-3 after
@@ -87,7 +90,7 @@ fn q_values_on_a_corridor_match_the_closed_form() {
         obs: world.obs_dim(),
         enc: encoding.dim(),
         actions: NUM_ACTIONS,
-        moves: learner::move_values(&world),
+        moves: job::move_values(&world),
     };
     let mut learner = Learner::new(dims, cfg, 11).unwrap();
     for _ in 0..UPDATES {
@@ -126,8 +129,8 @@ fn a_sensor_network_learns_to_go_around_a_wall_and_an_untrained_one_does_not() {
     let map = GridMap::parse("around.map", AROUND).unwrap();
     let mut arena = Arena::new();
     let tasks = ltl::TaskSet::parse(&mut arena, "around.ltl", "goal: F b\n").unwrap();
-    let props = learner::layout(&map, &arena, &tasks);
-    let cfg = learner::TrainConfig {
+    let props = job::layout(&map, &arena, &tasks);
+    let cfg = job::TrainConfig {
         steps: 3_000,
         learning_starts: 200,
         epsilon_steps: 1_500,
@@ -146,7 +149,7 @@ fn a_sensor_network_learns_to_go_around_a_wall_and_an_untrained_one_does_not() {
         ..Default::default()
     };
     assert_eq!(cfg.features, world::Features::Sensor, "the default");
-    let setup = learner::Setup::new(arena, tasks, map, &props, &cfg).unwrap();
+    let setup = job::Setup::new(arena, tasks, map, &props, &cfg).unwrap();
     assert_eq!(setup.optimal, [Some(8)]);
     let untrained = Learner::new(setup.dims(), cfg.learner.clone(), cfg.seed).unwrap();
     let before = learner::Metrics::before_any_step(&setup, &untrained, &cfg).unwrap();

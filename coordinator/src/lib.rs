@@ -1,12 +1,13 @@
 //! The mqmt coordinator: jobs in an embedded SQLite file ([`store`]),
-//! checkpoints as content-addressed files ([`blobs`]), and the gRPC job
-//! API that users and workers call ([`service`]), behind an optional
-//! bearer token ([`auth`]).
+//! checkpoints as content-addressed files ([`blobs`]), the gRPC job API
+//! that users and workers call ([`service`]) behind an optional bearer
+//! token ([`auth`]), the process that serves it ([`server::run`]), and
+//! the worker that runs a job's processes on a host ([`worker`]).
 
 pub use mqmt_proto::auth;
 pub mod blobs;
 pub mod download;
-pub mod job;
+pub mod server;
 pub mod service;
 pub mod slots;
 pub mod store;

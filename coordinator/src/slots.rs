@@ -149,7 +149,7 @@ pub fn follow(
                 std::process::Command::new(exe)
                     .args(&argv)
                     // Its parent, for `exit_with_parent`.
-                    .env("MQMT_PARENT_PID", std::process::id().to_string())
+                    .env(job::roles::PARENT_PID, std::process::id().to_string())
                     .env_remove(mqmt_proto::metrics::LISTEN_ENV)
                     .stdin(Stdio::null())
                     .stdout(f.try_clone()?)

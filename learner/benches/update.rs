@@ -32,7 +32,9 @@ use std::time::Instant;
 
 use candle_core::{DType, Device, Tensor};
 use criterion::{Criterion, criterion_group};
-use learner::{Head, Learner, LearnerConfig, ModelConfig, QNet, Setup, TrainConfig, layout};
+use job::{LearnerConfig, Setup, TrainConfig, layout};
+use learner::{Learner, Tables};
+use net::{Head, ModelConfig, QNet};
 use replay::{Ring, Transition};
 use world::{Features, GridMap, NUM_ACTIONS};
 
@@ -147,14 +149,14 @@ fn bench(c: &mut Criterion) {
         let tasks = ltl::TaskSet::parse(&mut arena, "tasks", case.tasks).unwrap();
         let props = layout(&map, &arena, &tasks);
         let setup = Setup::new(arena, tasks, map, &props, &case.cfg).unwrap();
-        let tables = setup.tables();
+        let tables = Tables::of(&setup);
         let ring = ring(&setup);
         let dims = setup.dims();
         let model = &case.cfg.learner.model;
         let batch = case.cfg.learner.batch_size;
         let mut learner = Learner::new(dims, case.cfg.learner.clone(), 1).unwrap();
         let rows = batch * setup.world.subtasks().count();
-        let flops = learner::flops_per_update(dims, model, rows, batch);
+        let flops = net::flops_per_update(dims, model, rows, batch);
         c.bench_function(&format!("update/{}", case.name), |b| {
             b.iter(|| black_box(learner.update(&ring, &tables).unwrap()))
         });

@@ -5,10 +5,12 @@
 
 use ltl::{Shaping, SubtaskId, Subtasks};
 use replay::{Features, Store};
-use serde::{Deserialize, Serialize};
 
-use crate::encoding::{ChainValues, Encoding};
-use crate::model::ContextShape;
+use job::Setup;
+use net::{Batch, ContextShape, SparseRows};
+use world::{ChainValues, Encoding};
+
+pub use job::Relabel;
 
 /// What the update needs to know about the tasks: the progression table,
 /// the shaping, and the encoding of every class.
@@ -36,103 +38,6 @@ pub struct Tables<'a> {
     /// instead, so [`Learner::batch_for_step`](crate::Learner::batch_for_step)
     /// turns this off for it.
     pub dense_context: bool,
-}
-
-/// One batch of (transition, sub-task) rows, laid out for the network.
-#[derive(Clone, Debug, Default, PartialEq)]
-pub struct Batch {
-    /// Rows: the number of (transition, sub-task) pairs.
-    pub rows: usize,
-    /// Transitions in the batch.
-    pub transitions: usize,
-    /// [obs(s) ⊕ enc(φ̃)] per row; obs(s) per transition when `compact`.
-    pub x: Vec<f32>,
-    /// [obs(s') ⊕ enc(φ̃')] per row; obs(s') per transition when
-    /// `compact`.
-    pub next_x: Vec<f32>,
-    /// Whether `x` and `next_x` hold one observation row per transition,
-    /// the rows' encodings being `encodings` at `class` and `next_class`.
-    pub compact: bool,
-    /// The action per row.
-    pub action: Vec<u32>,
-    /// R̃ per row.
-    pub reward: Vec<f32>,
-    /// 0 where the target is R̃ alone, else 1.
-    pub bootstrap: Vec<f32>,
-    /// The least and the greatest value any policy has for the row's
-    /// sub-task (see [`LearnerConfig::bound_targets`](crate::LearnerConfig::bound_targets)); empty: unbounded.
-    pub low: Vec<f32>,
-    /// See [`Batch::low`].
-    pub high: Vec<f32>,
-    /// The transition each row belongs to.
-    pub transition: Vec<u32>,
-    /// The class whose encoding each row of `x` shows.
-    pub class: Vec<u32>,
-    /// The class whose encoding each row of `next_x` shows.
-    pub next_class: Vec<u32>,
-    /// The encoding of every class, row by row (what `class` indexes).
-    pub encodings: Vec<f32>,
-    /// Context sequences for s, per transition (context_len steps).
-    pub context: Vec<f32>,
-    /// Context sequences for s', per transition.
-    pub next_context: Vec<f32>,
-    /// A compact batch's inputs as sparse rows (what the factored update
-    /// reads): the observations of s, then of s', then each transition's
-    /// context steps (`context_len` + 1 of them: the window of s, then the
-    /// step of s itself, which ends the window of s'), each its nonzero
-    /// entries; `None` for a full batch.
-    pub sparse: Option<SparseRows>,
-}
-
-/// Rows of nonzero entries: row i's columns `idx` and values `val` from
-/// `ptr[i]` to `ptr[i + 1]`.
-#[derive(Clone, Debug, Default, PartialEq)]
-pub struct SparseRows {
-    /// Where each row starts (rows + 1).
-    pub ptr: Vec<usize>,
-    /// The entries' columns.
-    pub idx: Vec<u32>,
-    /// Their values.
-    pub val: Vec<f32>,
-}
-
-impl SparseRows {
-    fn new() -> SparseRows {
-        SparseRows {
-            ptr: vec![0],
-            ..SparseRows::default()
-        }
-    }
-
-    /// Appends a row of `row`'s nonzero entries.
-    pub fn push(&mut self, row: &[f32]) {
-        crate::kernels::nonzeros(row, &mut self.idx, &mut self.val);
-        self.ptr.push(self.idx.len());
-    }
-
-    /// Appends a context step as [`context_seq`] lays it out: cell
-    /// features `row`, then a one-hot of `actions` for `action`, then the
-    /// `reward`.
-    fn push_step(&mut self, row: &[f32], actions: usize, action: usize, reward: f32) {
-        crate::kernels::nonzeros(row, &mut self.idx, &mut self.val);
-        self.idx.push((row.len() + action) as u32);
-        self.val.push(1.0);
-        if reward != 0.0 {
-            self.idx.push((row.len() + actions) as u32);
-            self.val.push(reward);
-        }
-        self.ptr.push(self.idx.len());
-    }
-
-    /// Appends an empty row (a step before the episode's start).
-    fn push_empty(&mut self) {
-        self.ptr.push(self.idx.len());
-    }
-
-    /// Rows held.
-    pub fn rows(&self) -> usize {
-        self.ptr.len().saturating_sub(1)
-    }
 }
 
 /// Writes the context sequence that ends just before `slot` (or with it,
@@ -167,119 +72,150 @@ pub fn context_seq(
     }
 }
 
-impl Batch {
-    /// Lays out `slots` of `ring` against the sub-tasks `subtasks`.
-    pub fn build(
-        ring: &impl Store,
-        slots: &[usize],
-        subtasks: &[SubtaskId],
-        tables: &Tables<'_>,
-        context: ContextShape,
-    ) -> Batch {
-        Batch::laid_out(ring, slots, Relabel::All, subtasks, tables, context)
+impl<'a> Tables<'a> {
+    /// The tables of `setup`'s world, laid out in full (one row per
+    /// (transition, sub-task), dense contexts).
+    pub fn of(setup: &'a Setup) -> Tables<'a> {
+        Tables {
+            subtasks: setup.world.subtasks(),
+            shaping: setup.world.shaping(),
+            encoding: &setup.encoding,
+            chains: setup.chains.as_ref(),
+            compact: false,
+            dense_context: true,
+            features: setup.features(),
+        }
     }
+}
 
-    /// Lays out `slots` of `ring` as `relabel` says: against `subtasks`
-    /// ([`Relabel::All`]) or each against its own acting sub-task.
-    pub fn laid_out(
-        ring: &impl Store,
-        slots: &[usize],
-        relabel: Relabel,
-        subtasks: &[SubtaskId],
-        tables: &Tables<'_>,
-        context: ContextShape,
-    ) -> Batch {
-        let gamma = tables.shaping.gamma() as f32;
-        let per_slot = match relabel {
-            Relabel::All => subtasks.len(),
-            Relabel::Acting | Relabel::Whole => 1,
+/// Lays out `slots` of `ring` against the sub-tasks `subtasks`.
+pub fn build(
+    ring: &impl Store,
+    slots: &[usize],
+    subtasks: &[SubtaskId],
+    tables: &Tables<'_>,
+    context: ContextShape,
+) -> Batch {
+    lay_out(ring, slots, Relabel::All, subtasks, tables, context)
+}
+
+/// Lays out `slots` of `ring` as `relabel` says: against `subtasks`
+/// ([`Relabel::All`]) or each against its own acting sub-task.
+pub fn lay_out(
+    ring: &impl Store,
+    slots: &[usize],
+    relabel: Relabel,
+    subtasks: &[SubtaskId],
+    tables: &Tables<'_>,
+    context: ContextShape,
+) -> Batch {
+    let per_slot = match relabel {
+        Relabel::All => subtasks.len(),
+        Relabel::Acting | Relabel::Whole => 1,
+    };
+    let mut b = empty(slots.len(), slots.len() * per_slot, tables);
+    let classes = tables.subtasks.num_classes() as u32;
+    let stored = |c: u32| SubtaskId(if c < classes { c } else { 0 });
+    let features = tables.features;
+    for (i, &slot) in slots.iter().enumerate() {
+        let t = ring.get(slot);
+        let acting = [stored(t.subtask)];
+        let chosen = match relabel {
+            Relabel::All => subtasks,
+            Relabel::Acting | Relabel::Whole => &acting[..],
         };
-        let rows = slots.len() * per_slot;
-        let features = tables.features;
-        let compact = tables.compact;
-        let (width, x_rows) = if compact {
-            (features.dim(), slots.len())
-        } else {
-            let chains = tables.chains.map_or(0, |c| c.width());
-            (features.dim() + tables.encoding.dim() + chains, rows)
-        };
-        let mut b = Batch {
-            rows,
-            transitions: slots.len(),
-            x: Vec::with_capacity(x_rows * width),
-            next_x: Vec::with_capacity(x_rows * width),
-            compact,
-            action: Vec::with_capacity(rows),
-            reward: Vec::with_capacity(rows),
-            bootstrap: Vec::with_capacity(rows),
-            low: Vec::with_capacity(rows),
-            high: Vec::with_capacity(rows),
-            transition: Vec::with_capacity(rows),
-            class: Vec::with_capacity(rows),
-            next_class: Vec::with_capacity(rows),
-            encodings: tables.encoding.table().to_vec(),
-            ..Batch::default()
-        };
-        let classes = tables.subtasks.num_classes() as u32;
-        let stored = |c: u32| SubtaskId(if c < classes { c } else { 0 });
-        for (i, &slot) in slots.iter().enumerate() {
-            let t = ring.get(slot);
-            let label = ltl::LabelId(t.next_label);
-            let acting = [stored(t.subtask)];
-            let chosen = match relabel {
-                Relabel::All => subtasks,
-                Relabel::Acting | Relabel::Whole => &acting[..],
-            };
-            let (obs, next_obs) = (features.row(t.cell), features.row(t.next_cell));
-            if compact {
-                b.x.extend_from_slice(obs);
-                b.next_x.extend_from_slice(next_obs);
-            }
-            for &s in chosen {
-                let s2 = tables.subtasks.step(s, label);
-                // The whole formula stands in for the progressed one.
-                let (shown, shown2) = match relabel {
-                    Relabel::Whole => (stored(t.root), stored(t.root)),
-                    _ => (s, s2),
-                };
-                if !compact {
-                    b.x.extend_from_slice(obs);
-                    b.x.extend_from_slice(tables.encoding.row(shown));
-                    b.next_x.extend_from_slice(next_obs);
-                    b.next_x.extend_from_slice(tables.encoding.row(shown2));
-                    if let Some(chains) = tables.chains {
-                        b.x.extend_from_slice(chains.row(shown, t.cell));
-                        b.next_x.extend_from_slice(chains.row(shown2, t.next_cell));
-                    }
-                }
-                b.action.push(t.action as u32);
-                let base = Shaping::base_reward(s, s2) as f32;
-                let shaped = base + gamma * tables.shaping.potential(s2) as f32
-                    - tables.shaping.potential(s) as f32;
-                b.reward.push(shaped);
-                let v = -tables.shaping.potential(s) as f32;
-                let shaped_by = if tables.shaping.is_shaped() { 1.0 } else { 0.0 };
-                b.low.push(v - shaped_by);
-                b.high.push(1.0 + v);
-                b.bootstrap.push(if s2.is_terminal() || t.terminal() {
-                    0.0
-                } else {
-                    1.0
-                });
-                b.transition.push(i as u32);
-                b.class.push(shown.0);
-                b.next_class.push(shown2.0);
-            }
-            if context.len > 0 && tables.dense_context {
-                context_seq(ring, features, slot, context, false, &mut b.context);
-                context_seq(ring, features, slot, context, true, &mut b.next_context);
-            }
+        if b.compact {
+            b.x.extend_from_slice(features.row(t.cell));
+            b.next_x.extend_from_slice(features.row(t.next_cell));
         }
-        if compact {
-            b.sparse = Some(sparse_rows(ring, slots, features, context));
+        // The whole formula stands in for the progressed one.
+        let whole = (relabel == Relabel::Whole).then(|| stored(t.root));
+        for &s in chosen {
+            push_row(&mut b, i as u32, t, s, whole, tables);
         }
-        b
+        if context.len > 0 && tables.dense_context {
+            context_seq(ring, features, slot, context, false, &mut b.context);
+            context_seq(ring, features, slot, context, true, &mut b.next_context);
+        }
     }
+    if b.compact {
+        b.sparse = Some(sparse_rows(ring, slots, features, context));
+    }
+    b
+}
+
+/// A batch of `transitions` transitions and `rows` rows with nothing in
+/// it yet, its vectors sized for them.
+fn empty(transitions: usize, rows: usize, tables: &Tables<'_>) -> Batch {
+    let features = tables.features;
+    let (width, x_rows) = if tables.compact {
+        (features.dim(), transitions)
+    } else {
+        let chains = tables.chains.map_or(0, |c| c.width());
+        (features.dim() + tables.encoding.dim() + chains, rows)
+    };
+    Batch {
+        rows,
+        transitions,
+        x: Vec::with_capacity(x_rows * width),
+        next_x: Vec::with_capacity(x_rows * width),
+        compact: tables.compact,
+        action: Vec::with_capacity(rows),
+        reward: Vec::with_capacity(rows),
+        bootstrap: Vec::with_capacity(rows),
+        low: Vec::with_capacity(rows),
+        high: Vec::with_capacity(rows),
+        transition: Vec::with_capacity(rows),
+        class: Vec::with_capacity(rows),
+        next_class: Vec::with_capacity(rows),
+        encodings: tables.encoding.table().to_vec(),
+        ..Batch::default()
+    }
+}
+
+/// Appends transition `i` (`t`) relabelled for sub-task `s`: φ̃' =
+/// table\[s\]\[L(s')\], R̃ from eq. 2, the bounds of its value, and (in
+/// full) its inputs, shown as `whole` where the network sees the task's
+/// whole formula.
+fn push_row(
+    b: &mut Batch,
+    i: u32,
+    t: &replay::Transition,
+    s: SubtaskId,
+    whole: Option<SubtaskId>,
+    tables: &Tables<'_>,
+) {
+    let gamma = tables.shaping.gamma() as f32;
+    let s2 = tables.subtasks.step(s, ltl::LabelId(t.next_label));
+    let (shown, shown2) = whole.map_or((s, s2), |w| (w, w));
+    if !b.compact {
+        let features = tables.features;
+        b.x.extend_from_slice(features.row(t.cell));
+        b.x.extend_from_slice(tables.encoding.row(shown));
+        b.next_x.extend_from_slice(features.row(t.next_cell));
+        b.next_x.extend_from_slice(tables.encoding.row(shown2));
+        if let Some(chains) = tables.chains {
+            b.x.extend_from_slice(chains.row(shown, t.cell));
+            b.next_x.extend_from_slice(chains.row(shown2, t.next_cell));
+        }
+    }
+    b.action.push(t.action as u32);
+    let base = Shaping::base_reward(s, s2) as f32;
+    let shaped =
+        base + gamma * tables.shaping.potential(s2) as f32 - tables.shaping.potential(s) as f32;
+    b.reward.push(shaped);
+    let v = -tables.shaping.potential(s) as f32;
+    let shaped_by = if tables.shaping.is_shaped() { 1.0 } else { 0.0 };
+    b.low.push(v - shaped_by);
+    b.high.push(1.0 + v);
+    b.bootstrap.push(if s2.is_terminal() || t.terminal() {
+        0.0
+    } else {
+        1.0
+    });
+    b.transition.push(i);
+    b.class.push(shown.0);
+    b.next_class.push(shown2.0);
 }
 
 /// The sparse rows of a compact batch ([`Batch::sparse`]): the first
@@ -321,23 +257,6 @@ fn sparse_rows(
         }
     }
     rows
-}
-
-/// Which sub-tasks a sampled transition teaches.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum Relabel {
-    /// Every sub-task of Φ̃ (or a random subset), the simultaneous update
-    /// of eq. 4.
-    #[default]
-    All,
-    /// Only the sub-task the actor was solving (no sharing between
-    /// sub-tasks: plain DQN over the product with the task's automaton).
-    Acting,
-    /// Only the acting sub-task, with the network shown the task's whole
-    /// formula rather than its progression (no LTL decomposition, as in
-    /// Meta-Q-Learning: the context has to tell how far the task got).
-    Whole,
 }
 
 #[cfg(test)]
@@ -393,7 +312,7 @@ mod tests {
             obs: 1,
             actions: 4,
         };
-        let batch = Batch::build(&ring, &[0], &[root, fb], &tables, ctx0);
+        let batch = build(&ring, &[0], &[root, fb], &tables, ctx0);
         assert_eq!(batch.rows, 2);
         assert_eq!(batch.action, [3, 3]);
         // Seeing b leaves F(a & F b) where it was: (γ − 1)Ω = 0.1 · 0.9.
@@ -447,16 +366,16 @@ mod tests {
             actions: 4,
         };
         for (relabel, shown) in [(Relabel::Acting, fb), (Relabel::Whole, root)] {
-            let batch = Batch::laid_out(&ring, &[0], relabel, &[root, fb], &tables, ctx0);
+            let batch = lay_out(&ring, &[0], relabel, &[root, fb], &tables, ctx0);
             assert_eq!(batch.rows, 1, "{relabel:?}");
             // Base reward only: F b is done.
             assert_eq!((batch.reward[0], batch.bootstrap[0]), (1.0, 0.0));
             assert_eq!(&batch.x[1..width], enc.row(shown), "{relabel:?}");
         }
         // The whole formula is shown after the step too.
-        let batch = Batch::laid_out(&ring, &[0], Relabel::Whole, &[], &tables, ctx0);
+        let batch = lay_out(&ring, &[0], Relabel::Whole, &[], &tables, ctx0);
         assert_eq!(&batch.next_x[1..width], enc.row(root));
-        let batch = Batch::laid_out(&ring, &[0], Relabel::Acting, &[], &tables, ctx0);
+        let batch = lay_out(&ring, &[0], Relabel::Acting, &[], &tables, ctx0);
         assert_eq!(&batch.next_x[1..width], enc.row(SubtaskId::TRUE));
     }
 

@@ -10,15 +10,13 @@ use replay::{FeatureTable, Snapshot, Transition};
 use serde::{Deserialize, Serialize};
 use world::{GridMap, NUM_ACTIONS};
 
+use crate::Learner;
 use crate::error::{Error, Result};
 use crate::eval::Metrics;
 use crate::runner::Trained;
-use crate::{Dims, Learner, Setup, TrainConfig};
-
-/// The checkpoint format this version writes and reads (3: observations
-/// carry per-move and two-goal route values, the network a gated head, and
-/// the file a sample of the training replay).
-pub const CHECKPOINT_FORMAT: &str = "mqmt-checkpoint-3";
+use job::checkpoint::{CHECKPOINT_FORMAT, FORMAT, RESUME_INSERTED, RESUME_UPDATES, TRAINING_STEPS};
+use job::{Setup, TrainConfig};
+use net::Dims;
 
 /// What a checkpoint's reader needs to rebuild everything.
 pub fn checkpoint_metadata(
@@ -40,7 +38,7 @@ pub fn checkpoint_metadata(
         .map(|t| (t.name.clone(), ltl::print(&setup.arena, t.formula)))
         .collect();
     Ok(HashMap::from([
-        ("format".to_string(), CHECKPOINT_FORMAT.to_string()),
+        (FORMAT.to_string(), CHECKPOINT_FORMAT.to_string()),
         (
             "mqmt_version".to_string(),
             env!("CARGO_PKG_VERSION").to_string(),
@@ -56,7 +54,7 @@ pub fn checkpoint_metadata(
         ("dims".to_string(), serde_json::to_string(&setup.dims())?),
         ("subtasks".to_string(), serde_json::to_string(&subtasks)?),
         ("tasks".to_string(), serde_json::to_string(&tasks)?),
-        ("training_steps".to_string(), steps.to_string()),
+        (TRAINING_STEPS.to_string(), steps.to_string()),
         ("train_config".to_string(), serde_json::to_string(cfg)?),
     ]))
 }
@@ -186,7 +184,7 @@ pub fn save_learner(
         extra.extend(state);
         meta.extend(state_meta);
         extra.extend(resume_columns(&point.replay));
-        meta.insert("resume.inserted".into(), point.inserted.to_string());
+        meta.insert(RESUME_INSERTED.into(), point.inserted.to_string());
         meta.insert("resume.instance".into(), point.instance.to_string());
         let shards = serde_json::to_string(&point.shards).map_err(|e| unwritable(&e))?;
         let metrics = serde_json::to_string(&point.metrics).map_err(|e| unwritable(&e))?;
@@ -228,7 +226,7 @@ const RESUME_TENSORS: [&str; 9] = [
     "resume.replay.prev",
 ];
 
-fn resume_columns(r: &Snapshot) -> Vec<crate::Extra> {
+fn resume_columns(r: &Snapshot) -> Vec<net::Extra> {
     let n = r.len();
     let col = |name: &str, f: fn(&Transition) -> f32| {
         (name.to_string(), vec![n], r.items.iter().map(f).collect())
@@ -289,21 +287,9 @@ pub struct Resume {
     pub point: ResumePoint,
 }
 
-/// The (transitions, updates) a checkpoint to resume from stood at,
-/// reading only its header; `None` for a checkpoint that cannot be
-/// resumed from (a final one, or an older format).
-pub fn resume_counts(path: &Path) -> Result<Option<(u64, u64)>> {
-    let bytes =
-        std::fs::read(path).map_err(|e| Error::checkpoint(path, format!("cannot read: {e}")))?;
-    let meta = crate::read_metadata(&bytes)
-        .map_err(|e| Error::checkpoint(path, format!("not a readable checkpoint: {e}")))?;
-    let count = |k: &str| meta.get(k).and_then(|v| v.parse::<u64>().ok());
-    Ok(count("resume.inserted").zip(count("resume.updates")))
-}
-
 /// Reads a checkpoint written with a [`ResumePoint`], checked.
 pub fn load_resume(path: &Path) -> Result<Resume> {
-    let (tensors, meta) = crate::load_file(path)
+    let (tensors, meta) = net::load_file(path)
         .map_err(|e| Error::checkpoint(path, format!("not a readable checkpoint: {e}")))?;
     let bad = |what: &str| Error::checkpoint(path, format!("cannot resume from it: {what}"));
     let count = |k: &str| {
@@ -311,7 +297,7 @@ pub fn load_resume(path: &Path) -> Result<Resume> {
             .and_then(|v| v.parse::<u64>().ok())
             .ok_or_else(|| bad(&format!("no '{k}'")))
     };
-    let (inserted, updates) = (count("resume.inserted")?, count("resume.updates")?);
+    let (inserted, updates) = (count(RESUME_INSERTED)?, count(RESUME_UPDATES)?);
     let metrics: Vec<Metrics> = serde_json::from_str(
         meta.get("resume.metrics")
             .ok_or_else(|| bad("no 'resume.metrics'"))?,
@@ -480,17 +466,17 @@ fn read_replay(
 
 /// Reads a checkpoint written by `mqmt train`.
 pub fn load_checkpoint(path: &Path) -> Result<Checkpoint> {
-    let (tensors, meta) = crate::load_file(path)
+    let (tensors, meta) = net::load_file(path)
         .map_err(|e| Error::checkpoint(path, format!("not a readable checkpoint: {e}")))?;
     let field = |k: &str| {
         meta.get(k)
             .map(String::as_str)
             .ok_or_else(|| Error::checkpoint(path, format!("the checkpoint has no '{k}' metadata")))
     };
-    if field("format")? != CHECKPOINT_FORMAT {
+    if field(FORMAT)? != CHECKPOINT_FORMAT {
         return Err(Error::checkpoint(
             path,
-            format!("unknown checkpoint format '{}'", field("format")?),
+            format!("unknown checkpoint format '{}'", field(FORMAT)?),
         ));
     }
     let props: Vec<String> = meta_json(&meta, path, "propositions")?;
@@ -499,7 +485,7 @@ pub fn load_checkpoint(path: &Path) -> Result<Checkpoint> {
     // The network's shape decides, whatever a setting's default was when
     // the checkpoint was written (one from before chains has none).
     config.chains = dims.chain_slots();
-    let training_steps = field("training_steps")?
+    let training_steps = field(TRAINING_STEPS)?
         .parse()
         .map_err(|e| Error::checkpoint(path, format!("its 'training_steps' metadata: {e}")))?;
     let mut learner = Learner::new(dims, config.learner.clone(), 0)?;

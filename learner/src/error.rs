@@ -3,7 +3,8 @@
 
 use std::path::{Path, PathBuf};
 
-use crate::{SetupError, WriteError};
+use crate::WriteError;
+use job::SetupError;
 
 /// An error of the learner library.
 #[derive(Debug, thiserror::Error)]

@@ -11,8 +11,9 @@ use replay::Ring;
 use serde::{Deserialize, Serialize};
 use world::{EnvConfig, Envs, NUM_ACTIONS, Steps};
 
+use crate::Learner;
 use crate::policy::{Inputs, Net};
-use crate::{Learner, Setup, TrainConfig};
+use job::{Setup, TrainConfig};
 
 /// One task's greedy test result.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]

@@ -27,12 +27,13 @@ use rand::{RngExt, SeedableRng};
 use replay::{Ring, Transition};
 use world::{EnvConfig, Envs, NUM_ACTIONS, Steps};
 
-use crate::adapt::{AdaptConfig, Adapter};
+use crate::adapt::Adapter;
 use crate::checkpoint::Checkpoint;
 use crate::error::{Error, Result};
 use crate::eval::{Metrics, TaskResult};
 use crate::runner::{Trained, UpdateFn};
-use crate::{Learner, Setup, Tables, TrainConfig};
+use crate::{Learner, Tables};
+use job::{AdaptConfig, Setup, TrainConfig};
 
 /// LPOPL's meta-controller step size.
 const ALPHA: f64 = 0.7;
@@ -273,7 +274,7 @@ pub fn run(
             "HRL-L's options read no context: set learner.model.context_len = 0".into(),
         ));
     }
-    let tables = options.setup.tables();
+    let tables = Tables::of(&options.setup);
     let acting = cfg.acting();
     let env_cfg = EnvConfig {
         slip: cfg.slip,
@@ -467,7 +468,7 @@ mod tests {
         let map = world::GridMap::parse("m.map", "A.a\n").unwrap();
         let mut arena = ltl::Arena::new();
         let tasks = TaskSet::parse(&mut arena, "t.ltl", "a: F a\n").unwrap();
-        let props = crate::layout(&map, &arena, &tasks);
+        let props = job::layout(&map, &arena, &tasks);
         let cfg = TrainConfig::default();
         let real = Setup::new(arena, tasks, map, &props, &cfg).unwrap();
         let options = Options::new(&real, &cfg).unwrap();

@@ -6,7 +6,8 @@ use actor::Policy;
 use replay::Ring;
 use world::Envs;
 
-use crate::{Learner, Relabel, Setup, context_seq};
+use crate::{Learner, context_seq};
+use job::{Relabel, Setup};
 
 /// The network's input rows for a batch of environments: observation ⊕
 /// encoding per row, and each row's context sequence (its episode so far,
@@ -111,7 +112,7 @@ impl Policy for OwnedNet<'_> {
 
 impl actor::process::Network for OwnedNet<'_> {
     fn load(&mut self, weights: &[u8]) -> Result<(), Self::Error> {
-        let (tensors, _) = crate::load_bytes(weights)?;
+        let (tensors, _) = net::load_bytes(weights)?;
         self.learner.load_weights(&tensors)
     }
 }

@@ -11,7 +11,7 @@
 //! β is clipped from above (f ≥ −clip) against variance, and weights
 //! below a floor are set to 0.
 
-use serde::{Deserialize, Serialize};
+use job::PropensityConfig;
 
 /// A fitted logistic regression over standardised features.
 #[derive(Clone, Debug, PartialEq)]
@@ -20,31 +20,6 @@ pub struct Propensity {
     scale: Vec<f64>,
     /// Weights over the standardised features, then the bias.
     w: Vec<f64>,
-}
-
-/// The propensity's settings. Every field has a documented default.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct PropensityConfig {
-    /// The L2 penalty ½·l2·‖w‖² against a sum of class-balanced log
-    /// losses (scikit-learn's 1/C; Meta-Q-Learning's default C = 1).
-    /// Default 1.0.
-    pub l2: f64,
-    /// β = exp(−max(f, −clip)), so β ≤ e^clip. Default 1.2 (MQL's range is
-    /// 1–2).
-    pub clip: f64,
-    /// β below this is set to 0. Default 0.1 (MQL's).
-    pub floor: f64,
-}
-
-impl Default for PropensityConfig {
-    fn default() -> Self {
-        PropensityConfig {
-            l2: 1.0,
-            clip: 1.2,
-            floor: 0.1,
-        }
-    }
 }
 
 /// Newton's method stops when no step component exceeds this.

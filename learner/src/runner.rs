@@ -10,7 +10,8 @@ use replay::{Ring, Snapshot};
 use crate::error::{Error, Result};
 use crate::eval::{Metrics, evaluate};
 use crate::policy::{Inputs, Net};
-use crate::{Learner, Setup, Tables, TrainConfig};
+use crate::{Learner, Tables};
+use job::{Setup, TrainConfig};
 
 /// The result of a run.
 pub struct Trained {
@@ -64,7 +65,7 @@ pub fn run(
     mut progress: impl FnMut(&Metrics),
 ) -> Result<Trained> {
     cfg.validate().map_err(Error::Settings)?;
-    let tables = setup.tables();
+    let tables = Tables::of(setup);
     let mut ring = Ring::new(cfg.replay_capacity);
     let n = cfg.envs;
     let mut acting = Acting::new(&setup.world, setup.tasks.len(), &cfg.acting(), cfg.seed, 0);
@@ -142,7 +143,8 @@ pub fn run(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::{LearnerConfig, ModelConfig, layout};
+    use job::{LearnerConfig, layout};
+    use net::ModelConfig;
 
     /// A corridor (`row`, walled above and below) with one task, `F Goal`.
     fn corridor(row: &str, cfg: &TrainConfig) -> Setup {

@@ -16,114 +16,13 @@ use candle_nn::{ParamsAdamW, VarBuilder, VarMap};
 use ltl::SubtaskId;
 use rand::{Rng, RngExt, SeedableRng};
 use replay::{Ring, Store};
-use serde::{Deserialize, Serialize};
 
-use crate::adam::Adam;
-use crate::batch::{Batch, Relabel, Tables};
-use crate::factored::Factored;
-use crate::model::{ContextShape, Dims, Groups, Head, ModelConfig, QNet, RESIDUAL};
-use crate::tensors::{Extra, save_vars, vars_bytes};
-
-/// The update's settings. Every field has a documented default.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct LearnerConfig {
-    /// The learner's discount γ. Default 0.95. The paper gives none;
-    /// LPOPL's is 0.9, under which home-21's longest task (52 steps) is
-    /// worth γ⁵¹ ≈ 0.005 at its start and its moves differ by a tenth of
-    /// that, below the updates' noise: at 50,000 steps 0.9 had 67–92 % of
-    /// the tasks (3 seeds), 0.95 100 % on each, 0.97 fell back on one seed
-    /// (docs/results.md). Scores are discounted by the setup's
-    /// `metric_gamma` (0.9) whatever this is, and grid tasks' optimal
-    /// policies (shortest paths) do not depend on it. The planner
-    /// configuration keeps 0.9 (configs/planner.toml).
-    pub gamma: f64,
-    /// Adam's learning rate. Default 3e-4: with sensor features on
-    /// home-21, 1e-4 (LPOPL's) had learned half as many tasks by 20,000
-    /// steps. The planner features keep 1e-4 (configs/planner.toml).
-    pub lr: f64,
-    /// Adam's ε. Default 1e-8 (Adam's and LPOPL's own). The TD errors
-    /// here are of order 1e-2 over hundreds of rows, so the gradients are
-    /// far below a larger ε, which then turns Adam into plain SGD with a
-    /// tiny step: with Rainbow's 1.5e-4 the sensor network on home-21 had
-    /// learned one task of twelve by 20,000 steps, with 1e-8 six to nine.
-    /// The planner features, whose untrained network is already near the
-    /// answer, keep 1.5e-4 (configs/planner.toml): there 1e-8 drifted
-    /// once the loss was small.
-    pub adam_eps: f64,
-    /// Updates over which the decayed step size halves: update t uses
-    /// lr / (1 + max(0, t − lr_decay_after) / lr_decay), the Robbins–Monro
-    /// schedule, which depends on the update's number and not on the run's
-    /// length. 0 keeps lr constant. Default 3,000 (after 15,000 full
-    /// updates, `lr_decay_after`). With a constant 1e-4, LPOPL's
-    /// interleaving suite on craft map 6 (seed 0) held 0.909 to 80,000
-    /// steps while the loss grew a thousandfold from 35,000, then fell to
-    /// 0.378; a decay from update 0 (10,000) stops that but halves the
-    /// sequence suite's early learning (map 0 first ≥ 0.95 at 28,000 steps
-    /// instead of 15,000). The default keeps both: 15,000 steps to 0.95 on
-    /// sequence map 0, and interleaving map 6 at 0.909 from 6,000 steps
-    /// with its loss falling to the end. The loss turned up wherever the
-    /// summed step size Σ lr_t passed about 3; this schedule sums 2.5 by
-    /// 100,000 updates.
-    /// Adaptation keeps its own constant rate.
-    pub lr_decay: u64,
-    /// Updates made at the full lr before `lr_decay` starts. Default
-    /// 15,000: the sequence suite's early learning wants the full step
-    /// that long; 0 starts the decay at once.
-    pub lr_decay_after: u64,
-    /// Transitions per update. Default 64: with LPOPL's 32 the values of
-    /// home-21's longest tasks (worth γ^45 or so, their moves a tenth of
-    /// that apart) stay below the noise of the updates: 75 % of the tasks
-    /// at 50,000 steps against 92 % (docs/results.md).
-    pub batch_size: usize,
-    /// Sub-tasks updated per transition: 0 means all of Φ̃, otherwise a
-    /// random subset of this size per batch. Default 0.
-    pub subtasks_per_batch: usize,
-    /// Updates between copies of θ into the target network θ⁻. Default 100.
-    pub target_sync: u64,
-    /// The Huber loss's threshold. Default 1.0.
-    pub huber: f32,
-    /// Clamp each target y into the range every policy's value of the
-    /// row's sub-task φ̃ lies in, known in closed form: the base reward
-    /// is 1 at most once, so the unshaped value is in [0, 1], and eq. 2's
-    /// potentials add v*(φ̃) and take off at most γᵀv* ≤ 1 where an
-    /// episode ends inside a sub-task: [v*(φ̃) − 1, 1 + v*(φ̃)] with them,
-    /// [0, 1] without. Default true: the bootstrap cannot then feed on
-    /// values no policy has. Without it, LPOPL's sequence suite on craft
-    /// map 0 with seed 2 diverged after 70,000 steps (the loss from 1e-4
-    /// to 28 at 100,000, the greedy test from 1.000 to 0.855).
-    pub bound_targets: bool,
-    /// Which sub-tasks a transition updates. Default `all` (eq. 4); the
-    /// others are the baselines'.
-    pub relabel: Relabel,
-    /// Whether the `film` network's update is computed by hand, factored
-    /// ([`crate::factored`]; its loss and gradients are candle's to 1e-5,
-    /// several times faster). Default true; false takes candle's
-    /// autograd, the reference. Other networks always take candle's.
-    pub factored: bool,
-    /// The network.
-    pub model: ModelConfig,
-}
-
-impl Default for LearnerConfig {
-    fn default() -> Self {
-        LearnerConfig {
-            gamma: 0.95,
-            lr: 3e-4,
-            adam_eps: 1e-8,
-            lr_decay: 3_000,
-            lr_decay_after: 15_000,
-            batch_size: 64,
-            subtasks_per_batch: 0,
-            target_sync: 100,
-            huber: 1.0,
-            bound_targets: true,
-            relabel: Relabel::All,
-            factored: true,
-            model: ModelConfig::default(),
-        }
-    }
-}
+use crate::batch::Tables;
+pub use job::LearnerConfig;
+use job::checkpoint::RESUME_UPDATES;
+use net::{
+    Adam, Batch, ContextShape, Dims, Extra, Factored, Groups, Head, QNet, save_vars, vars_bytes,
+};
 
 /// Each variable's gradient, by name.
 pub type Gradients = HashMap<String, Vec<f32>>;
@@ -148,48 +47,6 @@ pub struct Learner {
     target_epoch: u64,
 }
 
-/// Initialises every variable from a seeded generator (PyTorch's default
-/// uniform ±1/√fan_in), so the same seed gives the same network; candle's
-/// CPU initialiser cannot be seeded. `context_dim` is the context GRU's
-/// hidden size.
-pub(crate) fn seed_vars(vars: &VarMap, context_dim: usize, seed: u64) -> Result<()> {
-    let data = vars.data().lock().expect("var map lock");
-    let mut names: Vec<&String> = data.keys().collect();
-    names.sort();
-    let mut rng = rand::rngs::SmallRng::seed_from_u64(seed);
-    for name in names {
-        let var = &data[name];
-        let dims = var.dims().to_vec();
-        let fan_in = if name.starts_with("context") {
-            // GRU: ±1/√hidden for every weight and bias.
-            context_dim
-        } else if dims.len() == 2 {
-            dims[1]
-        } else {
-            let weight = name.replace(".bias", ".weight");
-            data.get(&weight).map_or(dims[0], |w| w.dims()[1])
-        };
-        // The gated head's residual starts at zero.
-        let bound = if name.starts_with(RESIDUAL) {
-            0.0
-        } else {
-            1.0 / (fan_in.max(1) as f32).sqrt()
-        };
-        let n: usize = dims.iter().product();
-        let values: Vec<f32> = (0..n)
-            .map(|_| {
-                if bound > 0.0 {
-                    rng.random_range(-bound..bound)
-                } else {
-                    0.0
-                }
-            })
-            .collect();
-        var.set(&Tensor::from_vec(values, dims.as_slice(), var.device())?)?;
-    }
-    Ok(())
-}
-
 impl Learner {
     /// A fresh learner; `seed` fixes the initial weights and the sampling.
     pub fn new(dims: Dims, cfg: LearnerConfig, seed: u64) -> Result<Learner> {
@@ -200,7 +57,7 @@ impl Learner {
             &cfg.model,
             VarBuilder::from_varmap(&online_vars, DType::F32, &device),
         )?;
-        seed_vars(&online_vars, cfg.model.context_dim, seed)?;
+        net::vars::seed(&online_vars, cfg.model.context_dim, seed)?;
         let target_vars = VarMap::new();
         let target = QNet::new(
             dims,
@@ -271,11 +128,7 @@ impl Learner {
 
     /// Copies θ into θ⁻.
     pub fn sync_target(&mut self) -> Result<()> {
-        let online = self.online_vars.data().lock().expect("var map lock");
-        let target = self.target_vars.data().lock().expect("var map lock");
-        for (name, var) in online.iter() {
-            target[name].set(var.as_tensor())?;
-        }
+        net::vars::copy(&self.online_vars, &self.target_vars)?;
         self.target_epoch += 1;
         Ok(())
     }
@@ -446,7 +299,7 @@ impl Learner {
         let loss = self.row_losses(b)?.mean_all()?;
         let grads = loss.backward()?;
         let mut out = HashMap::new();
-        for (name, var) in self.online_vars.data().lock().expect("var map lock").iter() {
+        for (name, var) in net::vars::lock(&self.online_vars).iter() {
             if let Some(g) = grads.get(var) {
                 out.insert(name.clone(), g.flatten_all()?.to_vec1::<f32>()?);
             }
@@ -493,7 +346,7 @@ impl Learner {
         }
         if let Some((theta, eta)) = anchor.filter(|(_, eta)| *eta > 0.0) {
             let mut prox = Tensor::zeros((), DType::F32, &self.device)?;
-            for (name, var) in self.online_vars.data().lock().expect("var map lock").iter() {
+            for (name, var) in net::vars::lock(&self.online_vars).iter() {
                 let Some(t) = theta.get(name) else {
                     candle_core::bail!("the anchor has no tensor '{name}'");
                 };
@@ -506,13 +359,7 @@ impl Learner {
 
     /// A copy of θ, detached: the anchor of the proximal term.
     pub fn weights(&self) -> Result<HashMap<String, Tensor>> {
-        self.online_vars
-            .data()
-            .lock()
-            .expect("var map lock")
-            .iter()
-            .map(|(name, var)| Ok((name.clone(), var.as_tensor().detach().copy()?)))
-            .collect()
+        net::vars::snapshot(&self.online_vars)
     }
 
     /// The context z of each of `n` sequences laid out as [`context_seq`](crate::context_seq)
@@ -544,7 +391,7 @@ impl Learner {
             compact: self.lays_out_compact(),
             ..*tables
         };
-        Batch::laid_out(
+        crate::batch::lay_out(
             ring,
             slots,
             self.cfg.relabel,
@@ -621,7 +468,7 @@ impl Learner {
             Ok((t.dims().to_vec(), t.flatten_all()?.to_vec1::<f32>()?))
         };
         {
-            let target = self.target_vars.data().lock().expect("var map lock");
+            let target = net::vars::lock(&self.target_vars);
             let mut names: Vec<&String> = target.keys().collect();
             names.sort();
             for name in names {
@@ -634,7 +481,7 @@ impl Learner {
             extra.push((name, shape, values));
         }
         let meta = HashMap::from([
-            ("resume.updates".to_string(), self.updates.to_string()),
+            (RESUME_UPDATES.to_string(), self.updates.to_string()),
             (
                 "resume.adam_steps".to_string(),
                 self.opt.steps().to_string(),
@@ -655,10 +502,10 @@ impl Learner {
                 .and_then(|v| v.parse().ok())
                 .ok_or_else(|| candle_core::Error::Msg(format!("the checkpoint has no '{k}'")))
         };
-        let (updates, adam_steps) = (count("resume.updates")?, count("resume.adam_steps")?);
+        let (updates, adam_steps) = (count(RESUME_UPDATES)?, count("resume.adam_steps")?);
         self.load_weights(tensors)?;
         {
-            let target = self.target_vars.data().lock().expect("var map lock");
+            let target = net::vars::lock(&self.target_vars);
             for (name, var) in target.iter() {
                 let key = format!("{RESUME_TARGET}{name}");
                 let Some(t) = tensors.get(&key) else {
@@ -679,16 +526,7 @@ impl Learner {
     /// rest as they are (a pre-trained part of the network); returns how
     /// many it set.
     pub fn load_matching(&mut self, tensors: &HashMap<String, Tensor>) -> Result<usize> {
-        let mut set = 0;
-        {
-            let data = self.online_vars.data().lock().expect("var map lock");
-            for (name, var) in data.iter() {
-                if let Some(t) = tensors.get(name) {
-                    var.set(t)?;
-                    set += 1;
-                }
-            }
-        }
+        let set = net::vars::load_matching(&self.online_vars, tensors)?;
         self.sync_target()?;
         Ok(set)
     }
@@ -696,7 +534,7 @@ impl Learner {
     /// Loads θ (and θ⁻) from a file written by [`Learner::save`].
     pub fn load_weights(&mut self, tensors: &HashMap<String, Tensor>) -> Result<()> {
         {
-            let data = self.online_vars.data().lock().expect("var map lock");
+            let data = net::vars::lock(&self.online_vars);
             if let Some(name) = data.keys().find(|name| !tensors.contains_key(*name)) {
                 candle_core::bail!("the checkpoint has no tensor '{name}'");
             }
@@ -730,59 +568,10 @@ fn choose(rng: &mut impl Rng, mut all: Vec<SubtaskId>, k: usize) -> Vec<SubtaskI
     all
 }
 
-/// Floating-point operations of one update over `rows` (transition,
-/// sub-task) pairs of `transitions` transitions, from the layer shapes:
-/// forward = 2·rows·in·out per layer, backward twice forward; the online
-/// network's forward and backward on s, the online and target forwards on
-/// s'; the context GRU likewise over its window.
-pub fn flops_per_update(dims: Dims, model: &ModelConfig, rows: usize, transitions: usize) -> f64 {
-    let dense = |from: usize, widths: &[usize]| -> f64 {
-        let mut width = from;
-        let mut f = 0.0;
-        for &h in widths {
-            f += 2.0 * (width * h) as f64;
-            width = h;
-        }
-        f
-    };
-    // Online forward+backward on s (3×), online and target forwards on s'.
-    let mut total = if model.head == Head::Film {
-        let trunk = dense(QNet::input_width(&dims, model), &model.hidden);
-        let top = *model.hidden.last().unwrap_or(&0);
-        let joint: Vec<usize> = model
-            .joint
-            .iter()
-            .copied()
-            .chain(std::iter::once(dims.actions))
-            .collect();
-        // The scale and shift (3 per unit), then the joint layers, per row.
-        let per_row = 3.0 * top as f64 + dense(top, &joint);
-        (trunk * transitions as f64 + per_row * rows as f64) * 5.0
-    } else {
-        let gated = dims.moves.filter(|_| model.head == Head::Gated);
-        let outputs = gated.map_or(dims.actions, |m| 1 + m.weights());
-        let widths: Vec<usize> = model
-            .hidden
-            .iter()
-            .copied()
-            .chain(std::iter::once(outputs))
-            .collect();
-        dense(QNet::input_width(&dims, model), &widths) * rows as f64 * 5.0
-    };
-    if model.has_context() {
-        let gru =
-            2.0 * 3.0 * ((dims.context_step() + model.context_dim) * model.context_dim) as f64;
-        // Context for s (forward+backward) and s' (online and target).
-        total += gru * (model.context_len * transitions) as f64 * 5.0;
-    }
-    total
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::model::Head;
-    use crate::tensors::{load_bytes, load_file};
+    use net::{ChainWeights, Head, ModelConfig, load_bytes, load_file};
 
     fn linear_learner(actions: usize) -> Learner {
         let cfg = LearnerConfig {
@@ -795,7 +584,7 @@ mod tests {
                 gate_inputs: Default::default(),
                 signed: false,
                 chain_max: true,
-                chain_weights: crate::model::ChainWeights::Shared,
+                chain_weights: ChainWeights::Shared,
                 sensed: false,
                 film_hidden: 64,
                 joint: vec![],
@@ -1144,9 +933,9 @@ mod tests {
 
     #[test]
     fn a_compact_batch_gives_the_film_head_the_same_targets_and_losses() {
-        use crate::encoding::Encoding;
         use ltl::{Alphabet, Arena, Label, Shaping, Subtasks};
         use replay::{Features, Transition};
+        use world::Encoding;
         let mut ar = Arena::new();
         let f = ltl::parse(&mut ar, "F(a & F(b & F c))").unwrap();
         let props: Vec<_> = ar.props().collect();
@@ -1202,7 +991,7 @@ mod tests {
         let mut l = Learner::new(dims, cfg, 7).unwrap();
         let slots = [0, 2, 3, 5, 6];
         let all: Vec<SubtaskId> = st.ids().collect();
-        let full = Batch::build(&ring, &slots, &all, &tables(false), l.context_shape());
+        let full = crate::batch::build(&ring, &slots, &all, &tables(false), l.context_shape());
         let compact = l.batch_on(&ring, &slots, &tables(false));
         assert!(compact.compact && !full.compact);
         assert_eq!(compact.x.len(), slots.len() * 3);

@@ -5,7 +5,9 @@
 //! transitions laid out row by row (every (transition, sub-task) row with
 //! its own observation and encoding).
 
-use learner::{Batch, Learner, LearnerConfig, Setup, TrainConfig, layout};
+use job::{LearnerConfig, Setup, TrainConfig, layout};
+use learner::{Learner, Tables};
+use net::Batch;
 use replay::{Ring, Transition};
 use world::{GridMap, NUM_ACTIONS};
 
@@ -65,7 +67,7 @@ fn the_factored_update_gives_the_row_by_row_loss_and_gradients() {
     };
     let setup = setup(&cfg);
     let ring = ring(&setup);
-    let tables = setup.tables();
+    let tables = Tables::of(&setup);
     let mut l = Learner::new(setup.dims(), cfg.learner.clone(), 3).unwrap();
     assert!(
         l.is_factored(),
@@ -80,11 +82,11 @@ fn the_factored_update_gives_the_row_by_row_loss_and_gradients() {
     let compact = l.batch_on(&ring, &slots, &tables);
     assert!(compact.compact);
     let all: Vec<ltl::SubtaskId> = setup.world.subtasks().ids().collect();
-    let full = Batch::build(
+    let full = learner::batch::build(
         &ring,
         &slots,
         &all,
-        &learner::Tables {
+        &Tables {
             compact: false,
             ..tables
         },
@@ -149,7 +151,7 @@ fn a_compact_batch_holds_its_inputs_as_sparse_rows() {
     };
     let setup = setup(&cfg);
     let ring = ring(&setup);
-    let tables = setup.tables();
+    let tables = Tables::of(&setup);
     let mut l = Learner::new(setup.dims(), cfg.learner.clone(), 1).unwrap();
     // Slots at and near episodes' starts: padded windows.
     let slots = [0, 1, 2, 39, 40, 41, 45, 100, 301, 302, 550, 599];
@@ -196,9 +198,9 @@ fn factored_and_autograd_steps_move_the_network_alike() {
     };
     let setup = setup(&cfg);
     let ring = ring(&setup);
-    let tables = setup.tables();
+    let tables = Tables::of(&setup);
     let all: Vec<ltl::SubtaskId> = setup.world.subtasks().ids().collect();
-    let rows_tables = learner::Tables {
+    let rows_tables = Tables {
         compact: false,
         ..tables
     };
@@ -213,7 +215,13 @@ fn factored_and_autograd_steps_move_the_network_alike() {
         let la = a.step(&compact).unwrap();
         // A row-by-row batch takes candle's path.
         let lb = b
-            .step(&Batch::build(&ring, &slots, &all, &rows_tables, shape))
+            .step(&learner::batch::build(
+                &ring,
+                &slots,
+                &all,
+                &rows_tables,
+                shape,
+            ))
             .unwrap();
         assert!(
             (la - lb).abs() <= 1e-4 * lb.abs().max(1e-2),

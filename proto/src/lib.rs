@@ -1,9 +1,12 @@
 //! The `mqmt.v1` wire protocol, generated from `proto/mqmt/v1/mqmt.proto`
 //! at build time without a system `protoc` ([`v1`]), and what every server
-//! and client of it shares: the bearer token ([`auth`]) and binding,
-//! announcing and dialling addresses with or without TLS ([`transport`]).
+//! and client of it shares: the bearer token ([`auth`]), binding,
+//! announcing and dialling addresses with or without TLS ([`transport`]),
+//! Prometheus series ([`metrics`]), and the flags that set all of these
+//! up in every process ([`flags`]).
 
 pub mod auth;
+pub mod flags;
 pub mod metrics;
 pub mod transport;
 

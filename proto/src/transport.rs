@@ -53,6 +53,10 @@ pub enum Error {
     /// Reflection could not be built.
     #[error("reflection: {0}")]
     Reflection(String),
+    /// A flag's value cannot be used (the message names the flag or its
+    /// file).
+    #[error("{0}")]
+    Flag(String),
 }
 
 /// Binds `addr` (port 0 picks a free one).

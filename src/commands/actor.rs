@@ -4,68 +4,13 @@
 use std::path::{Path, PathBuf};
 
 use ::actor::process::{ActorConfig, Error};
+use job::JobDir;
+use job::roles::{ActorArgs as Args, HostJob};
 use learner::{Inputs, Learner, OwnedNet};
 use replay::shm::Backpressure;
 
 use super::grpc;
-use super::job::JobDir;
 use super::{CliError, CliResult};
-
-#[derive(clap::Args)]
-pub struct Args {
-    /// Run in a container of its own: follow the slot the host's worker
-    /// publishes in this directory (`mqmt worker --external-actors`),
-    /// running whatever actor it names; the other flags come from there.
-    #[arg(long, conflicts_with_all = ["job_dir", "learner"])]
-    follow: Option<String>,
-    /// The slot to follow.
-    #[arg(long, default_value_t = 0, requires = "follow")]
-    slot: u32,
-    /// The job's directory (written by the worker).
-    #[arg(long)]
-    job_dir: Option<String>,
-    /// The iceoryx2 prefix of this host's deployment.
-    #[arg(long, default_value = "mqmt_")]
-    prefix: String,
-    /// The iceoryx2 service from the job's actors to its replay shard.
-    #[arg(long)]
-    service: Option<String>,
-    /// The learner serving `WatchWeights`.
-    #[arg(long)]
-    learner: Option<String>,
-    /// This actor's index, 0-based.
-    #[arg(long, default_value_t = 0)]
-    index: u32,
-    /// How many times this actor was restarted: a restarted actor sends
-    /// under a new id, so its shard takes its new sequence.
-    #[arg(long, default_value_t = 0)]
-    generation: u32,
-    /// How many actors the job runs.
-    #[arg(long, default_value_t = 1)]
-    actors: u32,
-    /// The run's environment steps before this actor starts (a job going
-    /// on from a checkpoint): where its ε schedule begins.
-    #[arg(long, default_value_t = 0)]
-    start_step: u64,
-    /// When the shard's queue is full: `block` (wait for it) or `drop`
-    /// (default: the job's `service.backpressure`).
-    #[arg(long)]
-    backpressure: Option<String>,
-    /// Ape-X's exponent: actor i of N explores with ε^(1 + α i / (N − 1))
-    /// (default: the job's `service.apex_alpha`).
-    #[arg(long)]
-    apex_alpha: Option<f64>,
-    /// Write one line per applied weights version here: the version, then
-    /// µs from the learner publishing it to this actor holding all of it,
-    /// then to this actor acting with it (later when the actor was
-    /// waiting on a full queue).
-    #[arg(long)]
-    latency_log: Option<String>,
-    #[command(flatten)]
-    token: grpc::TokenArgs,
-    #[command(flatten)]
-    metrics: grpc::MetricsArgs,
-}
 
 pub fn run(args: &Args) -> CliResult {
     if let Some(dir) = &args.follow {
@@ -78,12 +23,12 @@ pub fn run(args: &Args) -> CliResult {
             "an actor needs --job-dir, --service and --learner (or --follow DIR)".into(),
         ));
     };
-    let host = super::job::HostJob {
+    let host = HostJob {
         job_dir: job_dir.clone(),
         prefix: args.prefix.clone(),
         service: service.clone(),
     };
-    grpc::exit_with_parent();
+    grpc::stop_with_parent()?;
     let dir = JobDir::open(&host.job_dir);
     let (setup, cfg, _, _) = super::job::train_setup(&dir)?;
     let backpressure = match args.backpressure.as_deref() {

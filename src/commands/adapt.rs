@@ -4,8 +4,8 @@
 
 use std::path::PathBuf;
 
-use learner::adapt::{AdaptConfig, adapt};
-use learner::{RunLog, out_paths};
+use job::AdaptConfig;
+use learner::{RunLog, adapt, out_paths};
 
 use super::eval::setup_for_checkpoint;
 use super::{CliError, CliResult};
@@ -99,7 +99,7 @@ pub fn run(args: &Args) -> CliResult {
     adapted.save(&setup, &ck_path, &csv)?;
     let curve = out.join("curve.png");
     let report = out.join("report.md");
-    mqmt::report::write_run(
+    lab::report::write_run(
         &curve,
         &report,
         "adaptation",

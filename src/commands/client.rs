@@ -159,7 +159,7 @@ pub fn submit(args: &SubmitArgs) -> CliResult {
     spec.rollout_hosts = args.rollout_hosts;
     spec.seed = args.seed;
     // Checked here too, so a bad file is named before anything is sent.
-    super::job::validate(&spec).map_err(|e| CliError::Input(e.to_string()))?;
+    job::validate(&spec).map_err(|e| CliError::Input(e.to_string()))?;
     let rt = runtime()?;
     let _entered = rt.enter();
     let mut client = args.conn.client()?;

@@ -3,9 +3,8 @@
 
 use std::path::Path;
 
-use learner::{
-    Checkpoint, Setup, SubtaskFit, TaskResult, against_optimum, evaluate, load_checkpoint,
-};
+use job::Setup;
+use learner::{Checkpoint, SubtaskFit, TaskResult, against_optimum, evaluate, load_checkpoint};
 use ltl::Arena;
 use serde::Serialize;
 

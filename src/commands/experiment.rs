@@ -5,9 +5,8 @@
 use std::path::PathBuf;
 use std::time::Instant;
 
-use learner::TrainConfig;
-use learner::adapt::AdaptConfig;
-use mqmt::experiment::{AdaptMap, Algorithm, Study, Suite, run_study, write_study};
+use job::{AdaptConfig, TrainConfig};
+use lab::experiment::{AdaptMap, Algorithm, Study, Suite, run_study, write_study};
 
 use super::{CliError, CliResult};
 
@@ -69,7 +68,7 @@ fn list<T>(
 
 pub fn run(args: &Args) -> CliResult {
     let suite = Suite::parse(&args.suite).map_err(|e| CliError::Input(format!("--suite: {e}")))?;
-    let all = mqmt::experiment::ALGORITHMS.join(",");
+    let all = lab::experiment::ALGORITHMS.join(",");
     let names = args.algorithms.as_deref().unwrap_or(&all);
     let mut algorithms = list("algorithms", names, Algorithm::parse)?;
     algorithms.sort();

@@ -1,109 +1,13 @@
-//! The command-line side of the transport: the token, TLS and probe
-//! flags, and the process's signals; the rest is [`mqmt_proto::transport`].
+//! The command-line side of the transport: the process's signals and its
+//! parent, and channels from flags; the flags themselves are
+//! [`mqmt_proto::flags`], the rest [`mqmt_proto::transport`].
 
 use std::path::Path;
 use std::time::Duration;
 
-use coordinator::auth::Check;
-pub use mqmt_proto::transport::{
-    self, Authed, MAX_MESSAGE, announce, authed, bind, channel, incoming, now_us, reflection,
-    set_health, wait_announced,
-};
-use tonic::transport::{Channel, Endpoint, Identity, ServerTlsConfig};
-
-/// The token shared flags: `--token-file`, else `MQMT_TOKEN`.
-#[derive(clap::Args, Clone, Debug, Default)]
-pub struct TokenArgs {
-    /// A file whose first line is the bearer token (else the MQMT_TOKEN
-    /// environment variable; neither: no token).
-    #[arg(long)]
-    pub token_file: Option<String>,
-}
-
-/// Refuses a server that anyone beyond this machine could reach with no
-/// token, unless `insecure` says so on purpose (Redis's protected mode).
-/// `what` names the server and `addr` where it listens, for the message.
-pub fn refuse_unprotected(
-    what: &str,
-    addr: &str,
-    token: &Option<String>,
-    insecure: bool,
-) -> Result<(), super::CliError> {
-    if token.is_some() || is_loopback(addr) {
-        return Ok(());
-    }
-    if insecure {
-        tracing::warn!("{what} {addr}: serving beyond loopback with no token (--insecure)");
-        return Ok(());
-    }
-    Err(super::CliError::Input(format!(
-        "{what} {addr}: this address is reachable beyond this machine and no token is set, \
-         so anyone who can reach it could submit, cancel and download jobs. Set a token \
-         (--token-file FILE, or MQMT_TOKEN) and give it to every client and worker, listen \
-         on 127.0.0.1, or pass --insecure to serve without one"
-    )))
-}
-
-/// Whether `addr` (`host:port`, or a bare host) is on loopback only.
-fn is_loopback(addr: &str) -> bool {
-    if let Ok(sa) = addr.parse::<std::net::SocketAddr>() {
-        return sa.ip().is_loopback();
-    }
-    let host = addr.rsplit_once(':').map_or(addr, |(h, _)| h);
-    let host = host.trim_start_matches('[').trim_end_matches(']');
-    match host.parse::<std::net::IpAddr>() {
-        Ok(ip) => ip.is_loopback(),
-        Err(_) => host.eq_ignore_ascii_case("localhost"),
-    }
-}
-
-impl TokenArgs {
-    /// The token, if one is configured.
-    pub fn token(&self) -> Result<Option<String>, super::CliError> {
-        coordinator::auth::load_token(self.token_file.as_deref().map(Path::new))
-            .map_err(super::CliError::Input)
-    }
-}
-
-/// A server's TLS flags: both or neither.
-#[derive(clap::Args, Clone, Debug, Default)]
-pub struct ServerTls {
-    /// Serve TLS with this PEM certificate (chain) ...
-    #[arg(long, requires = "tls_key")]
-    pub tls_cert: Option<String>,
-    /// ... and this PEM private key.
-    #[arg(long, requires = "tls_cert")]
-    pub tls_key: Option<String>,
-}
-
-impl ServerTls {
-    /// The rustls configuration, when TLS is asked for.
-    pub fn config(&self) -> Result<Option<ServerTlsConfig>, super::CliError> {
-        let (Some(cert), Some(key)) = (&self.tls_cert, &self.tls_key) else {
-            return Ok(None);
-        };
-        let read = |p: &str| {
-            std::fs::read(p).map_err(|e| super::CliError::Input(format!("{p}: cannot read: {e}")))
-        };
-        Ok(Some(
-            ServerTlsConfig::new().identity(Identity::from_pem(read(cert)?, read(key)?)),
-        ))
-    }
-}
-
-/// A client's TLS flag.
-#[derive(clap::Args, Clone, Debug, Default)]
-pub struct ClientTls {
-    /// Trust this PEM certificate (a CA, or a self-signed server's own) for
-    /// `https://` servers; without it, the system's roots.
-    #[arg(long)]
-    pub tls_ca: Option<String>,
-}
-
-/// The server-side token check.
-pub fn check(token: Option<String>) -> Check {
-    Check::new(token)
-}
+pub use mqmt_proto::flags::{ClientTls, TokenArgs, refuse_unprotected};
+pub use mqmt_proto::transport::{self, Authed, MAX_MESSAGE, announce, authed, bind, channel};
+use tonic::transport::{Channel, Endpoint};
 
 /// A lazily connecting channel to `url` (an `http://host:port` or
 /// `https://host:port` address, or a bare `host:port`), trusting `tls`'s
@@ -120,31 +24,43 @@ pub fn endpoint(url: &str, tls: &ClientTls) -> Result<Endpoint, super::CliError>
     )?)
 }
 
-/// The environment variable a spawning process sets to its pid, so that
-/// a child it started can tell its parent died before the child looked.
-pub const PARENT_PID: &str = "MQMT_PARENT_PID";
+pub use job::roles::PARENT_PID;
 
-/// Exits this process when the one that started it is gone (the worker
-/// kills its children when it stops, but not when it is killed). The
-/// parent is the `MQMT_PARENT_PID` the spawner set where there is one:
-/// a parent killed while this process was starting has already left it
-/// to init, which its own parent id would not show.
-pub fn exit_with_parent() {
+/// How long an orphaned role has to drain after its SIGTERM before it is
+/// killed: the learner's grace when its worker stops it.
+const ORPHAN_GRACE: Duration = Duration::from_secs(25);
+
+/// Stops this process as the one that started it would have, once that
+/// one is gone (a worker stops its children when it stops, but cannot
+/// when it is killed): SIGTERM, on which a role drains as on any SIGTERM
+/// ([`shutdown_on_signals`]), then SIGKILL if it is still running after
+/// [`ORPHAN_GRACE`]. The parent is the `MQMT_PARENT_PID` the spawner set
+/// where there is one: a parent killed while this process was starting
+/// has already left it to init, which its own parent id would not show;
+/// then this fails at once ([`CliError::Orphaned`]).
+pub fn stop_with_parent() -> Result<(), super::CliError> {
+    use nix::sys::signal::{Signal, raise};
     let parent = std::env::var(PARENT_PID)
         .ok()
         .and_then(|p| p.parse::<u32>().ok())
         .unwrap_or_else(std::os::unix::process::parent_id);
     if std::os::unix::process::parent_id() != parent {
-        std::process::exit(3);
+        return Err(super::CliError::Orphaned);
     }
     std::thread::spawn(move || {
-        loop {
+        while std::os::unix::process::parent_id() == parent {
             std::thread::sleep(Duration::from_millis(500));
-            if std::os::unix::process::parent_id() != parent {
-                std::process::exit(3);
-            }
         }
+        tracing::warn!("the process that started this one is gone; stopping");
+        let _ = raise(Signal::SIGTERM);
+        std::thread::sleep(ORPHAN_GRACE);
+        tracing::error!(
+            "still running {} s after its parent died; killed",
+            ORPHAN_GRACE.as_secs()
+        );
+        let _ = raise(Signal::SIGKILL);
     });
+    Ok(())
 }
 
 /// A token cancelled on SIGTERM or SIGINT (Kubernetes stopping a pod, a
@@ -168,170 +84,4 @@ pub fn shutdown_on_signals() -> tokio_util::sync::CancellationToken {
         cancel.cancel();
     });
     token
-}
-
-/// The probe flag: a plaintext `grpc.health.v1` server on its own port,
-/// without the token, for Kubernetes' gRPC probes (which send no
-/// metadata). It carries health and nothing else.
-#[derive(clap::Args, Clone, Debug, Default)]
-pub struct HealthArgs {
-    /// Serve gRPC health (only) here, without the token, for probes.
-    #[arg(long, env = "MQMT_HEALTH_LISTEN")]
-    pub health_listen: Option<String>,
-}
-
-impl HealthArgs {
-    /// Starts the probe server when asked for; the reporter marks the
-    /// process serving or not.
-    pub async fn start(
-        &self,
-    ) -> Result<Option<tonic_health::server::HealthReporter>, super::CliError> {
-        let Some(addr) = &self.health_listen else {
-            return Ok(None);
-        };
-        let listener = bind(addr).await?;
-        let (reporter, health) = tonic_health::server::health_reporter();
-        tokio::spawn(async move {
-            let served = tonic::transport::Server::builder()
-                .add_service(health)
-                .serve_with_incoming(incoming(listener))
-                .await;
-            if let Err(e) = served {
-                tracing::error!("health server: {e}");
-            }
-        });
-        Ok(Some(reporter))
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn only_loopback_addresses_are_safe_without_a_token() {
-        for a in [
-            "127.0.0.1:50051",
-            "[::1]:1",
-            "localhost:50051",
-            "127.1.2.3:0",
-        ] {
-            assert!(is_loopback(a), "{a}");
-        }
-        for a in [
-            "0.0.0.0:50051",
-            "[::]:1",
-            "10.0.0.1:5",
-            "mqmt.example:50051",
-            "10.0.0.1",
-        ] {
-            assert!(!is_loopback(a), "{a}");
-        }
-        assert!(refuse_unprotected("serve --listen", "0.0.0.0:1", &None, false).is_err());
-        assert!(refuse_unprotected("serve --listen", "0.0.0.0:1", &None, true).is_ok());
-        assert!(
-            refuse_unprotected("serve --listen", "0.0.0.0:1", &Some("t".into()), false).is_ok()
-        );
-    }
-}
-
-/// Where a process's Prometheus series go.
-#[derive(clap::Args, Clone, Debug, Default)]
-pub struct MetricsArgs {
-    /// Serve Prometheus metrics (OpenMetrics text) at
-    /// `http://ADDR/metrics`, over plain HTTP and without the token: a
-    /// worker's include those of the roles it runs, `mqmt serve`'s those
-    /// of its local workers.
-    #[arg(long, env = "MQMT_METRICS_LISTEN", value_name = "ADDR")]
-    pub metrics_listen: Option<String>,
-    /// Rewrite FILE with this process's series every second (how a
-    /// worker's roles hand theirs to it).
-    #[arg(long, value_name = "FILE")]
-    pub metrics_file: Option<String>,
-    /// A label every series of this process carries (repeatable).
-    #[arg(long, value_name = "KEY=VALUE")]
-    pub metrics_label: Vec<String>,
-}
-
-impl MetricsArgs {
-    /// Whether the series go anywhere.
-    pub fn enabled(&self) -> bool {
-        self.metrics_listen.is_some() || self.metrics_file.is_some()
-    }
-
-    /// Labels this process's series (`defaults`, then `--metrics-label`
-    /// over them), and starts serving or writing them (with `children`'s
-    /// merged in) until `shutdown`. Call it from a runtime, before the
-    /// process registers any series. `reserved` are the label keys this
-    /// process's own series use, which `--metrics-label` may not set.
-    pub async fn start(
-        &self,
-        defaults: &[(&str, &str)],
-        reserved: &[&str],
-        children: mqmt_proto::metrics::Children,
-        shutdown: tokio_util::sync::CancellationToken,
-    ) -> Result<(), super::CliError> {
-        // A value is written into the exposition as it is: no quote,
-        // backslash or line break.
-        let plain = |v: &str| !v.contains(['"', '\\', '\n', '\r']);
-        let mut labels: Vec<(String, String)> = defaults
-            .iter()
-            .map(|(k, v)| {
-                let v: String = v
-                    .chars()
-                    .map(|c| if plain(&c.to_string()) { c } else { '_' })
-                    .collect();
-                (k.to_string(), v)
-            })
-            .collect();
-        for l in &self.metrics_label {
-            let bad = |why: &str| super::CliError::Input(format!("--metrics-label {l}: {why}"));
-            let (k, v) = l.split_once('=').ok_or_else(|| bad("expected KEY=VALUE"))?;
-            if k.is_empty()
-                || !k.chars().all(|c| c.is_ascii_alphanumeric() || c == '_')
-                || k.starts_with(|c: char| c.is_ascii_digit())
-                || k.starts_with("__")
-            {
-                return Err(bad(
-                    "a key is letters, digits and _, not starting with a digit or __",
-                ));
-            }
-            if reserved.contains(&k) || ["le", "quantile"].contains(&k) {
-                return Err(bad(&format!("{k} is a label of this process's own series")));
-            }
-            if !plain(v) {
-                return Err(bad(
-                    "a value may not hold a quote, a backslash or a line break",
-                ));
-            }
-            labels.retain(|(key, _)| key != k);
-            labels.push((k.to_string(), v.to_string()));
-        }
-        mqmt_proto::metrics::init(&labels);
-        if let Some(addr) = &self.metrics_listen {
-            let listener = bind(addr).await?;
-            let (children, shutdown) = (children.clone(), shutdown.clone());
-            tokio::spawn(async move {
-                if let Err(e) = mqmt_proto::metrics::serve(listener, children, shutdown).await {
-                    tracing::error!("metrics server: {e}");
-                }
-            });
-        }
-        if let Some(file) = &self.metrics_file {
-            tokio::spawn(mqmt_proto::metrics::write_every(
-                file.into(),
-                children,
-                shutdown,
-            ));
-        }
-        Ok(())
-    }
-
-    /// Writes the `--metrics-file` a last time, as a role ends: its final
-    /// counts reach the worker.
-    pub fn finish(&self) {
-        if let Some(file) = &self.metrics_file {
-            mqmt_proto::metrics::write_now(Path::new(file), &[]);
-        }
-    }
 }

@@ -7,64 +7,16 @@ use std::time::Duration;
 use learner::process::{AdaptJob, Config, Error, Outcome, Start};
 use ltl::Arena;
 
+use job::JobDir;
+use job::roles::LearnerArgs as Args;
+
 use super::CliError;
 use super::grpc;
-use super::job::JobDir;
-
-#[derive(clap::Args)]
-pub struct Args {
-    /// The job's directory (written by the worker).
-    #[arg(long)]
-    job_dir: String,
-    /// The job's id at the coordinator.
-    #[arg(long)]
-    job: String,
-    /// The run of the job this learner is (0: any): told that its run is
-    /// over (the job was requeued and given to another), it stops.
-    #[arg(long, default_value_t = 0)]
-    run: u64,
-    /// The coordinator.
-    #[arg(long, default_value = "http://127.0.0.1:50051")]
-    server: String,
-    /// The replay shards to sample (comma-separated addresses).
-    #[arg(long, env = "MQMT_REPLAY", default_value = "")]
-    replay: String,
-    /// Also sample every shard the coordinator lists for the job (its
-    /// rollout hosts announce theirs), joining new ones as they come.
-    #[arg(long)]
-    discover: bool,
-    /// Fail when no shard has been connected for this many seconds
-    /// (default: the job's `service.shard_timeout_secs`).
-    #[arg(long)]
-    shard_timeout: Option<u64>,
-    /// Where to serve `WatchWeights` (port 0: a free one).
-    #[arg(long, default_value = "127.0.0.1:0")]
-    listen: String,
-    /// Write the bound address here once listening.
-    #[arg(long)]
-    ready_file: Option<String>,
-    /// Broadcast the weights every this many updates (default: the job's
-    /// `service.publish_every`).
-    #[arg(long)]
-    publish_every: Option<u64>,
-    /// Go on from this checkpoint (one written in the middle of training,
-    /// which carries the optimiser, the counts, the tests and the replay),
-    /// rather than from a fresh network; given the job's trained
-    /// checkpoint, go straight to the adaptation phase.
-    #[arg(long)]
-    resume: Option<String>,
-    #[command(flatten)]
-    token: grpc::TokenArgs,
-    #[command(flatten)]
-    tls: grpc::ClientTls,
-    #[command(flatten)]
-    metrics: grpc::MetricsArgs,
-}
 
 /// Runs the learner; its exit code says how it ended (0 done, 3
 /// cancelled, 4 asked to stop).
 pub fn run(args: &Args) -> Result<u8, CliError> {
-    grpc::exit_with_parent();
+    grpc::stop_with_parent()?;
     let dir = JobDir::open(&args.job_dir);
     let spec = dir.spec().map_err(|e| CliError::Input(e.to_string()))?;
     let (setup, train, adapt, props) = super::job::train_setup(&dir)?;
@@ -72,7 +24,11 @@ pub fn run(args: &Args) -> Result<u8, CliError> {
         None => Start::Fresh,
         // The job's trained checkpoint (training was over): only the
         // adaptation phase is left.
-        Some(path) if learner::resume_counts(Path::new(path))?.is_none() => {
+        Some(path)
+            if job::checkpoint::resume_counts(Path::new(path))
+                .map_err(|e| CliError::Other(e.into()))?
+                .is_none() =>
+        {
             Start::Trained(path.into())
         }
         Some(path) => Start::Resume(path.into()),

@@ -6,17 +6,17 @@
 use std::path::{Path, PathBuf};
 
 use ::world::GridMap;
-use learner::{Setup, layout};
+use job::{Setup, layout, settings, validate};
 use ltl::{Arena, TaskSet};
 use mqmt_proto::v1::coordinator_client::CoordinatorClient;
 use mqmt_proto::v1::{Job, JobSpec, JobState, SubmitJobRequest};
 
 use super::client::{download_to, follow, read_text as read, result_table, status_error};
 use super::grpc;
-use super::job::{settings, validate};
 use super::joblog::JobLog;
 use super::train::{Args, HOME_ADAPT_MAP, HOME_ADAPT_TASKS, HOME_MAP, HOME_TASKS};
 use super::{CliError, CliResult, emit};
+use job::roles::ServeArgs;
 
 /// The job `args` describe.
 fn spec(args: &Args) -> Result<JobSpec, CliError> {
@@ -89,7 +89,7 @@ fn setup_of(
     tasks_name: &str,
     tasks: &str,
     props: Option<&[String]>,
-    cfg: &learner::TrainConfig,
+    cfg: &job::TrainConfig,
 ) -> anyhow::Result<Setup> {
     let map = GridMap::parse(map_name, map).map_err(|e| anyhow::anyhow!("{e}"))?;
     let mut arena = Arena::new();
@@ -119,7 +119,7 @@ fn write_outputs(out: &Path, spec: &JobSpec, log: &JobLog) -> anyhow::Result<Vec
     for (phase, png, md) in phases {
         let r = log.rows(phase);
         let source = format!("{} with {}", spec.map_name, spec.tasks_name);
-        mqmt::report::write_run(
+        lab::report::write_run(
             &out.join(png),
             &out.join(md),
             "training",
@@ -143,7 +143,7 @@ fn write_outputs(out: &Path, spec: &JobSpec, log: &JobLog) -> anyhow::Result<Vec
         )?;
         let r = log.rows("adapt");
         let source = format!("{} with {}", spec.adapt_map_name, spec.adapt_tasks_name);
-        mqmt::report::write_run(
+        lab::report::write_run(
             &out.join("adapt-curve.png"),
             &out.join("adapt-report.md"),
             "adaptation",
@@ -166,21 +166,14 @@ pub fn run(args: &Args) -> CliResult {
     // at the end (the job store, the worker's logs).
     let data = runs.join(format!(".service-{}", std::process::id()));
     let prefix = format!("mqmt{}_", std::process::id());
-    let serve_args = super::serve::Args {
+    let serve_args = ServeArgs {
         listen: "127.0.0.1:0".into(),
         data: data.display().to_string(),
         local_workers: 1,
         actors: args.actors.max(1),
-        ready_file: None,
         max_restarts: 3,
         prefix: prefix.clone(),
-        token: grpc::TokenArgs::default(),
-        insecure: false,
-        tls: grpc::ServerTls::default(),
-        health: grpc::HealthArgs::default(),
-        metrics: grpc::MetricsArgs::default(),
-        job_defaults: None,
-        workers_tls_ca: None,
+        ..ServeArgs::default()
     };
     let rt = tokio::runtime::Runtime::new().map_err(anyhow::Error::from)?;
     let result = rt.block_on(async {
@@ -190,15 +183,13 @@ pub fn run(args: &Args) -> CliResult {
             listener.local_addr().map_err(anyhow::Error::from)?
         );
         let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
-        let server = {
-            let serve_args = serve_args.clone();
-            tokio::spawn(async move {
-                super::serve::serve(&serve_args, listener, async {
-                    let _ = stopped.await;
-                })
-                .await
+        let config = coordinator::server::Config::from_args(&serve_args)?;
+        let server = tokio::spawn(async move {
+            coordinator::server::run(config, listener, async {
+                let _ = stopped.await;
             })
-        };
+            .await
+        });
         let token = serve_args.token.token()?;
         let mut client =
             CoordinatorClient::new(grpc::authed(grpc::channel(&url)?, token.as_deref())?)

@@ -3,7 +3,7 @@
 
 use std::path::{Path, PathBuf};
 
-use learner::TrainConfig;
+use job::TrainConfig;
 
 use super::{CliError, CliResult};
 
@@ -107,7 +107,7 @@ pub fn run(args: &Args) -> CliResult {
     );
     summary += "| suite | maps | final median | median first ≥ 0.9 | median first ≥ 0.95 |\n| --- | --- | --- | --- | --- |\n";
     for suite in suites {
-        let runs = mqmt::lpopl::run_all(
+        let runs = lab::lpopl::run_all(
             suite,
             &maps,
             args.seeds,
@@ -115,7 +115,7 @@ pub fn run(args: &Args) -> CliResult {
             workers,
             Some(&out.join("runs")),
         )?;
-        summary += &mqmt::lpopl::write(&out, suite, &runs)?;
+        summary += &lab::lpopl::write(&out, suite, &runs)?;
     }
     let path = out.join("summary.md");
     std::fs::write(&path, &summary).map_err(|e| {

@@ -34,6 +34,8 @@ pub enum CliError {
     Input(String),
     /// Something else went wrong.
     Other(anyhow::Error),
+    /// A role whose spawner was gone before it started (exit 3).
+    Orphaned,
 }
 
 impl CliError {
@@ -41,6 +43,7 @@ impl CliError {
         match self {
             CliError::Input(_) => 2,
             CliError::Other(_) => 1,
+            CliError::Orphaned => 3,
         }
     }
 }
@@ -50,6 +53,7 @@ impl fmt::Display for CliError {
         match self {
             CliError::Input(msg) => write!(f, "error: {msg}"),
             CliError::Other(e) => write!(f, "error: {e:#}"),
+            CliError::Orphaned => write!(f, "error: the process that started this one is gone"),
         }
     }
 }
@@ -82,7 +86,7 @@ other_errors!(
     candle_core::Error,
     ::learner::Error,
     ::learner::WriteError,
-    ::learner::SetupError
+    ::job::SetupError
 );
 
 pub type CliResult = Result<(), CliError>;
@@ -166,12 +170,12 @@ pub fn name_width<'a>(names: impl Iterator<Item = &'a str>, min: usize) -> usize
     names.map(str::len).max().unwrap_or(0).max(min)
 }
 
-/// Refuses a test-episode cap of 0 or past [`MAX_TEST_STEPS`](::learner::setup::MAX_TEST_STEPS).
+/// Refuses a test-episode cap of 0 or past [`MAX_TEST_STEPS`](::job::MAX_TEST_STEPS).
 pub fn check_max_steps(max_steps: u32) -> CliResult {
-    if max_steps == 0 || max_steps > ::learner::setup::MAX_TEST_STEPS {
+    if max_steps == 0 || max_steps > ::job::MAX_TEST_STEPS {
         return Err(CliError::Input(format!(
             "--max-steps {max_steps}: must lie in 1..={}",
-            ::learner::setup::MAX_TEST_STEPS
+            ::job::MAX_TEST_STEPS
         )));
     }
     Ok(())

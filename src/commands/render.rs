@@ -4,8 +4,8 @@
 use std::path::Path;
 
 use ::world::optimum;
+use lab::render::{Overlay, render};
 use learner::greedy_path;
-use mqmt::render::{Overlay, render};
 
 use super::optimal::world;
 use super::{CliError, CliResult, check_max_steps, load_map};

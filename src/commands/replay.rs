@@ -6,36 +6,14 @@ use std::path::Path;
 use replay::server::{Resumed, ShardConfig};
 use replay::shard::Limiter;
 
+use job::JobDir;
+use job::roles::ReplayArgs as Args;
+
 use super::grpc;
-use super::job::JobDir;
 use super::{CliError, CliResult};
 
-#[derive(clap::Args)]
-pub struct Args {
-    #[command(flatten)]
-    host: super::job::HostJob,
-    /// Where to serve `Sample` (port 0: a free one).
-    #[arg(long, default_value = "127.0.0.1:0")]
-    listen: String,
-    /// Write the bound address here once listening.
-    #[arg(long)]
-    ready_file: Option<String>,
-    /// Batches the learner may fall behind before the actors wait
-    /// (default: the job's `service.max_lead`).
-    #[arg(long)]
-    max_lead: Option<u64>,
-    /// Go on from this checkpoint (one written in the middle of training):
-    /// its replay back in the ring, its transitions and updates counted.
-    #[arg(long)]
-    resume: Option<String>,
-    #[command(flatten)]
-    token: grpc::TokenArgs,
-    #[command(flatten)]
-    metrics: grpc::MetricsArgs,
-}
-
 pub fn run(args: &Args) -> CliResult {
-    grpc::exit_with_parent();
+    grpc::stop_with_parent()?;
     let dir = JobDir::open(&args.host.job_dir);
     let (_, cfg, _, _) = super::job::train_setup(&dir)?;
     // With several rollout hosts, each shard holds its part of the
@@ -55,7 +33,11 @@ pub fn run(args: &Args) -> CliResult {
     // The job's trained checkpoint has no replay to go on from: training
     // is over, and this shard only stands by.
     let resume = match &args.resume {
-        Some(path) if learner::resume_counts(Path::new(path))?.is_none() => {
+        Some(path)
+            if job::checkpoint::resume_counts(Path::new(path))
+                .map_err(|e| CliError::Other(e.into()))?
+                .is_none() =>
+        {
             tracing::info!("{path} is a trained checkpoint: training is over");
             None
         }

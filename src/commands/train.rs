@@ -5,19 +5,17 @@
 use std::path::{Path, PathBuf};
 
 use ::world::GridMap;
-use learner::{RunLog, Setup, TrainConfig, layout, out_paths, save_checkpoint, train};
+use job::{Setup, TrainConfig, layout};
+use learner::{RunLog, out_paths, save_checkpoint, train};
 use ltl::{Arena, TaskSet};
 
 use super::{CliError, CliResult, load_map, load_tasks};
 
-/// The paper's 21×21 training home, embedded so `mqmt train` needs no files.
-pub const HOME_MAP: &str = include_str!("../../maps/home-21.map");
-/// The home world's sequential training tasks.
-pub const HOME_TASKS: &str = include_str!("../../tasks/home-sequential-train.ltl");
-/// The paper's 25×25 home, where the default job adapts.
-pub const HOME_ADAPT_MAP: &str = include_str!("../../maps/home-25.map");
-/// The unseen sequential tasks the default job adapts to.
-pub const HOME_ADAPT_TASKS: &str = include_str!("../../tasks/home-sequential-unseen.ltl");
+/// The default job's world: the paper's home, embedded.
+pub use lab::home::{
+    HOME_21 as HOME_MAP, HOME_25 as HOME_ADAPT_MAP, SEQUENTIAL_TRAIN as HOME_TASKS,
+    SEQUENTIAL_UNSEEN as HOME_ADAPT_TASKS,
+};
 
 #[derive(clap::Args)]
 pub struct Args {
@@ -148,7 +146,7 @@ pub fn run(args: &Args) -> CliResult {
     save_checkpoint(&ck, &setup, &cfg, &props, cfg.steps, &trained)?;
     let curve = out.join("curve.png");
     let report = out.join("report.md");
-    mqmt::report::write_run(
+    lab::report::write_run(
         &curve,
         &report,
         "training",

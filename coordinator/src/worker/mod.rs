@@ -7,10 +7,13 @@
 //! checkpoint its last run uploaded). A job fails with the reason after
 //! repeated crashes.
 
+mod config;
 mod procs;
 mod roles;
 mod rollout;
 mod whole;
+
+pub use config::{Config, serve};
 
 use std::path::{Path, PathBuf};
 use std::time::Duration;
@@ -27,52 +30,9 @@ use tracing::Instrument;
 
 use self::procs::{Actor, Proc, stop_all};
 use self::roles::{JobCtx, supervise_actors};
-use crate::job::{JobDir, settings};
-
-/// Everything a worker runs with.
-#[derive(Clone, Debug)]
-pub struct Config {
-    /// The coordinator.
-    pub server: String,
-    /// Trust this PEM certificate for an `https://` coordinator.
-    pub tls_ca: Option<String>,
-    /// The token file every child is given (else they read `MQMT_TOKEN`).
-    pub token_file: Option<String>,
-    /// What this worker runs: whole jobs, the learners of jobs with
-    /// rollout hosts, or one host's replay shard and actors of such a job.
-    pub role: WorkerRole,
-    /// The name or IP other hosts reach this one by. Set, the learner and
-    /// the shard listen on every interface and are announced under it;
-    /// empty, they stay on loopback.
-    pub advertise: String,
-    /// The port of a rollout host's replay shard (0: a free one).
-    pub shard_port: u16,
-    /// The port of the learner's `WatchWeights` (0: a free one).
-    pub learner_port: u16,
-    /// Where job directories go.
-    pub work: PathBuf,
-    /// This host's name, as the coordinator shows it.
-    pub host: String,
-    /// Actor processes per job when the job does not say.
-    pub actors: u32,
-    /// The iceoryx2 prefix of this host's deployment.
-    pub prefix: String,
-    /// Publish each actor's command in this directory for actor
-    /// containers to follow, instead of running actors here.
-    pub external_actors: Option<String>,
-    /// Restarts of one actor, or of a job's learner or replay shard,
-    /// before the job fails.
-    pub max_restarts: u32,
-    /// The log format its roles are given (`--log-format`), when not the
-    /// default.
-    pub log_format: Option<String>,
-    /// Whether its roles write their Prometheus series into the job's
-    /// folder (`--metrics-file`), for this worker to serve with its own.
-    pub metrics: bool,
-    /// The labels (`KEY=VALUE`) the worker's series carry, which its
-    /// roles' carry too.
-    pub metrics_labels: Vec<String>,
-}
+use job::roles::Outcome as LearnerExit;
+use job::{JobDir, settings};
+use mqmt_proto::flags::TokenArgs;
 
 /// What the worker counts for Prometheus (`mqmt_worker_*`).
 pub(crate) struct Counters {
@@ -115,7 +75,7 @@ pub enum Error {
 pub(super) enum Failure {
     /// The job's settings or files are not a job that can run.
     #[error(transparent)]
-    Job(#[from] crate::job::JobError),
+    Job(#[from] job::JobError),
     /// The assignment is not one this worker can take.
     #[error("{0}")]
     Assignment(String),
@@ -254,12 +214,12 @@ fn learner_outcome(learner: &mut Proc) -> Option<Outcome> {
     };
     Some(match status.code() {
         Some(0) => Outcome::Succeeded,
-        Some(c) if c == learner::process::Outcome::Cancelled.exit_code() as i32 => {
+        Some(c) if LearnerExit::from_exit_code(c) == Some(LearnerExit::Cancelled) => {
             Outcome::Cancelled
         }
         // Asked to stop (a signal to the whole group): the job goes back
         // to the queue when this worker leaves, not to failed.
-        Some(c) if c == learner::process::Outcome::Terminated.exit_code() as i32 => Outcome::Left,
+        Some(c) if LearnerExit::from_exit_code(c) == Some(LearnerExit::Terminated) => Outcome::Left,
         // Bad input: the same again would fail the same way.
         Some(2) => Outcome::Failed(learner.exited(&status)),
         _ => Outcome::Crashed(learner.exited(&status)),
@@ -337,9 +297,8 @@ async fn run_job(
         },
         spec,
         service: format!("mqmt/{}/{}", a.job_id, std::process::id()),
-        token_args: match &cfg.token_file {
-            Some(f) => vec!["--token-file".into(), f.clone()],
-            None => vec![],
+        token: TokenArgs {
+            token_file: cfg.token_file.clone(),
         },
         resume: None,
         start_step: 0,
@@ -396,7 +355,7 @@ async fn uploaded_resume_point(
         {
             continue;
         }
-        match learner::resume_counts(&path) {
+        match job::checkpoint::resume_counts(&path) {
             Ok(Some((inserted, _))) => return Some((path, inserted)),
             // The trained checkpoint: only the adaptation phase is left.
             Ok(None) if c.env_steps >= steps => {
@@ -417,9 +376,9 @@ async fn uploaded_resume_point(
 fn local_resume_point(ctx: &JobCtx<'_>, lives: u32) -> Option<(PathBuf, u64, String)> {
     let out = ctx.job.dir.join("out");
     let path = ctx.job.dir.join(format!("resume-{lives}.safetensors"));
-    if out.join(learner::process::TRAINED_MARK).exists() {
+    if out.join(job::dir::TRAINED_MARK).exists() {
         std::fs::copy(out.join("train.safetensors"), &path).ok()?;
-        let steps = learner::load_checkpoint(&path).ok()?.training_steps;
+        let steps = job::checkpoint::Header::read(&path).ok()?.training_steps;
         return Some((
             path,
             steps,
@@ -427,7 +386,7 @@ fn local_resume_point(ctx: &JobCtx<'_>, lives: u32) -> Option<(PathBuf, u64, Str
         ));
     }
     let written = out.join("train-partial.safetensors");
-    let (inserted, updates) = learner::resume_counts(&written).ok()??;
+    let (inserted, updates) = job::checkpoint::resume_counts(&written).ok()??;
     std::fs::copy(&written, &path).ok()?;
     Some((
         path,

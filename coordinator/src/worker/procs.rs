@@ -37,7 +37,7 @@ impl Proc {
             .args(args)
             // Its parent, for `exit_with_parent`: it may be killed before
             // the child starts.
-            .env("MQMT_PARENT_PID", std::process::id().to_string())
+            .env(job::roles::PARENT_PID, std::process::id().to_string())
             // The worker's own metrics address: a role binding it too
             // would fail (roles get `--metrics-file`).
             .env_remove(mqmt_proto::metrics::LISTEN_ENV)

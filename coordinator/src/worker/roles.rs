@@ -9,8 +9,10 @@ use tokio_util::sync::CancellationToken;
 
 use super::procs::{Actor, Proc};
 use super::{Config, Failure};
-use crate::job::JobDir;
 use crate::slots::Slot;
+use job::JobDir;
+use job::roles::{self, ActorArgs, HostJob, Invocation, LearnerArgs, ReplayArgs};
+use mqmt_proto::flags::{ClientTls, MetricsArgs, TokenArgs};
 
 /// What the worker runs a job with: its directory, its channel and the
 /// flags every child gets.
@@ -23,7 +25,8 @@ pub(super) struct JobCtx<'a> {
     pub(super) spec: JobSpec,
     pub(super) service: String,
     pub(super) actors: u32,
-    pub(super) token_args: Vec<String>,
+    /// The token every role calls and serves with.
+    pub(super) token: TokenArgs,
     /// The checkpoint the job's processes go on from, if any.
     pub(super) resume: Option<PathBuf>,
     /// The run's environment steps at that checkpoint.
@@ -60,23 +63,16 @@ impl JobCtx<'_> {
         self.job.dir.join(format!("{name}.log"))
     }
 
-    /// `--log-format F` when the worker was told one: its roles log alike.
-    pub(super) fn log_flags(&self) -> Vec<String> {
-        match &self.cfg.log_format {
-            Some(f) => vec!["--log-format".into(), f.clone()],
-            None => vec![],
-        }
+    fn file(&self, name: &str) -> String {
+        self.job.dir.join(name).display().to_string()
     }
 
-    pub(super) fn host_flags(&self) -> Vec<String> {
-        vec![
-            "--job-dir".into(),
-            self.job.dir.display().to_string(),
-            "--prefix".into(),
-            self.cfg.prefix.clone(),
-            "--service".into(),
-            self.service.clone(),
-        ]
+    fn host(&self) -> HostJob {
+        HostJob {
+            job_dir: self.job.dir.display().to_string(),
+            prefix: self.cfg.prefix.clone(),
+            service: self.service.clone(),
+        }
     }
 
     /// The address a role binds: this host's network when other hosts
@@ -90,56 +86,43 @@ impl JobCtx<'_> {
         format!("{host}:{port}")
     }
 
-    /// `--resume FILE` when the job goes on from a checkpoint.
-    pub(super) fn resume_flags(&self) -> Vec<String> {
-        match &self.resume {
-            Some(p) => vec!["--resume".into(), p.display().to_string()],
-            None => vec![],
-        }
+    /// The checkpoint the job's processes go on from, if any.
+    fn resume_file(&self) -> Option<String> {
+        self.resume.as_ref().map(|p| p.display().to_string())
     }
 
-    /// The command line of `role`: every flag a role of this job gets,
-    /// rendered in one place.
+    /// The command line of `role`: every flag a role of this job gets.
     pub(super) fn argv(&self, role: Role<'_>) -> Vec<String> {
-        let mut a: Vec<String> = Vec::new();
-        match role {
-            Role::Replay { port } => {
-                a.push("replay".into());
-                a.extend(self.host_flags());
-                a.extend([
-                    "--listen".into(),
-                    self.listen(port),
-                    "--ready-file".into(),
-                    self.ready("replay").display().to_string(),
-                ]);
-                a.extend(self.resume_flags());
-            }
-            Role::Learner { replay, port } => {
-                a.extend([
-                    "learner".into(),
-                    "--job-dir".into(),
-                    self.job.dir.display().to_string(),
-                    "--job".into(),
-                    self.id.clone(),
-                    "--run".into(),
-                    self.run.to_string(),
-                    "--server".into(),
-                    self.cfg.server.clone(),
-                    "--listen".into(),
-                    self.listen(port),
-                    "--ready-file".into(),
-                    self.ready("learner").display().to_string(),
-                ]);
-                if replay.is_empty() {
-                    a.push("--discover".into());
-                } else {
-                    a.extend(["--replay".into(), replay.to_string()]);
-                }
-                a.extend(self.resume_flags());
-                if let Some(ca) = &self.cfg.tls_ca {
-                    a.extend(["--tls-ca".to_string(), ca.clone()]);
-                }
-            }
+        let metrics = self.metrics(role);
+        let token = self.token.clone();
+        let role = match role {
+            Role::Replay { port } => roles::Role::Replay(ReplayArgs {
+                host: self.host(),
+                listen: self.listen(port),
+                ready_file: Some(self.file("replay.addr")),
+                max_lead: None,
+                resume: self.resume_file(),
+                token,
+                metrics,
+            }),
+            Role::Learner { replay, port } => roles::Role::Learner(LearnerArgs {
+                job_dir: self.job.dir.display().to_string(),
+                job: self.id.clone(),
+                run: self.run,
+                server: self.cfg.server.clone(),
+                replay: replay.to_string(),
+                discover: replay.is_empty(),
+                shard_timeout: None,
+                listen: self.listen(port),
+                ready_file: Some(self.file("learner.addr")),
+                publish_every: None,
+                resume: self.resume_file(),
+                token,
+                tls: ClientTls {
+                    tls_ca: self.cfg.tls_ca.clone(),
+                },
+                metrics,
+            }),
             Role::Actor {
                 i,
                 first,
@@ -147,39 +130,31 @@ impl JobCtx<'_> {
                 generation,
                 learner,
             } => {
-                a.push("actor".into());
-                a.extend(self.host_flags());
-                a.extend([
-                    "--learner".into(),
-                    learner.to_string(),
-                    "--index".into(),
-                    (first + i).to_string(),
-                    "--actors".into(),
-                    total.to_string(),
-                    "--generation".into(),
-                    generation.to_string(),
-                    "--start-step".into(),
-                    self.start_step.to_string(),
-                    "--latency-log".into(),
-                    self.job
-                        .dir
-                        .join(format!("actor-{i}.latency"))
-                        .display()
-                        .to_string(),
-                ]);
+                let host = self.host();
+                roles::Role::Actor(ActorArgs {
+                    job_dir: Some(host.job_dir),
+                    prefix: host.prefix,
+                    service: Some(host.service),
+                    learner: Some(learner.to_string()),
+                    index: first + i,
+                    actors: total,
+                    generation,
+                    start_step: self.start_step,
+                    latency_log: Some(self.file(&format!("actor-{i}.latency"))),
+                    token,
+                    metrics,
+                    ..ActorArgs::default()
+                })
             }
-        }
-        a.extend(self.token_args.clone());
-        a.extend(self.log_flags());
-        a.extend(self.metrics_flags(role));
-        a
+        };
+        Invocation::new(role, self.cfg.log_format).to_args()
     }
 
     /// `--metrics-file` in the job's folder and the labels of `role`'s
     /// series, when this worker serves metrics.
-    fn metrics_flags(&self, role: Role<'_>) -> Vec<String> {
+    fn metrics(&self, role: Role<'_>) -> MetricsArgs {
         if !self.cfg.metrics {
-            return Vec::new();
+            return MetricsArgs::default();
         }
         let (name, extra) = match role {
             Role::Replay { .. } => ("replay".to_string(), None),
@@ -187,33 +162,20 @@ impl JobCtx<'_> {
             Role::Actor { i, first, .. } => (format!("actor-{i}"), Some(first + i)),
         };
         let kind = name.split('-').next().unwrap_or_default().to_string();
-        let mut a = vec![
-            "--metrics-file".into(),
-            self.job
-                .dir
-                .join(format!("{name}.prom"))
-                .display()
-                .to_string(),
-        ];
-        for l in &self.cfg.metrics_labels {
-            a.extend(["--metrics-label".into(), l.clone()]);
-        }
-        a.extend([
-            "--metrics-label".into(),
-            format!("job_id={}", self.id),
-            "--metrics-label".into(),
-            format!("role={kind}"),
-        ]);
+        let mut labels = self.cfg.metrics_labels.clone();
+        labels.push(format!("job_id={}", self.id));
+        labels.push(format!("role={kind}"));
         if !self.cfg.host.is_empty() {
-            a.extend([
-                "--metrics-label".into(),
-                format!("worker={}", self.cfg.host),
-            ]);
+            labels.push(format!("worker={}", self.cfg.host));
         }
         if let Some(index) = extra {
-            a.extend(["--metrics-label".into(), format!("actor={index}")]);
+            labels.push(format!("actor={index}"));
         }
-        a
+        MetricsArgs {
+            metrics_listen: None,
+            metrics_file: Some(self.file(&format!("{name}.prom"))),
+            metrics_label: labels,
+        }
     }
 
     /// Counts a start of `role` that follows an earlier one of this job.
@@ -399,7 +361,7 @@ mod tests {
             max_restarts: 3,
             metrics: true,
             metrics_labels: vec!["cluster=c1".into()],
-            log_format: log.map(String::from),
+            log_format: log.map(|_| job::roles::LogFormat::Json),
         }
     }
 
@@ -412,7 +374,9 @@ mod tests {
             spec: JobSpec::default(),
             service: "mqmt/j-1/1".into(),
             actors: 2,
-            token_args: vec!["--token-file".into(), "/t".into()],
+            token: TokenArgs {
+                token_file: Some("/t".into()),
+            },
             resume: resume.map(PathBuf::from),
             start_step: 500,
             shutdown: CancellationToken::new(),

@@ -135,7 +135,7 @@ pub(super) async fn run_rollout(
         }
         stop_all(&mut procs).await;
     }
-    if let Some(stats) = shard_stats(&replay_now, &ctx.token_args).await {
+    if let Some(stats) = shard_stats(&replay_now, &ctx.token).await {
         notice(client, &ctx.id, &source, stats).await;
     }
     // Asked to stop, a shard whose streams have ended leaves at once, its
@@ -148,11 +148,8 @@ pub(super) async fn run_rollout(
 }
 
 /// What a shard took in, for the job's events.
-async fn shard_stats(addr: &str, token_args: &[String]) -> Option<String> {
-    let token = match token_args.get(1) {
-        Some(f) => crate::auth::load_token(Some(Path::new(f))).ok()?,
-        None => crate::auth::load_token(None).ok()?,
-    };
+async fn shard_stats(addr: &str, token: &TokenArgs) -> Option<String> {
+    let token = token.token().ok()?;
     let channel = transport::authed(transport::channel(addr).ok()?, token.as_deref()).ok()?;
     let mut client = mqmt_proto::v1::replay_client::ReplayClient::new(channel);
     let s = tokio::time::timeout(

@@ -16,7 +16,8 @@ use tokio_util::sync::CancellationToken;
 use tracing::Instrument;
 
 use super::Error;
-use crate::{Setup, ShardRecord};
+use crate::ShardRecord;
+use job::Setup;
 
 /// The HTTP/2 receive window of the learner's `Sample` streams, bytes.
 const SAMPLE_WINDOW: u32 = 64 * 1024;

@@ -30,15 +30,11 @@ use world::GridMap;
 
 use self::feeds::{Feeds, Source};
 use self::report::Reporter;
-use crate::{
-    AdaptConfig, Learner, Metrics, ResumePoint, Setup, TrainConfig, Trained, save_checkpoint,
-    save_learner,
-};
+use crate::{Learner, Metrics, ResumePoint, Trained, save_checkpoint, save_learner};
+use job::dir::TRAINED_MARK;
+pub use job::roles::Outcome;
+use job::{AdaptConfig, Setup, TrainConfig};
 use mqmt_proto::metrics;
-
-/// Written in the job's `out/` once `train.safetensors` is uploaded:
-/// training is over, and a learner started again adapts from it.
-pub const TRAINED_MARK: &str = "train.uploaded";
 
 /// Everything a learner runs with.
 pub struct Config {
@@ -98,28 +94,6 @@ pub struct AdaptJob {
     pub tasks: TaskSet,
     /// Where the tasks came from (for errors).
     pub tasks_name: String,
-}
-
-/// How a learner ended without failing.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Outcome {
-    /// It trained (and adapted, when asked) and uploaded everything.
-    Done,
-    /// The job was cancelled, or its run given to another learner.
-    Cancelled,
-    /// It was asked to stop: it checkpointed and left.
-    Terminated,
-}
-
-impl Outcome {
-    /// The process exit code a worker reads it by.
-    pub const fn exit_code(self) -> u8 {
-        match self {
-            Outcome::Done => 0,
-            Outcome::Cancelled => 3,
-            Outcome::Terminated => 4,
-        }
-    }
 }
 
 /// Why a learner failed.

@@ -15,7 +15,8 @@ use super::Stop;
 use super::feeds::{Source, rebuild};
 use super::report::Reporter;
 use super::weights::{Published, WeightsTx};
-use crate::{Learner, Metrics, ResumePoint, Setup, TrainConfig, evaluate};
+use crate::{Learner, Metrics, ResumePoint, evaluate};
+use job::{Setup, TrainConfig};
 
 /// The step of the greedy test after the one at `step`: every `every`
 /// steps and at the run's last, `total` (0: none is left). Where the
@@ -144,7 +145,7 @@ impl Training<'_, '_, '_> {
         resumed: Option<ResumePoint>,
     ) -> Result<Vec<Metrics>, Stop> {
         let limiter = self.cfg.schedule();
-        let tables = self.setup.tables();
+        let tables = crate::Tables::of(self.setup);
         self.weights.publish(learner)?;
         let mut run = self.begin(learner, resumed, &limiter)?;
         loop {

@@ -27,8 +27,9 @@ use candle_core::{CpuStorage, Result, Storage, Tensor};
 use candle_nn::VarMap;
 
 use crate::batch::Batch;
+use crate::config::{Head, ModelConfig};
+use crate::dims::Dims;
 use crate::kernels::{self, FilmGrads, FilmRows, GruStep, RowSel, SparseRows, gemm, sum_rows};
-use crate::model::{Dims, Head, ModelConfig};
 
 /// A linear layer's place among the parameters (weight at `w`, bias at `w
 /// + 1`) and its shape.
@@ -297,7 +298,7 @@ fn fill_rows(y: &mut [f32], b: &[f32]) {
 /// The handles of `names` in `vars`, or `None` if one is missing or not a
 /// CPU f32 tensor.
 fn handles(vars: &VarMap, spec: &Spec) -> Option<Vec<Tensor>> {
-    let data = vars.data().lock().expect("var map lock");
+    let data = crate::vars::lock(vars);
     spec.names
         .iter()
         .zip(&spec.sizes)

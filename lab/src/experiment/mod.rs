@@ -15,24 +15,18 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{Context, Result, anyhow};
-use learner::{Head, Relabel, RunLog};
+use learner::RunLog;
 use ltl::{Arena, TaskSet};
 use serde::{Deserialize, Serialize};
 use world::GridMap;
 
-use learner::adapt::{AdaptConfig, adapt};
-use learner::graph::GnnConfig;
-use learner::{
-    EncodingKind, Learner, Metrics, Setup, TrainConfig, layout, load_checkpoint, save_checkpoint,
-    train, train_from,
-};
+use job::{AdaptConfig, EncodingKind, Relabel, Setup, TrainConfig, layout};
+use learner::{Learner, Metrics, adapt, load_checkpoint, save_checkpoint, train, train_from};
+use net::{GnnConfig, Head};
 
 pub use report::write_study;
 
-/// The training home map, embedded.
-pub const HOME_21: &str = include_str!("../../maps/home-21.map");
-/// The larger adaptation home map, embedded.
-pub const HOME_25: &str = include_str!("../../maps/home-25.map");
+pub use crate::home::{HOME_21, HOME_25};
 
 /// A study's worlds.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -92,25 +86,25 @@ impl Suite {
                 "home-21".into(),
                 HOME_21,
                 "home-sequential-train",
-                include_str!("../../tasks/home-sequential-train.ltl"),
+                crate::home::SEQUENTIAL_TRAIN,
             ),
             Suite::HomeInterleaving => (
                 "home-21".into(),
                 HOME_21,
                 "home-interleaving-train",
-                include_str!("../../tasks/home-interleaving-train.ltl"),
+                crate::home::INTERLEAVING_TRAIN,
             ),
             Suite::LpoplSequence => (
                 format!("map_{map}"),
                 crate::lpopl::MAPS[map],
                 "sequence",
-                include_str!("../../data/lpopl-craft/sequence.ltl"),
+                include_str!("../../../data/lpopl-craft/sequence.ltl"),
             ),
             Suite::LpoplInterleaving => (
                 format!("map_{map}"),
                 crate::lpopl::MAPS[map],
                 "interleaving",
-                include_str!("../../data/lpopl-craft/interleaving.ltl"),
+                include_str!("../../../data/lpopl-craft/interleaving.ltl"),
             ),
         }
     }
@@ -118,14 +112,12 @@ impl Suite {
     /// The unseen tasks, for the home suites.
     fn adaptation(self) -> Option<(&'static str, &'static str)> {
         match self {
-            Suite::HomeSequential => Some((
-                "home-sequential-unseen",
-                include_str!("../../tasks/home-sequential-unseen.ltl"),
-            )),
-            Suite::HomeInterleaving => Some((
-                "home-interleaving-unseen",
-                include_str!("../../tasks/home-interleaving-unseen.ltl"),
-            )),
+            Suite::HomeSequential => {
+                Some(("home-sequential-unseen", crate::home::SEQUENTIAL_UNSEEN))
+            }
+            Suite::HomeInterleaving => {
+                Some(("home-interleaving-unseen", crate::home::INTERLEAVING_UNSEEN))
+            }
             _ => None,
         }
     }
@@ -182,7 +174,7 @@ pub enum Algorithm {
     HrlL,
     /// LTL2Action's GNN_prog: the task is the progressed formula's syntax
     /// tree, embedded by a graph network pre-trained in LTLBootcamp
-    /// ([`learner::graph`]) in place of the gains encoding, under the same
+    /// ([`learner::pretrain`]) in place of the gains encoding, under the same
     /// FiLM network; the base reward, learning only from the acted-on
     /// task, no context; plain fine-tuning on new tasks.
     GnnProg,
@@ -604,7 +596,7 @@ pub fn train_algorithm(
         if alg == Algorithm::GnnProg {
             // The graph network starts from its LTLBootcamp weights.
             let gnn = tcfg.learner.model.gnn.unwrap_or_default();
-            let pre = learner::graph::pretrain(&gnn, &Default::default(), tcfg.seed)
+            let pre = learner::pretrain::pretrain(&gnn, &Default::default(), tcfg.seed)
                 .map_err(learner::Error::from)?;
             std::fs::write(
                 dir.join("pretrain.json"),

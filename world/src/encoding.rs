@@ -23,6 +23,8 @@
 
 use ltl::{Arena, Label, LabelId, Shaping, SubtaskId, Subtasks};
 
+use crate::tree::TreeShape;
+
 /// Encodings for every class of a sub-task set, as rows of a flat table.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Encoding {
@@ -224,20 +226,20 @@ impl Encoding {
     }
 
     /// Each class's syntax tree as a row for the graph network
-    /// ([`crate::graph::tree_row`]), its propositions placed by their
-    /// position in the feature layout's `props`.
+    /// ([`tree_row`](crate::tree::tree_row)), its propositions placed by
+    /// their position in the feature layout's `props`.
     pub fn graph(
         subtasks: &Subtasks,
         arena: &Arena,
         props: &[String],
-        gnn: &crate::graph::GnnConfig,
+        shape: TreeShape,
     ) -> Result<Encoding, String> {
-        let dim = gnn.dim();
+        let dim = shape.dim();
         let slot = |p: ltl::PropId| props.iter().position(|n| n == arena.prop_name(p));
         let mut rows = Vec::with_capacity(subtasks.num_classes() * dim);
         for s in (0..subtasks.num_classes() as u32).map(SubtaskId) {
             let f = subtasks.formula(s);
-            let row = crate::graph::tree_row(arena, f, gnn, &slot)
+            let row = crate::tree::tree_row(arena, f, shape, &slot)
                 .map_err(|e| format!("sub-task {}: {e}", ltl::print(arena, f)))?;
             rows.extend(row);
         }

@@ -65,7 +65,7 @@ impl InplaceOp1 for InPlace<'_> {
 impl Adam {
     /// Adam over every float variable of `vars`, moments at zero.
     pub fn new(vars: &VarMap, params: ParamsAdamW) -> Result<Adam> {
-        let data = vars.data().lock().expect("var map lock");
+        let data = crate::vars::lock(vars);
         let mut names: Vec<&String> = data.keys().collect();
         names.sort();
         let mut slots = Vec::new();

@@ -1,15 +1,14 @@
 //! A run's settings ([`TrainConfig`]: every knob of a job, from a TOML
-//! file) and what they build on a map and its tasks ([`Setup`]: the world,
-//! the sub-task encoding, the exact optima).
+//! file, with its defaults and its validation).
 
 use std::path::Path;
 
 use actor::{ActingConfig, Exploration};
-use ltl::{Arena, SubtaskId, TaskSet};
+use net::Head;
 use serde::{Deserialize, Serialize};
-use world::{Features, GridMap, NUM_ACTIONS, World, WorldConfig, feature_props, optimum};
+use world::Features;
 
-use crate::{ChainValues, Dims, Encoding, Head, LearnerConfig, MoveValues, Tables};
+use crate::{LearnerConfig, ServiceConfig, SetupError};
 
 /// The largest replay a run may ask for (transitions).
 pub const MAX_REPLAY: usize = 5_000_000;
@@ -23,10 +22,8 @@ pub const MAX_TEST_STEPS: u32 = 10_000;
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct TrainConfig {
-    /// Environment steps to train for. Default 30,000: the default job
-    /// (the local service) scores 0.83 on home-21 by then (0.54 at 20,000)
-    /// and finishes in about 7½ minutes here; the suite's last task comes
-    /// in process at 40,000–50,000 (docs/results.md).
+    /// Environment steps to train for. Default 30,000 (CHANGELOG.md:
+    /// `steps` 20,000 → 30,000).
     pub steps: u64,
     /// The seed of everything random. Default 0.
     pub seed: u64,
@@ -47,11 +44,9 @@ pub struct TrainConfig {
     pub replay_ratio: f64,
     /// ε at the start. Default 1.0.
     pub epsilon_start: f64,
-    /// ε after `epsilon_steps`. Default 0.3: with less, the sensor agent
-    /// explores only through its greedy policy changing from update to
-    /// update, and a service actor, whose weights are hundreds of updates
-    /// old, loops where the in-process one would not (docs/results.md,
-    /// "policy lag"). LPOPL's is 0.02.
+    /// ε after `epsilon_steps`. Default 0.3, above LPOPL's 0.02: a service
+    /// actor acts on weights hundreds of updates old and loops with less
+    /// (CHANGELOG.md: `epsilon_end` 0.02 → 0.3).
     pub epsilon_end: f64,
     /// Environment steps over which ε falls linearly. Default 5,000.
     pub epsilon_steps: u64,
@@ -95,19 +90,17 @@ pub struct TrainConfig {
     /// goal decides which first one is best where two-goal routes pick a
     /// nearer first goal.
     /// 0 turns them off; there are none without `routes` or under a plain
-    /// head. Default 8 (every chain of the home world's three-sequence
-    /// tasks: 6 for `dishes`).
+    /// head. Default 8.
     pub chains: usize,
     /// How the network is told the sub-task: `gains` (the structured
     /// encoding, for formulas never seen too) or `onehot` (the class, for
     /// the DQN baseline; no gated head). Default `gains`.
     pub encoding: EncodingKind,
     /// How many goals ahead the `gains` encoding describes (blocks of P,
-    /// P², P³… entries over P propositions). Default: 3 with sensor and
-    /// LPOPL features, where with two the sub-tasks that share their next
-    /// two goals look alike (home-21's `water` and `feed`, which differ in
-    /// the third room only); 2 with planner features, whose chain values
-    /// tell the third goal.
+    /// P², P³… entries over P propositions): two sub-tasks alike in their
+    /// next `depth` goals are encoded alike. Default 3 with sensor and
+    /// LPOPL features, 2 with planner features, whose chain values tell
+    /// the third goal (CHANGELOG.md: `encoding_depth` 2 → 3).
     pub encoding_depth: Option<usize>,
     /// Observation features: `sensor` (what the agent senses: its window
     /// and a compass per proposition), `planner` (privileged: path
@@ -136,43 +129,6 @@ pub struct TrainConfig {
     pub learner: LearnerConfig,
     /// How the service's processes run the job (the `[service]` table).
     pub service: ServiceConfig,
-}
-
-/// How the service's processes run a job: knobs of its roles that belong
-/// to the job, so that every host runs it alike. A role's flag of the
-/// same name overrides one for that process.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct ServiceConfig {
-    /// The learner broadcasts the weights every this many updates.
-    /// Default 25.
-    pub publish_every: u64,
-    /// Batches the learner may fall behind a replay shard before its
-    /// actors wait. Default 32.
-    pub max_lead: u64,
-    /// Ape-X's exponent: actor i of N explores with ε^(1 + α i / (N − 1)),
-    /// from the schedule's ε down to ε^(1+α). Default 1 (ε 0.3 to 0.09 at
-    /// the end of the schedule); Ape-X's 7 is for its base of 0.4 and
-    /// hundreds of actors, and leaves two actors one greedy.
-    pub apex_alpha: f64,
-    /// What an actor does when its shard's queue is full: `block` (wait)
-    /// or `drop` (drop the batch). Default `block`.
-    pub backpressure: replay::shm::Backpressure,
-    /// The learner fails when no replay shard has been reachable for this
-    /// many seconds. Default 300.
-    pub shard_timeout_secs: u64,
-}
-
-impl Default for ServiceConfig {
-    fn default() -> Self {
-        ServiceConfig {
-            publish_every: 25,
-            max_lead: 32,
-            apex_alpha: 1.0,
-            backpressure: replay::shm::Backpressure::Block,
-            shard_timeout_secs: 300,
-        }
-    }
 }
 
 impl Default for TrainConfig {
@@ -213,33 +169,6 @@ impl Default for TrainConfig {
     }
 }
 
-/// Why settings or a world could not be had. Each names the file.
-#[derive(Debug, thiserror::Error)]
-pub enum SetupError {
-    /// The settings file cannot be read.
-    #[error("{}: cannot read: {source}", path.display())]
-    Read {
-        /// The file.
-        path: std::path::PathBuf,
-        /// Why.
-        source: std::io::Error,
-    },
-    /// The settings file is not valid settings.
-    #[error("{}: {source}", path.display())]
-    Settings {
-        /// The file.
-        path: std::path::PathBuf,
-        /// What is wrong, where.
-        source: toml::de::Error,
-    },
-    /// The map and tasks make no world.
-    #[error(transparent)]
-    World(#[from] world::WorldError),
-    /// A sub-task cannot be encoded as the settings ask.
-    #[error("{0}")]
-    Encoding(String),
-}
-
 impl TrainConfig {
     /// Reads a TOML file of settings over the defaults.
     pub fn from_toml(path: &Path) -> Result<TrainConfig, SetupError> {
@@ -253,9 +182,22 @@ impl TrainConfig {
         })
     }
 
-    /// Refuses settings that cannot run.
+    /// Refuses settings that cannot run, naming the first setting that
+    /// cannot.
     pub fn validate(&self) -> std::result::Result<(), String> {
-        let checks = [
+        let checks = self.schedule_checks().into_iter();
+        let checks = checks
+            .chain(self.size_checks())
+            .chain(self.service_checks());
+        if let Some((_, why)) = checks.into_iter().find(|(bad, _)| *bad) {
+            return Err(why.to_string());
+        }
+        self.learner.model.gnn.map_or(Ok(()), |g| g.validate())
+    }
+
+    /// The run's length, its schedules and its discounts.
+    fn schedule_checks(&self) -> [(bool, &'static str); 15] {
+        [
             (self.steps == 0, "steps must be at least 1"),
             (self.envs == 0, "envs must be at least 1"),
             (self.chains > 64, "chains may be at most 64"),
@@ -298,6 +240,13 @@ impl TrainConfig {
                 !(self.metric_gamma > 0.0 && self.metric_gamma <= 1.0),
                 "metric_gamma must lie in (0, 1]",
             ),
+        ]
+    }
+
+    /// What bounds a run's memory and time: the optimiser, the sizes of the
+    /// replay, the tests, the network and the batch.
+    fn size_checks(&self) -> [(bool, &'static str); 11] {
+        [
             (
                 self.learner.lr.is_nan() || self.learner.lr <= 0.0,
                 "lr must be positive",
@@ -345,6 +294,12 @@ impl TrainConfig {
                 self.learner.batch_size > 65_536,
                 "batch_size may be at most 65,536",
             ),
+        ]
+    }
+
+    /// The service's knobs, and the graph encoding's network.
+    fn service_checks(&self) -> [(bool, &'static str); 5] {
+        [
             (
                 self.service.publish_every == 0,
                 "service.publish_every must be at least 1",
@@ -366,11 +321,7 @@ impl TrainConfig {
                     != (self.learner.model.gnn.is_some() && self.learner.model.head == Head::Film),
                 "encoding = \"graph\" goes with learner.model.gnn under the film head",
             ),
-        ];
-        if let Some((_, why)) = checks.iter().find(|(bad, _)| *bad) {
-            return Err(why.to_string());
-        }
-        self.learner.model.gnn.map_or(Ok(()), |g| g.validate())
+        ]
     }
 
     /// The `gains` encoding's depth (see [`TrainConfig::encoding_depth`]).
@@ -427,146 +378,6 @@ impl TrainConfig {
     }
 }
 
-/// A world, its tasks, and everything the learner needs from them.
-pub struct Setup {
-    /// The formulas.
-    pub arena: Arena,
-    /// The tasks.
-    pub tasks: TaskSet,
-    /// The map.
-    pub map: GridMap,
-    /// The precomputed world.
-    pub world: World,
-    /// The encoding of every sub-task class.
-    pub encoding: Encoding,
-    /// Which encoding it is.
-    pub kind: EncodingKind,
-    /// The fewest steps for each task from `A` (`None`: impossible).
-    pub optimal: Vec<Option<usize>>,
-    /// The three-goal chain values of every class and cell, when the
-    /// network reads them (`TrainConfig::chains`).
-    pub chains: Option<ChainValues>,
-    /// The gated head learns sensor features' move values
-    /// (`learner.model.sensed`).
-    pub sensed: bool,
-    /// The discount of the normalised reward greedy tests report
-    /// ([`TrainConfig::metric_gamma`]).
-    pub metric_gamma: f64,
-}
-
-impl Setup {
-    /// Builds the world of `map` for `tasks` with the feature layout
-    /// `props`.
-    pub fn new(
-        mut arena: Arena,
-        tasks: TaskSet,
-        map: GridMap,
-        props: &[String],
-        cfg: &TrainConfig,
-    ) -> Result<Setup, SetupError> {
-        let formulas = tasks.formulas();
-        let wcfg = WorldConfig {
-            features: cfg.features,
-            window: cfg.window,
-            gamma: cfg.learner.gamma,
-            shaping: cfg.shaping,
-            routes: cfg.routes,
-            ..Default::default()
-        };
-        let world = World::new(&map, &mut arena, &formulas, props, &wcfg)?;
-        let encoding = match cfg.encoding {
-            EncodingKind::Gains => Encoding::for_props(
-                world.subtasks(),
-                world.shaping(),
-                &arena,
-                props,
-                cfg.encoding_depth(),
-            ),
-            EncodingKind::OneHot => Encoding::one_hot(world.subtasks()),
-            EncodingKind::Graph => {
-                let gnn = cfg.learner.model.gnn.unwrap_or_default();
-                Encoding::graph(world.subtasks(), &arena, props, &gnn)
-                    .map_err(SetupError::Encoding)?
-            }
-        };
-        let optimal = (0..formulas.len())
-            .map(|i| optimum(&world, i, world.start()).map(|o| o.steps))
-            .collect();
-        let chained = cfg.chains > 0
-            && cfg.encoding == EncodingKind::Gains
-            && cfg.learner.model.head == Head::Gated
-            && world.route_values().is_some();
-        let chains = chained.then(|| {
-            let labels = crate::encoding::prop_labels(world.subtasks(), &arena, props);
-            let found = crate::chains(world.subtasks(), world.shaping(), &labels);
-            let gamma = cfg.learner.gamma as f32;
-            ChainValues::new(&found, cfg.chains, world.num_cells(), NUM_ACTIONS, |c| {
-                world.chain_values(c, gamma)
-            })
-        });
-        Ok(Setup {
-            arena,
-            tasks,
-            map,
-            world,
-            encoding,
-            kind: cfg.encoding,
-            optimal,
-            chains,
-            sensed: cfg.learner.model.sensed,
-            metric_gamma: cfg.metric_gamma,
-        })
-    }
-
-    /// Appends the network's input row for cell `c` under sub-task
-    /// `shown`: its observation, the encoding, and the chain values when
-    /// the network reads them.
-    pub fn push_input(&self, c: u32, shown: SubtaskId, out: &mut Vec<f32>) {
-        out.extend_from_slice(self.world.obs(c));
-        out.extend_from_slice(self.encoding.row(shown));
-        if let Some(chains) = &self.chains {
-            out.extend_from_slice(chains.row(shown, c));
-        }
-    }
-
-    /// The tasks' names, in order: the columns of `metrics.csv`.
-    pub fn task_names(&self) -> Vec<String> {
-        self.tasks.tasks.iter().map(|t| t.name.clone()).collect()
-    }
-
-    /// The tables the update reads.
-    pub fn tables(&self) -> Tables<'_> {
-        Tables {
-            subtasks: self.world.subtasks(),
-            shaping: self.world.shaping(),
-            encoding: &self.encoding,
-            chains: self.chains.as_ref(),
-            compact: false,
-            dense_context: true,
-            features: self.features(),
-        }
-    }
-
-    /// The world's observation features by cell.
-    pub fn features(&self) -> replay::Features<'_> {
-        replay::Features::new(self.world.obs_dim(), self.world.feature_table())
-    }
-
-    /// The network's input sizes.
-    pub fn dims(&self) -> Dims {
-        let chains = self.chains.as_ref().map_or(0, ChainValues::slots);
-        Dims {
-            obs: self.world.obs_dim(),
-            enc: self.encoding.dim(),
-            actions: NUM_ACTIONS,
-            // The gated head reads the gains' columns.
-            moves: move_values(&self.world)
-                .filter(|m| self.kind == EncodingKind::Gains && (m.sensed.is_none() || self.sensed))
-                .map(|m| MoveValues { chains, ..m }),
-        }
-    }
-}
-
 /// How the network is told the sub-task.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -579,48 +390,6 @@ pub enum EncodingKind {
     /// The sub-task's syntax tree, for the graph network
     /// (`learner.model.gnn`; GNN_prog).
     Graph,
-}
-
-/// The hidden width of the network that learns a sensor observation's
-/// per-proposition move values.
-const SENSED_HIDDEN: usize = 64;
-
-/// Where `world`'s observations hold the per-move values the gated head
-/// reads, or for sensor features what the network learns them from
-/// (`None` for features without either).
-pub fn move_values(world: &World) -> Option<MoveValues> {
-    if let Some((window, compass)) = world.sensor_layout() {
-        return Some(MoveValues {
-            offset: 0,
-            props: world.props().len(),
-            stride: 0,
-            lead: 0,
-            gains: world.obs_dim() + 1,
-            routes: None,
-            chains: 0,
-            sensed: Some(crate::Sensed {
-                window,
-                compass,
-                hidden: SENSED_HIDDEN,
-            }),
-        });
-    }
-    world.move_values().map(|(offset, stride)| MoveValues {
-        offset,
-        props: world.props().len(),
-        stride,
-        lead: 1,
-        // The encoding follows the observation: [g(φ)] then the gains.
-        gains: world.obs_dim() + 1,
-        routes: world.route_values(),
-        chains: 0,
-        sensed: None,
-    })
-}
-
-/// The feature layout for a run on `map`: its propositions and the tasks'.
-pub fn layout(map: &GridMap, arena: &Arena, tasks: &TaskSet) -> Vec<String> {
-    feature_props(map, arena, &tasks.formulas())
 }
 
 #[cfg(test)]

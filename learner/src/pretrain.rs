@@ -1,249 +1,19 @@
-//! GNN_prog's task input (the paper's fourth baseline, after LTL2Action,
-//! Vaezipoor et al. 2021): the progressed formula's syntax tree, embedded
-//! by a relational graph network whose root state conditions the
-//! Q-network in place of the [gains encoding](crate::encoding), and
-//! pre-trained on LTL2Action's LTLBootcamp ([`pretrain`]), where an action
-//! makes one proposition true and the formula is the whole state.
-//!
-//! A formula's tree is written into a flat row, so that it travels through
-//! the replay and the batch like any encoding: node i at `3 · i` is
-//! `[type, parent, relation]`, the root first (parent −1), unused nodes of
-//! type −1. Types are `true`, `false`, `X`, `U`, `∧`, `∨`, then a
-//! proposition and a negated proposition per slot of the feature layout
-//! (by position, so that what the bootcamp teaches about its k-th
-//! proposition holds for the map's k-th). Relations: `U`'s left operand,
-//! its right one, any other operand.
+//! GNN_prog's pre-training: LTL2Action's LTLBootcamp, where a formula over
+//! `props` propositions is the whole state and an action makes one of
+//! them true. The graph network ([`net::Gnn`]) learns by double DQN to
+//! finish formulas in their fewest steps; GNN_prog's Q-network then
+//! starts from its weights.
 
-use std::collections::{HashMap, VecDeque};
+use std::collections::HashMap;
 
 use candle_core::{D, DType, Device, Module, Result, Tensor};
 use candle_nn::{VarBuilder, VarMap};
-use ltl::{Arena, FormulaId, Label, Node, PropId};
+use ltl::{Arena, FormulaId, Label, PropId};
+use net::ops::{Linear, linear};
+use net::{Adam, Gnn, GnnConfig};
 use rand::{Rng, RngExt, SeedableRng};
 use serde::{Deserialize, Serialize};
-
-use crate::adam::Adam;
-use crate::ops::{Linear, linear};
-
-/// Operator types before the propositions' (`true`, `false`, `X`, `U`,
-/// `∧`, `∨`).
-const OPS: usize = 6;
-
-/// Edge relations: `U`'s left operand, its right one, any other operand.
-const RELATIONS: usize = 3;
-
-/// The graph network's shape and the trees it reads.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct GnnConfig {
-    /// The most nodes a tree may have. Default 32 (a four-goal sequence
-    /// has 15, the home world's three-part interleaving 22).
-    pub nodes: usize,
-    /// Proposition slots (the feature layout's first `props`). Default
-    /// 16; the experiment harness gives GNN_prog one per proposition of
-    /// the layout when it is left at that.
-    pub props: usize,
-    /// Each node's state. Default 32 (LTL2Action's).
-    pub hidden: usize,
-    /// LTLBootcamp steps before the network is used ([`pretrain`]).
-    /// Default 50,000.
-    pub pretrain_steps: u64,
-}
-
-impl Default for GnnConfig {
-    fn default() -> Self {
-        GnnConfig {
-            nodes: 32,
-            props: 16,
-            hidden: 32,
-            pretrain_steps: 50_000,
-        }
-    }
-}
-
-impl GnnConfig {
-    /// Node types.
-    pub fn types(&self) -> usize {
-        OPS + 2 * self.props
-    }
-
-    /// A tree's row length.
-    pub fn dim(&self) -> usize {
-        3 * self.nodes
-    }
-
-    /// Refuses shapes that cannot run.
-    pub fn validate(&self) -> std::result::Result<(), String> {
-        if !(1..=256).contains(&self.nodes) {
-            return Err("gnn.nodes must lie in 1..=256".into());
-        }
-        if !(1..=64).contains(&self.props) {
-            return Err("gnn.props must lie in 1..=64".into());
-        }
-        if !(1..=1024).contains(&self.hidden) {
-            return Err("gnn.hidden must lie in 1..=1024".into());
-        }
-        Ok(())
-    }
-}
-
-/// Writes `f`'s syntax tree as a row of `cfg`'s layout; `slot` gives a
-/// proposition's place in the feature layout. Shared sub-formulas are
-/// written once per occurrence (a tree, as LTL2Action's parser builds
-/// it). Fails when the tree has more than `cfg.nodes` nodes or names a
-/// proposition without a slot.
-pub fn tree_row(
-    arena: &Arena,
-    f: FormulaId,
-    cfg: &GnnConfig,
-    slot: &dyn Fn(PropId) -> Option<usize>,
-) -> std::result::Result<Vec<f32>, String> {
-    let mut row = vec![-1.0f32; cfg.dim()];
-    let mut queue = VecDeque::from([(f, -1.0f32, 0.0f32)]);
-    let mut n = 0;
-    let prop = |p: PropId, negated: bool| -> std::result::Result<usize, String> {
-        match slot(p) {
-            Some(k) if k < cfg.props => Ok(OPS + k + if negated { cfg.props } else { 0 }),
-            _ => Err(format!(
-                "proposition {} has no slot among the graph network's {}",
-                arena.prop_name(p),
-                cfg.props
-            )),
-        }
-    };
-    while let Some((g, parent, relation)) = queue.pop_front() {
-        if n == cfg.nodes {
-            return Err(format!(
-                "the formula has more than the graph network's {} nodes",
-                cfg.nodes
-            ));
-        }
-        let me = n as f32;
-        let (kind, children): (usize, Vec<(FormulaId, usize)>) = match arena.node(g) {
-            Node::True => (0, vec![]),
-            Node::False => (1, vec![]),
-            Node::Next(a) => (2, vec![(*a, 2)]),
-            Node::Until(a, b) => (3, vec![(*a, 0), (*b, 1)]),
-            Node::And(fs) => (4, fs.iter().map(|&a| (a, 2)).collect()),
-            Node::Or(fs) => (5, fs.iter().map(|&a| (a, 2)).collect()),
-            Node::Prop(p) => (prop(*p, false)?, vec![]),
-            Node::NotProp(p) => (prop(*p, true)?, vec![]),
-        };
-        row[3 * n..3 * n + 3].copy_from_slice(&[kind as f32, parent, relation]);
-        for (child, r) in children {
-            queue.push_back((child, me, r as f32));
-        }
-        n += 1;
-    }
-    Ok(row)
-}
-
-/// The relational graph network over a formula's tree, messages flowing
-/// from operands to their operator: a node's state is `tanh(W_t x +
-/// Σ_r W_r · mean of its r-operands' states)`, x its type, computed in one
-/// sweep from the deepest nodes to the root, whose state embeds the
-/// formula. (LTL2Action's R-GCN passes messages along the same edges for
-/// 8 rounds with shared weights; after enough rounds its root is likewise
-/// a function of the whole tree. One sweep computes each node once.)
-#[derive(Clone, Debug)]
-pub struct Gnn {
-    cfg: GnnConfig,
-    /// W_t, over the node's type.
-    types: Linear,
-    /// Every relation's W_r, side by side (hidden → relations · hidden).
-    relations: Linear,
-}
-
-impl Gnn {
-    /// Builds its layers under `vb`.
-    pub fn new(cfg: GnnConfig, vb: VarBuilder) -> Result<Gnn> {
-        let (t, h) = (cfg.types(), cfg.hidden);
-        Ok(Gnn {
-            cfg,
-            types: linear(t, h, vb.pp("types"))?,
-            relations: linear(h, RELATIONS * h, vb.pp("relations"))?,
-        })
-    }
-
-    /// The embedding (rows × hidden) of each tree in `rows` (rows ×
-    /// [`GnnConfig::dim`]).
-    pub fn forward(&self, rows: &Tensor) -> Result<Tensor> {
-        let (types, hidden) = (self.cfg.types(), self.cfg.hidden);
-        let rows = rows.to_dtype(DType::F32)?.to_vec2::<f32>()?;
-        // Each node's (level, place in its level); a level's nodes in
-        // order. Rows list parents before their operands (breadth first).
-        let mut levels: Vec<Vec<(usize, usize)>> = Vec::new();
-        let mut place = vec![vec![(0usize, 0usize); self.cfg.nodes]; rows.len()];
-        for (b, row) in rows.iter().enumerate() {
-            if row.first().is_none_or(|&k| k < 0.0) {
-                candle_core::bail!("a tree row with no root");
-            }
-            for i in 0..self.cfg.nodes {
-                let (kind, parent) = (row[3 * i], row[3 * i + 1]);
-                if kind < 0.0 {
-                    break;
-                }
-                let level = if parent < 0.0 {
-                    0
-                } else {
-                    place[b][parent as usize].0 + 1
-                };
-                if levels.len() <= level {
-                    levels.push(Vec::new());
-                }
-                place[b][i] = (level, levels[level].len());
-                levels[level].push((b, i));
-            }
-        }
-        let device = Device::Cpu;
-        let mut below: Option<Tensor> = None;
-        for d in (0..levels.len()).rev() {
-            let m = levels[d].len();
-            let mut x = vec![0.0f32; m * types];
-            for (k, &(b, i)) in levels[d].iter().enumerate() {
-                x[k * types + rows[b][3 * i] as usize] = 1.0;
-            }
-            let mut h = self
-                .types
-                .forward(&Tensor::from_vec(x, (m, types), &device)?)?;
-            if let Some(child) = &below {
-                // Operand k of relation r, parent p: [p, r · mc + k], the
-                // mean over p's r-operands.
-                let mc = levels[d + 1].len();
-                let mut gather = vec![0.0f32; m * RELATIONS * mc];
-                let mut counts = vec![[0u32; RELATIONS]; m];
-                for (k, &(b, i)) in levels[d + 1].iter().enumerate() {
-                    let (parent, r) = (rows[b][3 * i + 1] as usize, rows[b][3 * i + 2] as usize);
-                    let p = place[b][parent].1;
-                    gather[(p * RELATIONS + r) * mc + k] = 1.0;
-                    counts[p][r] += 1;
-                }
-                for (p, c) in counts.iter().enumerate() {
-                    for (r, &n) in c.iter().enumerate() {
-                        if n > 1 {
-                            let at = (p * RELATIONS + r) * mc;
-                            for v in &mut gather[at..at + mc] {
-                                *v /= n as f32;
-                            }
-                        }
-                    }
-                }
-                let gather = Tensor::from_vec(gather, (m, RELATIONS * mc), &device)?;
-                // (mc, r · hidden) → (r · mc, hidden), relation-major.
-                let messages = self
-                    .relations
-                    .forward(child)?
-                    .reshape((mc, RELATIONS, hidden))?
-                    .transpose(0, 1)?
-                    .reshape((RELATIONS * mc, hidden))?;
-                h = (h + gather.matmul(&messages)?)?;
-            }
-            below = Some(h.tanh()?);
-        }
-        // Level 0 holds the roots, in row order.
-        below.ok_or_else(|| candle_core::Error::msg("no trees"))
-    }
-}
+use world::{TreeShape, tree_row};
 
 /// The bootcamp's settings.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -351,7 +121,11 @@ impl Bootcamp {
         if !self.rows.contains_key(&f) {
             let props = &self.props;
             let slot = |p: PropId| props.iter().position(|&q| q == p);
-            let row = tree_row(&self.arena, f, &self.gnn, &slot).ok()?;
+            let shape = TreeShape {
+                nodes: self.gnn.nodes,
+                props: self.gnn.props,
+            };
+            let row = tree_row(&self.arena, f, shape, &slot).ok()?;
             self.rows.insert(f, row);
         }
         self.rows.get(&f).map(Vec::as_slice)
@@ -436,18 +210,6 @@ fn accuracy(camp: &mut Bootcamp, net: &BootNet, tests: &[(FormulaId, usize)]) ->
     Ok(hits as f64 / tests.len().max(1) as f64)
 }
 
-/// Copies every variable of `from` into `to`, by name.
-fn copy_vars(from: &VarMap, to: &VarMap) -> Result<()> {
-    let src = from.data().lock().expect("var map lock");
-    let dst = to.data().lock().expect("var map lock");
-    for (name, var) in dst.iter() {
-        if let Some(s) = src.get(name) {
-            var.set(s.as_tensor())?;
-        }
-    }
-    Ok(())
-}
-
 /// Trains a graph network of shape `gnn` by double DQN in LTLBootcamp
 /// for `gnn.pretrain_steps` steps (ε from 1 to 0.1 over the first half),
 /// and tests it greedily on held-out formulas before and after.
@@ -464,8 +226,8 @@ pub fn pretrain(gnn: &GnnConfig, cfg: &PretrainConfig, seed: u64) -> Result<Pret
         *gnn,
         VarBuilder::from_varmap(&target_vars, DType::F32, &device),
     )?;
-    crate::update::seed_vars(&online_vars, 0, seed)?;
-    copy_vars(&online_vars, &target_vars)?;
+    net::vars::seed(&online_vars, 0, seed)?;
+    net::vars::copy(&online_vars, &target_vars)?;
     let mut opt = Adam::new(
         &online_vars,
         candle_nn::ParamsAdamW {
@@ -561,14 +323,11 @@ pub fn pretrain(gnn: &GnnConfig, cfg: &PretrainConfig, seed: u64) -> Result<Pret
         opt.backward_step(&loss)?;
         updates += 1;
         if updates % cfg.target_sync.max(1) == 0 {
-            copy_vars(&online_vars, &target_vars)?;
+            net::vars::copy(&online_vars, &target_vars)?;
         }
     }
     let accuracy = accuracy(&mut camp, &online, &tests)?;
-    let weights = online_vars
-        .data()
-        .lock()
-        .expect("var map lock")
+    let weights = net::vars::lock(&online_vars)
         .iter()
         .filter(|(name, _)| name.starts_with("gnn."))
         .map(|(name, var)| Ok((name.clone(), var.as_tensor().detach().copy()?)))
@@ -591,45 +350,11 @@ mod tests {
         }
     }
 
-    #[test]
-    fn a_tree_row_lists_nodes_breadth_first_with_their_parents() {
-        let mut arena = Arena::new();
-        let f = ltl::parse(&mut arena, "F(a & F b)").unwrap();
-        let (a, b) = (arena.find_prop("a").unwrap(), arena.find_prop("b").unwrap());
-        let slot = |p: PropId| [a, b].iter().position(|&q| q == p);
-        let row = tree_row(&arena, f, &cfg(), &slot).unwrap();
-        // U(true, ∧(a, U(true, b))): U; true, ∧; a, U; true, b.
-        let nodes: Vec<[f32; 3]> = row
-            .chunks(3)
-            .take_while(|n| n[0] >= 0.0)
-            .map(|n| [n[0], n[1], n[2]])
-            .collect();
-        assert_eq!(nodes.len(), 7, "{nodes:?}");
-        assert_eq!(nodes[0], [3.0, -1.0, 0.0]);
-        assert_eq!(nodes[1], [0.0, 0.0, 0.0]);
-        assert_eq!(nodes[2], [4.0, 0.0, 1.0]);
-        // The ∧'s operands are sorted by id; a (slot 0) is type 6.
-        assert!(nodes[3..5].contains(&[6.0, 2.0, 2.0]), "{nodes:?}");
-        assert!(nodes.contains(&[7.0, 4.0, 1.0]), "{nodes:?}");
-    }
-
-    #[test]
-    fn a_tree_too_big_or_with_an_unknown_proposition_is_refused() {
-        let mut arena = Arena::new();
-        let f = ltl::parse(&mut arena, "F(a & F(b & F(a & F b)))").unwrap();
-        let a = arena.find_prop("a").unwrap();
-        let small = GnnConfig { nodes: 5, ..cfg() };
-        let slot = |p: PropId| (p == a).then_some(0);
-        assert!(
-            tree_row(&arena, f, &small, &slot)
-                .unwrap_err()
-                .contains("5 nodes")
-        );
-        assert!(
-            tree_row(&arena, f, &cfg(), &slot)
-                .unwrap_err()
-                .contains("proposition b")
-        );
+    fn shape() -> TreeShape {
+        TreeShape {
+            nodes: cfg().nodes,
+            props: cfg().props,
+        }
     }
 
     #[test]
@@ -647,7 +372,7 @@ mod tests {
         .unwrap();
         let rows: Vec<f32> = [f, g, f]
             .iter()
-            .flat_map(|&h| tree_row(&arena, h, &cfg(), &slot).unwrap())
+            .flat_map(|&h| tree_row(&arena, h, shape(), &slot).unwrap())
             .collect();
         let e = gnn
             .forward(&Tensor::from_vec(rows, (3, cfg().dim()), &Device::Cpu).unwrap())

@@ -12,27 +12,28 @@ use plotters::style::RGBColor;
 use world::GridMap;
 
 use crate::report::{Series, step_chart};
-use learner::{Setup, TrainConfig, layout, train};
+use job::{Setup, TrainConfig, layout};
+use learner::train;
 
 /// The ten craft maps, embedded.
 pub const MAPS: [&str; 10] = [
-    include_str!("../data/lpopl-craft/maps/map_0.txt"),
-    include_str!("../data/lpopl-craft/maps/map_1.txt"),
-    include_str!("../data/lpopl-craft/maps/map_2.txt"),
-    include_str!("../data/lpopl-craft/maps/map_3.txt"),
-    include_str!("../data/lpopl-craft/maps/map_4.txt"),
-    include_str!("../data/lpopl-craft/maps/map_5.txt"),
-    include_str!("../data/lpopl-craft/maps/map_6.txt"),
-    include_str!("../data/lpopl-craft/maps/map_7.txt"),
-    include_str!("../data/lpopl-craft/maps/map_8.txt"),
-    include_str!("../data/lpopl-craft/maps/map_9.txt"),
+    include_str!("../../data/lpopl-craft/maps/map_0.txt"),
+    include_str!("../../data/lpopl-craft/maps/map_1.txt"),
+    include_str!("../../data/lpopl-craft/maps/map_2.txt"),
+    include_str!("../../data/lpopl-craft/maps/map_3.txt"),
+    include_str!("../../data/lpopl-craft/maps/map_4.txt"),
+    include_str!("../../data/lpopl-craft/maps/map_5.txt"),
+    include_str!("../../data/lpopl-craft/maps/map_6.txt"),
+    include_str!("../../data/lpopl-craft/maps/map_7.txt"),
+    include_str!("../../data/lpopl-craft/maps/map_8.txt"),
+    include_str!("../../data/lpopl-craft/maps/map_9.txt"),
 ];
 
 /// The suite's task file, embedded.
 pub fn suite_text(suite: &str) -> Result<&'static str> {
     match suite {
-        "sequence" => Ok(include_str!("../data/lpopl-craft/sequence.ltl")),
-        "interleaving" => Ok(include_str!("../data/lpopl-craft/interleaving.ltl")),
+        "sequence" => Ok(include_str!("../../data/lpopl-craft/sequence.ltl")),
+        "interleaving" => Ok(include_str!("../../data/lpopl-craft/interleaving.ltl")),
         other => Err(anyhow!(
             "unknown suite '{other}': use sequence or interleaving"
         )),

@@ -6,7 +6,8 @@ use std::path::Path;
 use anyhow::{Context, Result, anyhow};
 use plotters::prelude::*;
 
-use learner::{Metrics, Setup, TrainConfig};
+use job::{Setup, TrainConfig};
+use learner::Metrics;
 
 /// One line of a [`step_chart`], with an optional shaded band (low, high).
 pub struct Series {

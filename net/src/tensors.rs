@@ -43,7 +43,7 @@ pub fn vars_bytes(
     extra: &[Extra],
     metadata: HashMap<String, String>,
 ) -> Result<Vec<u8>> {
-    let data = vars.data().lock().expect("var map lock");
+    let data = crate::vars::lock(vars);
     let mut names: Vec<&String> = data.keys().collect();
     names.sort();
     let bytes =

@@ -1,14 +1,13 @@
-//! A job's inputs as the service's processes see them: the spec checked at
-//! submission (with the user's file names in every error), its typed
-//! settings, and the job directory a worker writes and each role reads.
+//! A job as submitted ([`JobSpec`]): its typed settings ([`settings`]), a
+//! deployment's defaults under them ([`with_defaults`]), and the check
+//! made before it is queued ([`validate`]), with the user's file names in
+//! every error.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
-use learner::adapt::AdaptConfig;
-use learner::{Setup, TrainConfig, layout};
+use crate::{AdaptConfig, Setup, SetupError, TrainConfig, layout};
 use ltl::{Arena, TaskSet};
 use mqmt_proto::v1::JobSpec;
-use prost::Message;
 use world::{GridMap, MapError};
 
 /// Why a job cannot run as submitted; each names the user's file (and
@@ -67,7 +66,7 @@ pub enum JobError {
     },
     /// The world cannot be set up.
     #[error(transparent)]
-    Setup(#[from] learner::SetupError),
+    Setup(#[from] SetupError),
     /// A job directory's spec cannot be read.
     #[error("{}: {reason}", path.display())]
     Spec {
@@ -111,6 +110,22 @@ pub fn settings(spec: &JobSpec) -> Result<(TrainConfig, AdaptConfig), JobError> 
     adapt.seed = spec.seed;
     adapt.validate().map_err(JobError::AdaptSettings)?;
     Ok((train, adapt))
+}
+
+/// A deployment's job defaults (`mqmt serve --job-defaults`) from the
+/// text of the file `name`, checked as a job's settings would be.
+pub fn defaults(name: &str, text: &str) -> Result<toml::Table, JobError> {
+    let table: toml::Table = toml::from_str(text).map_err(|e| JobError::Settings {
+        file: name.to_string(),
+        reason: e.to_string(),
+    })?;
+    let probe = JobSpec {
+        config_toml: text.to_string(),
+        config_name: name.to_string(),
+        ..JobSpec::default()
+    };
+    settings(&probe)?;
+    Ok(table)
 }
 
 /// Puts `defaults` under the spec's own settings: its keys win, table by
@@ -220,53 +235,6 @@ pub fn validate(spec: &JobSpec) -> Result<(), JobError> {
         });
     }
     Ok(())
-}
-
-/// A job's directory on a worker: the spec and its files.
-#[derive(Clone, Debug)]
-pub struct JobDir {
-    /// The directory.
-    pub dir: PathBuf,
-}
-
-impl JobDir {
-    /// Writes `spec` into `dir` (created).
-    pub fn write(dir: &Path, spec: &JobSpec) -> std::io::Result<JobDir> {
-        std::fs::create_dir_all(dir)?;
-        std::fs::write(dir.join("spec.pb"), spec.encode_to_vec())?;
-        std::fs::write(dir.join("train.map"), &spec.map_text)?;
-        std::fs::write(dir.join("train.ltl"), &spec.tasks_text)?;
-        if !spec.adapt_map_text.is_empty() {
-            std::fs::write(dir.join("adapt.map"), &spec.adapt_map_text)?;
-            std::fs::write(dir.join("adapt.ltl"), &spec.adapt_tasks_text)?;
-        }
-        Ok(JobDir {
-            dir: dir.to_path_buf(),
-        })
-    }
-
-    /// Opens a directory the worker wrote.
-    pub fn open(dir: &str) -> JobDir {
-        JobDir {
-            dir: PathBuf::from(dir),
-        }
-    }
-
-    /// The spec.
-    pub fn spec(&self) -> Result<JobSpec, JobError> {
-        let path = self.dir.join("spec.pb");
-        let bad = |reason: String| JobError::Spec {
-            path: path.clone(),
-            reason,
-        };
-        let bytes = std::fs::read(&path).map_err(|e| bad(format!("cannot read: {e}")))?;
-        JobSpec::decode(&bytes[..]).map_err(|e| bad(format!("not a job spec: {e}")))
-    }
-
-    /// A file of the job.
-    pub fn file(&self, name: &str) -> String {
-        self.dir.join(name).display().to_string()
-    }
 }
 
 #[cfg(test)]

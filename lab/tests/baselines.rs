@@ -9,10 +9,10 @@
 //! network; `mqmt` and `mql` adapt to a new task with eq. 6's default
 //! proximal weight. Each against its untrained floor.
 
-use learner::adapt::AdaptConfig;
-use learner::graph::GnnConfig;
-use learner::{LearnerConfig, Metrics, ModelConfig, TrainConfig};
-use mqmt::experiment::{Algorithm, Trained, World, adapt_algorithm, train_algorithm};
+use job::{AdaptConfig, LearnerConfig, TrainConfig};
+use lab::experiment::{Algorithm, Trained, World, adapt_algorithm, train_algorithm};
+use learner::Metrics;
+use net::{GnnConfig, ModelConfig};
 
 /// A small open map: a random walk finds a then b within an episode
 /// often enough for the base reward alone.
