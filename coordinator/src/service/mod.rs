@@ -16,14 +16,17 @@ use mqmt_proto::v1::{
     SubmitJobRequest, UploadCheckpointRequest, UploadCheckpointResponse, WatchJobRequest,
     WorkerRole, report_request,
 };
-use tokio::sync::{Notify, mpsc};
-use tokio_stream::{Stream, StreamExt, wrappers::ReceiverStream};
+use tokio::sync::Notify;
+use tokio_stream::{Stream, wrappers::ReceiverStream};
 use tonic::{Request, Response, Status, Streaming};
 
 mod live;
+mod streams;
+mod upload;
 
 use self::live::{Live, Worker};
-use crate::blobs::{Blobs, sha256_hex};
+use self::upload::Upload;
+use crate::blobs::Blobs;
 use crate::store::{Store, is_final, valid_job_id};
 use crate::{Error, Result};
 
@@ -291,56 +294,7 @@ impl Coordinator for Service {
     ) -> std::result::Result<Response<Self::WatchJobStream>, Status> {
         let req = request.into_inner();
         self.store.get(&req.job_id)?;
-        let (tx, rx) = mpsc::channel(64);
-        let (store, changed) = (self.store.clone(), self.changed.clone());
-        tokio::spawn(async move {
-            let mut after = req.after_seq;
-            loop {
-                let notified = changed.notified();
-                let events = match store.events_after(&req.job_id, after, 256) {
-                    Ok(e) => e,
-                    Err(e) => {
-                        let _ = tx.send(Err(e.into())).await;
-                        return;
-                    }
-                };
-                let fetched = events.len();
-                for e in events {
-                    after = e.seq;
-                    if tx.send(Ok(e)).await.is_err() {
-                        return;
-                    }
-                }
-                if fetched == 256 {
-                    continue;
-                }
-                if req.history_only {
-                    return;
-                }
-                match store.get(&req.job_id) {
-                    Ok(job) if is_final(job.state()) => {
-                        // Everything up to the final state has been sent.
-                        if store
-                            .events_after(&req.job_id, after, 1)
-                            .is_ok_and(|e| e.is_empty())
-                        {
-                            return;
-                        }
-                        continue;
-                    }
-                    Ok(_) => {}
-                    Err(e) => {
-                        let _ = tx.send(Err(e.into())).await;
-                        return;
-                    }
-                }
-                tokio::select! {
-                    _ = notified => {}
-                    _ = tokio::time::sleep(Duration::from_millis(500)) => {}
-                    _ = tx.closed() => return,
-                }
-            }
-        });
+        let rx = streams::job_events(self.store.clone(), self.changed.clone(), req);
         Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
     }
 
@@ -440,53 +394,12 @@ impl Coordinator for Service {
     ) -> std::result::Result<Response<Self::AssignmentsStream>, Status> {
         let worker = request.into_inner().worker_id;
         self.known(&worker)?;
-        let (tx, rx) = mpsc::channel(1);
-        let (store, changed, live) = (self.store.clone(), self.changed.clone(), self.live.clone());
-        tokio::spawn(async move {
-            loop {
-                let notified = changed.notified();
-                let next = {
-                    let mut l = live.lock().unwrap_or_else(|p| p.into_inner());
-                    if !l.workers.contains_key(&worker) {
-                        return;
-                    }
-                    l.assign(&store, &worker)
-                };
-                if let Some((held, role)) = next {
-                    changed.notify_waiters();
-                    let spec = store.get(&held.job).ok().and_then(|j| j.spec);
-                    let sent = tx
-                        .send(Ok(Assignment {
-                            job_id: held.job.clone(),
-                            spec,
-                            role: role as i32,
-                            host_index: held.host_index,
-                            run: held.run,
-                        }))
-                        .await;
-                    if sent.is_err() {
-                        let mut l = live.lock().unwrap_or_else(|p| p.into_inner());
-                        l.lose(&store, &worker, "its worker went away");
-                        changed.notify_waiters();
-                        return;
-                    }
-                    continue;
-                }
-                tokio::select! {
-                    _ = notified => {}
-                    _ = tokio::time::sleep(Duration::from_millis(500)) => {}
-                    _ = tx.closed() => {
-                        // The worker hung up: a learner's job goes back to
-                        // the queue, a rollout host's shard leaves its job.
-                        let mut l = live.lock().unwrap_or_else(|p| p.into_inner());
-                        l.lose(&store, &worker, "its worker went away");
-                        drop(l);
-                        changed.notify_waiters();
-                        return;
-                    }
-                }
-            }
-        });
+        let rx = streams::assignments(
+            self.store.clone(),
+            self.changed.clone(),
+            self.live.clone(),
+            worker,
+        );
         Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
     }
 
@@ -617,60 +530,12 @@ impl Coordinator for Service {
         &self,
         request: Request<Streaming<UploadCheckpointRequest>>,
     ) -> std::result::Result<Response<UploadCheckpointResponse>, Status> {
-        let mut stream = request.into_inner();
-        let mut head: Option<(String, String, u64, String, u64)> = None;
-        let mut bytes = Vec::new();
-        while let Some(msg) = stream.next().await {
-            let msg = msg?;
-            let chunk = msg
-                .chunk
-                .ok_or_else(|| Status::invalid_argument("an upload message without a chunk"))?;
-            if head.is_none() {
-                valid_job_id(&msg.job_id)?;
-                self.store.get(&msg.job_id)?;
-                if chunk.total_size > self.limits.max_checkpoint {
-                    return Err(Status::invalid_argument(format!(
-                        "a {}-byte checkpoint; the limit is {}",
-                        chunk.total_size, self.limits.max_checkpoint
-                    )));
-                }
-                if !matches!(msg.phase.as_str(), "train" | "adapt") {
-                    return Err(Status::invalid_argument("phase must be train or adapt"));
-                }
-                head = Some((
-                    msg.job_id.clone(),
-                    msg.phase.clone(),
-                    msg.env_steps,
-                    chunk.sha256.clone(),
-                    chunk.total_size,
-                ));
-            }
-            if chunk.offset != bytes.len() as u64 {
-                return Err(Status::invalid_argument(format!(
-                    "chunk at offset {} after {} bytes",
-                    chunk.offset,
-                    bytes.len()
-                )));
-            }
-            if bytes.len() as u64 + chunk.data.len() as u64 > self.limits.max_checkpoint {
-                return Err(Status::invalid_argument("the checkpoint is over the limit"));
-            }
-            bytes.extend_from_slice(&chunk.data);
-        }
-        let Some((job, phase, steps, sha, total)) = head else {
-            return Err(Status::invalid_argument("an empty upload"));
-        };
-        if bytes.len() as u64 != total {
-            return Err(Status::invalid_argument(format!(
-                "got {} bytes of {total}",
-                bytes.len()
-            )));
-        }
-        if !sha.is_empty() && sha256_hex(&bytes) != sha.to_ascii_lowercase() {
-            return Err(Status::invalid_argument(
-                "the checkpoint does not match its sha256",
-            ));
-        }
+        let Upload {
+            job,
+            phase,
+            steps,
+            bytes,
+        } = self.receive(request.into_inner()).await?;
         let stored = match self.blobs.put(&bytes) {
             Ok(s) => s,
             Err(e @ (Error::Full(_) | Error::Other(_))) => {
@@ -699,6 +564,7 @@ impl Coordinator for Service {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use tokio_stream::StreamExt;
 
     /// A service on a fresh folder, removed with the folder.
     fn service() -> (tempfile::TempDir, Service) {
