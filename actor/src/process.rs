@@ -285,37 +285,8 @@ pub fn run<N: Network>(
 where
     N::Error: std::fmt::Display,
 {
-    if cfg.actors == 0 || cfg.index >= cfg.actors {
-        return Err(Error::Config(format!(
-            "--index {} is not one of --actors {}",
-            cfg.index, cfg.actors
-        )));
-    }
-    if cfg.generation >= 256 || cfg.index >= 1 << 16 {
-        return Err(Error::Config(
-            "--generation must be under 256 and --index under 65,536".into(),
-        ));
-    }
-    let latest = Arc::new(Mutex::new(Latest::default()));
-    let client = LearnerClient::new(transport::authed(
-        transport::channel(&cfg.learner)?,
-        cfg.token.as_deref(),
-    )?);
-    // The weights are followed until this returns.
-    let stop = shutdown.child_token();
-    let _stop = stop.clone().drop_guard();
-    tokio::spawn(
-        {
-            let latest = latest.clone();
-            async move {
-                tokio::select! {
-                    () = watch(client, latest, stop.clone()) => {}
-                    () = stop.cancelled() => {}
-                }
-            }
-        }
-        .in_current_span(),
-    );
+    check(cfg)?;
+    let (latest, _stop) = follow_weights(cfg, shutdown)?;
     let wire_id = cfg.index | (cfg.generation << 16);
     // A shard that dies fails the job at its worker; the timeout is the
     // last resort for an actor left alone.
@@ -332,13 +303,7 @@ where
         .map(LatencyLog::open)
         .transpose()?;
     let (mut applied, mut steps) = (false, 0u64);
-    let counted_steps =
-        metrics::counter("mqmt_actor_env_steps", "Environment steps this actor took.");
-    let blocked = metrics::seconds_counter(
-        "mqmt_actor_blocked_seconds",
-        "Seconds this actor's sends waited on the replay shard (back-pressure).",
-    );
-    let mut blocked_counted = Duration::ZERO;
+    let mut counts = Counts::new();
     let wait_start = Instant::now();
     let mut acting_since: Option<Instant> = None;
     loop {
@@ -391,11 +356,84 @@ where
             return Err(e.into());
         }
         steps += cfg.acting.envs as u64;
-        counted_steps.inc_by(cfg.acting.envs as u64);
+        counts.add(cfg.acting.envs as u64, &sender);
+    }
+}
+
+/// Refuses an actor's place in its job that cannot be: an index past the
+/// job's actors, or one the wire id cannot carry.
+fn check(cfg: &ActorConfig) -> Result<(), Error> {
+    if cfg.actors == 0 || cfg.index >= cfg.actors {
+        return Err(Error::Config(format!(
+            "--index {} is not one of --actors {}",
+            cfg.index, cfg.actors
+        )));
+    }
+    if cfg.generation >= 256 || cfg.index >= 1 << 16 {
+        return Err(Error::Config(
+            "--generation must be under 256 and --index under 65,536".into(),
+        ));
+    }
+    Ok(())
+}
+
+/// Follows the learner's weights in the background until the guard drops
+/// or `shutdown`: the newest version is in the returned slot.
+fn follow_weights(
+    cfg: &ActorConfig,
+    shutdown: &CancellationToken,
+) -> Result<(Arc<Mutex<Latest>>, tokio_util::sync::DropGuard), Error> {
+    let latest = Arc::new(Mutex::new(Latest::default()));
+    let client = LearnerClient::new(transport::authed(
+        transport::channel(&cfg.learner)?,
+        cfg.token.as_deref(),
+    )?);
+    let stop = shutdown.child_token();
+    let guard = stop.clone().drop_guard();
+    tokio::spawn(
+        {
+            let latest = latest.clone();
+            async move {
+                tokio::select! {
+                    () = watch(client, latest, stop.clone()) => {}
+                    () = stop.cancelled() => {}
+                }
+            }
+        }
+        .in_current_span(),
+    );
+    Ok((latest, guard))
+}
+
+/// What an actor counts for Prometheus: its environment steps, and the
+/// seconds its sends waited on the shard.
+struct Counts {
+    steps: metrics::Counter,
+    blocked: metrics::SecondsCounter,
+    /// The sender's wait already counted.
+    blocked_counted: Duration,
+}
+
+impl Counts {
+    fn new() -> Counts {
+        Counts {
+            steps: metrics::counter("mqmt_actor_env_steps", "Environment steps this actor took."),
+            blocked: metrics::seconds_counter(
+                "mqmt_actor_blocked_seconds",
+                "Seconds this actor's sends waited on the replay shard (back-pressure).",
+            ),
+            blocked_counted: Duration::ZERO,
+        }
+    }
+
+    /// `steps` more steps, and what `sender` has waited since.
+    fn add(&mut self, steps: u64, sender: &Sender) {
+        self.steps.inc_by(steps);
         let waited = sender.blocked();
-        if waited > blocked_counted {
-            blocked.inc_by((waited - blocked_counted).as_secs_f64());
-            blocked_counted = waited;
+        if waited > self.blocked_counted {
+            self.blocked
+                .inc_by((waited - self.blocked_counted).as_secs_f64());
+            self.blocked_counted = waited;
         }
     }
 }

@@ -112,6 +112,51 @@ pub fn settings(spec: &JobSpec) -> Result<(TrainConfig, AdaptConfig), JobError> 
     Ok((train, adapt))
 }
 
+/// A text file's contents, naming it when it cannot be read or is not
+/// UTF-8.
+pub fn read_text(path: &str) -> Result<String, JobError> {
+    let bad = |reason: String| JobError::Spec {
+        path: PathBuf::from(path),
+        reason,
+    };
+    let bytes = std::fs::read(path).map_err(|e| bad(format!("cannot read: {e}")))?;
+    String::from_utf8(bytes).map_err(|e| {
+        bad(format!(
+            "not UTF-8 text (byte {})",
+            e.utf8_error().valid_up_to()
+        ))
+    })
+}
+
+/// The spec of a submission read from its files (each named after its
+/// path): the map and tasks, the map and tasks to adapt to, and the
+/// settings.
+pub fn from_files(
+    map: &str,
+    tasks: &str,
+    adapt: Option<(&str, &str)>,
+    config: Option<&str>,
+) -> Result<JobSpec, JobError> {
+    let mut spec = JobSpec {
+        map_name: map.to_string(),
+        map_text: read_text(map)?,
+        tasks_name: tasks.to_string(),
+        tasks_text: read_text(tasks)?,
+        ..JobSpec::default()
+    };
+    if let Some((m, t)) = adapt {
+        spec.adapt_map_name = m.to_string();
+        spec.adapt_map_text = read_text(m)?;
+        spec.adapt_tasks_name = t.to_string();
+        spec.adapt_tasks_text = read_text(t)?;
+    }
+    if let Some(c) = config {
+        spec.config_toml = read_text(c)?;
+        spec.config_name = c.to_string();
+    }
+    Ok(spec)
+}
+
 /// A deployment's job defaults (`mqmt serve --job-defaults`) from the
 /// text of the file `name`, checked as a job's settings would be.
 pub fn defaults(name: &str, text: &str) -> Result<toml::Table, JobError> {

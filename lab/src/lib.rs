@@ -2,7 +2,9 @@
 //! on one footing ([`experiment`]), LPOPL's benchmark protocol
 //! ([`lpopl`]), the report, curves and table of a run ([`report`]),
 //! pictures of maps and paths ([`render`]), the benchmark of every hot
-//! path ([`bench`]), and the paper's home world, embedded ([`home`]).
+//! path ([`bench`]), a service job's tests, results and report on its
+//! user's machine ([`remote`]), and the paper's home world, embedded
+//! ([`home`]).
 //!
 //! The binary's `experiment`, `lpopl`, `bench` and `render` commands, and
 //! the reports of `train` and `adapt`, are these functions behind flags.
@@ -11,5 +13,6 @@ pub mod bench;
 pub mod experiment;
 pub mod home;
 pub mod lpopl;
+pub mod remote;
 pub mod render;
 pub mod report;

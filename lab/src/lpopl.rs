@@ -323,6 +323,58 @@ fn plot(
     )
 }
 
+/// The whole protocol: every suite of `suites` on `maps` × `seeds` with
+/// `cfg`, `workers` runs at once, each run kept under `out/runs/`; writes
+/// each suite's curves and `out/summary.md`, and returns the summary.
+pub fn protocol(
+    suites: &[&str],
+    maps: &[usize],
+    seeds: u64,
+    cfg: &TrainConfig,
+    workers: usize,
+    out: &Path,
+) -> Result<String> {
+    let mut summary = String::from(
+        "# LPOPL craft benchmark\n\nMean normalised discounted reward of the greedy test (normalised by the published optimum's γ^(k*−1)); percentiles over all (map, seed) runs of a group.\n\n",
+    );
+    summary += &format!(
+        "{} maps × {} seeds, {} steps per run.\n\n",
+        maps.len(),
+        seeds,
+        cfg.steps
+    );
+    summary += "| suite | maps | final median | median first ≥ 0.9 | median first ≥ 0.95 |\n| --- | --- | --- | --- | --- |\n";
+    for suite in suites {
+        let runs = run_all(suite, maps, seeds, cfg, workers, Some(&out.join("runs")))?;
+        summary += &write(out, suite, &runs)?;
+    }
+    let path = out.join("summary.md");
+    std::fs::write(&path, &summary).with_context(|| format!("writing {}", path.display()))?;
+    Ok(summary)
+}
+
+/// Kept runs are only reused under the settings that made them: the first
+/// run writes `runs/settings.toml`, and a rerun with other settings is
+/// refused rather than mixed in (`Ok(Err(why))`). The files are compared
+/// as settings, so a setting added since (at its default) does not count
+/// as a change.
+pub fn check_settings(runs: &Path, cfg: &TrainConfig) -> Result<std::result::Result<(), String>> {
+    let text = toml::to_string(cfg)?;
+    let path = runs.join("settings.toml");
+    match std::fs::read_to_string(&path) {
+        Ok(old) if toml::from_str::<TrainConfig>(&old).ok().as_ref() == Some(cfg) => Ok(Ok(())),
+        Ok(_) => Ok(Err(format!(
+            "{}: the kept runs were made with other settings; use another --out or delete {}",
+            path.display(),
+            runs.display()
+        ))),
+        Err(_) => std::fs::create_dir_all(runs)
+            .and_then(|()| std::fs::write(&path, text))
+            .with_context(|| format!("writing {}", path.display()))
+            .map(Ok),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -90,13 +90,38 @@ pub fn render(map: &GridMap, title: &str, overlay: Option<&Overlay>, out: &Path)
     let root = BitMapBackend::new(out, (w, h)).into_drawing_area();
     let err = |e: &dyn std::fmt::Display| anyhow!("drawing {}: {e}", out.display());
     root.fill(&WHITE).map_err(|e| err(&e))?;
-    let font = |size: f64| ("sans-serif", size).into_font();
     root.draw(&Text::new(
         title.to_string(),
         (10, 8),
         font(18.0).style(FontStyle::Bold),
     ))
     .map_err(|e| err(&e))?;
+    draw_cells(&root, map, &err)?;
+    draw_names(&root, map, &err)?;
+    draw_start(&root, map, &err)?;
+    if let Some(o) = overlay {
+        draw_path(&root, o, &err)?;
+    }
+    draw_legend(&root, map, overlay, &err)?;
+    root.present()
+        .with_context(|| format!("writing {}", out.display()))?;
+    Ok(())
+}
+
+/// The picture being drawn.
+type Area<'a> = DrawingArea<BitMapBackend<'a>, plotters::coord::Shift>;
+
+/// A drawing error, naming the file.
+type DrawErr<'a> = &'a dyn Fn(&dyn std::fmt::Display) -> anyhow::Error;
+
+/// The sans-serif font at `size`.
+fn font(size: f64) -> FontDesc<'static> {
+    ("sans-serif", size).into_font()
+}
+
+/// Every cell: walls, floor, and each proposition's colour, with a faint
+/// grid over the free cells.
+fn draw_cells(root: &Area<'_>, map: &GridMap, err: DrawErr<'_>) -> Result<()> {
     for r in 0..map.height() {
         for c in 0..map.width() {
             let color = match map.cell(r as isize, c as isize) {
@@ -118,8 +143,12 @@ pub fn render(map: &GridMap, title: &str, overlay: Option<&Overlay>, out: &Path)
             }
         }
     }
-    // Names on the rooms: a single-letter proposition in each of its cells
-    // (LPOPL's objects), a longer name once at the centre of its cells.
+    Ok(())
+}
+
+/// Names on the rooms: a single-letter proposition in each of its cells
+/// (LPOPL's objects), a longer name once at the centre of its cells.
+fn draw_names(root: &Area<'_>, map: &GridMap, err: DrawErr<'_>) -> Result<()> {
     for (k, name) in map.props().iter().enumerate() {
         let cells: Vec<(usize, usize)> = (0..map.height())
             .flat_map(|r| (0..map.width()).map(move |c| (r, c)))
@@ -150,6 +179,11 @@ pub fn render(map: &GridMap, title: &str, overlay: Option<&Overlay>, out: &Path)
                 .map_err(|e| err(&e))?;
         }
     }
+    Ok(())
+}
+
+/// The start cell `A`.
+fn draw_start(root: &Area<'_>, map: &GridMap, err: DrawErr<'_>) -> Result<()> {
     let (sr, sc) = map.start();
     let (sx, sy) = cell_center(sr, sc);
     root.draw(&Circle::new(
@@ -168,24 +202,37 @@ pub fn render(map: &GridMap, title: &str, overlay: Option<&Overlay>, out: &Path)
             .pos(centered),
     ))
     .map_err(|e| err(&e))?;
-    if let Some(o) = overlay {
-        let points: Vec<(i32, i32)> = o.cells.iter().map(|&(r, c)| cell_center(r, c)).collect();
-        // Segment by segment: a thick polyline that turns back on itself
-        // (into a doorway and out again) leaves gaps at the turn.
-        for pair in points.windows(2) {
-            root.draw(&PathElement::new(pair.to_vec(), PATH.stroke_width(4)))
-                .map_err(|e| err(&e))?;
-        }
-        for &p in &points {
-            root.draw(&Circle::new(p, 3, PATH.filled()))
-                .map_err(|e| err(&e))?;
-        }
-        if let Some(&end) = points.last() {
-            root.draw(&Circle::new(end, (CELL_PX / 3) as i32, PATH.filled()))
-                .map_err(|e| err(&e))?;
-        }
+    Ok(())
+}
+
+/// The overlay's path, cell to cell, and a dot where it ends.
+fn draw_path(root: &Area<'_>, o: &Overlay, err: DrawErr<'_>) -> Result<()> {
+    let points: Vec<(i32, i32)> = o.cells.iter().map(|&(r, c)| cell_center(r, c)).collect();
+    // Segment by segment: a thick polyline that turns back on itself
+    // (into a doorway and out again) leaves gaps at the turn.
+    for pair in points.windows(2) {
+        root.draw(&PathElement::new(pair.to_vec(), PATH.stroke_width(4)))
+            .map_err(|e| err(&e))?;
     }
-    // The legend.
+    for &p in &points {
+        root.draw(&Circle::new(p, 3, PATH.filled()))
+            .map_err(|e| err(&e))?;
+    }
+    if let Some(&end) = points.last() {
+        root.draw(&Circle::new(end, (CELL_PX / 3) as i32, PATH.filled()))
+            .map_err(|e| err(&e))?;
+    }
+    Ok(())
+}
+
+/// The legend: each proposition's colour, the wall, the start and the
+/// overlay's caption.
+fn draw_legend(
+    root: &Area<'_>,
+    map: &GridMap,
+    overlay: Option<&Overlay>,
+    err: DrawErr<'_>,
+) -> Result<()> {
     let lx = (map.width() as u32 * CELL_PX + 16) as i32;
     let mut ly = (TITLE_PX + 8) as i32;
     let entry = |color: RGBColor, text: &str, ly: &mut i32| -> Result<()> {
@@ -212,7 +259,5 @@ pub fn render(map: &GridMap, title: &str, overlay: Option<&Overlay>, out: &Path)
     if let Some(o) = overlay {
         entry(PATH, &o.caption, &mut ly)?;
     }
-    root.present()
-        .with_context(|| format!("writing {}", out.display()))?;
     Ok(())
 }

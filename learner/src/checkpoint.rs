@@ -464,6 +464,33 @@ fn read_replay(
     })
 }
 
+/// Where a replay shard goes on from the checkpoint at `path`: its
+/// replay, the transitions the run had taken in, and the batches the
+/// learner had used of that shard's run; `None` for the job's trained
+/// checkpoint, which has no replay to go on from (training is over, and
+/// the shard only stands by).
+pub fn shard_resume(path: &Path) -> Result<Option<replay::server::Resumed>> {
+    if job::checkpoint::resume_counts(path)?.is_none() {
+        return Ok(None);
+    }
+    let r = load_resume(path)?;
+    let used = match r
+        .point
+        .shards
+        .iter()
+        .find(|s| s.instance == r.point.instance)
+    {
+        Some(s) => s.taken,
+        None => r.updates,
+    };
+    Ok(Some(replay::server::Resumed {
+        replay: r.point.replay,
+        inserted: r.point.inserted,
+        used,
+        instance: r.point.instance,
+    }))
+}
+
 /// Reads a checkpoint written by `mqmt train`.
 pub fn load_checkpoint(path: &Path) -> Result<Checkpoint> {
     let (tensors, meta) = net::load_file(path)

@@ -42,6 +42,15 @@ pub enum Error {
     Tasks(String),
 }
 
+impl From<job::checkpoint::HeaderError> for Error {
+    fn from(e: job::checkpoint::HeaderError) -> Self {
+        Error::Checkpoint {
+            path: e.path,
+            reason: e.reason,
+        }
+    }
+}
+
 impl Error {
     /// A checkpoint at `path` that is wrong for `reason`.
     pub fn checkpoint(path: &Path, reason: impl std::fmt::Display) -> Error {

@@ -18,7 +18,6 @@
 //! meta-controller only orders the options.
 
 use std::collections::HashMap;
-use std::time::Instant;
 
 use actor::{Curriculum, argmax};
 use ltl::{LabelId, PropId, SubtaskId, TaskSet};
@@ -31,7 +30,7 @@ use crate::adapt::Adapter;
 use crate::checkpoint::Checkpoint;
 use crate::error::{Error, Result};
 use crate::eval::{Metrics, TaskResult};
-use crate::runner::{Trained, UpdateFn};
+use crate::runner::{Trained, UpdateFn, Window};
 use crate::{Learner, Tables};
 use job::{AdaptConfig, Setup, TrainConfig};
 
@@ -195,6 +194,63 @@ struct Running {
     steps: i32,
 }
 
+impl Running {
+    /// The option the meta-controller chooses for `task` at `cell` under
+    /// sub-task `s`: ε-greedy over the options valid there.
+    fn start(
+        real: &Setup,
+        options: &Options,
+        meta: &Meta,
+        rng: &mut SmallRng,
+        task: usize,
+        cell: u32,
+        s: SubtaskId,
+    ) -> Running {
+        let key = key(real, task, cell, s);
+        let valid = options.valid(real, s, real.world.label(cell));
+        let option = if rng.random::<f64>() < META_EPSILON {
+            valid[rng.random_range(0..valid.len())]
+        } else {
+            meta.best(key, &valid, rng)
+        };
+        Running {
+            option,
+            key,
+            discounted: 0.0,
+            steps: 0,
+        }
+    }
+
+    /// Teaches the meta-controller what the option that just ended made:
+    /// its discounted reward, and (unless the task is `done`) the best
+    /// value of where it left the agent.
+    #[allow(clippy::too_many_arguments)]
+    fn finish(
+        &self,
+        real: &Setup,
+        options: &Options,
+        meta: &mut Meta,
+        gamma: f64,
+        task: usize,
+        out: &Steps,
+        done: bool,
+    ) {
+        let target = if done {
+            self.discounted
+        } else {
+            let (c2, s2) = (out.next_cell[0], out.next_subtask[0]);
+            let next = key(real, task, c2, s2);
+            let valid = options.valid(real, s2, out.label[0]);
+            let best = valid
+                .iter()
+                .map(|&k| meta.value(next, k))
+                .fold(f64::NEG_INFINITY, f64::max);
+            self.discounted + gamma.powi(self.steps) * best
+        };
+        meta.learn(options.len(), self.key, self.option, target);
+    }
+}
+
 fn key(real: &Setup, task: usize, cell: u32, s: SubtaskId) -> Key {
     (task as u32, cell, real.world.label(cell).0, s.0)
 }
@@ -287,9 +343,8 @@ pub fn run(
     let mut ring = Ring::new(cfg.replay_capacity);
     let gamma = learner.config().gamma;
     let schedule = cfg.schedule();
-    let (mut calls, mut step, mut episode) = (0u64, 0u64, 0u64);
-    let (mut loss_sum, mut loss_n) = (0.0f64, 0u64);
-    let (mut clock, mut updates_at_clock) = (Instant::now(), learner.updates());
+    let (mut step, mut episode) = (0u64, 0u64);
+    let mut window = Window::new(learner.updates());
     let mut out = Steps::default();
     let mut x = Vec::new();
     let mut running: Option<Running> = None;
@@ -300,21 +355,8 @@ pub fn run(
         let eps = cfg.epsilon(step);
         let task = envs.tasks()[0] as usize;
         let (cell, s) = (envs.cells()[0], envs.subtasks()[0]);
-        let run = running.get_or_insert_with(|| {
-            let key = key(real, task, cell, s);
-            let valid = options.valid(real, s, real.world.label(cell));
-            let option = if rng.random::<f64>() < META_EPSILON {
-                valid[rng.random_range(0..valid.len())]
-            } else {
-                meta.best(key, &valid, &mut rng)
-            };
-            Running {
-                option,
-                key,
-                discounted: 0.0,
-                steps: 0,
-            }
-        });
+        let run = running
+            .get_or_insert_with(|| Running::start(real, options, meta, &mut rng, task, cell, s));
         let q = option_q(options, &learner, cell, run.option, &mut x)?;
         let action = if rng.random::<f64>() < eps {
             rng.random_range(0..NUM_ACTIONS) as u8
@@ -338,19 +380,7 @@ pub fn run(
         run.discounted += gamma.powi(run.steps) * out.reward[0] as f64;
         run.steps += 1;
         if last || options.reached(real, run.option, out.label[0]) {
-            let target = if done {
-                run.discounted
-            } else {
-                let (c2, s2) = (out.next_cell[0], out.next_subtask[0]);
-                let next = key(real, task, c2, s2);
-                let valid = options.valid(real, s2, out.label[0]);
-                let best = valid
-                    .iter()
-                    .map(|&k| meta.value(next, k))
-                    .fold(f64::NEG_INFINITY, f64::max);
-                run.discounted + gamma.powi(run.steps) * best
-            };
-            meta.learn(options.len(), run.key, run.option, target);
+            run.finish(real, options, meta, gamma, task, &out, done);
             running = None;
         }
         if last {
@@ -364,26 +394,12 @@ pub fn run(
         }
         curriculum.record_step(&acting, 1);
         step += 1;
-        while calls < schedule.due(step) {
-            calls += 1;
-            if let Some(l) = update(&mut learner, &ring, &tables)? {
-                loss_sum += l as f64;
-                loss_n += 1;
-            }
-        }
+        window.catch_up(schedule.due(step), &mut learner, &ring, &tables, update)?;
         if step % cfg.eval_every == 0 || step >= cfg.steps {
             let mut m = test(real, options, &learner, meta, cfg, step, eps)?;
-            let secs = clock.elapsed().as_secs_f64().max(1e-9);
-            m.loss = if loss_n > 0 {
-                loss_sum / loss_n as f64
-            } else {
-                f64::NAN
-            };
-            m.updates_per_sec = (learner.updates() - updates_at_clock) as f64 / secs;
+            (m.loss, m.updates_per_sec) = window.close(learner.updates());
             progress(&m);
             metrics.push(m);
-            (loss_sum, loss_n) = (0.0, 0);
-            (clock, updates_at_clock) = (Instant::now(), learner.updates());
         }
     }
     let replay = ring.snapshot(cfg.checkpoint_replay);

@@ -216,16 +216,8 @@ fn accuracy(camp: &mut Bootcamp, net: &BootNet, tests: &[(FormulaId, usize)]) ->
 pub fn pretrain(gnn: &GnnConfig, cfg: &PretrainConfig, seed: u64) -> Result<Pretrained> {
     gnn.validate().map_err(candle_core::Error::msg)?;
     let steps = gnn.pretrain_steps;
-    let device = Device::Cpu;
     let (online_vars, target_vars) = (VarMap::new(), VarMap::new());
-    let online = BootNet::new(
-        *gnn,
-        VarBuilder::from_varmap(&online_vars, DType::F32, &device),
-    )?;
-    let target = BootNet::new(
-        *gnn,
-        VarBuilder::from_varmap(&target_vars, DType::F32, &device),
-    )?;
+    let (online, target) = (boot_net(gnn, &online_vars)?, boot_net(gnn, &target_vars)?);
     net::vars::seed(&online_vars, 0, seed)?;
     net::vars::copy(&online_vars, &target_vars)?;
     let mut opt = Adam::new(
@@ -248,7 +240,7 @@ pub fn pretrain(gnn: &GnnConfig, cfg: &PretrainConfig, seed: u64) -> Result<Pret
         .collect();
     let floor = accuracy(&mut camp, &online, &tests)?;
     // (state, action, reward, next state, done)
-    let mut replay: Vec<(FormulaId, usize, f32, FormulaId, bool)> = Vec::new();
+    let mut replay: Vec<Step> = Vec::new();
     let capacity = 50_000;
     let mut f = camp.sample(&mut rng, cfg);
     let mut length = 0;
@@ -288,39 +280,7 @@ pub fn pretrain(gnn: &GnnConfig, cfg: &PretrainConfig, seed: u64) -> Result<Pret
         let batch: Vec<_> = (0..cfg.batch_size)
             .map(|_| replay[rng.random_range(0..replay.len())])
             .collect();
-        let width = gnn.dim();
-        let mut s = Vec::with_capacity(batch.len() * width);
-        let mut s2 = Vec::with_capacity(batch.len() * width);
-        for &(a, _, _, b, done) in &batch {
-            s.extend_from_slice(camp.row(a).expect("stored trees fit"));
-            // A terminal state's value is not read; any row will do.
-            let b = if done { a } else { b };
-            s2.extend_from_slice(camp.row(b).expect("stored trees fit"));
-        }
-        let n = batch.len();
-        let s2 = Tensor::from_vec(s2, (n, width), &device)?;
-        s.extend(s2.flatten_all()?.to_vec1::<f32>()?);
-        // One pass of θ over s and s' together.
-        let both = online.q(&Tensor::from_vec(s, (2 * n, width), &device)?)?;
-        // Double DQN: θ picks the next action, θ⁻ values it.
-        let best = both.narrow(0, n, n)?.argmax(D::Minus1)?.unsqueeze(1)?;
-        let next_q = target.q(&s2)?.gather(&best, 1)?.squeeze(1)?.detach();
-        let next_q = next_q.to_vec1::<f32>()?;
-        let y: Vec<f32> = batch
-            .iter()
-            .zip(&next_q)
-            .map(
-                |(&(_, _, r, _, done), &q)| {
-                    if done { r } else { r + cfg.gamma as f32 * q }
-                },
-            )
-            .collect();
-        let actions: Vec<u32> = batch.iter().map(|t| t.1 as u32).collect();
-        let actions = Tensor::from_vec(actions, (n, 1), &device)?;
-        let q = both.narrow(0, 0, n)?.gather(&actions, 1)?.squeeze(1)?;
-        let y = Tensor::from_vec(y, n, &device)?;
-        let loss = (q - y)?.sqr()?.mean_all()?;
-        opt.backward_step(&loss)?;
+        td_step(&mut camp, (&online, &target), &mut opt, &batch, cfg)?;
         updates += 1;
         if updates % cfg.target_sync.max(1) == 0 {
             net::vars::copy(&online_vars, &target_vars)?;
@@ -337,6 +297,63 @@ pub fn pretrain(gnn: &GnnConfig, cfg: &PretrainConfig, seed: u64) -> Result<Pret
         floor,
         accuracy,
     })
+}
+
+/// A bootcamp network over `vars`.
+fn boot_net(gnn: &GnnConfig, vars: &VarMap) -> Result<BootNet> {
+    BootNet::new(
+        *gnn,
+        VarBuilder::from_varmap(vars, DType::F32, &Device::Cpu),
+    )
+}
+
+/// (state, action, reward, next state, done)
+type Step = (FormulaId, usize, f32, FormulaId, bool);
+
+/// One double-DQN step of `online` on `batch`: θ picks the next action,
+/// θ⁻ (`target`) values it, the squared TD error's mean descends.
+fn td_step(
+    camp: &mut Bootcamp,
+    (online, target): (&BootNet, &BootNet),
+    opt: &mut Adam,
+    batch: &[Step],
+    cfg: &PretrainConfig,
+) -> Result<()> {
+    let device = Device::Cpu;
+    let width = camp.gnn.dim();
+    let mut s = Vec::with_capacity(batch.len() * width);
+    let mut s2 = Vec::with_capacity(batch.len() * width);
+    for &(a, _, _, b, done) in batch {
+        s.extend_from_slice(camp.row(a).expect("stored trees fit"));
+        // A terminal state's value is not read; any row will do.
+        let b = if done { a } else { b };
+        s2.extend_from_slice(camp.row(b).expect("stored trees fit"));
+    }
+    let n = batch.len();
+    let s2 = Tensor::from_vec(s2, (n, width), &device)?;
+    s.extend(s2.flatten_all()?.to_vec1::<f32>()?);
+    // One pass of θ over s and s' together.
+    let both = online.q(&Tensor::from_vec(s, (2 * n, width), &device)?)?;
+    // Double DQN: θ picks the next action, θ⁻ values it.
+    let best = both.narrow(0, n, n)?.argmax(D::Minus1)?.unsqueeze(1)?;
+    let next_q = target.q(&s2)?.gather(&best, 1)?.squeeze(1)?.detach();
+    let next_q = next_q.to_vec1::<f32>()?;
+    let y: Vec<f32> = batch
+        .iter()
+        .zip(&next_q)
+        .map(
+            |(&(_, _, r, _, done), &q)| {
+                if done { r } else { r + cfg.gamma as f32 * q }
+            },
+        )
+        .collect();
+    let actions: Vec<u32> = batch.iter().map(|t| t.1 as u32).collect();
+    let actions = Tensor::from_vec(actions, (n, 1), &device)?;
+    let q = both.narrow(0, 0, n)?.gather(&actions, 1)?.squeeze(1)?;
+    let y = Tensor::from_vec(y, n, &device)?;
+    let loss = (q - y)?.sqr()?.mean_all()?;
+    opt.backward_step(&loss)?;
+    Ok(())
 }
 
 #[cfg(test)]

@@ -26,6 +26,66 @@ pub struct Trained {
 /// How a run turns its replay into a gradient step.
 pub type UpdateFn<'a> = dyn FnMut(&mut Learner, &Ring, &Tables<'_>) -> Result<Option<f32>> + 'a;
 
+/// What a run counts between two greedy tests: the updates due on the
+/// training schedule, their mean loss, and their rate.
+pub(crate) struct Window {
+    /// Updates made so far on the schedule.
+    calls: u64,
+    loss_sum: f64,
+    loss_n: u64,
+    clock: Instant,
+    /// The learner's update count when the window opened.
+    updates_at: u64,
+}
+
+impl Window {
+    /// A window opening now, the learner at `updates`.
+    pub(crate) fn new(updates: u64) -> Window {
+        Window {
+            calls: 0,
+            loss_sum: 0.0,
+            loss_n: 0,
+            clock: Instant::now(),
+            updates_at: updates,
+        }
+    }
+
+    /// Makes the updates `schedule` has due after `step` environment
+    /// steps, counting their losses.
+    pub(crate) fn catch_up(
+        &mut self,
+        due: u64,
+        learner: &mut Learner,
+        ring: &Ring,
+        tables: &Tables<'_>,
+        update: &mut UpdateFn<'_>,
+    ) -> Result<()> {
+        while self.calls < due {
+            self.calls += 1;
+            if let Some(l) = update(learner, ring, tables)? {
+                self.loss_sum += l as f64;
+                self.loss_n += 1;
+            }
+        }
+        Ok(())
+    }
+
+    /// The window's mean loss (NaN without updates) and updates per
+    /// second up to now, the learner at `updates`; the next window opens.
+    pub(crate) fn close(&mut self, updates: u64) -> (f64, f64) {
+        let secs = self.clock.elapsed().as_secs_f64().max(1e-9);
+        let loss = if self.loss_n > 0 {
+            self.loss_sum / self.loss_n as f64
+        } else {
+            f64::NAN
+        };
+        let rate = (updates - self.updates_at) as f64 / secs;
+        (self.loss_sum, self.loss_n) = (0.0, 0);
+        (self.clock, self.updates_at) = (Instant::now(), updates);
+        (loss, rate)
+    }
+}
+
 /// Trains on `setup` with `cfg` from a fresh network; `progress` is told
 /// after every test. The first test is the untrained network's, at step
 /// 0: the floor every later score is read against.
@@ -71,13 +131,10 @@ pub fn run(
     let mut acting = Acting::new(&setup.world, setup.tasks.len(), &cfg.acting(), cfg.seed, 0);
     let mut inputs = Inputs::default();
     let mut metrics = Vec::new();
-    let (mut loss_sum, mut loss_n) = (0.0f64, 0u64);
     // The service's schedule: the shard serves as many batches as are
     // due after so many transitions.
     let schedule = cfg.schedule();
-    let mut calls = 0u64;
-    let mut clock = Instant::now();
-    let mut updates_at_clock = 0u64;
+    let mut window = Window::new(0);
     let mut step = 0u64;
     // The stale copy the environments act with under `policy_lag`.
     let mut lagged: Option<(Learner, u64)> = None;
@@ -103,33 +160,20 @@ pub fn run(
         acting.act(&setup.world, &mut net, &mut ring, eps, &mut |_| {})?;
         let before = step;
         step += n as u64;
-        while calls < schedule.due(step) {
-            calls += 1;
-            if let Some(l) = update(&mut learner, &ring, &tables)? {
-                loss_sum += l as f64;
-                loss_n += 1;
-            }
-        }
+        window.catch_up(schedule.due(step), &mut learner, &ring, &tables, update)?;
         if step / cfg.eval_every > before / cfg.eval_every || step >= cfg.steps {
             let eval = evaluate(setup, &learner, cfg.eval_max_steps)?;
-            let secs = clock.elapsed().as_secs_f64().max(1e-9);
+            let (loss, updates_per_sec) = window.close(learner.updates());
             let m = Metrics {
                 step,
                 epsilon: eps,
-                loss: if loss_n > 0 {
-                    loss_sum / loss_n as f64
-                } else {
-                    f64::NAN
-                },
+                loss,
                 updates: learner.updates(),
-                updates_per_sec: (learner.updates() - updates_at_clock) as f64 / secs,
+                updates_per_sec,
                 eval,
             };
             progress(&m);
             metrics.push(m);
-            (loss_sum, loss_n) = (0.0, 0);
-            clock = Instant::now();
-            updates_at_clock = learner.updates();
         }
     }
     let replay = ring.snapshot(cfg.checkpoint_replay);

@@ -1,13 +1,12 @@
 //! `mqmt actor`: one actor process ([`actor::process`]), set up from its
 //! flags and the job's files, or a container's actor that follows a slot.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
-use ::actor::process::{ActorConfig, Error};
+use ::actor::process::Error;
 use job::JobDir;
 use job::roles::{ActorArgs as Args, HostJob};
 use learner::{Inputs, Learner, OwnedNet};
-use replay::shm::Backpressure;
 
 use super::grpc;
 use super::{CliError, CliResult};
@@ -30,68 +29,27 @@ pub fn run(args: &Args) -> CliResult {
     };
     grpc::stop_with_parent()?;
     let dir = JobDir::open(&host.job_dir);
-    let (setup, cfg, _, _) = super::job::train_setup(&dir)?;
-    let backpressure = match args.backpressure.as_deref() {
-        None => cfg.service.backpressure,
-        Some("block") => Backpressure::Block,
-        Some("drop") => Backpressure::Drop,
-        Some(other) => {
-            return Err(CliError::Input(format!(
-                "--backpressure {other}: use block or drop"
-            )));
-        }
-    };
-    let config = ActorConfig {
-        index: args.index,
-        actors: args.actors,
-        generation: args.generation,
-        start_step: args.start_step,
-        seed: cfg.seed,
-        tasks: setup.tasks.len(),
-        context_len: cfg.learner.model.context_len,
-        acting: cfg.acting(),
-        exploration: cfg.exploration(),
-        apex_alpha: args.apex_alpha.unwrap_or(cfg.service.apex_alpha),
-        backpressure,
-        learner: learner.clone(),
-        token: args.token.token()?,
-        latency_log: args.latency_log.as_ref().map(PathBuf::from),
-    };
+    let (setup, cfg, _, _) = dir.setup().map_err(|e| CliError::Input(e.to_string()))?;
+    let config = args
+        .actor_config(&cfg, setup.tasks.len(), learner, args.token.token()?)
+        .map_err(CliError::Input)?;
     let mut net = OwnedNet {
         setup: &setup,
         learner: Learner::new(setup.dims(), cfg.learner.clone(), cfg.seed)
             .map_err(anyhow::Error::from)?,
         inputs: Inputs::default(),
     };
-    let rt = tokio::runtime::Runtime::new().map_err(anyhow::Error::from)?;
-    let _entered = rt.enter();
-    let shutdown = grpc::shutdown_on_signals();
-    let role = tracing::info_span!(
-        "actor",
-        index = args.index,
-        job = %dir.dir.file_name().unwrap_or_default().to_string_lossy()
-    );
-    let _in_role = role.enter();
-    let (job, index) = (
-        dir.dir
-            .file_name()
-            .unwrap_or_default()
-            .to_string_lossy()
-            .to_string(),
-        args.index.to_string(),
-    );
-    rt.block_on(args.metrics.start(
+    let (job, index) = (dir.id(), args.index.to_string());
+    let _in_role = tracing::info_span!("actor", index = args.index, job = %job).entered();
+    let role = grpc::RoleRuntime::start(
+        &args.metrics,
         &[("role", "actor"), ("job_id", &job), ("actor", &index)],
         &[],
-        mqmt_proto::metrics::no_children(),
-        shutdown.clone(),
-    ))?;
-    let outcome =
-        ::actor::process::run(&config, &setup.world, &mut net, &host.channel(), &shutdown);
-    args.metrics.finish();
-    drop(_in_role);
-    drop(_entered);
-    rt.shutdown_timeout(std::time::Duration::from_secs(1));
+    )?;
+    let channel = host.channel();
+    let outcome = role
+        .run(|| ::actor::process::run(&config, &setup.world, &mut net, &channel, &role.shutdown));
+    role.finish();
     match outcome {
         Ok(r) => {
             tracing::info!(

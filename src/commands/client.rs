@@ -5,14 +5,13 @@ use std::path::Path;
 
 use mqmt_proto::v1::coordinator_client::CoordinatorClient;
 use mqmt_proto::v1::{
-    CancelJobRequest, Job, JobSpec, JobState, ListJobsRequest, SubmitJobRequest, WatchJobRequest,
-    job_event,
+    CancelJobRequest, Job, JobState, ListJobsRequest, SubmitJobRequest, WatchJobRequest, job_event,
 };
 use tokio_stream::StreamExt;
 
 use super::grpc::{self, Authed};
-use super::joblog::JobLog;
 use super::{CliError, CliResult, emit};
+use lab::remote::{JobLog, job_json, result_table, state_name};
 
 /// Where the coordinator is, and the token.
 #[derive(clap::Args, Clone)]
@@ -105,50 +104,17 @@ pub struct SubmitArgs {
 
 /// A text file, or exit 2 naming it.
 pub fn read_text(path: &str) -> Result<String, CliError> {
-    let bytes =
-        std::fs::read(path).map_err(|e| CliError::Input(format!("{path}: cannot read: {e}")))?;
-    String::from_utf8(bytes).map_err(|e| {
-        CliError::Input(format!(
-            "{path}: not UTF-8 text (byte {})",
-            e.utf8_error().valid_up_to()
-        ))
-    })
-}
-
-/// The spec of a submission (read from files, named after them).
-pub fn spec_of(
-    map: &str,
-    tasks: &str,
-    adapt: Option<(&str, &str)>,
-    config: Option<&str>,
-) -> Result<JobSpec, CliError> {
-    let mut spec = JobSpec {
-        map_name: map.to_string(),
-        map_text: read_text(map)?,
-        tasks_name: tasks.to_string(),
-        tasks_text: read_text(tasks)?,
-        ..JobSpec::default()
-    };
-    if let Some((m, t)) = adapt {
-        spec.adapt_map_name = m.to_string();
-        spec.adapt_map_text = read_text(m)?;
-        spec.adapt_tasks_name = t.to_string();
-        spec.adapt_tasks_text = read_text(t)?;
-    }
-    if let Some(c) = config {
-        spec.config_toml = read_text(c)?;
-        spec.config_name = c.to_string();
-    }
-    Ok(spec)
+    job::spec::read_text(path).map_err(|e| CliError::Input(e.to_string()))
 }
 
 pub fn submit(args: &SubmitArgs) -> CliResult {
-    let mut spec = spec_of(
+    let mut spec = job::spec::from_files(
         &args.map,
         &args.tasks,
         args.adapt_map.as_deref().zip(args.adapt_tasks.as_deref()),
         args.config.as_deref(),
-    )?;
+    )
+    .map_err(|e| CliError::Input(e.to_string()))?;
     spec.name = args.name.clone();
     spec.steps = args.steps.unwrap_or(0);
     spec.adapt_steps = args.adapt_steps.unwrap_or(0);
@@ -168,17 +134,6 @@ pub fn submit(args: &SubmitArgs) -> CliResult {
         .map_err(|s| status_error("submit", s))?
         .into_inner();
     emit(&format!("{}\n", job.id))
-}
-
-fn state_name(s: JobState) -> &'static str {
-    match s {
-        JobState::Unspecified => "unknown",
-        JobState::Queued => "queued",
-        JobState::Running => "running",
-        JobState::Succeeded => "succeeded",
-        JobState::Failed => "failed",
-        JobState::Cancelled => "cancelled",
-    }
 }
 
 #[derive(clap::Args)]
@@ -224,28 +179,6 @@ pub fn jobs(args: &JobsArgs) -> CliResult {
     emit(&out)
 }
 
-fn job_json(j: &Job) -> serde_json::Value {
-    let p = j.progress.clone().unwrap_or_default();
-    serde_json::json!({
-        "id": j.id,
-        "state": state_name(j.state()),
-        "reason": j.reason,
-        "name": j.spec.as_ref().map_or("", |s| s.name.as_str()),
-        "phase": p.phase,
-        "env_steps": p.env_steps,
-        "updates": p.updates,
-        "mean_normalized": p.mean_normalized,
-        "shards": p.shards.iter().map(|s| serde_json::json!({
-            "address": s.address, "inserted": s.inserted, "batches": s.batches,
-            "connected": s.connected,
-        })).collect::<Vec<_>>(),
-        "checkpoints": j.checkpoints.iter().map(|c| serde_json::json!({
-            "version": c.version, "sha256": c.sha256, "size": c.size, "phase": c.phase,
-            "env_steps": c.env_steps,
-        })).collect::<Vec<_>>(),
-    })
-}
-
 #[derive(clap::Args)]
 pub struct WatchArgs {
     /// The job.
@@ -256,39 +189,6 @@ pub struct WatchArgs {
     events: Option<String>,
     #[command(flatten)]
     conn: Conn,
-}
-
-/// The result table of a job's newest tests.
-pub fn result_table(job: &Job) -> String {
-    let mut out = String::new();
-    for e in &job.evaluations {
-        out += &format!(
-            "\n{} ({} steps): mean normalised reward {:.3}, success {:.0}%\n",
-            e.phase,
-            e.env_steps,
-            e.mean_normalized,
-            100.0 * e.success_rate
-        );
-        out += &format!(
-            "  {:<14} {:>7} {:>6} {:>8} {:>10}\n",
-            "task", "success", "steps", "optimal", "normalised"
-        );
-        for t in &e.tasks {
-            out += &format!(
-                "  {:<14} {:>7} {:>6} {:>8} {:>10.3}\n",
-                t.name,
-                if t.success { "yes" } else { "no" },
-                if t.success {
-                    t.steps.to_string()
-                } else {
-                    "-".into()
-                },
-                t.optimal_steps,
-                t.normalized
-            );
-        }
-    }
-    out
 }
 
 /// A job's events from its first: its history, then (unless

@@ -5,7 +5,7 @@
 use std::path::Path;
 use std::time::Duration;
 
-pub use mqmt_proto::flags::{ClientTls, TokenArgs, refuse_unprotected};
+pub use mqmt_proto::flags::{ClientTls, MetricsArgs, TokenArgs, refuse_unprotected};
 pub use mqmt_proto::transport::{self, Authed, MAX_MESSAGE, announce, authed, bind, channel};
 use tonic::transport::{Channel, Endpoint};
 
@@ -84,4 +84,57 @@ pub fn shutdown_on_signals() -> tokio_util::sync::CancellationToken {
         cancel.cancel();
     });
     token
+}
+
+/// A role process's runtime, with its shutdown (SIGTERM and SIGINT,
+/// [`shutdown_on_signals`]) and its Prometheus series written or served as
+/// its flags say until it finishes.
+pub struct RoleRuntime<'a> {
+    rt: tokio::runtime::Runtime,
+    /// Cancelled when the role is asked to stop.
+    pub shutdown: tokio_util::sync::CancellationToken,
+    metrics: &'a MetricsArgs,
+}
+
+impl<'a> RoleRuntime<'a> {
+    /// Starts the runtime and the series (labelled `labels`; `reserved`
+    /// are the label keys the role's own series use).
+    pub fn start(
+        metrics: &'a MetricsArgs,
+        labels: &[(&str, &str)],
+        reserved: &[&str],
+    ) -> Result<RoleRuntime<'a>, super::CliError> {
+        let rt = tokio::runtime::Runtime::new().map_err(anyhow::Error::from)?;
+        let shutdown = rt.block_on(async { shutdown_on_signals() });
+        rt.block_on(metrics.start(
+            labels,
+            reserved,
+            mqmt_proto::metrics::no_children(),
+            shutdown.clone(),
+        ))?;
+        Ok(RoleRuntime {
+            rt,
+            shutdown,
+            metrics,
+        })
+    }
+
+    /// Runs `f` inside the runtime (it may spawn tasks and block on them).
+    pub fn run<T>(&self, f: impl FnOnce() -> T) -> T {
+        let _entered = self.rt.enter();
+        f()
+    }
+
+    /// Runs `future` to its end on the runtime.
+    pub fn block_on<F: std::future::Future>(&self, future: F) -> F::Output {
+        self.rt.block_on(future)
+    }
+
+    /// Writes the series a last time (the worker reads the role's final
+    /// counts), and leaves: a blocking task left in the runtime (a name
+    /// lookup) must not hold the exit past the worker's grace.
+    pub fn finish(self) {
+        self.metrics.finish();
+        self.rt.shutdown_timeout(Duration::from_secs(1));
+    }
 }

@@ -3,49 +3,30 @@
 //! processes; the job trains, then adapts to the new tasks and map, and
 //! its checkpoints, metrics, plots and report land in `runs/<job>/`.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
-use ::world::GridMap;
-use job::{Setup, layout, settings, validate};
-use ltl::{Arena, TaskSet};
+use job::validate;
 use mqmt_proto::v1::coordinator_client::CoordinatorClient;
 use mqmt_proto::v1::{Job, JobSpec, JobState, SubmitJobRequest};
 
-use super::client::{download_to, follow, read_text as read, result_table, status_error};
+use super::client::{download_to, follow, read_text as read, status_error};
 use super::grpc;
-use super::joblog::JobLog;
-use super::train::{Args, HOME_ADAPT_MAP, HOME_ADAPT_TASKS, HOME_MAP, HOME_TASKS};
+use super::train::Args;
 use super::{CliError, CliResult, emit};
 use job::roles::ServeArgs;
+use lab::remote::{JobLog, floors, result_table, write_outputs};
 
 /// The job `args` describe.
 fn spec(args: &Args) -> Result<JobSpec, CliError> {
+    let input = |e: job::JobError| CliError::Input(e.to_string());
     let mut spec = match (&args.map, &args.tasks) {
-        (Some(m), Some(t)) => JobSpec {
-            map_name: m.clone(),
-            map_text: read(m)?,
-            tasks_name: t.clone(),
-            tasks_text: read(t)?,
-            ..JobSpec::default()
-        },
-        _ => JobSpec {
-            name: "home-sequential".into(),
-            map_name: "home-21.map (embedded)".into(),
-            map_text: HOME_MAP.into(),
-            tasks_name: "home-sequential-train.ltl (embedded)".into(),
-            tasks_text: HOME_TASKS.into(),
-            adapt_map_name: "home-25.map (embedded)".into(),
-            adapt_map_text: HOME_ADAPT_MAP.into(),
-            adapt_tasks_name: "home-sequential-unseen.ltl (embedded)".into(),
-            adapt_tasks_text: HOME_ADAPT_TASKS.into(),
-            ..JobSpec::default()
-        },
+        (Some(m), Some(t)) => job::spec::from_files(m, t, None, None).map_err(input)?,
+        _ => lab::home::default_job(),
     };
     if let (Some(m), Some(t)) = (&args.adapt_map, &args.adapt_tasks) {
-        spec.adapt_map_name = m.clone();
-        spec.adapt_map_text = read(m)?;
-        spec.adapt_tasks_name = t.clone();
-        spec.adapt_tasks_text = read(t)?;
+        let own = job::spec::from_files(m, t, None, None).map_err(input)?;
+        (spec.adapt_map_name, spec.adapt_map_text) = (own.map_name, own.map_text);
+        (spec.adapt_tasks_name, spec.adapt_tasks_text) = (own.tasks_name, own.tasks_text);
     }
     let mut table: toml::Table = match &args.config {
         Some(p) => toml::from_str(&read(p)?).map_err(|e| CliError::Input(format!("{p}: {e}")))?,
@@ -61,100 +42,6 @@ fn spec(args: &Args) -> Result<JobSpec, CliError> {
     spec.adapt_steps = args.adapt_steps.unwrap_or(0);
     spec.actors = args.actors;
     Ok(spec)
-}
-
-/// Each phase's test before any update (the untrained network for
-/// training, θ_meta zero-shot for adaptation): the floor its result is
-/// read against.
-fn floors(log: &JobLog) -> String {
-    let mut out = String::new();
-    for (phase, what) in [
-        ("train", "untrained network"),
-        ("adapt", "zero-shot, before adapting"),
-    ] {
-        if let Some(m) = log.rows(phase).iter().find(|m| m.step == 0) {
-            out += &format!(
-                "{phase} at step 0 ({what}): mean normalised reward {:.3}, success {:.0}%\n",
-                m.mean_normalized(),
-                100.0 * m.success_rate()
-            );
-        }
-    }
-    out
-}
-
-fn setup_of(
-    map_name: &str,
-    map: &str,
-    tasks_name: &str,
-    tasks: &str,
-    props: Option<&[String]>,
-    cfg: &job::TrainConfig,
-) -> anyhow::Result<Setup> {
-    let map = GridMap::parse(map_name, map).map_err(|e| anyhow::anyhow!("{e}"))?;
-    let mut arena = Arena::new();
-    let tasks =
-        TaskSet::parse(&mut arena, tasks_name, tasks).map_err(|e| anyhow::anyhow!("{e}"))?;
-    let props = match props {
-        Some(p) => p.to_vec(),
-        None => layout(&map, &arena, &tasks),
-    };
-    Ok(Setup::new(arena, tasks, map, &props, cfg)?)
-}
-
-/// Writes the plots and reports of a finished job into `out` (its
-/// metrics CSVs are there already, written as the tests came).
-fn write_outputs(out: &Path, spec: &JobSpec, log: &JobLog) -> anyhow::Result<Vec<PathBuf>> {
-    let (cfg, adapt_cfg) = settings(spec).map_err(|e| anyhow::anyhow!(e))?;
-    let mut written = Vec::new();
-    let train = setup_of(
-        &spec.map_name,
-        &spec.map_text,
-        &spec.tasks_name,
-        &spec.tasks_text,
-        None,
-        &cfg,
-    )?;
-    let phases = [("train", "curve.png", "report.md")];
-    for (phase, png, md) in phases {
-        let r = log.rows(phase);
-        let source = format!("{} with {}", spec.map_name, spec.tasks_name);
-        lab::report::write_run(
-            &out.join(png),
-            &out.join(md),
-            "training",
-            &source,
-            &cfg,
-            &train,
-            r,
-        )?;
-        written.extend([out.join(png), out.join(md)]);
-    }
-    if !spec.adapt_map_text.is_empty() {
-        let props = layout(&train.map, &train.arena, &train.tasks);
-        let run_cfg = adapt_cfg.run_config(&cfg);
-        let setup = setup_of(
-            &spec.adapt_map_name,
-            &spec.adapt_map_text,
-            &spec.adapt_tasks_name,
-            &spec.adapt_tasks_text,
-            Some(&props),
-            &run_cfg,
-        )?;
-        let r = log.rows("adapt");
-        let source = format!("{} with {}", spec.adapt_map_name, spec.adapt_tasks_name);
-        lab::report::write_run(
-            &out.join("adapt-curve.png"),
-            &out.join("adapt-report.md"),
-            "adaptation",
-            &source,
-            &run_cfg,
-            &setup,
-            r,
-        )?;
-        written.extend([out.join("adapt-curve.png"), out.join("adapt-report.md")]);
-    }
-    Ok(written)
 }
 
 pub fn run(args: &Args) -> CliResult {

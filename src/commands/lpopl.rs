@@ -92,59 +92,10 @@ pub fn run(args: &Args) -> CliResult {
     let out = PathBuf::from(&args.out);
     std::fs::create_dir_all(&out)
         .map_err(|e| CliError::Input(format!("{}: cannot create: {e}", out.display())))?;
-    check_settings(&out.join("runs"), &cfg)?;
+    lab::lpopl::check_settings(&out.join("runs"), &cfg)?.map_err(CliError::Input)?;
     let workers = args
         .workers
         .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
-    let mut summary = String::from(
-        "# LPOPL craft benchmark\n\nMean normalised discounted reward of the greedy test (normalised by the published optimum's γ^(k*−1)); percentiles over all (map, seed) runs of a group.\n\n",
-    );
-    summary += &format!(
-        "{} maps × {} seeds, {} steps per run.\n\n",
-        maps.len(),
-        args.seeds,
-        args.steps
-    );
-    summary += "| suite | maps | final median | median first ≥ 0.9 | median first ≥ 0.95 |\n| --- | --- | --- | --- | --- |\n";
-    for suite in suites {
-        let runs = lab::lpopl::run_all(
-            suite,
-            &maps,
-            args.seeds,
-            &cfg,
-            workers,
-            Some(&out.join("runs")),
-        )?;
-        summary += &lab::lpopl::write(&out, suite, &runs)?;
-    }
-    let path = out.join("summary.md");
-    std::fs::write(&path, &summary).map_err(|e| {
-        CliError::Other(anyhow::Error::new(e).context(format!("writing {}", path.display())))
-    })?;
-    eprint!("{summary}");
-    Ok(())
-}
-
-/// Kept runs are only reused under the settings that made them: the first
-/// run writes `runs/settings.toml`, and a rerun with other settings is
-/// refused rather than mixed in. The files are compared as settings, so a
-/// setting added since (at its default) does not count as a change.
-fn check_settings(runs: &Path, cfg: &TrainConfig) -> CliResult {
-    let text = toml::to_string(cfg).map_err(|e| CliError::Other(e.into()))?;
-    let path = runs.join("settings.toml");
-    match std::fs::read_to_string(&path) {
-        Ok(old) if toml::from_str::<TrainConfig>(&old).ok().as_ref() == Some(cfg) => Ok(()),
-        Ok(_) => Err(CliError::Input(format!(
-            "{}: the kept runs were made with other settings; use another --out or delete {}",
-            path.display(),
-            runs.display()
-        ))),
-        Err(_) => std::fs::create_dir_all(runs)
-            .and_then(|()| std::fs::write(&path, text))
-            .map_err(|e| {
-                CliError::Other(
-                    anyhow::Error::new(e).context(format!("writing {}", path.display())),
-                )
-            }),
-    }
+    let summary = lab::lpopl::protocol(&suites, &maps, args.seeds, &cfg, workers, &out)?;
+    super::emit(&summary)
 }

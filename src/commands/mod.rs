@@ -9,8 +9,6 @@ pub mod client;
 pub mod eval;
 pub mod experiment;
 pub mod grpc;
-pub mod job;
-pub mod joblog;
 pub mod learner;
 pub mod local;
 pub mod lpopl;
@@ -68,6 +66,13 @@ impl From<anyhow::Error> for CliError {
 /// they gave.
 impl From<mqmt_proto::transport::Error> for CliError {
     fn from(e: mqmt_proto::transport::Error) -> Self {
+        CliError::Input(e.to_string())
+    }
+}
+
+/// A job's log could not be written where the user asked: exit 2.
+impl From<lab::remote::LogError> for CliError {
+    fn from(e: lab::remote::LogError) -> Self {
         CliError::Input(e.to_string())
     }
 }

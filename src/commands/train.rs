@@ -4,18 +4,11 @@
 
 use std::path::{Path, PathBuf};
 
-use ::world::GridMap;
 use job::{Setup, TrainConfig, layout};
 use learner::{RunLog, out_paths, save_checkpoint, train};
-use ltl::{Arena, TaskSet};
+use ltl::Arena;
 
 use super::{CliError, CliResult, load_map, load_tasks};
-
-/// The default job's world: the paper's home, embedded.
-pub use lab::home::{
-    HOME_21 as HOME_MAP, HOME_25 as HOME_ADAPT_MAP, SEQUENTIAL_TRAIN as HOME_TASKS,
-    SEQUENTIAL_UNSEEN as HOME_ADAPT_TASKS,
-};
 
 #[derive(clap::Args)]
 pub struct Args {
@@ -91,14 +84,8 @@ pub fn run(args: &Args) -> CliResult {
             format!("{m} with {t}"),
         ),
         _ => {
-            let map = GridMap::parse("home-21.map (embedded)", HOME_MAP)
-                .map_err(|e| CliError::Other(e.into()))?;
-            let tasks = TaskSet::parse(
-                &mut arena,
-                "home-sequential-train.ltl (embedded)",
-                HOME_TASKS,
-            )
-            .map_err(|e| CliError::Other(e.into()))?;
+            let (map, home, tasks) = lab::home::training_world();
+            arena = home;
             (
                 map,
                 tasks,

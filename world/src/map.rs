@@ -73,65 +73,7 @@ impl GridMap {
             msg,
         };
         let lines: Vec<&str> = text.lines().collect();
-        let skippable = |l: &str| l.trim().is_empty() || l.trim_start().starts_with('#');
-        let mut legend: BTreeMap<char, (String, usize)> = BTreeMap::new();
-        let mut i = 0;
-        while i < lines.len() {
-            let line = lines[i];
-            if skippable(line) {
-                i += 1;
-                continue;
-            }
-            let Some(eq) = line.find('=') else { break };
-            let key = line[..eq].trim();
-            let key_col = 1 + line[..eq].chars().take_while(|c| c.is_whitespace()).count();
-            let mut key_chars = key.chars();
-            let letter = match (key_chars.next(), key_chars.next()) {
-                (Some(c), None) if c.is_ascii_alphabetic() => c,
-                _ => {
-                    return Err(err(
-                        i + 1,
-                        key_col,
-                        format!("a legend key is one letter, not '{key}'"),
-                    ));
-                }
-            };
-            if letter == 'X' || letter == 'A' {
-                return Err(err(
-                    i + 1,
-                    key_col,
-                    format!(
-                        "'{letter}' is reserved ('X' is a wall, 'A' the start) and cannot be in the legend"
-                    ),
-                ));
-            }
-            let name = line[eq + 1..].trim();
-            let name_col = 1
-                + line[..eq + 1].chars().count()
-                + line[eq + 1..]
-                    .chars()
-                    .take_while(|c| c.is_whitespace())
-                    .count();
-            if !ltl::is_prop_name(name) {
-                return Err(err(
-                    i + 1,
-                    name_col,
-                    format!(
-                        "'{name}' is not a valid proposition name (letters, digits and '_', starting with a letter or '_')"
-                    ),
-                ));
-            }
-            if let Some((_, first)) = legend.get(&letter) {
-                return Err(err(
-                    i + 1,
-                    key_col,
-                    format!("'{letter}' is already in the legend on line {first}"),
-                ));
-            }
-            legend.insert(letter, (name.to_string(), i + 1));
-            i += 1;
-        }
-        let first = i;
+        let (legend, first) = parse_legend(&lines, &err)?;
         let last = match (first..lines.len()).rev().find(|&j| !skippable(lines[j])) {
             Some(j) => j,
             None => {
@@ -158,74 +100,7 @@ impl GridMap {
                 ),
             ));
         }
-        let mut names: Vec<String> = Vec::new();
-        let mut raw: Vec<Result<Option<String>, ()>> = Vec::with_capacity(rows.len() * width);
-        let mut start: Option<(usize, usize, usize, usize)> = None;
-        for (r, (line, row)) in rows.iter().enumerate() {
-            if row.len() != width {
-                return Err(err(
-                    *line,
-                    row.len().min(width) + 1,
-                    format!(
-                        "this row has {} cells but the first row (line {first_line}) has {width}: every row must be as wide",
-                        row.len()
-                    ),
-                ));
-            }
-            for (c, &ch) in row.iter().enumerate() {
-                let cell = match ch {
-                    'X' => Err(()),
-                    ' ' | '.' => Ok(None),
-                    'A' => {
-                        if let Some((_, _, l0, c0)) = start {
-                            return Err(err(
-                                *line,
-                                c + 1,
-                                format!("a second start cell 'A' (the first is at {l0}:{c0})"),
-                            ));
-                        }
-                        start = Some((r, c, *line, c + 1));
-                        Ok(None)
-                    }
-                    ch if ch.is_ascii_alphabetic() => match legend.get(&ch) {
-                        Some((name, _)) => Ok(Some(name.clone())),
-                        None if ch.is_ascii_lowercase() => Ok(Some(ch.to_string())),
-                        None => {
-                            return Err(err(
-                                *line,
-                                c + 1,
-                                format!(
-                                    "'{ch}' has no legend entry: add a line '{ch} = Name' above the grid"
-                                ),
-                            ));
-                        }
-                    },
-                    '\t' => {
-                        return Err(err(
-                            *line,
-                            c + 1,
-                            "a tab in the grid: use spaces or '.' for free cells".into(),
-                        ));
-                    }
-                    ch => {
-                        return Err(err(
-                            *line,
-                            c + 1,
-                            format!(
-                                "unexpected character '{}' in the grid (walls are 'X', free cells ' ' or '.')",
-                                ch.escape_debug()
-                            ),
-                        ));
-                    }
-                };
-                if let Ok(Some(name)) = &cell
-                    && !names.contains(name)
-                {
-                    names.push(name.clone());
-                }
-                raw.push(cell);
-            }
-        }
+        let (raw, mut names, start) = parse_grid(&rows, &legend, &err)?;
         if names.len() > MAX_MAP_PROPS {
             return Err(err(
                 first_line,
@@ -304,6 +179,157 @@ impl GridMap {
         }
         out.extend(self.props.iter().map(|p| Some(p.as_str())));
         out
+    }
+}
+
+/// A map line that holds nothing: blank, or a `#` comment.
+fn skippable(l: &str) -> bool {
+    l.trim().is_empty() || l.trim_start().starts_with('#')
+}
+
+/// A map's legend: each letter's proposition, and the line it was given
+/// on.
+type Legend = BTreeMap<char, (String, usize)>;
+
+/// A map error at a line and column (1-based).
+type ErrAt<'a> = &'a dyn Fn(usize, usize, String) -> MapError;
+
+/// The legend (`K = Name` lines) at the top of a map: each letter's
+/// proposition and the line it was given on, and the index of the line
+/// the grid starts at.
+fn parse_legend(lines: &[&str], err: ErrAt<'_>) -> Result<(Legend, usize), MapError> {
+    let mut legend: BTreeMap<char, (String, usize)> = BTreeMap::new();
+    let mut i = 0;
+    while i < lines.len() {
+        let line = lines[i];
+        if skippable(line) {
+            i += 1;
+            continue;
+        }
+        let Some(eq) = line.find('=') else { break };
+        let key = line[..eq].trim();
+        let key_col = 1 + line[..eq].chars().take_while(|c| c.is_whitespace()).count();
+        let mut key_chars = key.chars();
+        let letter = match (key_chars.next(), key_chars.next()) {
+            (Some(c), None) if c.is_ascii_alphabetic() => c,
+            _ => {
+                return Err(err(
+                    i + 1,
+                    key_col,
+                    format!("a legend key is one letter, not '{key}'"),
+                ));
+            }
+        };
+        if letter == 'X' || letter == 'A' {
+            return Err(err(
+                i + 1,
+                key_col,
+                format!(
+                    "'{letter}' is reserved ('X' is a wall, 'A' the start) and cannot be in the legend"
+                ),
+            ));
+        }
+        let name = line[eq + 1..].trim();
+        let name_col = 1
+            + line[..eq + 1].chars().count()
+            + line[eq + 1..]
+                .chars()
+                .take_while(|c| c.is_whitespace())
+                .count();
+        if !ltl::is_prop_name(name) {
+            return Err(err(
+                i + 1,
+                name_col,
+                format!(
+                    "'{name}' is not a valid proposition name (letters, digits and '_', starting with a letter or '_')"
+                ),
+            ));
+        }
+        if let Some((_, first)) = legend.get(&letter) {
+            return Err(err(
+                i + 1,
+                key_col,
+                format!("'{letter}' is already in the legend on line {first}"),
+            ));
+        }
+        legend.insert(letter, (name.to_string(), i + 1));
+        i += 1;
+    }
+    Ok((legend, i))
+}
+
+/// What the grid's cells read: `Err(())` a wall, `Ok(None)` free, `Ok(Some)`
+/// a proposition's cell; the propositions in order of appearance; and the
+/// start (row, column, line, column in the file).
+type Grid = (
+    Vec<Result<Option<String>, ()>>,
+    Vec<String>,
+    Option<(usize, usize, usize, usize)>,
+);
+
+/// Reads the grid's rows (each with its line number).
+fn parse_grid(
+    rows: &[(usize, Vec<char>)],
+    legend: &Legend,
+    err: ErrAt<'_>,
+) -> Result<Grid, MapError> {
+    let (first_line, width) = (rows[0].0, rows[0].1.len());
+    let mut names: Vec<String> = Vec::new();
+    let mut raw: Vec<Result<Option<String>, ()>> = Vec::with_capacity(rows.len() * width);
+    let mut start: Option<(usize, usize, usize, usize)> = None;
+    for (r, (line, row)) in rows.iter().enumerate() {
+        if row.len() != width {
+            return Err(err(
+                *line,
+                row.len().min(width) + 1,
+                format!(
+                    "this row has {} cells but the first row (line {first_line}) has {width}: every row must be as wide",
+                    row.len()
+                ),
+            ));
+        }
+        for (c, &ch) in row.iter().enumerate() {
+            if ch == 'A' {
+                if let Some((_, _, l0, c0)) = start {
+                    return Err(err(
+                        *line,
+                        c + 1,
+                        format!("a second start cell 'A' (the first is at {l0}:{c0})"),
+                    ));
+                }
+                start = Some((r, c, *line, c + 1));
+            }
+            let cell = parse_cell(ch, legend).map_err(|msg| err(*line, c + 1, msg))?;
+            if let Ok(Some(name)) = &cell
+                && !names.contains(name)
+            {
+                names.push(name.clone());
+            }
+            raw.push(cell);
+        }
+    }
+    Ok((raw, names, start))
+}
+
+/// What one grid character is: `Err(())` a wall, `Ok(None)` a free cell
+/// (the start's too), `Ok(Some(name))` a proposition's cell; the outer
+/// `Err` says why it is none of these.
+fn parse_cell(ch: char, legend: &Legend) -> Result<Result<Option<String>, ()>, String> {
+    match ch {
+        'X' => Ok(Err(())),
+        ' ' | '.' | 'A' => Ok(Ok(None)),
+        ch if ch.is_ascii_alphabetic() => match legend.get(&ch) {
+            Some((name, _)) => Ok(Ok(Some(name.clone()))),
+            None if ch.is_ascii_lowercase() => Ok(Ok(Some(ch.to_string()))),
+            None => Err(format!(
+                "'{ch}' has no legend entry: add a line '{ch} = Name' above the grid"
+            )),
+        },
+        '\t' => Err("a tab in the grid: use spaces or '.' for free cells".into()),
+        ch => Err(format!(
+            "unexpected character '{}' in the grid (walls are 'X', free cells ' ' or '.')",
+            ch.escape_debug()
+        )),
     }
 }
 

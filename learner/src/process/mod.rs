@@ -8,6 +8,7 @@
 //! the job's files into a [`Config`], binds, and calls it.
 
 mod adapting;
+mod args;
 mod feeds;
 mod report;
 mod train;
@@ -126,6 +127,12 @@ pub enum Error {
     /// The server of the weights failed.
     #[error("learner server: {0}")]
     Serve(#[from] tonic::transport::Error),
+}
+
+impl From<job::checkpoint::HeaderError> for Error {
+    fn from(e: job::checkpoint::HeaderError) -> Self {
+        Error::Learner(e.into())
+    }
 }
 
 impl From<candle_core::Error> for Error {
