@@ -93,20 +93,33 @@ enum Command {
 }
 
 /// One compute thread per process unless `RAYON_NUM_THREADS` says
-/// otherwise ([`learner::startup::ONE_COMPUTE_THREAD`]).
-fn one_compute_thread_by_default() {
-    if let Some(err) =
-        learner::startup::restart_with_defaults(&[learner::startup::ONE_COMPUTE_THREAD])
-    {
-        // Only reached when exec failed: go on with candle's default.
-        eprintln!("mqmt: could not set one compute thread ({err}); going on with candle's default");
+/// otherwise ([`learner::startup::ONE_COMPUTE_THREAD`]); returns why not
+/// when the process could not be started again with it (candle's default
+/// then stands).
+fn one_compute_thread_by_default() -> Option<std::io::Error> {
+    learner::startup::restart_with_defaults(&[learner::startup::ONE_COMPUTE_THREAD])
+}
+
+/// Tells the user why the command failed: the line `error: FILE:LINE:COL:
+/// ...` a person reads (and tests match), or with `--log-format json` the
+/// same as a log record, as a cluster's collector reads every line.
+fn report(e: &commands::CliError, format: LogFormat) {
+    match format {
+        LogFormat::Json => tracing::error!(exit_code = e.exit_code(), "{e}"),
+        LogFormat::Text => {
+            use std::io::Write;
+            let _ = writeln!(std::io::stderr(), "{e}");
+        }
     }
 }
 
 fn main() -> ExitCode {
-    one_compute_thread_by_default();
+    let not_restarted = one_compute_thread_by_default();
     let cli = Cli::parse();
     init_logs(cli.log_format);
+    if let Some(err) = not_restarted {
+        tracing::warn!("could not set one compute thread ({err}); going on with candle's default");
+    }
     let result = match cli.command {
         Command::Check(args) => commands::check::run(&args),
         Command::Subtasks(args) => commands::subtasks::run(&args),
@@ -138,7 +151,7 @@ fn main() -> ExitCode {
     match result {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("{e}");
+            report(&e, cli.log_format);
             ExitCode::from(e.exit_code())
         }
     }

@@ -5,6 +5,9 @@
 //!
 //! [`run`] is the whole process; `mqmt actor` only reads its flags and the
 //! job's files into an [`ActorConfig`] and a [`Network`], and calls it.
+//!
+//! [`run`] (about 85 lines) is the actor's loop: new weights, ε for this
+//! step, acting and sending, in one place with the counts they share.
 
 use std::io::Write;
 use std::path::{Path, PathBuf};

@@ -382,7 +382,7 @@ impl TrainConfig {
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum EncodingKind {
-    /// The structured [`Encoding`] of progression gains.
+    /// The structured [`Encoding`](world::Encoding) of progression gains.
     #[default]
     Gains,
     /// One entry per sub-task class.

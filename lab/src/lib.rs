@@ -2,7 +2,7 @@
 //! on one footing ([`experiment`]), LPOPL's benchmark protocol
 //! ([`lpopl`]), the report, curves and table of a run ([`report`]),
 //! pictures of maps and paths ([`render`]), the benchmark of every hot
-//! path ([`bench`]), a service job's tests, results and report on its
+//! path ([`bench`](mod@bench)), a service job's tests, results and report on its
 //! user's machine ([`remote`]), and the paper's home world, embedded
 //! ([`home`]).
 //!

@@ -130,53 +130,12 @@ pub fn run_all(
                         let Some(&(m, seed)) = jobs.get(i) else {
                             return Ok(());
                         };
-                        let map = GridMap::parse(&format!("map_{m}.txt"), MAPS[m])
-                            .map_err(|e| anyhow!("{e}"))?;
-                        let mut arena = Arena::new();
-                        let tasks =
-                            TaskSet::parse(&mut arena, suite, text).map_err(|e| anyhow!("{e}"))?;
-                        let props = layout(&map, &arena, &tasks);
-                        let run_cfg = TrainConfig {
-                            seed,
-                            ..cfg.clone()
-                        };
-                        let setup = Setup::new(arena, tasks, map, &props, &run_cfg)?;
-                        // With a runs folder, each run's tests go to a
-                        // TensorBoard run of its own as they are made.
-                        let mut log = match runs_dir {
-                            Some(d) => {
-                                let dir = run_path(d, suite, m, seed).with_extension("");
-                                if dir.exists() {
-                                    std::fs::remove_dir_all(&dir)?;
-                                }
-                                Some(learner::RunLog::create(
-                                    "train",
-                                    &dir.join("metrics.csv"),
-                                    &dir,
-                                )?)
-                            }
-                            None => None,
-                        };
-                        let trained = train(&setup, &run_cfg, |r| {
-                            if let Some(log) = log.as_mut() {
-                                log.keep(r, true);
-                            }
-                        })?;
-                        if let Some(log) = log.as_mut() {
-                            log.check()?;
-                        }
-                        let curve: Curve = trained
-                            .metrics
-                            .iter()
-                            .map(|r| (r.step, r.mean_normalized()))
-                            .collect();
-                        if let Some(d) = runs_dir {
-                            let rows = curve.iter().zip(&trained.metrics);
-                            let rows = rows.map(|(&(s, v), r)| (s, v, r.loss));
-                            save_curve(&run_path(d, suite, m, seed), rows)?;
-                        }
-                        eprintln!("{suite}: map_{m} seed {seed} done");
-                        results.lock().expect("results lock").push((m, seed, curve));
+                        let curve = one_run(suite, text, m, seed, cfg, runs_dir)?;
+                        tracing::info!("{suite}: map_{m} seed {seed} done");
+                        results
+                            .lock()
+                            .unwrap_or_else(|p| p.into_inner())
+                            .push((m, seed, curve));
                     }
                 })
             })
@@ -187,9 +146,64 @@ pub fn run_all(
         }
         Ok(())
     })?;
-    let mut out = results.into_inner().expect("results lock");
+    let mut out = results.into_inner().unwrap_or_else(|p| p.into_inner());
     out.sort_by_key(|(m, s, _)| (*m, *s));
     Ok(out)
+}
+
+/// One run of the protocol: `suite`'s tasks (`text`) on map `m` with
+/// `seed`; with a runs folder, its tests go to a TensorBoard run of its
+/// own as they are made and its curve is kept.
+fn one_run(
+    suite: &str,
+    text: &str,
+    m: usize,
+    seed: u64,
+    cfg: &TrainConfig,
+    runs_dir: Option<&Path>,
+) -> Result<Curve> {
+    let map = GridMap::parse(&format!("map_{m}.txt"), MAPS[m]).map_err(|e| anyhow!("{e}"))?;
+    let mut arena = Arena::new();
+    let tasks = TaskSet::parse(&mut arena, suite, text).map_err(|e| anyhow!("{e}"))?;
+    let props = layout(&map, &arena, &tasks);
+    let run_cfg = TrainConfig {
+        seed,
+        ..cfg.clone()
+    };
+    let setup = Setup::new(arena, tasks, map, &props, &run_cfg)?;
+    let mut log = match runs_dir {
+        Some(d) => {
+            let dir = run_path(d, suite, m, seed).with_extension("");
+            if dir.exists() {
+                std::fs::remove_dir_all(&dir)?;
+            }
+            Some(learner::RunLog::create(
+                "train",
+                &dir.join("metrics.csv"),
+                &dir,
+            )?)
+        }
+        None => None,
+    };
+    let trained = train(&setup, &run_cfg, |r| {
+        if let Some(log) = log.as_mut() {
+            log.keep(r, true);
+        }
+    })?;
+    if let Some(log) = log.as_mut() {
+        log.check()?;
+    }
+    let curve: Curve = trained
+        .metrics
+        .iter()
+        .map(|r| (r.step, r.mean_normalized()))
+        .collect();
+    if let Some(d) = runs_dir {
+        let rows = curve.iter().zip(&trained.metrics);
+        let rows = rows.map(|(&(s, v), r)| (s, v, r.loss));
+        save_curve(&run_path(d, suite, m, seed), rows)?;
+    }
+    Ok(curve)
 }
 
 /// The q-th percentile (0–100) by linear interpolation.

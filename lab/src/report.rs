@@ -63,59 +63,10 @@ pub fn step_chart_marked(
         .draw()
         .map_err(|e| err(&e))?;
     for (i, s) in series.iter().enumerate() {
-        let color = s.color;
-        // Each line is drawn wider than the ones after it, so that lines
-        // that coincide (a run at 1.0 throughout) all stay in sight.
-        // From 2 to 8 pixels, however many lines there are.
-        let width = 2 + (6 * (series.len() - 1 - i) / series.len().max(2).saturating_sub(1)) as u32;
-        if !s.band.is_empty() {
-            let outline: Vec<(u64, f64)> = s
-                .band
-                .iter()
-                .map(|&(x, _, hi)| (x, hi))
-                .chain(s.band.iter().rev().map(|&(x, lo, _)| (x, lo)))
-                .collect();
-            chart
-                .draw_series(std::iter::once(Polygon::new(
-                    outline,
-                    color.mix(0.2).filled(),
-                )))
-                .map_err(|e| err(&e))?;
-        }
-        chart
-            .draw_series(LineSeries::new(s.points.clone(), color.stroke_width(width)))
-            .map_err(|e| err(&e))?
-            .label(s.name.clone())
-            .legend(move |(x, y)| {
-                PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(width))
-            });
-        if let [point] = s.points[..] {
-            // One test (a run shorter than the test interval): no line to
-            // draw, so a dot.
-            chart
-                .draw_series(std::iter::once(Circle::new(
-                    point,
-                    width + 2,
-                    color.filled(),
-                )))
-                .map_err(|e| err(&e))?;
-        }
+        draw_series(&mut chart, s, (i, series.len()), &err)?;
     }
-    if let Some((step, text)) = mark {
-        let grey = RGBColor(90, 90, 90);
-        chart
-            .draw_series(std::iter::once(PathElement::new(
-                vec![(step, 0.0), (step, 1.05)],
-                grey.stroke_width(1),
-            )))
-            .map_err(|e| err(&e))?;
-        chart
-            .draw_series(std::iter::once(Text::new(
-                text.to_string(),
-                (step, 1.03),
-                ("sans-serif", 13).into_font().color(&grey),
-            )))
-            .map_err(|e| err(&e))?;
+    if let Some(mark) = mark {
+        draw_mark(&mut chart, mark, &err)?;
     }
     chart
         .configure_series_labels()
@@ -127,6 +78,87 @@ pub fn step_chart_marked(
         .map_err(|e| err(&e))?;
     root.present()
         .with_context(|| format!("writing {}", out.display()))?;
+    Ok(())
+}
+
+/// A step chart's plotting area: steps across, a score in [0, 1.05] up.
+type Chart<'a, 'b> = ChartContext<
+    'a,
+    BitMapBackend<'b>,
+    plotters::coord::cartesian::Cartesian2d<
+        plotters::coord::types::RangedCoordu64,
+        plotters::coord::types::RangedCoordf64,
+    >,
+>;
+
+/// Series `s`, the `i`-th of `n`: its band, its line and legend entry, and
+/// a dot when it is one point.
+fn draw_series(
+    chart: &mut Chart<'_, '_>,
+    s: &Series,
+    (i, n): (usize, usize),
+    err: &dyn Fn(&dyn std::fmt::Display) -> anyhow::Error,
+) -> Result<()> {
+    let color = s.color;
+    // Each line is drawn wider than the ones after it, so that lines
+    // that coincide (a run at 1.0 throughout) all stay in sight.
+    // From 2 to 8 pixels, however many lines there are.
+    let width = 2 + (6 * (n - 1 - i) / n.max(2).saturating_sub(1)) as u32;
+    if !s.band.is_empty() {
+        let outline: Vec<(u64, f64)> = s
+            .band
+            .iter()
+            .map(|&(x, _, hi)| (x, hi))
+            .chain(s.band.iter().rev().map(|&(x, lo, _)| (x, lo)))
+            .collect();
+        chart
+            .draw_series(std::iter::once(Polygon::new(
+                outline,
+                color.mix(0.2).filled(),
+            )))
+            .map_err(|e| err(&e))?;
+    }
+    chart
+        .draw_series(LineSeries::new(s.points.clone(), color.stroke_width(width)))
+        .map_err(|e| err(&e))?
+        .label(s.name.clone())
+        .legend(move |(x, y)| {
+            PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(width))
+        });
+    if let [point] = s.points[..] {
+        // One test (a run shorter than the test interval): no line to
+        // draw, so a dot.
+        chart
+            .draw_series(std::iter::once(Circle::new(
+                point,
+                width + 2,
+                color.filled(),
+            )))
+            .map_err(|e| err(&e))?;
+    }
+    Ok(())
+}
+
+/// A vertical line at `step`, captioned `text`.
+fn draw_mark(
+    chart: &mut Chart<'_, '_>,
+    (step, text): (u64, &str),
+    err: &dyn Fn(&dyn std::fmt::Display) -> anyhow::Error,
+) -> Result<()> {
+    let grey = RGBColor(90, 90, 90);
+    chart
+        .draw_series(std::iter::once(PathElement::new(
+            vec![(step, 0.0), (step, 1.05)],
+            grey.stroke_width(1),
+        )))
+        .map_err(|e| err(&e))?;
+    chart
+        .draw_series(std::iter::once(Text::new(
+            text.to_string(),
+            (step, 1.03),
+            ("sans-serif", 13).into_font().color(&grey),
+        )))
+        .map_err(|e| err(&e))?;
     Ok(())
 }
 

@@ -127,8 +127,27 @@ pub fn save_learner(
         "replay_labels".to_string(),
         serde_json::to_string(&labels).map_err(|e| unwritable(&e))?,
     );
-    // The features of the cells, so that a reader on another map (which
-    // cannot look the cells up) still has what the agent sensed.
+    let mut extra = replay_columns(setup, replay);
+    if let Some(point) = resume {
+        let (state, state_meta) = learner.resume_state()?;
+        extra.extend(state);
+        meta.extend(state_meta);
+        extra.extend(resume_columns(&point.replay));
+        meta.insert(RESUME_INSERTED.into(), point.inserted.to_string());
+        meta.insert("resume.instance".into(), point.instance.to_string());
+        let shards = serde_json::to_string(&point.shards).map_err(|e| unwritable(&e))?;
+        let metrics = serde_json::to_string(&point.metrics).map_err(|e| unwritable(&e))?;
+        meta.insert("resume.shards".into(), shards);
+        meta.insert("resume.metrics".into(), metrics);
+    }
+    learner.save(path, &extra, meta).map_err(|e| unwritable(&e))
+}
+
+/// The replay sample as the checkpoint's tensors: the cells' features
+/// (so that a reader on another map, which cannot look the cells up,
+/// still has what the agent sensed) and each transition's action, label,
+/// reward, end, link, sub-task and task.
+fn replay_columns(setup: &Setup, replay: &Snapshot) -> Vec<net::Extra> {
     let features = setup.features();
     let r = &replay.items;
     let (n, d) = (r.len(), features.dim());
@@ -139,7 +158,7 @@ pub fn save_learner(
             .collect()
     };
     let column = |f: fn(&Transition) -> f32| r.iter().map(f).collect::<Vec<f32>>();
-    let extra = vec![
+    vec![
         (REPLAY_TENSORS[0].to_string(), vec![n, d], obs(|t| t.cell)),
         (
             REPLAY_TENSORS[1].to_string(),
@@ -177,21 +196,7 @@ pub fn save_learner(
             vec![n],
             column(|t| t.root as f32),
         ),
-    ];
-    let mut extra = extra;
-    if let Some(point) = resume {
-        let (state, state_meta) = learner.resume_state()?;
-        extra.extend(state);
-        meta.extend(state_meta);
-        extra.extend(resume_columns(&point.replay));
-        meta.insert(RESUME_INSERTED.into(), point.inserted.to_string());
-        meta.insert("resume.instance".into(), point.instance.to_string());
-        let shards = serde_json::to_string(&point.shards).map_err(|e| unwritable(&e))?;
-        let metrics = serde_json::to_string(&point.metrics).map_err(|e| unwritable(&e))?;
-        meta.insert("resume.shards".into(), shards);
-        meta.insert("resume.metrics".into(), metrics);
-    }
-    learner.save(path, &extra, meta).map_err(|e| unwritable(&e))
+    ]
 }
 
 /// Metadata field `k` of the checkpoint at `path`, read as JSON.

@@ -366,17 +366,7 @@ pub fn run(
         envs.step(&real.world, &[action], &mut out);
         let class = options.class(run.option);
         let (done, last) = (out.done[0], out.done[0] || out.truncated[0]);
-        ring.push(&Transition {
-            episode: episode as u32,
-            cell,
-            next_cell: out.next_cell[0],
-            subtask: class.0,
-            root: class.0,
-            reward: out.reward[0],
-            next_label: out.label[0].0,
-            action,
-            flags: Transition::flags(false, last),
-        });
+        ring.push(&stored(episode, cell, class, action, &out));
         run.discounted += gamma.powi(run.steps) * out.reward[0] as f64;
         run.steps += 1;
         if last || options.reached(real, run.option, out.label[0]) {
@@ -385,12 +375,7 @@ pub fn run(
         }
         if last {
             episode += 1;
-            if task == curriculum.current() {
-                curriculum.record_episode(&acting, out.next_subtask[0] == SubtaskId::TRUE);
-            }
-            if curriculum.current() != task {
-                envs.set_task(&real.world, 0, curriculum.current());
-            }
+            next_episode(&mut curriculum, &acting, &mut envs, &real.world, task, &out);
         }
         curriculum.record_step(&acting, 1);
         step += 1;
@@ -408,6 +393,41 @@ pub fn run(
         metrics,
         replay,
     })
+}
+
+/// The step `out` took from `cell` as the replay keeps it: the option's
+/// class stands for the sub-task (the options learn from their own).
+fn stored(episode: u64, cell: u32, class: SubtaskId, action: u8, out: &Steps) -> Transition {
+    let last = out.done[0] || out.truncated[0];
+    Transition {
+        episode: episode as u32,
+        cell,
+        next_cell: out.next_cell[0],
+        subtask: class.0,
+        root: class.0,
+        reward: out.reward[0],
+        next_label: out.label[0].0,
+        action,
+        flags: Transition::flags(false, last),
+    }
+}
+
+/// An episode of `task` ended with `out`: the curriculum counts it, and
+/// the environment moves to the task the curriculum is on.
+fn next_episode(
+    curriculum: &mut Curriculum,
+    acting: &actor::ActingConfig,
+    envs: &mut Envs,
+    world: &world::World,
+    task: usize,
+    out: &Steps,
+) {
+    if task == curriculum.current() {
+        curriculum.record_episode(acting, out.next_subtask[0] == SubtaskId::TRUE);
+    }
+    if curriculum.current() != task {
+        envs.set_task(world, 0, curriculum.current());
+    }
 }
 
 /// A greedy test row at `step`.

@@ -3,6 +3,10 @@
 //! them true. The graph network ([`net::Gnn`]) learns by double DQN to
 //! finish formulas in their fewest steps; GNN_prog's Q-network then
 //! starts from its weights.
+//!
+//! `pretrain` (about 85 lines) is the bootcamp's acting loop: ε-greedy
+//! steps, the replay and the schedule of updates (`td_step`) in one
+//! place, as the runner's loop is.
 
 use std::collections::HashMap;
 

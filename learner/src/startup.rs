@@ -5,10 +5,8 @@ use std::os::unix::process::CommandExt;
 
 /// One compute thread: mqmt's parallelism is its processes (actors,
 /// learner, shards, `lpopl --workers`), and its matrices are small, so
-/// candle's threads cost more than they bring (measured with `mqmt bench`
-/// on 2 cores: the learner 94 updates/s with one thread against 52 with
-/// two, an actor 11,300 steps/s against 1,900). candle reads it on every
-/// call.
+/// candle's threads cost more than they bring (CHANGELOG.md: one compute
+/// thread). candle reads it on every call.
 pub const ONE_COMPUTE_THREAD: (&str, &str) = ("RAYON_NUM_THREADS", "1");
 
 /// Starts this process again (`exec`: the same pid and arguments) with

@@ -287,7 +287,7 @@ impl Learner {
     }
 
     /// Whether [`Learner::step`] takes the hand-written factored update
-    /// ([`crate::factored`]) for compact batches.
+    /// ([`net::factored`]) for compact batches.
     pub fn is_factored(&self) -> bool {
         self.factored.is_some()
     }

@@ -76,73 +76,10 @@ impl Subtasks {
         max_formulas: usize,
     ) -> Result<Subtasks> {
         let n_labels = alphabet.len();
-        // The syntactic closure; `true` and `false` are states 0 and 1.
-        let mut states = vec![FormulaId::TRUE, FormulaId::FALSE];
-        let mut state_of: HashMap<FormulaId, usize> =
-            HashMap::from([(FormulaId::TRUE, 0), (FormulaId::FALSE, 1)]);
-        let mut queue = VecDeque::new();
-        for &t in tasks {
-            if let std::collections::hash_map::Entry::Vacant(slot) = state_of.entry(t) {
-                slot.insert(states.len());
-                states.push(t);
-                queue.push_back(t);
-            }
-        }
-        let mut delta: Vec<usize> = vec![0; 2 * n_labels];
-        delta[n_labels..].fill(1);
-        let mut done = 2;
-        let budget = max_formulas.saturating_mul(PROGRESSIONS_PER_FORMULA);
-        let work_budget = (max_formulas as u64).saturating_mul(WORK_PER_FORMULA);
-        let work_start = arena.work();
-        while let Some(f) = queue.pop_front() {
-            debug_assert_eq!(state_of[&f], done);
-            if (done - 1).saturating_mul(n_labels) > budget {
-                return Err(Error::TooManyProgressions { max: budget });
-            }
-            if arena.work() - work_start > work_budget {
-                return Err(Error::TooComplex { max: work_budget });
-            }
-            for (_, label) in alphabet.iter() {
-                let g = arena.prog(label, f);
-                let next = match state_of.get(&g) {
-                    Some(&s) => s,
-                    None => {
-                        if states.len() >= max_formulas {
-                            return Err(Error::TooManyFormulas { max: max_formulas });
-                        }
-                        state_of.insert(g, states.len());
-                        states.push(g);
-                        queue.push_back(g);
-                        states.len() - 1
-                    }
-                };
-                delta.push(next);
-            }
-            done += 1;
-        }
+        let (states, state_of, delta) = closure(arena, tasks, alphabet, max_formulas)?;
         let n = states.len();
         let block = minimise(n, n_labels, &delta);
-
-        // Classes are numbered true, false, then in order of first discovery.
-        let mut class_of_block: HashMap<usize, SubtaskId> =
-            HashMap::from([(block[0], SubtaskId::TRUE), (block[1], SubtaskId::FALSE)]);
-        let mut reps = vec![FormulaId::TRUE, FormulaId::FALSE];
-        let mut first_state = vec![0, 1];
-        let mut class_of_state = Vec::with_capacity(n);
-        for (s, &f) in states.iter().enumerate() {
-            let next_id = SubtaskId(reps.len() as u32);
-            let c = *class_of_block.entry(block[s]).or_insert(next_id);
-            if c == next_id {
-                reps.push(f);
-                first_state.push(s);
-            } else if !c.is_terminal() {
-                let rep = &mut reps[c.index()];
-                if (arena.size(f), f) < (arena.size(*rep), *rep) {
-                    *rep = f;
-                }
-            }
-            class_of_state.push(c);
-        }
+        let (reps, first_state, class_of_state) = classes(arena, &states, &block);
         let stride = n_labels.next_power_of_two();
         let mut table = Vec::with_capacity(reps.len() * stride);
         for (c, &s) in first_state.iter().enumerate() {
@@ -299,6 +236,98 @@ fn minimise(n: usize, n_labels: usize, delta: &[usize]) -> Vec<usize> {
         }
         count = new_count;
     }
+}
+
+/// The syntactic closure of `tasks` under progression by every label of
+/// `alphabet` (`true` and `false` are states 0 and 1, the rest in order of
+/// discovery), each state's index, and the transition table (state s on
+/// label l at `s · labels + l`); refused past `max_formulas` formulas or
+/// the work they allow.
+#[allow(clippy::type_complexity)]
+fn closure(
+    arena: &mut Arena,
+    tasks: &[FormulaId],
+    alphabet: &Alphabet,
+    max_formulas: usize,
+) -> Result<(Vec<FormulaId>, HashMap<FormulaId, usize>, Vec<usize>)> {
+    let n_labels = alphabet.len();
+    let mut states = vec![FormulaId::TRUE, FormulaId::FALSE];
+    let mut state_of: HashMap<FormulaId, usize> =
+        HashMap::from([(FormulaId::TRUE, 0), (FormulaId::FALSE, 1)]);
+    let mut queue = VecDeque::new();
+    for &t in tasks {
+        if let std::collections::hash_map::Entry::Vacant(slot) = state_of.entry(t) {
+            slot.insert(states.len());
+            states.push(t);
+            queue.push_back(t);
+        }
+    }
+    let mut delta: Vec<usize> = vec![0; 2 * n_labels];
+    delta[n_labels..].fill(1);
+    let mut done = 2;
+    let budget = max_formulas.saturating_mul(PROGRESSIONS_PER_FORMULA);
+    let work_budget = (max_formulas as u64).saturating_mul(WORK_PER_FORMULA);
+    let work_start = arena.work();
+    while let Some(f) = queue.pop_front() {
+        debug_assert_eq!(state_of[&f], done);
+        if (done - 1).saturating_mul(n_labels) > budget {
+            return Err(Error::TooManyProgressions { max: budget });
+        }
+        if arena.work() - work_start > work_budget {
+            return Err(Error::TooComplex { max: work_budget });
+        }
+        for (_, label) in alphabet.iter() {
+            let g = arena.prog(label, f);
+            let next = match state_of.get(&g) {
+                Some(&s) => s,
+                None => {
+                    if states.len() >= max_formulas {
+                        return Err(Error::TooManyFormulas { max: max_formulas });
+                    }
+                    state_of.insert(g, states.len());
+                    states.push(g);
+                    queue.push_back(g);
+                    states.len() - 1
+                }
+            };
+            delta.push(next);
+        }
+        done += 1;
+    }
+    Ok((states, state_of, delta))
+}
+
+/// Each state's class given `block`, the minimised automaton's block of
+/// every state: classes are numbered true, false, then in order of first
+/// discovery; each class's representative is its smallest formula.
+/// Returns the representatives, each class's first state, and each
+/// state's class.
+fn classes(
+    arena: &Arena,
+    states: &[FormulaId],
+    block: &[usize],
+) -> (Vec<FormulaId>, Vec<usize>, Vec<SubtaskId>) {
+    let n = states.len();
+    let mut class_of_block: HashMap<usize, SubtaskId> =
+        HashMap::from([(block[0], SubtaskId::TRUE), (block[1], SubtaskId::FALSE)]);
+    let mut reps = vec![FormulaId::TRUE, FormulaId::FALSE];
+    let mut first_state = vec![0, 1];
+    let mut class_of_state = Vec::with_capacity(n);
+    for (s, &f) in states.iter().enumerate() {
+        let next_id = SubtaskId(reps.len() as u32);
+        let c = *class_of_block.entry(block[s]).or_insert(next_id);
+        if c == next_id {
+            reps.push(f);
+            first_state.push(s);
+        } else if !c.is_terminal() {
+            let rep = &mut reps[c.index()];
+            if (arena.size(f), f) < (arena.size(*rep), *rep) {
+                *rep = f;
+            }
+        }
+        class_of_state.push(c);
+    }
+    (reps, first_state, class_of_state)
 }
 
 #[cfg(test)]

@@ -6,6 +6,10 @@
 //! unary `!` `F` `X`, then atoms `true`, `false`, propositions
 //! `[A-Za-z_][A-Za-z0-9_]*` (other than `F X U G true false`) and
 //! parenthesised formulas. The Unicode forms `◇ ○ ∧ ∨ ¬` are accepted too.
+//!
+//! `lex` is one loop over the characters with an arm per token (about 90
+//! lines): split, the position it keeps for every error would travel
+//! between functions.
 
 use crate::error::{Error, Pos, Result};
 use crate::formula::{Arena, FormulaId, Node};

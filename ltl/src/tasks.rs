@@ -3,6 +3,10 @@
 //! A bare formula gets the name `t<index>` (0-based among the tasks); a
 //! line whose first non-blank character is `#` is a comment, and so is
 //! anything after a `#` on a task line.
+//!
+//! `TaskSet::parse` is one pass over the lines (about 90 lines) that
+//! gathers every error of the file, each with its position, before it
+//! gives up.
 
 use std::collections::HashMap;
 

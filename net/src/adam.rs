@@ -3,7 +3,7 @@
 //! a checkpoint can carry them and a learner restarted from it goes on
 //! exactly where it stopped (candle-nn keeps that state private). The step
 //! is one pass over each variable's storage, in place
-//! ([`kernels::adam`]), from candle's gradients or
+//! ([`kernels::adam`](fn@kernels::adam)), from candle's gradients or
 //! from the [factored update](crate::factored)'s.
 
 use std::cell::RefCell;

@@ -43,18 +43,7 @@ fn read_config(path: &str) -> Result<AdaptConfig, CliError> {
 }
 
 pub fn run(args: &Args) -> CliResult {
-    let mut cfg = match &args.config {
-        Some(path) => read_config(path)?,
-        None => AdaptConfig::default(),
-    };
-    if let Some(s) = args.steps {
-        cfg.steps = s;
-    }
-    if let Some(s) = args.seed {
-        cfg.seed = s;
-    }
-    cfg.validate()
-        .map_err(|e| CliError::Input(format!("settings: {e}")))?;
+    let cfg = settings(args)?;
     let (setup, ck) = setup_for_checkpoint(&args.checkpoint, &args.map, &args.tasks)?;
     if let Some(i) = setup.optimal.iter().position(Option::is_none) {
         return Err(CliError::Input(format!(
@@ -71,7 +60,7 @@ pub fn run(args: &Args) -> CliResult {
     std::fs::create_dir_all(&out)
         .map_err(|e| CliError::Input(format!("{}: cannot create: {e}", out.display())))?;
     let source = format!("{} with {}", args.map, args.tasks);
-    eprintln!(
+    tracing::info!(
         "adapting {} ({} training steps) to {source}: {} tasks, {} sub-tasks, {} steps, seed {}",
         args.checkpoint,
         trained_steps,
@@ -116,7 +105,7 @@ pub fn run(args: &Args) -> CliResult {
         .map_or("no D_meta".to_string(), |r| {
             format!("ESS {:.3}, η {:.3}", r.ess, r.eta)
         });
-    eprintln!(
+    tracing::info!(
         "done: zero-shot {zero:.3} → mean normalised reward {:.3}, success {:.0}% ({} D_meta transitions, {ess}); wrote {}, {}, {} and {}",
         last.map_or(0.0, |m| m.mean_normalized()),
         100.0 * last.map_or(0.0, |m| m.success_rate()),
@@ -127,4 +116,22 @@ pub fn run(args: &Args) -> CliResult {
         report.display()
     );
     Ok(())
+}
+
+/// The adaptation's settings: the `--config` file's over the defaults,
+/// and the flags over both.
+fn settings(args: &Args) -> Result<AdaptConfig, CliError> {
+    let mut cfg = match &args.config {
+        Some(path) => read_config(path)?,
+        None => AdaptConfig::default(),
+    };
+    if let Some(s) = args.steps {
+        cfg.steps = s;
+    }
+    if let Some(s) = args.seed {
+        cfg.seed = s;
+    }
+    cfg.validate()
+        .map_err(|e| CliError::Input(format!("settings: {e}")))?;
+    Ok(cfg)
 }

@@ -218,45 +218,85 @@ pub async fn follow(
     mut log: Option<&mut JobLog>,
 ) -> Result<Job, CliError> {
     let mut stream = job_events(client, id, false, "watch").await?;
-    let bars = indicatif::MultiProgress::new();
-    let bar = bars.add(super::step_bar(0)?);
-    // Under the bar: the greedy tests so far, and each task's latest score.
-    let tests_line = super::text_line(&bars)?;
-    let tasks_line = super::text_line(&bars)?;
-    let mut tests: Vec<f64> = Vec::new();
-    let mut tests_phase = String::new();
-    let mut phase = String::new();
+    let mut shown = Shown::new()?;
     while let Some(event) = stream.next().await {
         let event = event.map_err(|s| status_error("watch", s))?;
         if let Some(log) = log.as_deref_mut() {
             log.event(&event)?;
         }
+        shown.event(id, event);
+    }
+    shown.finish();
+    Ok(client
+        .get_job(mqmt_proto::v1::GetJobRequest {
+            job_id: id.to_string(),
+        })
+        .await
+        .map_err(|s| status_error("watch", s))?
+        .into_inner())
+}
+
+/// What a followed job shows: a progress bar of its phase, under it the
+/// greedy tests so far and each task's latest score, and above it a line
+/// for each change of state, checkpoint and notice.
+struct Shown {
+    bars: indicatif::MultiProgress,
+    bar: indicatif::ProgressBar,
+    tests_line: indicatif::ProgressBar,
+    tasks_line: indicatif::ProgressBar,
+    tests: Vec<f64>,
+    tests_phase: String,
+    phase: String,
+}
+
+impl Shown {
+    fn new() -> Result<Shown, CliError> {
+        let bars = indicatif::MultiProgress::new();
+        let bar = bars.add(super::step_bar(0)?);
+        let (tests_line, tasks_line) = (super::text_line(&bars)?, super::text_line(&bars)?);
+        Ok(Shown {
+            bars,
+            bar,
+            tests_line,
+            tasks_line,
+            tests: Vec::new(),
+            tests_phase: String::new(),
+            phase: String::new(),
+        })
+    }
+
+    /// A line above the bars (shown on a terminal or not: logs read them).
+    fn line(&self, line: String) {
+        self.bars.suspend(|| tracing::info!("{line}"));
+    }
+
+    fn event(&mut self, id: &str, event: mqmt_proto::v1::JobEvent) {
         match event.kind {
             Some(job_event::Kind::Evaluation(e)) => {
-                if e.phase != tests_phase {
-                    tests_phase = e.phase.clone();
-                    tests.clear();
+                if e.phase != self.tests_phase {
+                    self.tests_phase = e.phase.clone();
+                    self.tests.clear();
                 }
-                tests.push(e.mean_normalized);
-                tests_line.set_message(format!(
+                self.tests.push(e.mean_normalized);
+                self.tests_line.set_message(format!(
                     "{} tests {}  {:.3}",
                     e.phase,
-                    super::sparkline(&tests, 60),
+                    super::sparkline(&self.tests, 60),
                     e.mean_normalized
                 ));
-                tasks_line.set_message(super::task_scores(
+                self.tasks_line.set_message(super::task_scores(
                     e.tasks.iter().map(|t| (t.name.as_str(), t.normalized)),
                 ));
             }
             Some(job_event::Kind::Progress(p)) => {
-                if p.phase != phase {
-                    phase = p.phase.clone();
-                    bar.reset();
-                    bar.set_length(p.total_steps);
-                    bar.set_prefix(phase.clone());
+                if p.phase != self.phase {
+                    self.phase = p.phase.clone();
+                    self.bar.reset();
+                    self.bar.set_length(p.total_steps);
+                    self.bar.set_prefix(self.phase.clone());
                 }
-                bar.set_position(p.env_steps.min(p.total_steps));
-                bar.set_message(format!(
+                self.bar.set_position(p.env_steps.min(p.total_steps));
+                self.bar.set_message(format!(
                     "{}: normalised {:.3}  success {:.0}%  {:.0} steps/s  {:.0} upd/s",
                     p.phase,
                     p.mean_normalized,
@@ -267,8 +307,7 @@ pub async fn follow(
             }
             Some(job_event::Kind::State(s)) => {
                 let state = JobState::try_from(s.state).unwrap_or(JobState::Unspecified);
-                // Shown on a terminal or not: logs read these.
-                let line = format!(
+                self.line(format!(
                     "{id}: {}{}",
                     state_name(state),
                     if s.reason.is_empty() {
@@ -276,36 +315,27 @@ pub async fn follow(
                     } else {
                         format!(" ({})", s.reason)
                     }
-                );
-                bars.suspend(|| eprintln!("{line}"));
+                ));
             }
-            Some(job_event::Kind::Checkpoint(c)) => {
-                let line = format!(
-                    "{id}: checkpoint {} ({}, {} bytes, sha256 {})",
-                    c.version,
-                    c.phase,
-                    c.size,
-                    &c.sha256[..c.sha256.len().min(12)]
-                );
-                bars.suspend(|| eprintln!("{line}"));
-            }
+            Some(job_event::Kind::Checkpoint(c)) => self.line(format!(
+                "{id}: checkpoint {} ({}, {} bytes, sha256 {})",
+                c.version,
+                c.phase,
+                c.size,
+                &c.sha256[..c.sha256.len().min(12)]
+            )),
             Some(job_event::Kind::Notice(n)) => {
-                let line = format!("{id}: {}: {}", n.source, n.message);
-                bars.suspend(|| eprintln!("{line}"));
+                self.line(format!("{id}: {}: {}", n.source, n.message))
             }
             _ => {}
         }
     }
-    bar.finish_and_clear();
-    tests_line.finish_and_clear();
-    tasks_line.finish_and_clear();
-    Ok(client
-        .get_job(mqmt_proto::v1::GetJobRequest {
-            job_id: id.to_string(),
-        })
-        .await
-        .map_err(|s| status_error("watch", s))?
-        .into_inner())
+
+    fn finish(self) {
+        self.bar.finish_and_clear();
+        self.tests_line.finish_and_clear();
+        self.tasks_line.finish_and_clear();
+    }
 }
 
 pub fn watch(args: &WatchArgs) -> Result<u8, CliError> {

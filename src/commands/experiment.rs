@@ -67,6 +67,32 @@ fn list<T>(
 }
 
 pub fn run(args: &Args) -> CliResult {
+    let study = study(args)?;
+    let (suite, workers) = (study.suite, study.workers);
+    let out = PathBuf::from(&args.out);
+    std::fs::create_dir_all(&out)
+        .map_err(|e| CliError::Input(format!("{}: cannot create: {e}", out.display())))?;
+    let clock = Instant::now();
+    tracing::info!(
+        "experiment {}: {} algorithm(s) × {} seed(s), {} training steps per cell, {} worker(s)",
+        suite.name(),
+        study.algorithms.len(),
+        study.seeds,
+        study.train.steps,
+        workers
+    );
+    let cells = run_study(&study, &out, |line| tracing::info!("{line}"))?;
+    write_study(&study, &cells, &out, clock.elapsed().as_secs_f64())?;
+    tracing::info!(
+        "done in {:.1} min: wrote {}",
+        clock.elapsed().as_secs_f64() / 60.0,
+        out.join("report.md").display()
+    );
+    Ok(())
+}
+
+/// The study `args` describe, every flag checked.
+fn study(args: &Args) -> Result<Study, CliError> {
     let suite = Suite::parse(&args.suite).map_err(|e| CliError::Input(format!("--suite: {e}")))?;
     let all = lab::experiment::ALGORITHMS.join(",");
     let names = args.algorithms.as_deref().unwrap_or(&all);
@@ -121,7 +147,7 @@ pub fn run(args: &Args) -> CliResult {
     } else {
         super::lpopl::parse_maps(&args.maps)?
     };
-    let study = Study {
+    Ok(Study {
         suite,
         maps,
         adapt_map,
@@ -132,25 +158,5 @@ pub fn run(args: &Args) -> CliResult {
         lengths,
         workers,
         report_only: args.report_only,
-    };
-    let out = PathBuf::from(&args.out);
-    std::fs::create_dir_all(&out)
-        .map_err(|e| CliError::Input(format!("{}: cannot create: {e}", out.display())))?;
-    let clock = Instant::now();
-    eprintln!(
-        "experiment {}: {} algorithm(s) × {} seed(s), {} training steps per cell, {} worker(s)",
-        suite.name(),
-        study.algorithms.len(),
-        study.seeds,
-        study.train.steps,
-        workers
-    );
-    let cells = run_study(&study, &out, |line| eprintln!("{line}"))?;
-    write_study(&study, &cells, &out, clock.elapsed().as_secs_f64())?;
-    eprintln!(
-        "done in {:.1} min: wrote {}",
-        clock.elapsed().as_secs_f64() / 60.0,
-        out.join("report.md").display()
-    );
-    Ok(())
+    })
 }

@@ -3,7 +3,7 @@
 //! processes; the job trains, then adapts to the new tasks and map, and
 //! its checkpoints, metrics, plots and report land in `runs/<job>/`.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use job::validate;
 use mqmt_proto::v1::coordinator_client::CoordinatorClient;
@@ -78,75 +78,23 @@ pub fn run(args: &Args) -> CliResult {
             .await
         });
         let token = serve_args.token.token()?;
-        let mut client =
-            CoordinatorClient::new(grpc::authed(grpc::channel(&url)?, token.as_deref())?)
-                .max_decoding_message_size(grpc::MAX_MESSAGE);
-        let job = client
-            .submit_job(SubmitJobRequest {
-                spec: Some(spec.clone()),
-            })
-            .await
-            .map_err(|s| status_error("submit", s))?
-            .into_inner();
-        eprintln!(
-            "job {} on a local service ({} actors): training on {} with {}{}",
-            job.id,
-            args.actors.max(1),
-            spec.map_name,
-            spec.tasks_name,
-            if spec.adapt_map_text.is_empty() {
-                String::new()
-            } else {
-                format!(
-                    ", then adapting on {} to {}",
-                    spec.adapt_map_name, spec.adapt_tasks_name
-                )
-            }
-        );
-        let out = match &args.out {
-            Some(o) => PathBuf::from(o),
-            None => runs.join(&job.id),
-        };
-        // Each test's row and scalars are on disk as it comes:
-        // `tensorboard --logdir runs/` shows the curves while it runs.
-        let mut log = JobLog::create(&out)?;
-        eprintln!(
-            "metrics and TensorBoard events go to {} as the job runs",
-            out.display()
-        );
-        let done: Job = follow(&mut client, &job.id, Some(&mut log)).await?;
-        let mut written = log.written();
-        // The newest checkpoint of each phase (the periodic ones before
-        // it stay in the service's store).
-        for (phase, name) in [
-            ("train", "checkpoint.safetensors"),
-            ("adapt", "adapted.safetensors"),
-        ] {
-            let Some(c) = done.checkpoints.iter().rev().find(|c| c.phase == phase) else {
-                continue;
-            };
-            let path = out.join(name);
-            download_to(&mut client, &done.id, c.version, &path).await?;
-            written.push(path);
-        }
-        written.extend(write_outputs(&out, &spec, &log)?);
-        let floors = floors(&log);
+        let done = run_job(args, &spec, (&url, token.as_deref()), &runs).await;
         let _ = stop.send(());
         let _ = server.await;
-        Ok::<_, CliError>((done, written, out, floors))
+        done
     });
     drop(rt);
     replay::shm::remove_shm(&prefix);
     let (done, written, out, floors) = result?;
     let kept = out.join("service");
     if std::fs::rename(&data, &kept).is_ok() {
-        eprintln!("the service's job store and logs are in {}", kept.display());
+        tracing::info!("the service's job store and logs are in {}", kept.display());
     }
     emit(&result_table(&done))?;
     emit(&floors)?;
     let list: Vec<String> = written.iter().map(|p| p.display().to_string()).collect();
     if done.state() == JobState::Succeeded {
-        eprintln!("job {} succeeded; wrote {}", done.id, list.join(", "));
+        tracing::info!("job {} succeeded; wrote {}", done.id, list.join(", "));
         Ok(())
     } else {
         Err(CliError::Other(anyhow::anyhow!(
@@ -160,4 +108,70 @@ pub fn run(args: &Args) -> CliResult {
             done.reason
         )))
     }
+}
+
+/// Submits `spec` to the service at `url` (with its token) and follows it
+/// to its end,
+/// writing its tests, checkpoints, plots and reports into `runs/<job>/`
+/// (or `--out`); returns the job, the files written, the folder and each
+/// phase's floor.
+async fn run_job(
+    args: &Args,
+    spec: &JobSpec,
+    (url, token): (&str, Option<&str>),
+    runs: &Path,
+) -> Result<(Job, Vec<PathBuf>, PathBuf, String), CliError> {
+    let mut client = CoordinatorClient::new(grpc::authed(grpc::channel(url)?, token)?)
+        .max_decoding_message_size(grpc::MAX_MESSAGE);
+    let job = client
+        .submit_job(SubmitJobRequest {
+            spec: Some(spec.clone()),
+        })
+        .await
+        .map_err(|s| status_error("submit", s))?
+        .into_inner();
+    tracing::info!(
+        "job {} on a local service ({} actors): training on {} with {}{}",
+        job.id,
+        args.actors.max(1),
+        spec.map_name,
+        spec.tasks_name,
+        if spec.adapt_map_text.is_empty() {
+            String::new()
+        } else {
+            format!(
+                ", then adapting on {} to {}",
+                spec.adapt_map_name, spec.adapt_tasks_name
+            )
+        }
+    );
+    let out = match &args.out {
+        Some(o) => PathBuf::from(o),
+        None => runs.join(&job.id),
+    };
+    // Each test's row and scalars are on disk as it comes:
+    // `tensorboard --logdir runs/` shows the curves while it runs.
+    let mut log = JobLog::create(&out)?;
+    tracing::info!(
+        "metrics and TensorBoard events go to {} as the job runs",
+        out.display()
+    );
+    let done: Job = follow(&mut client, &job.id, Some(&mut log)).await?;
+    let mut written = log.written();
+    // The newest checkpoint of each phase (the periodic ones before it
+    // stay in the service's store).
+    for (phase, name) in [
+        ("train", "checkpoint.safetensors"),
+        ("adapt", "adapted.safetensors"),
+    ] {
+        let Some(c) = done.checkpoints.iter().rev().find(|c| c.phase == phase) else {
+            continue;
+        };
+        let path = out.join(name);
+        download_to(&mut client, &done.id, c.version, &path).await?;
+        written.push(path);
+    }
+    written.extend(write_outputs(&out, spec, &log)?);
+    let floors = floors(&log);
+    Ok((done, written, out, floors))
 }

@@ -4,9 +4,10 @@
 
 use std::path::{Path, PathBuf};
 
+use ::world::GridMap;
 use job::{Setup, TrainConfig, layout};
 use learner::{RunLog, out_paths, save_checkpoint, train};
-use ltl::Arena;
+use ltl::{Arena, TaskSet};
 
 use super::{CliError, CliResult, load_map, load_tasks};
 
@@ -60,39 +61,9 @@ pub fn run(args: &Args) -> CliResult {
     if !args.inprocess {
         return super::local::run(args);
     }
-    let mut cfg = match &args.config {
-        Some(path) => TrainConfig::from_toml(Path::new(path))
-            .map_err(|e| CliError::Input(format!("{e:#}")))?,
-        None => TrainConfig::default(),
-    };
-    if let Some(s) = args.steps {
-        cfg.steps = s;
-    }
-    if let Some(s) = args.seed {
-        cfg.seed = s;
-    }
-    if let Some(e) = args.envs {
-        cfg.envs = e;
-    }
-    cfg.validate()
-        .map_err(|e| CliError::Input(format!("settings: {e}")))?;
+    let cfg = settings(args)?;
     let mut arena = Arena::new();
-    let (map, tasks, source) = match (&args.map, &args.tasks) {
-        (Some(m), Some(t)) => (
-            load_map(m)?,
-            load_tasks(&mut arena, t)?,
-            format!("{m} with {t}"),
-        ),
-        _ => {
-            let (map, home, tasks) = lab::home::training_world();
-            arena = home;
-            (
-                map,
-                tasks,
-                "the embedded home-21 map with home-sequential-train".to_string(),
-            )
-        }
-    };
+    let (map, tasks, source) = world(args, &mut arena)?;
     let props = layout(&map, &arena, &tasks);
     let setup = Setup::new(arena, tasks, map, &props, &cfg)
         .map_err(|e| CliError::Input(format!("{e:#}")))?;
@@ -105,7 +76,7 @@ pub fn run(args: &Args) -> CliResult {
     let out = PathBuf::from(args.out.as_deref().unwrap_or("mqmt-run"));
     std::fs::create_dir_all(&out)
         .map_err(|e| CliError::Input(format!("{}: cannot create: {e}", out.display())))?;
-    eprintln!(
+    tracing::info!(
         "training on {source}: {} tasks, {} sub-tasks, {} steps, seed {}",
         setup.tasks.len(),
         setup.world.subtasks().count(),
@@ -143,7 +114,7 @@ pub fn run(args: &Args) -> CliResult {
         &trained.metrics,
     )?;
     let (first, last) = (trained.metrics.first(), trained.metrics.last());
-    eprintln!(
+    tracing::info!(
         "done: mean normalised reward {:.3}, success {:.0}% (untrained: {:.3}, {:.0}%); wrote {}, {}, {} and {}",
         last.map_or(0.0, |m| m.mean_normalized()),
         100.0 * last.map_or(0.0, |m| m.success_rate()),
@@ -155,4 +126,43 @@ pub fn run(args: &Args) -> CliResult {
         report.display()
     );
     Ok(())
+}
+
+/// The run's settings: the `--config` file's over the defaults, and the
+/// flags over both.
+fn settings(args: &Args) -> Result<TrainConfig, CliError> {
+    let mut cfg = match &args.config {
+        Some(path) => TrainConfig::from_toml(Path::new(path))
+            .map_err(|e| CliError::Input(format!("{e:#}")))?,
+        None => TrainConfig::default(),
+    };
+    if let Some(s) = args.steps {
+        cfg.steps = s;
+    }
+    if let Some(s) = args.seed {
+        cfg.seed = s;
+    }
+    if let Some(e) = args.envs {
+        cfg.envs = e;
+    }
+    cfg.validate()
+        .map_err(|e| CliError::Input(format!("settings: {e}")))?;
+    Ok(cfg)
+}
+
+/// The map and tasks to train on (the files given, or the embedded home
+/// world), and how to name them.
+fn world(args: &Args, arena: &mut Arena) -> Result<(GridMap, TaskSet, String), CliError> {
+    Ok(match (&args.map, &args.tasks) {
+        (Some(m), Some(t)) => (load_map(m)?, load_tasks(arena, t)?, format!("{m} with {t}")),
+        _ => {
+            let (map, home, tasks) = lab::home::training_world();
+            *arena = home;
+            (
+                map,
+                tasks,
+                "the embedded home-21 map with home-sequential-train".to_string(),
+            )
+        }
+    })
 }

@@ -41,6 +41,11 @@
 //! [`Features::Lpopl`] is LPOPL's representation, for fidelity to that
 //! benchmark: the Manhattan distance from the agent to every labelled cell
 //! of the map, in row-major order (map-specific, as in LPOPL).
+//! of the map, in row-major order (map-specific, as in LPOPL).
+//!
+//! [`World::new`] (about 80 lines) precomputes everything a step reads:
+//! cells, moves, labels, the sub-task table and shaping, then the
+//! features (one function per kind).
 
 mod features;
 

@@ -6,6 +6,10 @@
 //! the job's newest checkpoint (a requeued job, too, goes on from the
 //! checkpoint its last run uploaded). A job fails with the reason after
 //! repeated crashes.
+//!
+//! `run_job` (about 85 lines) writes a job's directory, finds the
+//! checkpoint it goes on from and hands it to its host's part (whole,
+//! learner or rollout): one assignment's steps in order.
 
 mod config;
 mod procs;

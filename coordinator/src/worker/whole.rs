@@ -1,5 +1,9 @@
 //! A job on one host (a shard, a learner and actors, all children of this
 //! worker), and the learner of a job whose rollouts run on other hosts.
+//!
+//! `run_whole` (about 85 lines) is the one loop that tends a whole job's
+//! processes, restarting each as its own rule says; its branches share
+//! the job's processes and restart counts.
 
 use super::*;
 

@@ -9,6 +9,9 @@
 //!   layer shapes, and an sgemm of the first layer's shape;
 //! - a short `mqmt train` with 2 actors: its environment steps per second
 //!   and the median weight broadcast latency (learner → actor applied).
+//!
+//! [`run`] (about 80 lines) is the list of measurements, each a line or
+//! two; the figures are named where they are made.
 
 mod inproc;
 mod procs;

@@ -7,6 +7,10 @@
 //! Each (algorithm, seed[, map]) cell writes `cell.json` when it is done,
 //! and a rerun skips finished cells, so a long study survives an
 //! interruption.
+//!
+//! `run_study` (about 85 lines) plans every cell (which run, which are
+//! done under today's settings) and hands them to the workers; its steps
+//! share the plan's one list of cells.
 
 mod algorithm;
 mod cell;

@@ -6,6 +6,10 @@
 //!
 //! [`run`] is the whole process; `mqmt learner` only reads its flags and
 //! the job's files into a [`Config`], binds, and calls it.
+//!
+//! `start_feeds` (about 85 lines) connects every shard the job names or
+//! the coordinator lists, and the replay resumed from a checkpoint, in
+//! one place, so that the order they are joined in is read at once.
 
 mod adapting;
 mod args;
@@ -184,24 +188,11 @@ pub fn run(
     shutdown: CancellationToken,
 ) -> Result<Outcome, Error> {
     let rt = tokio::runtime::Handle::current();
-    let (wtx, wrx) = tokio::sync::watch::channel(None);
-    let ended = Arc::new(AtomicBool::new(false));
-    let mut weights = train::Broadcast::new(wtx, cfg.publish_every, ended.clone());
     // The weights are served, and the shards sampled, until this learner
     // returns.
     let serving = CancellationToken::new();
     let _stop_serving = serving.clone().drop_guard();
-    rt.spawn(
-        {
-            let (token, serving) = (cfg.token.clone(), serving.clone());
-            async move {
-                if let Err(e) = weights::serve(listener, token, (wrx, ended), serving).await {
-                    tracing::error!("{e}");
-                }
-            }
-        }
-        .in_current_span(),
-    );
+    let mut weights = serve_weights(&cfg, &rt, listener, &serving);
     let coordinator = transport::authed(cfg.coordinator.connect_lazy(), cfg.token.as_deref())?;
     let mut reporter = Reporter {
         rt: rt.clone(),
@@ -242,16 +233,7 @@ pub fn run(
     let mut learner = Learner::new(setup.dims(), cfg.train.learner.clone(), cfg.train.seed)?;
     let resumed = match (resume, &cfg.start) {
         (Some(r), Start::Resume(path)) => {
-            learner.resume(&r.tensors, &r.meta).map_err(|e| {
-                crate::Error::checkpoint(path, format!("cannot resume from it: {e}"))
-            })?;
-            let line = format!(
-                "resumed from the checkpoint at {} env steps and {} updates",
-                r.point.inserted, r.updates
-            );
-            tracing::info!("{line}");
-            reporter.notice(line)?;
-            Some(r.point)
+            Some(resume_learner(&mut learner, r, path, &mut reporter)?)
         }
         _ => None,
     };
@@ -275,6 +257,51 @@ pub fn run(
         None => Ok(()),
         Some(job) => adapting::adapt_phase(&ck, &cfg.out, job, &mut reporter),
     }))
+}
+
+/// Serves `WatchWeights` on `listener` until `serving` is cancelled: the
+/// broadcast the training loop publishes each version through.
+fn serve_weights(
+    cfg: &Config,
+    rt: &tokio::runtime::Handle,
+    listener: tokio::net::TcpListener,
+    serving: &CancellationToken,
+) -> train::Broadcast {
+    let (wtx, wrx) = tokio::sync::watch::channel(None);
+    let ended = Arc::new(AtomicBool::new(false));
+    let weights = train::Broadcast::new(wtx, cfg.publish_every, ended.clone());
+    rt.spawn(
+        {
+            let (token, serving) = (cfg.token.clone(), serving.clone());
+            async move {
+                if let Err(e) = weights::serve(listener, token, (wrx, ended), serving).await {
+                    tracing::error!("{e}");
+                }
+            }
+        }
+        .in_current_span(),
+    );
+    weights
+}
+
+/// Puts the checkpoint `r` (read from `path`) back into `learner`, and
+/// tells the job's events; returns where the run stood.
+fn resume_learner(
+    learner: &mut Learner,
+    r: crate::Resume,
+    path: &Path,
+    reporter: &mut Reporter,
+) -> Result<ResumePoint, Error> {
+    learner
+        .resume(&r.tensors, &r.meta)
+        .map_err(|e| crate::Error::checkpoint(path, format!("cannot resume from it: {e}")))?;
+    let line = format!(
+        "resumed from the checkpoint at {} env steps and {} updates",
+        r.point.inserted, r.updates
+    );
+    tracing::info!("{line}");
+    reporter.notice(line)?;
+    Ok(r.point)
 }
 
 /// A phase's end as an outcome (its failure is an error).
@@ -402,47 +429,9 @@ fn train_and_upload(
     let (train, out) = (&cfg.train, &cfg.out);
     let feeds = source.feeds.clone();
     let rt = source.rt.clone();
-    // A checkpoint in the middle of training carries the whole replay
-    // (cells), so that a job whose learner or shard dies goes on from it.
-    let mut checkpoint =
-        |l: &Learner, r: &mut Reporter, metrics: &[Metrics]| -> Result<(), Error> {
-            let path = out.join("train-partial.safetensors");
-            let keep = train
-                .replay_capacity
-                .min(crate::checkpoint::MAX_RESUME_REPLAY);
-            // No shard to take the replay from (one just died, and its
-            // worker is tearing the job down, or a network hiccup between
-            // hosts): no checkpoint this time, rather than a learner that
-            // fails for its shard's sake.
-            let (cells, inserted, instance) = match feeds.newest(&rt, keep) {
-                Ok(newest) => newest,
-                Err(e) => {
-                    tracing::warn!("no checkpoint at {} updates: {e:#}", l.updates());
-                    return Ok(());
-                }
-            };
-            // What this learner has of every shard: in a job of several
-            // hosts, the count of the runs that one replay is not from.
-            let point = ResumePoint {
-                inserted: inserted.max(feeds.total()),
-                replay: cells,
-                instance,
-                shards: feeds.records(),
-                metrics: metrics.to_vec(),
-            };
-            let sample = newest(&point.replay, train.checkpoint_replay)?;
-            save_learner(
-                &path,
-                setup,
-                train,
-                &cfg.props,
-                point.inserted,
-                l,
-                &sample,
-                Some(&point),
-            )?;
-            r.upload(&path, "train", point.inserted)
-        };
+    let mut checkpoint = |l: &Learner, r: &mut Reporter, metrics: &[Metrics]| {
+        partial_checkpoint(cfg, setup, (&feeds, &rt), l, r, metrics)
+    };
     let metrics = train::Training {
         setup,
         cfg: train,
@@ -456,18 +445,7 @@ fn train_and_upload(
     // Training is over (the actors' weight streams ended with the last
     // transition, or end now).
     weights.end();
-    for feed in feeds.feeds() {
-        let (batches, bytes) = (
-            feed.batches.load(Ordering::SeqCst),
-            feed.bytes.load(Ordering::SeqCst),
-        );
-        reporter.notice(format!(
-            "sampled {batches} batches from the replay shard at {} ({} transitions in; {:.1} KB a batch on the wire)",
-            feed.address,
-            feed.total(),
-            bytes as f64 / 1e3 / batches.max(1) as f64
-        ))?;
-    }
+    report_sampling(&feeds, reporter)?;
     let replay = feeds.newest(&rt, train.checkpoint_replay)?.0;
     let trained = Trained {
         learner,
@@ -483,6 +461,73 @@ fn train_and_upload(
     let mark = out.join(TRAINED_MARK);
     std::fs::write(&mark, b"").map_err(|e| Error::io(&mark, e))?;
     Ok(ck)
+}
+
+/// A checkpoint in the middle of training, uploaded: it carries the whole
+/// replay (cells), so that a job whose learner or shard dies goes on from
+/// it.
+fn partial_checkpoint(
+    cfg: &Config,
+    setup: &Setup,
+    (feeds, rt): (&Feeds, &tokio::runtime::Handle),
+    l: &Learner,
+    r: &mut Reporter,
+    metrics: &[Metrics],
+) -> Result<(), Error> {
+    let (train, out) = (&cfg.train, &cfg.out);
+    let path = out.join("train-partial.safetensors");
+    let keep = train
+        .replay_capacity
+        .min(crate::checkpoint::MAX_RESUME_REPLAY);
+    // No shard to take the replay from (one just died, and its
+    // worker is tearing the job down, or a network hiccup between
+    // hosts): no checkpoint this time, rather than a learner that
+    // fails for its shard's sake.
+    let (cells, inserted, instance) = match feeds.newest(rt, keep) {
+        Ok(newest) => newest,
+        Err(e) => {
+            tracing::warn!("no checkpoint at {} updates: {e:#}", l.updates());
+            return Ok(());
+        }
+    };
+    // What this learner has of every shard: in a job of several
+    // hosts, the count of the runs that one replay is not from.
+    let point = ResumePoint {
+        inserted: inserted.max(feeds.total()),
+        replay: cells,
+        instance,
+        shards: feeds.records(),
+        metrics: metrics.to_vec(),
+    };
+    let sample = newest(&point.replay, train.checkpoint_replay)?;
+    save_learner(
+        &path,
+        setup,
+        train,
+        &cfg.props,
+        point.inserted,
+        l,
+        &sample,
+        Some(&point),
+    )?;
+    r.upload(&path, "train", point.inserted)
+}
+
+/// Tells the job's events what the learner sampled of each shard.
+fn report_sampling(feeds: &Feeds, reporter: &mut Reporter) -> Result<(), Error> {
+    for feed in feeds.feeds() {
+        let (batches, bytes) = (
+            feed.batches.load(Ordering::SeqCst),
+            feed.bytes.load(Ordering::SeqCst),
+        );
+        reporter.notice(format!(
+            "sampled {batches} batches from the replay shard at {} ({} transitions in; {:.1} KB a batch on the wire)",
+            feed.address,
+            feed.total(),
+            bytes as f64 / 1e3 / batches.max(1) as f64
+        ))?;
+    }
+    Ok(())
 }
 
 /// What the learner process counts for Prometheus (`mqmt_learner_*`).

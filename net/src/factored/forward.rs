@@ -207,9 +207,19 @@ impl Factored {
     ) -> Result<()> {
         let classes = b.encodings.len() / self.spec.enc.max(1);
         self.input_products(o, t);
+        self.contexts(b.transitions, o, t);
+        self.pass(Which::OnlineS, o, b, classes);
+        self.pass(Which::OnlineNext, o, b, classes);
+        self.pass(Which::TargetNext, t, b, classes);
+        self.targets(b, (o, t), gamma, bounds);
+        Ok(())
+    }
+
+    /// The context z of s and of s' under θ (with the tape for s), and z'
+    /// under θ⁻, for `n` transitions.
+    fn contexts(&mut self, n: usize, o: &View<'_>, t: &View<'_>) {
         if let Some(c) = self.spec.ctx {
             // z for s and s' under θ (with the tape for s), z' under θ⁻.
-            let n = b.transitions;
             Factored::gru(
                 c,
                 n,
@@ -236,9 +246,12 @@ impl Factored {
                 None,
             );
         }
-        self.pass(Which::OnlineS, o, b, classes);
-        self.pass(Which::OnlineNext, o, b, classes);
-        self.pass(Which::TargetNext, t, b, classes);
+    }
+
+    /// Each row's target y: its reward, plus γ times θ⁻'s value of θ's
+    /// best action at s' where it bootstraps, clamped into the row's
+    /// bounds when `bounds` (double DQN).
+    fn targets(&mut self, b: &Batch, (o, t): (&View<'_>, &View<'_>), gamma: f32, bounds: bool) {
         let spec = &self.spec;
         let (w, a) = (spec.width(), spec.actions);
         let u = sized(&mut self.u, w);
@@ -291,6 +304,5 @@ impl Factored {
             }
             y[r] = v;
         }
-        Ok(())
     }
 }
