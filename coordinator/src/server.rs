@@ -73,15 +73,9 @@ impl Config {
     pub fn from_args(args: &ServeArgs) -> Result<Config, Error> {
         let job_defaults = match &args.job_defaults {
             Some(path) => {
-                let text = std::fs::read(path)
-                    .map_err(|e| Error::Input(format!("{path}: cannot read: {e}")))?;
-                let text = String::from_utf8(text).map_err(|e| {
-                    Error::Input(format!(
-                        "{path}: not UTF-8 text (byte {})",
-                        e.utf8_error().valid_up_to()
-                    ))
-                })?;
-                Some(job::spec::defaults(path, &text).map_err(|e| Error::Input(e.to_string()))?)
+                let input = |e: job::JobError| Error::Input(e.to_string());
+                let text = job::spec::read_text(path).map_err(input)?;
+                Some(job::spec::defaults(path, &text).map_err(input)?)
             }
             None => None,
         };

@@ -48,8 +48,7 @@ impl Header {
             path: path.to_path_buf(),
             reason,
         };
-        let bytes = std::fs::read(path).map_err(|e| bad(format!("cannot read: {e}")))?;
-        let meta = metadata(&bytes).map_err(|e| bad(format!("not a readable checkpoint: {e}")))?;
+        let (bytes, meta) = read_metadata(path)?;
         safetensors::SafeTensors::deserialize(&bytes)
             .map_err(|e| bad(format!("not a readable checkpoint: {e}")))?;
         let field = |k: &str| {
@@ -76,13 +75,7 @@ impl Header {
 /// its header; `None` for a checkpoint that cannot be resumed from (a
 /// final one, or an older format).
 pub fn resume_counts(path: &Path) -> Result<Option<(u64, u64)>, HeaderError> {
-    let bad = |reason: String| HeaderError {
-        path: path.to_path_buf(),
-        reason,
-    };
-    let bytes = std::fs::read(path).map_err(|e| bad(format!("cannot read: {e}")))?;
-    let meta = metadata(&bytes).map_err(|e| bad(format!("not a readable checkpoint: {e}")))?;
-    Ok(resume_of(&meta))
+    Ok(resume_of(&read_metadata(path)?.1))
 }
 
 fn resume_of(meta: &HashMap<String, String>) -> Option<(u64, u64)> {
@@ -90,8 +83,16 @@ fn resume_of(meta: &HashMap<String, String>) -> Option<(u64, u64)> {
     count(RESUME_INSERTED).zip(count(RESUME_UPDATES))
 }
 
-/// The metadata of a safetensors file, reading only its header.
-fn metadata(bytes: &[u8]) -> Result<HashMap<String, String>, safetensors::SafeTensorError> {
-    let (_, meta) = safetensors::SafeTensors::read_metadata(bytes)?;
-    Ok(meta.metadata().clone().unwrap_or_default())
+/// The bytes of the checkpoint at `path` and its metadata, read from its
+/// header alone.
+fn read_metadata(path: &Path) -> Result<(Vec<u8>, HashMap<String, String>), HeaderError> {
+    let bad = |reason: String| HeaderError {
+        path: path.to_path_buf(),
+        reason,
+    };
+    let bytes = std::fs::read(path).map_err(|e| bad(format!("cannot read: {e}")))?;
+    let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes)
+        .map_err(|e| bad(format!("not a readable checkpoint: {e}")))?;
+    let meta = meta.metadata().clone().unwrap_or_default();
+    Ok((bytes, meta))
 }

@@ -50,8 +50,8 @@ impl Window {
         }
     }
 
-    /// Makes the updates `schedule` has due after `step` environment
-    /// steps, counting their losses.
+    /// Makes the updates up to the schedule's `due` count (those due after
+    /// the steps taken so far), counting their losses.
     pub(crate) fn catch_up(
         &mut self,
         due: u64,

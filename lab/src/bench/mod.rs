@@ -65,13 +65,7 @@ pub struct Figures {
 /// What every measurement needs: the home world and the default settings.
 fn home() -> Result<(Setup, TrainConfig)> {
     let cfg = TrainConfig::default();
-    let map = world::GridMap::parse("home-21.map", crate::home::HOME_21)?;
-    let mut arena = ltl::Arena::new();
-    let tasks = ltl::TaskSet::parse(
-        &mut arena,
-        "home-sequential-train.ltl",
-        crate::home::SEQUENTIAL_TRAIN,
-    )?;
+    let (map, arena, tasks) = crate::home::training_world();
     let props = layout(&map, &arena, &tasks);
     let setup = Setup::new(arena, tasks, map, &props, &cfg)?;
     Ok((setup, cfg))
