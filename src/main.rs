@@ -61,6 +61,8 @@ enum Command {
     Subtasks(commands::subtasks::Args),
     /// The fewest actions from the start for each task on a map (exact, by search).
     Optimal(commands::optimal::Args),
+    /// Generate maps: homes laid out anew from a seed.
+    Map(commands::map::Args),
     /// Draw a map (and the path that solves a task) as a PNG.
     Render(commands::render::Args),
     /// Train a meta Q-model (default: the paper's home world, embedded).
@@ -124,6 +126,7 @@ fn main() -> ExitCode {
         Command::Check(args) => commands::check::run(&args),
         Command::Subtasks(args) => commands::subtasks::run(&args),
         Command::Optimal(args) => commands::optimal::run(&args),
+        Command::Map(args) => commands::map::run(&args),
         Command::Render(args) => commands::render::run(&args),
         Command::Train(args) => commands::train::run(&args),
         Command::Adapt(args) => commands::adapt::run(&args),

@@ -1111,3 +1111,61 @@ fn a_run_keeps_each_test_on_disk_while_it_runs() {
     let said = common::tensorboard_agrees(&dir, &[("train", &csv)], true);
     assert!(said.contains("train: "), "{said}");
 }
+
+#[test]
+fn map_generate_writes_a_home_that_optimal_and_render_read() {
+    let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join("cli");
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("generated-41.map");
+    let out = mqmt(&[
+        "map",
+        "generate",
+        "--seed",
+        "41",
+        "--size",
+        "23",
+        "--out",
+        path.to_str().unwrap(),
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let text = std::fs::read_to_string(&path).unwrap();
+    // The same seed on standard output is the same file.
+    let again = mqmt(&["map", "generate", "--seed", "41", "--size", "23"]);
+    assert_eq!(String::from_utf8_lossy(&again.stdout), text);
+    let grid: Vec<&str> = text.lines().filter(|l| l.starts_with('X')).collect();
+    assert_eq!(grid.len(), 23);
+    let tasks = Path::new(env!("CARGO_MANIFEST_DIR")).join("tasks/home-sequential-unseen.ltl");
+    let report = json(&mqmt(&[
+        "optimal",
+        "--map",
+        path.to_str().unwrap(),
+        "--tasks",
+        tasks.to_str().unwrap(),
+        "--json",
+    ]));
+    for t in report["tasks"].as_array().unwrap() {
+        assert!(t["optimal_steps"].as_u64().unwrap() > 0, "{t}");
+    }
+    let png = dir.join("generated-41.png");
+    let out = mqmt(&[
+        "render",
+        "--map",
+        path.to_str().unwrap(),
+        "--out",
+        png.to_str().unwrap(),
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(std::fs::read(&png).unwrap().starts_with(b"\x89PNG"));
+    // A size out of range is the user's error.
+    let out = mqmt(&["map", "generate", "--seed", "1", "--size", "40"]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("17 to 31"));
+}

@@ -12,6 +12,7 @@ pub mod grpc;
 pub mod learner;
 pub mod local;
 pub mod lpopl;
+pub mod map;
 pub mod optimal;
 pub mod render;
 pub mod replay;

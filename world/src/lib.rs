@@ -18,6 +18,7 @@
 
 pub mod encoding;
 pub mod env;
+pub mod generate;
 pub mod map;
 pub mod optimal;
 pub mod tree;
@@ -25,6 +26,7 @@ pub mod world;
 
 pub use encoding::{Chain, ChainValues, Encoding, chains, encoding_dim, prop_labels};
 pub use env::{EnvConfig, Envs, Steps};
+pub use generate::{GenerateError, HOME_PLACES, Home, Plan, generate};
 pub use map::{Cell, GridMap, MapError};
 pub use optimal::{Optimum, optimum, q_star};
 pub use tree::{TreeShape, tree_row};
