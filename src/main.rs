@@ -75,6 +75,8 @@ enum Command {
     Experiment(commands::experiment::Args),
     /// LPOPL's benchmark protocol on its craft maps: percentile curves and a summary.
     Lpopl(commands::lpopl::Args),
+    /// Diagnostics: what an observation can carry to unseen homes (not training).
+    Diagnose(commands::diagnose::Args),
     /// Every hot path measured on this machine, in one run.
     Bench(commands::bench::Args),
     /// The coordinator: jobs over gRPC, kept in SQLite, run by workers.
@@ -133,6 +135,7 @@ fn main() -> ExitCode {
         Command::Eval(args) => commands::eval::run(&args),
         Command::Experiment(args) => commands::experiment::run(&args),
         Command::Lpopl(args) => commands::lpopl::run(&args),
+        Command::Diagnose(args) => commands::diagnose::run(&args),
         Command::Bench(args) => commands::bench::run(&args),
         Command::Serve(args) => commands::serve::run(&args),
         Command::Submit(args) => commands::client::submit(&args),

@@ -10,6 +10,7 @@
 //! the reports of `train` and `adapt`, are these functions behind flags.
 
 pub mod bench;
+pub mod ceiling;
 pub mod experiment;
 pub mod home;
 pub mod lpopl;

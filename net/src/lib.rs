@@ -44,6 +44,7 @@ pub mod plain;
 pub mod qnet;
 pub mod tensors;
 pub mod vars;
+pub mod vin;
 
 pub use adam::Adam;
 pub use batch::{Batch, Groups, SparseRows};

@@ -6,6 +6,7 @@ pub mod adapt;
 pub mod bench;
 pub mod check;
 pub mod client;
+pub mod diagnose;
 pub mod eval;
 pub mod experiment;
 pub mod grpc;
