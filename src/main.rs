@@ -73,6 +73,8 @@ enum Command {
     Eval(commands::eval::Args),
     /// Every algorithm on a suite with the same budgets and seeds: the paper's figures.
     Experiment(commands::experiment::Args),
+    /// The unseen-homes study: the value-iteration network on generated homes.
+    Homes(commands::homes::Args),
     /// LPOPL's benchmark protocol on its craft maps: percentile curves and a summary.
     Lpopl(commands::lpopl::Args),
     /// Diagnostics: what an observation can carry to unseen homes (not training).
@@ -134,6 +136,7 @@ fn main() -> ExitCode {
         Command::Adapt(args) => commands::adapt::run(&args),
         Command::Eval(args) => commands::eval::run(&args),
         Command::Experiment(args) => commands::experiment::run(&args),
+        Command::Homes(args) => commands::homes::run(&args),
         Command::Lpopl(args) => commands::lpopl::run(&args),
         Command::Diagnose(args) => commands::diagnose::run(&args),
         Command::Bench(args) => commands::bench::run(&args),

@@ -388,37 +388,6 @@ pub fn run(arena: &Arena, tasks: &TaskSet, cfg: &CeilingConfig) -> anyhow::Resul
     })
 }
 
-/// The planning problem of a home's world: its free cells' 3×3
-/// neighbourhoods and its progression table.
-pub fn vin_layout(w: &World) -> anyhow::Result<vin::Layout> {
-    let n = w.num_cells();
-    let (wd, h) = w.size();
-    let mut id = vec![u32::MAX; h * wd];
-    for c in 0..n as u32 {
-        let (r, col) = w.row_col(c);
-        id[r * wd + col] = c;
-    }
-    let mut neighbours = vec![u32::MAX; n * vin::TAPS];
-    for c in 0..n {
-        let (r, col) = w.row_col(c as u32);
-        for (t, (dr, dc)) in (-1isize..=1)
-            .flat_map(|dr| (-1isize..=1).map(move |dc| (dr, dc)))
-            .enumerate()
-        {
-            let (rr, cc) = (r as isize + dr, col as isize + dc);
-            if rr >= 0 && cc >= 0 && (rr as usize) < h && (cc as usize) < wd {
-                neighbours[c * vin::TAPS + t] = id[rr as usize * wd + cc as usize];
-            }
-        }
-    }
-    let classes = w.subtasks().num_classes();
-    let next = (0..classes as u32)
-        .flat_map(|s| (0..n as u32).map(move |y| (s, y)))
-        .map(|(s, y)| w.subtasks().step(SubtaskId(s), w.label(y)).0)
-        .collect();
-    vin::Layout::new(n, neighbours, classes, next).map_err(anyhow::Error::msg)
-}
-
 /// The most value-iteration steps a sub-task gets, and when its values
 /// have settled.
 const VIN_ITERATIONS: usize = 160;
@@ -459,7 +428,10 @@ fn run_vin(arena: &Arena, tasks: &TaskSet, cfg: &CeilingConfig) -> anyhow::Resul
     let train_homes = homes(cfg.train_layouts.clone(), arena, tasks, &cfg.train)?;
     let test_homes = homes(cfg.test_layouts.clone(), arena, tasks, &cfg.train)?;
     let layouts = |homes: &[Home]| -> anyhow::Result<Vec<vin::Layout>> {
-        homes.iter().map(|h| vin_layout(&h.setup.world)).collect()
+        homes
+            .iter()
+            .map(|h| learner::planning::layout_of(&h.setup.world).map_err(anyhow::Error::msg))
+            .collect()
     };
     let (train_layouts, test_layouts) = (layouts(&train_homes)?, layouts(&test_homes)?);
     tracing::info!(

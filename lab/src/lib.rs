@@ -13,6 +13,7 @@ pub mod bench;
 pub mod ceiling;
 pub mod experiment;
 pub mod home;
+pub mod homes;
 pub mod lpopl;
 pub mod remote;
 pub mod render;

@@ -17,6 +17,7 @@ pub mod error;
 pub mod eval;
 pub mod events;
 pub mod hrl;
+pub mod planning;
 pub mod policy;
 pub mod pretrain;
 pub mod process;

@@ -10,6 +10,7 @@ pub mod diagnose;
 pub mod eval;
 pub mod experiment;
 pub mod grpc;
+pub mod homes;
 pub mod learner;
 pub mod local;
 pub mod lpopl;
