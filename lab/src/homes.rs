@@ -346,12 +346,126 @@ pub fn table(cells: &[Cell], pools: &[Layouts]) -> String {
     text
 }
 
+/// The generalisation curve: each test's mean over seeds (± sd as a bar)
+/// against the training pool, the untrained floor as a dashed line.
+pub fn draw_curve(out: &Path, title: &str, cells: &[Cell], pools: &[Layouts]) -> Result<()> {
+    use plotters::prelude::*;
+    crate::render::fonts();
+    let err = |e: &dyn std::fmt::Display| anyhow::anyhow!("drawing {}: {e}", out.display());
+    let root = BitMapBackend::new(out, (900, 520)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| err(&e))?;
+    let names: Vec<String> = pools
+        .iter()
+        .map(|&l| match l {
+            Layouts::Pool(n) => n.to_string(),
+            Layouts::Fresh => "a fresh one each episode".into(),
+        })
+        .collect();
+    let mut chart = ChartBuilder::on(&root)
+        .caption(title, ("sans-serif", 20))
+        .margin(16)
+        .x_label_area_size(40)
+        .y_label_area_size(56)
+        .build_cartesian_2d(-0.3f64..pools.len() as f64 - 0.7, 0.0f64..1.05)
+        .map_err(|e| err(&e))?;
+    chart
+        .configure_mesh()
+        .x_desc("training homes")
+        .y_desc("mean normalised reward")
+        .x_labels(pools.len())
+        .x_label_formatter(&|x| {
+            let i = x.round();
+            if (x - i).abs() < 1e-6 && i >= 0.0 {
+                names.get(i as usize).cloned().unwrap_or_default()
+            } else {
+                String::new()
+            }
+        })
+        .label_style(("sans-serif", 14))
+        .draw()
+        .map_err(|e| err(&e))?;
+    type Pick = fn(&Cell) -> f64;
+    let lines: [(&str, RGBColor, Pick); 4] = [
+        ("held-out generated homes", RGBColor(31, 119, 180), |c| {
+            c.trained.held_out
+        }),
+        ("home-21", RGBColor(44, 160, 44), |c| c.trained.home21),
+        ("home-25", RGBColor(255, 127, 14), |c| c.trained.home25),
+        (
+            "home-25, unseen tasks, zero-shot",
+            RGBColor(214, 39, 40),
+            |c| c.trained.home25_unseen,
+        ),
+    ];
+    for (k, (name, color, pick)) in lines.into_iter().enumerate() {
+        let mut points = Vec::new();
+        for (i, &l) in pools.iter().enumerate() {
+            let v: Vec<f64> = cells.iter().filter(|c| c.layouts == l).map(pick).collect();
+            if v.is_empty() {
+                continue;
+            }
+            let m = v.iter().sum::<f64>() / v.len() as f64;
+            let sd = (v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / v.len() as f64).sqrt();
+            let x = i as f64 + (k as f64 - 1.5) * 0.04;
+            chart
+                .draw_series(std::iter::once(PathElement::new(
+                    vec![(x, m - sd), (x, m + sd)],
+                    color.stroke_width(2),
+                )))
+                .map_err(|e| err(&e))?;
+            points.push((x, m));
+        }
+        chart
+            .draw_series(LineSeries::new(points.clone(), color.stroke_width(3)))
+            .map_err(|e| err(&e))?
+            .label(name)
+            .legend(move |(x, y)| {
+                PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(3))
+            });
+        chart
+            .draw_series(points.iter().map(|&p| Circle::new(p, 4, color.filled())))
+            .map_err(|e| err(&e))?;
+    }
+    let floor = cells.iter().map(|c| c.untrained.held_out).sum::<f64>() / cells.len().max(1) as f64;
+    chart
+        .draw_series(DashedLineSeries::new(
+            vec![(-0.3, floor), (pools.len() as f64 - 0.7, floor)],
+            6,
+            4,
+            BLACK.stroke_width(2),
+        ))
+        .map_err(|e| err(&e))?
+        .label("untrained (held-out homes)")
+        .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], BLACK.stroke_width(2)));
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.9))
+        .border_style(BLACK)
+        .label_font(("sans-serif", 14))
+        .position(SeriesLabelPosition::LowerRight)
+        .draw()
+        .map_err(|e| err(&e))?;
+    root.present()
+        .with_context(|| format!("writing {}", out.display()))?;
+    Ok(())
+}
+
 fn write_report(cfg: &HomesConfig, cells: &[Cell]) -> Result<()> {
     std::fs::create_dir_all(&cfg.out)?;
+    draw_curve(
+        &cfg.out.join("generalisation.png"),
+        &format!(
+            "{:?} suite: trained on generated homes, tested where it never trained",
+            cfg.suite
+        ),
+        cells,
+        &cfg.pools,
+    )?;
     let text = format!(
         "# Unseen homes: the value-iteration network trained on generated homes\n\n\
          Suite: {:?}. Greedy tests from `A`, mean normalised reward (γ^(k − k*)), \
-         mean ± sd over seeds. Held-out homes: {} generated homes from seed {}.\n\n{}",
+         mean ± sd over seeds. Held-out homes: {} generated homes from seed {}.\n\n\
+         ![the generalisation curve](generalisation.png)\n\n{}",
         cfg.suite,
         cfg.test_homes,
         TEST_SEEDS,

@@ -8,6 +8,9 @@
 //! - an LPOPL-like network (LPOPL's features, 3×64, plain head, no
 //!   context) at 32 × 27,
 //!
+//! - the value-iteration network's update on two generated homes
+//!   (`bench_vin`),
+//!
 //! each next to an sgemm of its trunk's layer shapes (transitions × in →
 //! out, forward only) in the same run. The printed line gives the update's
 //! GFLOP/s from the layer shapes (`flops_per_update`: forward 2·rows·in·out
@@ -196,7 +199,65 @@ fn bench(c: &mut Criterion) {
     }
 }
 
-criterion_group!(benches, bench);
+/// The value-iteration network's update ([`learner::planning`]) on two
+/// generated homes (seeds 0 and 1, the sequential training tasks), each
+/// planned by the online and the target parameters and back-propagated
+/// once, with the exact model's parameters (a trained network's
+/// iteration counts; the untrained one settles sooner). Beside it, an
+/// sgemm of the iteration's own shape, (cells × 9) · (9 × 4), as many
+/// times as the update iterates.
+fn bench_vin(c: &mut Criterion) {
+    use learner::planning::{self, Home};
+    let mut arena = ltl::Arena::new();
+    let text = include_str!("../../tasks/home-sequential-train.ltl");
+    let tasks = ltl::TaskSet::parse(&mut arena, "tasks", text).unwrap();
+    let homes: Vec<Home> = (0..2)
+        .map(|s| Home::generated(s, &arena, &tasks).unwrap())
+        .collect();
+    let mut params = net::vin::init();
+    net::vin::set_exact(&mut params, 0.9);
+    let update = |params: &[f32]| {
+        let mut grads = vec![0.0f32; params.len()];
+        let mut steps = 0;
+        for home in &homes {
+            let online = planning::plan(params, home);
+            let target = planning::plan(params, home);
+            let gq = vec![1e-3f32; online.q.len()];
+            net::vin::backward(params, &home.layout, &online, &gq, &mut grads);
+            steps += home.layout.cells
+                * (online.iterations(home.layout.cells) + target.iterations(home.layout.cells));
+        }
+        (grads, steps)
+    };
+    c.bench_function("update/vin-2-homes", |b| {
+        b.iter(|| black_box(update(&params)))
+    });
+    let per = per_call(10, || {
+        black_box(update(&params));
+    });
+    // Forward passes' cell-steps; the backward pass does about twice a
+    // forward's work (the model's and the values' gradients).
+    let (_, cell_steps) = update(&params);
+    let flops = 2.0 * (cell_steps * net::vin::FLOPS_PER_CELL_STEP) as f64;
+    let cells = homes[0].layout.cells;
+    let a = Tensor::ones((cells, 9), DType::F32, &Device::Cpu).unwrap();
+    let w = Tensor::ones((9, NUM_ACTIONS), DType::F32, &Device::Cpu).unwrap();
+    let gemm = per_call(2_000, || {
+        black_box(a.matmul(&w).unwrap());
+    });
+    let gemm_rate = 2.0 * (cells * 9 * NUM_ACTIONS) as f64 / gemm / 1e9;
+    let rate = flops / per / 1e9;
+    println!(
+        "vin-2-homes: {:.2} ms/update = {:.1} updates/s, {} cell-steps, {rate:.2} GFLOP/s; \
+         sgemm ({cells} × 9) · (9 × 4): {gemm_rate:.2} GFLOP/s; {:.0} % of it",
+        per * 1e3,
+        1.0 / per,
+        cell_steps,
+        100.0 * rate / gemm_rate
+    );
+}
+
+criterion_group!(benches, bench, bench_vin);
 
 fn main() {
     let malloc = (

@@ -575,3 +575,58 @@ fn update(
     adam.step(params, &grads);
     Ok(loss / count.max(1) as f64)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Overwriting the ring keeps every home's list of slots exact.
+    #[test]
+    fn the_replay_indexes_each_homes_slots_through_overwrites() {
+        let mut r = Replay::new(7);
+        let mut draw = Draw(3);
+        for i in 0..100u32 {
+            let home = draw.below(4) as u64;
+            r.push(
+                Step {
+                    home,
+                    cell: i,
+                    next: i,
+                    action: 0,
+                },
+                7,
+            );
+            let mut seen = 0;
+            for (&h, slots) in &r.by_home {
+                for (at, &slot) in slots.iter().enumerate() {
+                    assert_eq!(r.ring[slot as usize].home, h);
+                    assert_eq!(r.place[slot as usize] as usize, at);
+                    seen += 1;
+                }
+            }
+            assert_eq!(seen, r.ring.len());
+        }
+        // The newest seven are kept.
+        let mut cells: Vec<u32> = r.ring.iter().map(|s| s.cell).collect();
+        cells.sort_unstable();
+        assert_eq!(cells, (93..100).collect::<Vec<_>>());
+    }
+
+    /// The exact model's plan is the optimum: greedy tests score 1.
+    #[test]
+    fn a_generated_home_is_solved_by_the_exact_model() {
+        let mut arena = Arena::new();
+        let tasks = TaskSet::parse(
+            &mut arena,
+            "t.ltl",
+            "a: F(Kitchen & F(Bedroom & F Charge))\n",
+        )
+        .unwrap();
+        let home = Home::generated(11, &arena, &tasks).unwrap();
+        let mut p = vin::init();
+        vin::set_exact(&mut p, 0.9);
+        let tests = test(&p, &home, 400);
+        assert_eq!(tests.len(), 1);
+        assert_eq!(tests[0].steps, Some(tests[0].optimal));
+    }
+}

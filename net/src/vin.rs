@@ -38,6 +38,10 @@ const ACTIONS: usize = 4;
 /// No free cell there (a wall, or outside the map).
 const NONE: u32 = u32::MAX;
 
+/// Floating-point operations of one value-iteration step on one cell:
+/// four actions, nine taps, a multiply and an add each.
+pub const FLOPS_PER_CELL_STEP: usize = ACTIONS * TAPS * 2;
+
 /// The number of parameters: θ, φ, the discount's logit, the readout's
 /// log-scale.
 pub const PARAMS: usize = ACTIONS * TAPS + ACTIONS * TAPS * TAPS + 2;
@@ -53,6 +57,9 @@ pub struct Layout {
     pub cells: usize,
     /// `neighbours[x · 9 + t]`: the free cell at tap t of x, or none.
     pub neighbours: Vec<u32>,
+    /// The same with none as `cells`, a cell worth 0 that the loops read
+    /// without a branch.
+    padded: Vec<u32>,
     /// Sub-task classes (0 is true, 1 is false).
     pub classes: usize,
     /// `next[ψ · cells + y]`: the sub-task after entering y under ψ.
@@ -112,9 +119,14 @@ impl Layout {
                 }
             }
         }
+        let padded = neighbours
+            .iter()
+            .map(|&nb| if nb == NONE { cells as u32 } else { nb })
+            .collect();
         Ok(Layout {
             cells,
             neighbours,
+            padded,
             classes,
             next,
             order,
@@ -127,6 +139,8 @@ impl Layout {
 pub struct Plan {
     /// `p[(x · 4 + a) · 9 + t]`.
     p: Vec<f32>,
+    /// The same as `[(x · 9 + t) · 4 + a]`, as the iterations read it.
+    pt: Vec<f32>,
     /// Per class: the values of every iteration, `(k · cells + x)`.
     values: Vec<Vec<f32>>,
     /// Per class: each iteration's maximising action, `(k − 1) · cells + x`.
@@ -137,6 +151,14 @@ pub struct Plan {
 }
 
 impl Plan {
+    /// Value-iteration steps taken, over every sub-task.
+    pub fn iterations(&self, cells: usize) -> usize {
+        self.values
+            .iter()
+            .map(|v| (v.len() / cells.max(1)).saturating_sub(1))
+            .sum()
+    }
+
     /// The settled value of class `s` at every cell.
     fn settled(&self, s: usize, cells: usize) -> &[f32] {
         let v = &self.values[s];
@@ -155,6 +177,21 @@ pub fn init() -> Vec<f32> {
     p[GAMMA] = 2.0;
     p[SCALE] = 10f32.ln();
     p
+}
+
+/// Sets `params` to the exact dynamics of a grid (each move's cell gets
+/// all the probability, or the cell itself when a wall is there) and γ̂ =
+/// `gamma`: then Q is Q* on every map. A reference point for tests, never
+/// a starting point for learning.
+pub fn set_exact(params: &mut [f32], gamma: f32) {
+    // Up, right, down, left: the taps of (−1, 0), (0, 1), (1, 0), (0, −1).
+    let tap = [1usize, 5, 7, 3];
+    for (a, &t) in tap.iter().enumerate() {
+        params[a * TAPS + t] = 30.0;
+        params[PHI + (a * TAPS + t) * TAPS + t] = -60.0;
+        params[PHI + (a * TAPS + 4) * TAPS + t] = 30.0;
+    }
+    params[GAMMA] = (gamma / (1.0 - gamma)).ln();
 }
 
 /// The readout's scale: logits are `scale · Q`.
@@ -194,14 +231,24 @@ pub fn forward(params: &[f32], layout: &Layout, max_iterations: usize, tolerance
             }
         }
     }
+    let mut pt = vec![0.0f32; p.len()];
+    for x in 0..n {
+        for a in 0..ACTIONS {
+            for t in 0..TAPS {
+                pt[(x * TAPS + t) * ACTIONS + a] = p[(x * ACTIONS + a) * TAPS + t];
+            }
+        }
+    }
     let mut plan = Plan {
         p,
+        pt,
         values: vec![Vec::new(); layout.classes],
         argmax: vec![Vec::new(); layout.classes],
         q: vec![0.0; layout.classes * n * ACTIONS],
         gamma,
     };
-    let mut u = vec![0.0f32; n];
+    // One more cell than the map's: the wall every missing tap reads.
+    let mut u = vec![0.0f32; n + 1];
     let mut fixed = vec![0.0f32; n];
     let mut own = vec![false; n];
     for &s in &layout.order {
@@ -220,46 +267,63 @@ pub fn forward(params: &[f32], layout: &Layout, max_iterations: usize, tolerance
         }
         let mut values = vec![0.0f32; n];
         let mut argmax = Vec::new();
-        let mut q = vec![0.0f32; n * ACTIONS];
+        let q = &mut plan.q[s * n * ACTIONS..(s + 1) * n * ACTIONS];
         for _ in 0..max_iterations {
-            let last = &values[values.len() - n..];
+            let last = values.len() - n;
             for y in 0..n {
-                u[y] = if own[y] { gamma * last[y] } else { fixed[y] };
+                u[y] = if own[y] {
+                    gamma * values[last + y]
+                } else {
+                    fixed[y]
+                };
             }
-            let mut change = 0.0f32;
-            let mut v = vec![0.0f32; n];
-            let mut arg = vec![0u8; n];
-            for x in 0..n {
-                let nb = &layout.neighbours[x * TAPS..][..TAPS];
-                let mut best = f32::NEG_INFINITY;
-                for a in 0..ACTIONS {
-                    let pa = &plan.p[(x * ACTIONS + a) * TAPS..][..TAPS];
-                    let mut acc = 0.0;
-                    for t in 0..TAPS {
-                        if nb[t] != NONE {
-                            acc += pa[t] * u[nb[t] as usize];
-                        }
-                    }
-                    q[x * ACTIONS + a] = acc;
-                    if acc > best {
-                        best = acc;
-                        arg[x] = a as u8;
-                    }
-                }
-                v[x] = best;
-                change = change.max((best - last[x]).abs());
-            }
-            values.extend_from_slice(&v);
-            argmax.extend_from_slice(&arg);
+            let change = sweep(&plan.pt, &layout.padded, &u, q, &mut values, &mut argmax);
             if change <= tolerance {
                 break;
             }
         }
-        plan.q[s * n * ACTIONS..(s + 1) * n * ACTIONS].copy_from_slice(&q);
         plan.values[s] = values;
         plan.argmax[s] = argmax;
     }
     plan
+}
+
+/// One value-iteration step over every cell: Q into `q`, the new values
+/// and maximising actions appended; returns the largest change.
+fn sweep(
+    pt: &[f32],
+    padded: &[u32],
+    u: &[f32],
+    q: &mut [f32],
+    values: &mut Vec<f32>,
+    argmax: &mut Vec<u8>,
+) -> f32 {
+    let n = q.len() / ACTIONS;
+    let last = values.len() - n;
+    let mut change = 0.0f32;
+    for x in 0..n {
+        let nb = &padded[x * TAPS..][..TAPS];
+        let px = &pt[x * TAPS * ACTIONS..][..TAPS * ACTIONS];
+        let mut acc = [0.0f32; ACTIONS];
+        for t in 0..TAPS {
+            let ut = u[nb[t] as usize];
+            for a in 0..ACTIONS {
+                acc[a] += px[t * ACTIONS + a] * ut;
+            }
+        }
+        q[x * ACTIONS..][..ACTIONS].copy_from_slice(&acc);
+        let mut arg = 0;
+        for a in 1..ACTIONS {
+            if acc[a] > acc[arg] {
+                arg = a;
+            }
+        }
+        let before = values[last + x];
+        values.push(acc[arg]);
+        argmax.push(arg as u8);
+        change = change.max((acc[arg] - before).abs());
+    }
+    change
 }
 
 /// Adds to `grads` the gradient of a loss whose gradient with respect to
@@ -272,8 +336,9 @@ pub fn backward(params: &[f32], layout: &Layout, plan: &Plan, gq: &[f32], grads:
     // The gradient on each class's settled values, from its predecessors.
     let mut g_settled: Vec<Vec<f32>> = vec![Vec::new(); layout.classes];
     let mut gv = vec![0.0f32; n];
-    let mut gu = vec![0.0f32; n];
-    let mut u = vec![0.0f32; n];
+    // As in the forward pass, one more cell: the wall.
+    let mut gu = vec![0.0f32; n + 1];
+    let mut u = vec![0.0f32; n + 1];
     for &s in layout.order.iter().rev() {
         let next = &layout.next[s * n..(s + 1) * n];
         let values = &plan.values[s];
@@ -300,23 +365,30 @@ pub fn backward(params: &[f32], layout: &Layout, plan: &Plan, gq: &[f32], grads:
             gu.iter_mut().for_each(|g| *g = 0.0);
             let arg = &plan.argmax[s][(k - 1) * n..k * n];
             for x in 0..n {
-                let nb = &layout.neighbours[x * TAPS..][..TAPS];
-                for a in 0..ACTIONS {
-                    let mut g = if a == arg[x] as usize { gv[x] } else { 0.0 };
-                    if k == iterations {
-                        g += gq[(s * n + x) * ACTIONS + a];
+                let nb = &layout.padded[x * TAPS..][..TAPS];
+                let mut g = [0.0f32; ACTIONS];
+                g[arg[x] as usize] = gv[x];
+                if k == iterations {
+                    for (a, g) in g.iter_mut().enumerate() {
+                        *g += gq[(s * n + x) * ACTIONS + a];
                     }
-                    if g == 0.0 {
-                        continue;
+                }
+                if g.iter().all(|&g| g == 0.0) {
+                    continue;
+                }
+                let base = x * TAPS * ACTIONS;
+                for t in 0..TAPS {
+                    let y = nb[t] as usize;
+                    let (px, dx) = (
+                        &plan.pt[base + t * ACTIONS..][..ACTIONS],
+                        &mut dp[base + t * ACTIONS..][..ACTIONS],
+                    );
+                    let mut back = 0.0;
+                    for a in 0..ACTIONS {
+                        dx[a] += g[a] * u[y];
+                        back += g[a] * px[a];
                     }
-                    let base = (x * ACTIONS + a) * TAPS;
-                    for t in 0..TAPS {
-                        if nb[t] != NONE {
-                            let y = nb[t] as usize;
-                            dp[base + t] += g * u[y];
-                            gu[y] += g * plan.p[base + t];
-                        }
-                    }
+                    gu[y] += back;
                 }
             }
             gv.iter_mut().for_each(|g| *g = 0.0);
@@ -345,8 +417,9 @@ pub fn backward(params: &[f32], layout: &Layout, plan: &Plan, gq: &[f32], grads:
         let nb = &layout.neighbours[x * TAPS..][..TAPS];
         for a in 0..ACTIONS {
             let base = (x * ACTIONS + a) * TAPS;
-            let (pa, da) = (&plan.p[base..base + TAPS], &dp[base..base + TAPS]);
-            let dot: f32 = pa.iter().zip(da).map(|(p, d)| p * d).sum();
+            let pa = &plan.p[base..base + TAPS];
+            let da: [f32; TAPS] = std::array::from_fn(|t| dp[(x * TAPS + t) * ACTIONS + a]);
+            let dot: f32 = pa.iter().zip(&da).map(|(p, d)| p * d).sum();
             for t in 0..TAPS {
                 let dl = pa[t] * (da[t] - dot);
                 if dl == 0.0 {
@@ -428,13 +501,7 @@ mod tests {
     /// cell itself when a wall is there.
     fn exact(gamma: f32) -> Vec<f32> {
         let mut p = init();
-        let tap = [1usize, 5, 7, 3];
-        for (a, &t) in tap.iter().enumerate() {
-            p[a * TAPS + t] = 30.0;
-            p[PHI + (a * TAPS + t) * TAPS + t] = -60.0;
-            p[PHI + (a * TAPS + 4) * TAPS + t] = 30.0;
-        }
-        p[GAMMA] = (gamma / (1.0 - gamma)).ln();
+        set_exact(&mut p, gamma);
         p
     }
 
