@@ -225,7 +225,7 @@ fn bench_vin(c: &mut Criterion) {
             let gq = vec![1e-3f32; online.q.len()];
             net::vin::backward(params, &home.layout, &online, &gq, &mut grads);
             steps += home.layout.cells
-                * (online.iterations(home.layout.cells) + target.iterations(home.layout.cells));
+                * (online.iterations(&home.layout) + target.iterations(&home.layout));
         }
         (grads, steps)
     };
@@ -235,8 +235,9 @@ fn bench_vin(c: &mut Criterion) {
     let per = per_call(10, || {
         black_box(update(&params));
     });
-    // Forward passes' cell-steps; the backward pass does about twice a
-    // forward's work (the model's and the values' gradients).
+    // Forward passes' cell-steps of real sub-tasks (padding lanes do not
+    // count); the backward pass does about twice a forward's work (the
+    // model's and the values' gradients), once per home.
     let (_, cell_steps) = update(&params);
     let flops = 2.0 * (cell_steps * net::vin::FLOPS_PER_CELL_STEP) as f64;
     let cells = homes[0].layout.cells;

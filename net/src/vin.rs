@@ -34,13 +34,15 @@
 /// itself.
 pub const TAPS: usize = 9;
 /// Moves.
-const ACTIONS: usize = 4;
+pub(crate) const ACTIONS: usize = 4;
 /// No free cell there (a wall, or outside the map).
-const NONE: u32 = u32::MAX;
+pub(crate) const NONE: u32 = u32::MAX;
 
 /// Floating-point operations of one value-iteration step on one cell:
 /// four actions, nine taps, a multiply and an add each.
 pub const FLOPS_PER_CELL_STEP: usize = ACTIONS * TAPS * 2;
+
+use crate::kernels;
 
 /// The number of parameters: θ, φ, the discount's logit, the readout's
 /// log-scale.
@@ -66,7 +68,14 @@ pub struct Layout {
     pub next: Vec<u32>,
     /// The non-terminal classes, successors first.
     pub order: Vec<usize>,
+    /// The same in groups of [`LANES`] classes whose successors are all in
+    /// earlier groups (classes of one depth), so that one sweep of the
+    /// cells iterates a group's classes together; `NONE` pads a group.
+    groups: Vec<[u32; LANES]>,
 }
+
+/// Sub-tasks a sweep iterates together, one per SIMD lane.
+pub const LANES: usize = 8;
 
 impl Layout {
     /// A layout of `cells` free cells with their neighbourhoods and
@@ -119,6 +128,24 @@ impl Layout {
                 }
             }
         }
+        // Depth: 0 for a class whose successors are all terminal or
+        // itself, else one more than its deepest successor's.
+        let mut depth = vec![0usize; classes];
+        for &c in &order {
+            depth[c] = succ[c].iter().map(|&n| depth[n] + 1).max().unwrap_or(0);
+        }
+        let mut by_depth: Vec<Vec<u32>> = Vec::new();
+        for &c in &order {
+            if by_depth.len() <= depth[c] {
+                by_depth.resize(depth[c] + 1, Vec::new());
+            }
+            by_depth[depth[c]].push(c as u32);
+        }
+        let groups = by_depth
+            .iter()
+            .flat_map(|level| level.chunks(LANES))
+            .map(|chunk| std::array::from_fn(|j| chunk.get(j).copied().unwrap_or(NONE)))
+            .collect();
         let padded = neighbours
             .iter()
             .map(|&nb| if nb == NONE { cells as u32 } else { nb })
@@ -127,6 +154,7 @@ impl Layout {
             cells,
             neighbours,
             padded,
+            groups,
             classes,
             next,
             order,
@@ -141,28 +169,31 @@ pub struct Plan {
     p: Vec<f32>,
     /// The same as `[(x · 9 + t) · 4 + a]`, as the iterations read it.
     pt: Vec<f32>,
-    /// Per class: the values of every iteration, `(k · cells + x)`.
+    /// Per group: the values of every iteration, `(k · cells + x) · LANES + j`.
     values: Vec<Vec<f32>>,
-    /// Per class: each iteration's maximising action, `(k − 1) · cells + x`.
+    /// Per group: each iteration's maximising actions, laid out as `values`
+    /// from k = 1.
     argmax: Vec<Vec<u8>>,
+    /// Per class: its settled values (empty for terminal classes).
+    settled: Vec<Vec<f32>>,
     /// `q[(ψ · cells + x) · 4 + a]` of the last iteration.
     pub q: Vec<f32>,
     gamma: f32,
 }
 
 impl Plan {
-    /// Value-iteration steps taken, over every sub-task.
-    pub fn iterations(&self, cells: usize) -> usize {
+    /// Value-iteration steps taken, over every sub-task: a group's steps
+    /// count once for each class in it, not for its padding lanes.
+    pub fn iterations(&self, layout: &Layout) -> usize {
+        let cells = layout.cells.max(1);
         self.values
             .iter()
-            .map(|v| (v.len() / cells.max(1)).saturating_sub(1))
+            .zip(&layout.groups)
+            .map(|(v, g)| {
+                let used = g.iter().filter(|&&c| c != NONE).count();
+                (v.len() / (cells * LANES)).saturating_sub(1) * used
+            })
             .sum()
-    }
-
-    /// The settled value of class `s` at every cell.
-    fn settled(&self, s: usize, cells: usize) -> &[f32] {
-        let v = &self.values[s];
-        &v[v.len() - cells..]
     }
 }
 
@@ -200,11 +231,72 @@ pub fn scale(params: &[f32]) -> f32 {
 }
 
 /// Runs value iteration on `layout` with `params`, for at most
-/// `max_iterations` per sub-task, until no value moves by more than
-/// `tolerance`.
+/// `max_iterations` per group of sub-tasks, until no value moves by more
+/// than `tolerance`.
 pub fn forward(params: &[f32], layout: &Layout, max_iterations: usize, tolerance: f32) -> Plan {
     let n = layout.cells;
     let gamma = sigmoid(params[GAMMA]);
+    let (p, pt) = model(params, layout);
+    let mut plan = Plan {
+        p,
+        pt,
+        values: Vec::with_capacity(layout.groups.len()),
+        argmax: Vec::with_capacity(layout.groups.len()),
+        settled: vec![Vec::new(); layout.classes],
+        q: vec![0.0; layout.classes * n * ACTIONS],
+        gamma,
+    };
+    // One more cell than the map's: the wall every missing tap reads.
+    let mut u = vec![0.0f32; (n + 1) * LANES];
+    let mut q = vec![0.0f32; n * ACTIONS * LANES];
+    for group in &layout.groups {
+        let (own, fixed) = entering(layout, &plan.settled, group, gamma);
+        let mut values = vec![0.0f32; n * LANES];
+        let mut argmax = Vec::new();
+        for _ in 0..max_iterations {
+            let last = values.len() - n * LANES;
+            for i in 0..n * LANES {
+                u[i] = if own[i] {
+                    gamma * values[last + i]
+                } else {
+                    fixed[i]
+                };
+            }
+            let change = kernels::vin::sweep(
+                &plan.pt,
+                &layout.padded,
+                &u,
+                &mut q,
+                &mut values,
+                &mut argmax,
+            );
+            if change <= tolerance {
+                break;
+            }
+        }
+        let last = values.len() - n * LANES;
+        for (j, &c) in group.iter().enumerate() {
+            if c == NONE {
+                continue;
+            }
+            let c = c as usize;
+            plan.settled[c] = (0..n).map(|x| values[last + x * LANES + j]).collect();
+            for x in 0..n {
+                for a in 0..ACTIONS {
+                    plan.q[(c * n + x) * ACTIONS + a] = q[(x * ACTIONS + a) * LANES + j];
+                }
+            }
+        }
+        plan.values.push(values);
+        plan.argmax.push(argmax);
+    }
+    plan
+}
+
+/// The learned model: `P_a(t | x)` laid out `[(x · 4 + a) · 9 + t]`, and
+/// transposed, `[(x · 9 + t) · 4 + a]`.
+fn model(params: &[f32], layout: &Layout) -> (Vec<f32>, Vec<f32>) {
+    let n = layout.cells;
     let mut p = vec![0.0f32; n * ACTIONS * TAPS];
     for x in 0..n {
         let walls = &layout.neighbours[x * TAPS..][..TAPS];
@@ -239,91 +331,41 @@ pub fn forward(params: &[f32], layout: &Layout, max_iterations: usize, tolerance
             }
         }
     }
-    let mut plan = Plan {
-        p,
-        pt,
-        values: vec![Vec::new(); layout.classes],
-        argmax: vec![Vec::new(); layout.classes],
-        q: vec![0.0; layout.classes * n * ACTIONS],
-        gamma,
-    };
-    // One more cell than the map's: the wall every missing tap reads.
-    let mut u = vec![0.0f32; n + 1];
-    let mut fixed = vec![0.0f32; n];
-    let mut own = vec![false; n];
-    for &s in &layout.order {
-        // What entering each cell is worth when it moves s on (fixed), and
-        // which cells keep s (own).
-        let next = &layout.next[s * n..(s + 1) * n];
-        for y in 0..n {
-            let to = next[y] as usize;
-            own[y] = to == s;
-            fixed[y] = match to {
-                0 => 1.0,
-                1 => 0.0,
-                _ if to == s => 0.0,
-                _ => gamma * plan.settled(to, n)[y],
-            };
-        }
-        let mut values = vec![0.0f32; n];
-        let mut argmax = Vec::new();
-        let q = &mut plan.q[s * n * ACTIONS..(s + 1) * n * ACTIONS];
-        for _ in 0..max_iterations {
-            let last = values.len() - n;
-            for y in 0..n {
-                u[y] = if own[y] {
-                    gamma * values[last + y]
-                } else {
-                    fixed[y]
-                };
-            }
-            let change = sweep(&plan.pt, &layout.padded, &u, q, &mut values, &mut argmax);
-            if change <= tolerance {
-                break;
-            }
-        }
-        plan.values[s] = values;
-        plan.argmax[s] = argmax;
-    }
-    plan
+    (p, pt)
 }
 
-/// One value-iteration step over every cell: Q into `q`, the new values
-/// and maximising actions appended; returns the largest change.
-fn sweep(
-    pt: &[f32],
-    padded: &[u32],
-    u: &[f32],
-    q: &mut [f32],
-    values: &mut Vec<f32>,
-    argmax: &mut Vec<u8>,
-) -> f32 {
-    let n = q.len() / ACTIONS;
-    let last = values.len() - n;
-    let mut change = 0.0f32;
-    for x in 0..n {
-        let nb = &padded[x * TAPS..][..TAPS];
-        let px = &pt[x * TAPS * ACTIONS..][..TAPS * ACTIONS];
-        let mut acc = [0.0f32; ACTIONS];
-        for t in 0..TAPS {
-            let ut = u[nb[t] as usize];
-            for a in 0..ACTIONS {
-                acc[a] += px[t * ACTIONS + a] * ut;
-            }
+/// For a group's lanes, `[y · LANES + j]`: whether entering y keeps the
+/// lane's class (own), and else what entering y is worth (fixed: 1 if it
+/// finishes the task, 0 if it fails it, γ̂ times the successor's settled
+/// value otherwise; 0 in a padding lane).
+fn entering(
+    layout: &Layout,
+    settled: &[Vec<f32>],
+    group: &[u32; LANES],
+    gamma: f32,
+) -> (Vec<bool>, Vec<f32>) {
+    let n = layout.cells;
+    let mut own = vec![false; n * LANES];
+    let mut fixed = vec![0.0f32; n * LANES];
+    for (j, &c) in group.iter().enumerate() {
+        if c == NONE {
+            continue;
         }
-        q[x * ACTIONS..][..ACTIONS].copy_from_slice(&acc);
-        let mut arg = 0;
-        for a in 1..ACTIONS {
-            if acc[a] > acc[arg] {
-                arg = a;
-            }
+        let c = c as usize;
+        let next = &layout.next[c * n..(c + 1) * n];
+        for y in 0..n {
+            let to = next[y] as usize;
+            let i = y * LANES + j;
+            own[i] = to == c;
+            fixed[i] = match to {
+                0 => 1.0,
+                1 => 0.0,
+                _ if to == c => 0.0,
+                _ => gamma * settled[to][y],
+            };
         }
-        let before = values[last + x];
-        values.push(acc[arg]);
-        argmax.push(arg as u8);
-        change = change.max((acc[arg] - before).abs());
     }
-    change
+    (own, fixed)
 }
 
 /// Adds to `grads` the gradient of a loss whose gradient with respect to
@@ -331,89 +373,84 @@ fn sweep(
 pub fn backward(params: &[f32], layout: &Layout, plan: &Plan, gq: &[f32], grads: &mut [f32]) {
     let n = layout.cells;
     let gamma = plan.gamma;
-    let mut dp = vec![0.0f32; plan.p.len()];
+    // The model's gradient, one partial sum per lane.
+    let mut dp = vec![0.0f32; plan.p.len() * LANES];
     let mut dgamma = 0.0f32;
     // The gradient on each class's settled values, from its predecessors.
     let mut g_settled: Vec<Vec<f32>> = vec![Vec::new(); layout.classes];
-    let mut gv = vec![0.0f32; n];
+    let mut gv = vec![0.0f32; n * LANES];
     // As in the forward pass, one more cell: the wall.
-    let mut gu = vec![0.0f32; n + 1];
-    let mut u = vec![0.0f32; n + 1];
-    for &s in layout.order.iter().rev() {
-        let next = &layout.next[s * n..(s + 1) * n];
-        let values = &plan.values[s];
-        let iterations = values.len() / n - 1;
+    let mut gu = vec![0.0f32; (n + 1) * LANES];
+    let mut u = vec![0.0f32; (n + 1) * LANES];
+    for (g, group) in layout.groups.iter().enumerate().rev() {
+        let values = &plan.values[g];
+        let iterations = values.len() / (n * LANES) - 1;
         if iterations == 0 {
             continue;
         }
-        let settled_in = std::mem::take(&mut g_settled[s]);
+        let (own, fixed) = entering(layout, &plan.settled, group, gamma);
         gv.iter_mut().for_each(|g| *g = 0.0);
-        if !settled_in.is_empty() {
-            gv.copy_from_slice(&settled_in);
+        for (j, &c) in group.iter().enumerate() {
+            if c != NONE && !g_settled[c as usize].is_empty() {
+                for (x, &v) in g_settled[c as usize].iter().enumerate() {
+                    gv[x * LANES + j] = v;
+                }
+            }
         }
         for k in (1..=iterations).rev() {
-            let before = &values[(k - 1) * n..k * n];
-            for y in 0..n {
-                let to = next[y] as usize;
-                u[y] = match to {
-                    0 => 1.0,
-                    1 => 0.0,
-                    _ if to == s => gamma * before[y],
-                    _ => gamma * plan.settled(to, n)[y],
-                };
+            let before = &values[(k - 1) * n * LANES..k * n * LANES];
+            for i in 0..n * LANES {
+                u[i] = if own[i] { gamma * before[i] } else { fixed[i] };
             }
             gu.iter_mut().for_each(|g| *g = 0.0);
-            let arg = &plan.argmax[s][(k - 1) * n..k * n];
-            for x in 0..n {
-                let nb = &layout.padded[x * TAPS..][..TAPS];
-                let mut g = [0.0f32; ACTIONS];
-                g[arg[x] as usize] = gv[x];
-                if k == iterations {
-                    for (a, g) in g.iter_mut().enumerate() {
-                        *g += gq[(s * n + x) * ACTIONS + a];
-                    }
-                }
-                if g.iter().all(|&g| g == 0.0) {
-                    continue;
-                }
-                let base = x * TAPS * ACTIONS;
-                for t in 0..TAPS {
-                    let y = nb[t] as usize;
-                    let (px, dx) = (
-                        &plan.pt[base + t * ACTIONS..][..ACTIONS],
-                        &mut dp[base + t * ACTIONS..][..ACTIONS],
-                    );
-                    let mut back = 0.0;
-                    for a in 0..ACTIONS {
-                        dx[a] += g[a] * u[y];
-                        back += g[a] * px[a];
-                    }
-                    gu[y] += back;
-                }
-            }
+            let arg = &plan.argmax[g][(k - 1) * n * LANES..k * n * LANES];
+            let last = (k == iterations).then_some((group, gq));
+            kernels::vin::back_sweep(
+                &plan.pt,
+                &layout.padded,
+                &u,
+                &gv,
+                arg,
+                last,
+                &mut dp,
+                &mut gu,
+            );
             gv.iter_mut().for_each(|g| *g = 0.0);
-            for y in 0..n {
-                if gu[y] == 0.0 {
+            for (j, &c) in group.iter().enumerate() {
+                if c == NONE {
                     continue;
                 }
-                let to = next[y] as usize;
-                if to == s {
-                    gv[y] += gamma * gu[y];
-                    dgamma += gu[y] * before[y];
-                } else if to >= 2 {
-                    let into = &mut g_settled[to];
-                    if into.is_empty() {
-                        into.resize(n, 0.0);
+                let next = &layout.next[c as usize * n..(c as usize + 1) * n];
+                for y in 0..n {
+                    let i = y * LANES + j;
+                    if gu[i] == 0.0 {
+                        continue;
                     }
-                    into[y] += gamma * gu[y];
-                    dgamma += gu[y] * plan.settled(to, n)[y];
+                    let to = next[y] as usize;
+                    if own[i] {
+                        gv[i] += gamma * gu[i];
+                        dgamma += gu[i] * before[i];
+                    } else if to >= 2 {
+                        let into = &mut g_settled[to];
+                        if into.is_empty() {
+                            into.resize(n, 0.0);
+                        }
+                        into[y] += gamma * gu[i];
+                        dgamma += gu[i] * plan.settled[to][y];
+                    }
                 }
             }
         }
     }
     grads[GAMMA] += dgamma * gamma * (1.0 - gamma);
-    // Through the softmax to θ and φ.
-    for x in 0..n {
+    let dp: Vec<f32> = dp.chunks_exact(LANES).map(|l| l.iter().sum()).collect();
+    model_backward(plan, layout, &dp, grads);
+    let _ = params;
+}
+
+/// Through the softmax of the model to θ and φ.
+fn model_backward(plan: &Plan, layout: &Layout, dp: &[f32], grads: &mut [f32]) {
+    for x in 0..layout.cells {
         let nb = &layout.neighbours[x * TAPS..][..TAPS];
         for a in 0..ACTIONS {
             let base = (x * ACTIONS + a) * TAPS;
@@ -435,7 +472,6 @@ pub fn backward(params: &[f32], layout: &Layout, plan: &Plan, gq: &[f32], grads:
             }
         }
     }
-    let _ = params;
 }
 
 /// Adam over a flat parameter vector.
@@ -515,6 +551,69 @@ mod tests {
             let q = plan.q[(2 * 6 + x) * ACTIONS + 1];
             let want = 0.9f32.powi((4 - x as i32).max(0));
             assert!((q - want).abs() < 1e-4, "cell {x}: {q} vs {want}");
+        }
+    }
+
+    /// A corridor of six cells with `a` at cell 1 and `b` at cell 5, and
+    /// three sub-tasks: F(a & F b) (class 2) moves on to F b (class 3) at
+    /// a; F a (class 4) sits beside F b in the first group.
+    fn two_goals() -> Layout {
+        let len = 6;
+        let mut layout = corridor(len);
+        let mut next = vec![0u32; 5 * len];
+        next[len..2 * len].fill(1);
+        for y in 0..len {
+            next[2 * len + y] = if y == 1 { 3 } else { 2 };
+            next[3 * len + y] = if y == 5 { 0 } else { 3 };
+            next[4 * len + y] = if y == 1 { 0 } else { 4 };
+        }
+        layout = Layout::new(len, layout.neighbours.clone(), 5, next).unwrap();
+        assert_eq!(layout.groups.len(), 2, "two depths");
+        layout
+    }
+
+    #[test]
+    fn sub_tasks_in_groups_get_the_exact_values() {
+        let layout = two_goals();
+        let plan = forward(&exact(0.9), &layout, 100, 1e-7);
+        let q = |c: usize, x: usize, a: usize| plan.q[(c * 6 + x) * ACTIONS + a];
+        // From cell 3 under F(a & F b): left twice to a, then right four
+        // times to b: 6 moves, γ^5.
+        assert!((q(2, 3, 3) - 0.9f32.powi(5)).abs() < 1e-4, "{}", q(2, 3, 3));
+        // Under F b from cell 3, right twice: γ^1.
+        assert!((q(3, 3, 1) - 0.9).abs() < 1e-4);
+        // Under F a from cell 3, left twice: γ^1.
+        assert!((q(4, 3, 3) - 0.9).abs() < 1e-4);
+    }
+
+    #[test]
+    fn the_gradient_matches_finite_differences_across_groups() {
+        let layout = two_goals();
+        let mut params = init();
+        for (i, p) in params.iter_mut().enumerate() {
+            *p += ((i * 7919 % 13) as f32 - 6.0) * 0.05;
+        }
+        let w: Vec<f32> = (0..5 * 6 * ACTIONS)
+            .map(|i| ((i * 31 % 7) as f32 - 3.0) * 0.1)
+            .collect();
+        let loss = |p: &[f32]| -> f64 {
+            let plan = forward(p, &layout, 12, 0.0);
+            plan.q.iter().zip(&w).map(|(&q, &w)| (q * w) as f64).sum()
+        };
+        let plan = forward(&params, &layout, 12, 0.0);
+        let mut grads = vec![0.0; PARAMS];
+        backward(&params, &layout, &plan, &w, &mut grads);
+        for i in [0, 5, 13, 30, PHI + 3, PHI + 40, PHI + 200, PHI + 300, GAMMA] {
+            let h = 1e-2;
+            let (mut up, mut down) = (params.clone(), params.clone());
+            up[i] += h;
+            down[i] -= h;
+            let fd = (loss(&up) - loss(&down)) / (2.0 * h as f64);
+            assert!(
+                (fd - grads[i] as f64).abs() < 2e-3 + 0.02 * fd.abs(),
+                "parameter {i}: {fd} vs {}",
+                grads[i]
+            );
         }
     }
 

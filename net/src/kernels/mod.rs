@@ -108,6 +108,7 @@ mod avx;
 pub mod film;
 pub mod gru;
 pub mod sparse;
+pub mod vin;
 
 pub use adam::{AdamStep, adam};
 pub use film::{FilmGrads, FilmRows, film_loss_rows, film_q_rows};
