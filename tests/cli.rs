@@ -1169,3 +1169,51 @@ fn map_generate_writes_a_home_that_optimal_and_render_read() {
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("17 to 31"));
 }
+
+#[test]
+fn homes_writes_its_cells_and_reads_them_back() {
+    let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join("cli-homes");
+    let _ = std::fs::remove_dir_all(&dir);
+    let out = dir.to_str().unwrap();
+    let args = [
+        "homes",
+        "--pools",
+        "2",
+        "--seeds",
+        "1",
+        "--steps",
+        "1600",
+        "--test-homes",
+        "2",
+        "--adapt-steps",
+        "10",
+        "--out",
+        out,
+    ];
+    let first = mqmt(&args);
+    assert!(
+        first.status.success(),
+        "{}",
+        String::from_utf8_lossy(&first.stderr)
+    );
+    let cell = dir.join("cells/pool-2/seed-0/cell.json");
+    let json: serde_json::Value = serde_json::from_slice(&std::fs::read(&cell).unwrap()).unwrap();
+    assert_eq!(
+        json["untrained"]["held_out"].as_f64(),
+        Some(0.0),
+        "the floor"
+    );
+    assert!(dir.join("report.md").exists() && dir.join("generalisation.png").exists());
+    // The rerun trains nothing: the same table, the cell read back.
+    let again = mqmt(&args);
+    assert!(again.status.success());
+    assert_eq!(first.stdout, again.stdout);
+    assert!(String::from_utf8_lossy(&again.stderr).contains("read back"));
+    // Bad input is the user's: exit 2, naming the flag.
+    let bad = mqmt(&["homes", "--pools", "0", "--out", out]);
+    assert_eq!(bad.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("--pools"));
+    let bad = mqmt(&["diagnose", "ceiling", "--batch", "0"]);
+    assert_eq!(bad.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("--batch"));
+}

@@ -358,12 +358,13 @@ pub fn draw_curve(out: &Path, title: &str, cells: &[Cell], pools: &[Layouts]) ->
         .iter()
         .map(|&l| match l {
             Layouts::Pool(n) => n.to_string(),
-            Layouts::Fresh => "a fresh one each episode".into(),
+            Layouts::Fresh => "fresh each episode".into(),
         })
         .collect();
     let mut chart = ChartBuilder::on(&root)
         .caption(title, ("sans-serif", 20))
         .margin(16)
+        .margin_right(60)
         .x_label_area_size(40)
         .y_label_area_size(56)
         .build_cartesian_2d(-0.3f64..pools.len() as f64 - 0.7, 0.0f64..1.05)
