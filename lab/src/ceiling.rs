@@ -279,6 +279,55 @@ fn rollouts<E>(
     Ok((score / n, finished as f64 / n))
 }
 
+/// Trains the job's network `q` (its variables `vars`) by imitation on
+/// `train_homes`; returns the milliseconds a step took.
+fn imitate(
+    q: &QNet,
+    vars: &VarMap,
+    train_homes: &[Home],
+    cfg: &CeilingConfig,
+    draw: &mut Draw,
+) -> anyhow::Result<f64> {
+    let mut opt = candle_nn::AdamW::new(
+        vars.all_vars(),
+        candle_nn::ParamsAdamW {
+            lr: cfg.lr,
+            weight_decay: 0.0,
+            ..Default::default()
+        },
+    )?;
+    let pool: Vec<(usize, usize)> = train_homes
+        .iter()
+        .enumerate()
+        .flat_map(|(h, home)| (0..home.states.len()).map(move |i| (h, i)))
+        .collect();
+    let (mut x, mut masks) = (Vec::new(), Vec::new());
+    let clock = Instant::now();
+    for step in 0..cfg.updates {
+        let mut rows = Vec::with_capacity(cfg.batch);
+        masks.clear();
+        for _ in 0..cfg.batch {
+            let (h, i) = pool[draw.below(pool.len())];
+            let (c, s, mask) = train_homes[h].states[i];
+            rows.push((h, c, s));
+            masks.extend((0..NUM_ACTIONS).map(|a| if mask >> a & 1 == 1 { 0.0 } else { -1e9f32 }));
+        }
+        let out = logits(q, train_homes, &rows, &mut x)?;
+        let m = Tensor::from_slice(&masks, (cfg.batch, NUM_ACTIONS), &Device::Cpu)?;
+        let loss = set_loss(&out, &m)?;
+        opt.backward_step(&loss)?;
+        if (step + 1) % 1000 == 0 {
+            tracing::info!(
+                "ceiling: step {} of {}, loss {:.4}",
+                step + 1,
+                cfg.updates,
+                loss.to_scalar::<f32>()?
+            );
+        }
+    }
+    Ok(clock.elapsed().as_secs_f64() * 1e3 / cfg.updates.max(1) as f64)
+}
+
 /// The network's greedy actions on `homes`.
 fn greedy<'a>(
     q: &'a QNet,
@@ -317,45 +366,8 @@ pub fn run(arena: &Arena, tasks: &TaskSet, cfg: &CeilingConfig) -> anyhow::Resul
     )?;
     net::vars::seed(&vars, train.learner.model.context_dim, cfg.seed)?;
     let parameters = vars.all_vars().iter().map(|v| v.elem_count()).sum();
-    let mut opt = candle_nn::AdamW::new(
-        vars.all_vars(),
-        candle_nn::ParamsAdamW {
-            lr: cfg.lr,
-            weight_decay: 0.0,
-            ..Default::default()
-        },
-    )?;
     let mut draw = Draw(cfg.seed ^ 0xce11);
-    let pool: Vec<(usize, usize)> = train_homes
-        .iter()
-        .enumerate()
-        .flat_map(|(h, home)| (0..home.states.len()).map(move |i| (h, i)))
-        .collect();
-    let (mut x, mut masks) = (Vec::new(), Vec::new());
-    let clock = Instant::now();
-    for step in 0..cfg.updates {
-        let mut rows = Vec::with_capacity(cfg.batch);
-        masks.clear();
-        for _ in 0..cfg.batch {
-            let (h, i) = pool[draw.below(pool.len())];
-            let (c, s, mask) = train_homes[h].states[i];
-            rows.push((h, c, s));
-            masks.extend((0..NUM_ACTIONS).map(|a| if mask >> a & 1 == 1 { 0.0 } else { -1e9f32 }));
-        }
-        let out = logits(&q, &train_homes, &rows, &mut x)?;
-        let m = Tensor::from_slice(&masks, (cfg.batch, NUM_ACTIONS), &Device::Cpu)?;
-        let loss = set_loss(&out, &m)?;
-        opt.backward_step(&loss)?;
-        if (step + 1) % 1000 == 0 {
-            tracing::info!(
-                "ceiling: step {} of {}, loss {:.4}",
-                step + 1,
-                cfg.updates,
-                loss.to_scalar::<f32>()?
-            );
-        }
-    }
-    let ms_per_update = clock.elapsed().as_secs_f64() * 1e3 / cfg.updates.max(1) as f64;
+    let ms_per_update = imitate(&q, &vars, &train_homes, cfg, &mut draw)?;
     let gamma = train.metric_gamma;
     let (normalized_train, _) = rollouts(
         &train_homes,
@@ -440,9 +452,57 @@ fn run_vin(arena: &Arena, tasks: &TaskSet, cfg: &CeilingConfig) -> anyhow::Resul
         test_homes.len(),
         started.elapsed().as_secs_f64()
     );
+    let mut draw = Draw(cfg.seed ^ 0xce11);
+    let (params, ms_per_update) = imitate_vin(&train_homes, &train_layouts, cfg, &mut draw);
+    let gamma = cfg.train.metric_gamma;
+    let train_scores = vin_scores(
+        &params,
+        &train_homes,
+        &train_layouts,
+        cfg.starts,
+        gamma,
+        &mut draw,
+    );
+    let test_scores = vin_scores(
+        &params,
+        &test_homes,
+        &test_layouts,
+        cfg.starts,
+        gamma,
+        &mut draw,
+    );
+    tracing::info!(
+        "ceiling: learned discount {:.4}, readout scale {:.2}",
+        1.0 / (1.0 + (-params[vin::PARAMS - 2]).exp()),
+        vin::scale(&params)
+    );
+    Ok(Ceiling {
+        features: "floor plan (value-iteration network)".into(),
+        obs_dim: train_layouts[0].cells,
+        parameters: params.len(),
+        train_layouts: train_homes.len(),
+        test_layouts: test_homes.len(),
+        updates: cfg.updates,
+        batch: cfg.batch,
+        accuracy_train: train_scores.0,
+        accuracy_test: test_scores.0,
+        normalized_train: train_scores.1,
+        normalized_test: test_scores.1,
+        success_test: test_scores.2,
+        ms_per_update,
+    })
+}
+
+/// Trains the VIN by imitation on `homes`: its parameters, and the
+/// milliseconds a step took.
+fn imitate_vin(
+    train_homes: &[Home],
+    train_layouts: &[vin::Layout],
+    cfg: &CeilingConfig,
+    draw: &mut Draw,
+) -> (Vec<f32>, f64) {
     let mut params = vin::init();
     let mut adam = vin::FlatAdam::new(params.len(), cfg.lr as f32);
-    let mut draw = Draw(cfg.seed ^ 0xce11);
     let clock = Instant::now();
     let per_home = (cfg.batch / VIN_HOMES_PER_STEP).max(1);
     for step in 0..cfg.updates {
@@ -483,72 +543,40 @@ fn run_vin(arena: &Arena, tasks: &TaskSet, cfg: &CeilingConfig) -> anyhow::Resul
         }
     }
     let ms_per_update = clock.elapsed().as_secs_f64() * 1e3 / cfg.updates.max(1) as f64;
-    let plans = |layouts: &[vin::Layout]| -> Vec<vin::Plan> {
-        layouts
-            .iter()
-            .map(|l| vin::forward(&params, l, VIN_ITERATIONS, VIN_TOLERANCE))
-            .collect()
-    };
-    let (train_plans, test_plans) = (plans(&train_layouts), plans(&test_layouts));
-    let act = |plans: &[vin::Plan], layouts: &[vin::Layout], h: usize, c: u32, s: SubtaskId| {
+    (params, ms_per_update)
+}
+
+/// The VIN's share of optimal actions over `homes`' states, and its
+/// greedy rollouts' mean normalised return and share finished.
+fn vin_scores(
+    params: &[f32],
+    homes: &[Home],
+    layouts: &[vin::Layout],
+    starts: usize,
+    gamma: f64,
+    draw: &mut Draw,
+) -> (f64, f64, f64) {
+    let plans: Vec<vin::Plan> = layouts
+        .iter()
+        .map(|l| vin::forward(params, l, VIN_ITERATIONS, VIN_TOLERANCE))
+        .collect();
+    let act = |h: usize, c: u32, s: SubtaskId| {
         let at = (s.index() * layouts[h].cells + c as usize) * NUM_ACTIONS;
         argmax(&plans[h].q[at..at + NUM_ACTIONS])
     };
-    let accuracy = |homes: &[Home], plans: &[vin::Plan], layouts: &[vin::Layout]| {
-        let (mut right, mut all) = (0usize, 0usize);
-        for (h, home) in homes.iter().enumerate() {
-            for &(c, s, mask) in &home.states {
-                right += (mask >> act(plans, layouts, h, c, s) & 1) as usize;
-                all += 1;
-            }
+    let (mut right, mut all) = (0usize, 0usize);
+    for (h, home) in homes.iter().enumerate() {
+        for &(c, s, mask) in &home.states {
+            right += (mask >> act(h, c, s) & 1) as usize;
+            all += 1;
         }
-        right as f64 / all.max(1) as f64
-    };
-    let greedy = |plans: &[vin::Plan], layouts: &[vin::Layout]| {
-        let plans = plans.to_vec();
-        let layouts = layouts.to_vec();
-        move |h: usize, rows: &[(u32, SubtaskId)]| -> Result<Vec<usize>, std::convert::Infallible> {
-            Ok(rows
-                .iter()
-                .map(|&(c, s)| act(&plans, &layouts, h, c, s))
-                .collect())
-        }
-    };
-    let gamma = cfg.train.metric_gamma;
-    let Ok((normalized_train, _)) = rollouts(
-        &train_homes,
-        cfg.starts,
-        gamma,
-        &mut draw,
-        greedy(&train_plans, &train_layouts),
-    );
-    let Ok((normalized_test, success_test)) = rollouts(
-        &test_homes,
-        cfg.starts,
-        gamma,
-        &mut draw,
-        greedy(&test_plans, &test_layouts),
-    );
-    tracing::info!(
-        "ceiling: learned discount {:.4}, readout scale {:.2}",
-        1.0 / (1.0 + (-params[vin::PARAMS - 2]).exp()),
-        vin::scale(&params)
-    );
-    Ok(Ceiling {
-        features: "floor plan (value-iteration network)".into(),
-        obs_dim: train_layouts[0].cells,
-        parameters: params.len(),
-        train_layouts: train_homes.len(),
-        test_layouts: test_homes.len(),
-        updates: cfg.updates,
-        batch: cfg.batch,
-        accuracy_train: accuracy(&train_homes, &train_plans, &train_layouts),
-        accuracy_test: accuracy(&test_homes, &test_plans, &test_layouts),
-        normalized_train,
-        normalized_test,
-        success_test,
-        ms_per_update,
-    })
+    }
+    let greedy =
+        |h: usize, rows: &[(u32, SubtaskId)]| -> Result<Vec<usize>, std::convert::Infallible> {
+            Ok(rows.iter().map(|&(c, s)| act(h, c, s)).collect())
+        };
+    let Ok((normalized, finished)) = rollouts(homes, starts, gamma, draw, greedy);
+    (right as f64 / all.max(1) as f64, normalized, finished)
 }
 
 #[cfg(test)]

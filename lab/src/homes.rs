@@ -385,6 +385,50 @@ pub fn draw_curve(out: &Path, title: &str, cells: &[Cell], pools: &[Layouts]) ->
         .label_style(("sans-serif", 14))
         .draw()
         .map_err(|e| err(&e))?;
+    draw_lines(&mut chart, cells, pools, &err)?;
+    let floor = cells.iter().map(|c| c.untrained.held_out).sum::<f64>() / cells.len().max(1) as f64;
+    chart
+        .draw_series(DashedLineSeries::new(
+            vec![(-0.3, floor), (pools.len() as f64 - 0.7, floor)],
+            6,
+            4,
+            BLACK.stroke_width(2),
+        ))
+        .map_err(|e| err(&e))?
+        .label("untrained (held-out homes)")
+        .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], BLACK.stroke_width(2)));
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.9))
+        .border_style(BLACK)
+        .label_font(("sans-serif", 14))
+        .position(SeriesLabelPosition::LowerRight)
+        .draw()
+        .map_err(|e| err(&e))?;
+    root.present()
+        .with_context(|| format!("writing {}", out.display()))?;
+    Ok(())
+}
+
+/// The curve's chart: pools across (by index), a score up.
+type CurveChart<'a, 'b> = plotters::prelude::ChartContext<
+    'a,
+    plotters::prelude::BitMapBackend<'b>,
+    plotters::coord::cartesian::Cartesian2d<
+        plotters::coord::types::RangedCoordf64,
+        plotters::coord::types::RangedCoordf64,
+    >,
+>;
+
+/// Each test's mean over seeds against the pool, with ± sd bars, nudged
+/// apart so that lines at 1.0 stay in sight.
+fn draw_lines(
+    chart: &mut CurveChart<'_, '_>,
+    cells: &[Cell],
+    pools: &[Layouts],
+    err: &dyn Fn(&dyn std::fmt::Display) -> anyhow::Error,
+) -> Result<()> {
+    use plotters::prelude::*;
     type Pick = fn(&Cell) -> f64;
     let lines: [(&str, RGBColor, Pick); 4] = [
         ("held-out generated homes", RGBColor(31, 119, 180), |c| {
@@ -427,27 +471,6 @@ pub fn draw_curve(out: &Path, title: &str, cells: &[Cell], pools: &[Layouts]) ->
             .draw_series(points.iter().map(|&p| Circle::new(p, 4, color.filled())))
             .map_err(|e| err(&e))?;
     }
-    let floor = cells.iter().map(|c| c.untrained.held_out).sum::<f64>() / cells.len().max(1) as f64;
-    chart
-        .draw_series(DashedLineSeries::new(
-            vec![(-0.3, floor), (pools.len() as f64 - 0.7, floor)],
-            6,
-            4,
-            BLACK.stroke_width(2),
-        ))
-        .map_err(|e| err(&e))?
-        .label("untrained (held-out homes)")
-        .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], BLACK.stroke_width(2)));
-    chart
-        .configure_series_labels()
-        .background_style(WHITE.mix(0.9))
-        .border_style(BLACK)
-        .label_font(("sans-serif", 14))
-        .position(SeriesLabelPosition::LowerRight)
-        .draw()
-        .map_err(|e| err(&e))?;
-    root.present()
-        .with_context(|| format!("writing {}", out.display()))?;
     Ok(())
 }
 

@@ -389,13 +389,7 @@ pub fn train(
     };
     let mut draw = Draw(cfg.seed ^ 0x706c_616e);
     let mut fresh = cfg.first_seed;
-    let mut pick_home = |draw: &mut Draw| match cfg.layouts {
-        Layouts::Pool(n) => cfg.first_seed + (draw.next() % n.max(1)),
-        Layouts::Fresh => {
-            fresh += 1;
-            fresh - 1
-        }
-    };
+    let mut pick_home = |draw: &mut Draw| pick(cfg, &mut fresh, draw);
     let mut params = from.params.map_or_else(vin::init, <[f32]>::to_vec);
     let mut target = params.clone();
     let mut adam = FlatAdam::new(params.len(), cfg.lr);
@@ -406,8 +400,7 @@ pub fn train(
         let seed = pick_home(&mut draw);
         episodes.push(start(homes.get(seed)?, seed, tasks.len(), &mut draw));
     }
-    let (mut updates, mut loss_sum, mut loss_n) = (0u64, 0.0f64, 0u64);
-    let mut clock = (Instant::now(), 0u64);
+    let mut tally = Tally::new();
     let mut progress = Vec::new();
     // One environment step at a time, the environments in turn: `step`
     // counts environment steps, as every schedule here does.
@@ -442,9 +435,7 @@ pub fn train(
                 cfg,
                 &mut draw,
             )?;
-            loss_sum += l;
-            loss_n += 1;
-            updates += 1;
+            let updates = tally.add(l);
             if updates % cfg.target_every.max(1) == 0 {
                 target.copy_from_slice(&params);
             }
@@ -453,20 +444,9 @@ pub fn train(
             }
         }
         if step % report_every.max(1) == 0 || step == cfg.steps {
-            let secs = clock.0.elapsed().as_secs_f64().max(1e-9);
-            let p = Progress {
-                step,
-                updates,
-                loss: if loss_n > 0 {
-                    loss_sum / loss_n as f64
-                } else {
-                    f64::NAN
-                },
-                updates_per_sec: (updates - clock.1) as f64 / secs,
-            };
+            let p = tally.close(step);
             report(&p, &params);
             progress.push(p);
-            (loss_sum, loss_n, clock) = (0.0, 0, (Instant::now(), updates));
         }
     }
     Ok(PlanTrained {
@@ -474,6 +454,65 @@ pub fn train(
         progress,
         seconds: started.elapsed().as_secs_f64(),
     })
+}
+
+/// The next training home: from the pool at random, or the next fresh
+/// seed.
+fn pick(cfg: &PlanConfig, fresh: &mut u64, draw: &mut Draw) -> u64 {
+    match cfg.layouts {
+        Layouts::Pool(n) => cfg.first_seed + (draw.next() % n.max(1)),
+        Layouts::Fresh => {
+            *fresh += 1;
+            *fresh - 1
+        }
+    }
+}
+
+/// The updates since the last report: their count, mean loss and rate.
+struct Tally {
+    updates: u64,
+    loss_sum: f64,
+    loss_n: u64,
+    clock: Instant,
+    updates_at: u64,
+}
+
+impl Tally {
+    fn new() -> Tally {
+        Tally {
+            updates: 0,
+            loss_sum: 0.0,
+            loss_n: 0,
+            clock: Instant::now(),
+            updates_at: 0,
+        }
+    }
+
+    /// Counts an update of loss `l`; returns the updates so far.
+    fn add(&mut self, l: f64) -> u64 {
+        self.loss_sum += l;
+        self.loss_n += 1;
+        self.updates += 1;
+        self.updates
+    }
+
+    /// The report at `step`; the next window opens.
+    fn close(&mut self, step: u64) -> Progress {
+        let secs = self.clock.elapsed().as_secs_f64().max(1e-9);
+        let p = Progress {
+            step,
+            updates: self.updates,
+            loss: if self.loss_n > 0 {
+                self.loss_sum / self.loss_n as f64
+            } else {
+                f64::NAN
+            },
+            updates_per_sec: (self.updates - self.updates_at) as f64 / secs,
+        };
+        (self.loss_sum, self.loss_n) = (0.0, 0);
+        (self.clock, self.updates_at) = (Instant::now(), self.updates);
+        p
+    }
 }
 
 /// One ε-greedy step of `ep` on `home` by `plan`: the transition, and

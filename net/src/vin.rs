@@ -30,13 +30,8 @@
 //! Forward and backward are written out here (backpropagation through the
 //! iterations, along each maximum's action), on the free cells only.
 
-/// The nine cells of a 3×3 neighbourhood, row-major; tap 4 is the cell
-/// itself.
-pub const TAPS: usize = 9;
-/// Moves.
-pub(crate) const ACTIONS: usize = 4;
-/// No free cell there (a wall, or outside the map).
-pub(crate) const NONE: u32 = u32::MAX;
+use crate::kernels::vin::{ACTIONS, NONE};
+pub use crate::kernels::vin::{LANES, TAPS};
 
 /// Floating-point operations of one value-iteration step on one cell:
 /// four actions, nine taps, a multiply and an add each.
@@ -73,9 +68,6 @@ pub struct Layout {
     /// cells iterates a group's classes together; `NONE` pads a group.
     groups: Vec<[u32; LANES]>,
 }
-
-/// Sub-tasks a sweep iterates together, one per SIMD lane.
-pub const LANES: usize = 8;
 
 impl Layout {
     /// A layout of `cells` free cells with their neighbourhoods and

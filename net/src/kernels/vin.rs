@@ -1,8 +1,16 @@
-//! The value-iteration network's sweeps ([`crate::vin`]): one step of
+//! The value-iteration network's sweeps (the `vin` module): one step of
 //! value iteration over every cell and lane, and its backward pass, with
 //! AVX2 forms that make the same additions in the same order.
 
-use crate::vin::{ACTIONS, LANES, NONE, TAPS};
+/// The nine cells of a 3×3 neighbourhood, row-major; tap 4 is the cell
+/// itself.
+pub const TAPS: usize = 9;
+/// Moves.
+pub(crate) const ACTIONS: usize = 4;
+/// No free cell there (a wall, or outside the map).
+pub(crate) const NONE: u32 = u32::MAX;
+/// Sub-tasks a sweep iterates together, one per SIMD lane.
+pub const LANES: usize = 8;
 
 /// One value-iteration step over every cell and lane: Q into `q`
 /// (`[(x · 4 + a) · LANES + j]`), the new values and maximising actions
