@@ -21,8 +21,33 @@ use serde::{Deserialize, Serialize};
 
 use crate::home;
 
-/// The first seed of the held-out test homes.
+/// The first seed of the held-out test homes: results are reported on
+/// these, and nothing is chosen on them.
 pub const TEST_SEEDS: u64 = 1_000_000;
+/// The first seed of the validation homes: where settings are chosen
+/// (`--held-out validation`). Training seeds stay below [`TEST_SEEDS`].
+pub const VALIDATION_SEEDS: u64 = 2_000_000;
+
+/// Which held-out homes a study tests on.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum HeldOut {
+    /// The test homes, seeds from [`TEST_SEEDS`]: what is reported.
+    Test,
+    /// The validation homes, seeds from [`VALIDATION_SEEDS`]: what
+    /// settings are chosen on.
+    Validation,
+}
+
+impl HeldOut {
+    /// The first seed.
+    pub fn first(self) -> u64 {
+        match self {
+            HeldOut::Test => TEST_SEEDS,
+            HeldOut::Validation => VALIDATION_SEEDS,
+        }
+    }
+}
 /// The cap on a greedy test's moves.
 pub const TEST_STEPS: usize = 400;
 
@@ -59,6 +84,8 @@ pub struct HomesConfig {
     pub seeds: Vec<u64>,
     /// Held-out generated homes.
     pub test_homes: u64,
+    /// Which ones.
+    pub held_out: HeldOut,
     /// Environment steps of the learning period on home-25.
     pub adapt_steps: u64,
     /// Where cells and the report go.
@@ -162,7 +189,10 @@ fn settings_of(cfg: &HomesConfig, layouts: Layouts, seed: u64) -> String {
         p.warmup,
         cfg.test_homes,
         cfg.adapt_steps
-    )
+    ) + match cfg.held_out {
+        HeldOut::Test => "",
+        HeldOut::Validation => "; validation homes",
+    }
 }
 
 /// A pool's folder name.
@@ -265,7 +295,14 @@ pub fn run(cfg: &HomesConfig) -> Result<Vec<Cell>> {
     let unseen = tasks("unseen tasks", unseen_file)?;
     let map21 = world::GridMap::parse("home-21.map", home::HOME_21)?;
     let map25 = world::GridMap::parse("home-25.map", home::HOME_25)?;
-    let held_out = (TEST_SEEDS..TEST_SEEDS + cfg.test_homes)
+    // A fresh home each episode takes the next seed, at most one a step:
+    // training never reaches a held-out seed.
+    anyhow::ensure!(
+        cfg.plan.first_seed + cfg.plan.steps <= TEST_SEEDS,
+        "training seeds would reach the held-out homes' ({TEST_SEEDS} on)"
+    );
+    let first = cfg.held_out.first();
+    let held_out = (first..first + cfg.test_homes)
         .map(|s| Home::generated(s, &train.0, &train.1))
         .collect::<std::result::Result<Vec<_>, _>>()?;
     let t = Tests {
@@ -488,11 +525,12 @@ fn write_report(cfg: &HomesConfig, cells: &[Cell]) -> Result<()> {
     let text = format!(
         "# Unseen homes: the value-iteration network trained on generated homes\n\n\
          Suite: {:?}. Greedy tests from `A`, mean normalised reward (γ^(k − k*)), \
-         mean ± sd over seeds. Held-out homes: {} generated homes from seed {}.\n\n\
+         mean ± sd over seeds. Held-out homes: {} generated homes from seed {} ({:?}).\n\n\
          ![the generalisation curve](generalisation.png)\n\n{}",
         cfg.suite,
         cfg.test_homes,
-        TEST_SEEDS,
+        cfg.held_out.first(),
+        cfg.held_out,
         table(cells, &cfg.pools)
     );
     let path = cfg.out.join("report.md");

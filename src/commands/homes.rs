@@ -33,6 +33,11 @@ pub struct Args {
     /// Held-out generated homes tested on.
     #[arg(long, default_value_t = 200)]
     test_homes: u64,
+    /// The held-out homes: `test` (seeds from 1,000,000, what is
+    /// reported) or `validation` (seeds from 2,000,000, where settings are
+    /// chosen).
+    #[arg(long, value_enum, default_value = "test")]
+    held_out: lab::homes::HeldOut,
     /// Environment steps of the learning period on home-25.
     #[arg(long, default_value_t = 100)]
     adapt_steps: u64,
@@ -81,6 +86,7 @@ pub fn run(args: &Args) -> CliResult {
         pools: pools.clone(),
         seeds: (0..args.seeds).collect(),
         test_homes: args.test_homes,
+        held_out: args.held_out,
         adapt_steps: args.adapt_steps,
         out: PathBuf::from(&args.out),
     };
