@@ -114,8 +114,11 @@ impl Home {
     pub fn new(map: &GridMap, arena: &Arena, tasks: &TaskSet) -> Result<Home> {
         let mut arena = arena.clone();
         let props = job::layout(map, &arena, tasks);
+        // The network reads the layout, not the world's per-cell features:
+        // the smallest window keeps a home's table small (33 numbers a cell).
         let wcfg = WorldConfig {
             shaping: false,
+            window: 0,
             ..WorldConfig::default()
         };
         let world = World::new(map, &mut arena, &tasks.formulas(), &props, &wcfg)

@@ -39,3 +39,32 @@ fn a_short_run_on_ten_homes_carries_to_held_out_homes() {
     assert!(floor < 0.05, "the untrained network scores {floor}");
     assert!(after > 0.3, "trained {after} against the floor {floor}");
 }
+
+#[test]
+fn the_same_seed_trains_the_same_network() {
+    let mut arena = ltl::Arena::new();
+    let tasks = ltl::TaskSet::parse(&mut arena, "t.ltl", "a: F(Kitchen & F Bedroom)\n").unwrap();
+    let cfg = PlanConfig {
+        steps: 2_000,
+        layouts: Layouts::Fresh,
+        warmup: 500,
+        ..PlanConfig::default()
+    };
+    let run = |seed| {
+        let cfg = PlanConfig {
+            seed,
+            ..cfg.clone()
+        };
+        let start = Start {
+            map: None,
+            params: None,
+        };
+        planning::train(&arena, &tasks, &cfg, start, 1_000, |_, _| {})
+            .unwrap()
+            .params
+    };
+    let (a, b) = (run(4), run(4));
+    assert_eq!(a, b);
+    assert_ne!(a, run(5));
+    assert_ne!(a, net::vin::init(), "it learned something");
+}

@@ -70,6 +70,11 @@ pub fn run(args: &Args) -> CliResult {
             "--seeds, --envs, --steps and --test-homes must be positive".into(),
         ));
     }
+    if args.test_homes > 10_000 || args.envs > 1_024 {
+        return Err(CliError::Input(
+            "--test-homes is at most 10,000 and --envs at most 1,024".into(),
+        ));
+    }
     if !(args.lr > 0.0 && args.lr.is_finite()) {
         return Err(CliError::Input("--lr must be a positive number".into()));
     }
