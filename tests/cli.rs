@@ -1204,6 +1204,10 @@ fn homes_writes_its_cells_and_reads_them_back() {
         "the floor"
     );
     assert!(dir.join("report.md").exists() && dir.join("generalisation.png").exists());
+    // Its trained network is beside it, and reads back as one.
+    let network = std::fs::read(dir.join("cells/pool-2/seed-0/network.safetensors")).unwrap();
+    let params = net::vin::from_bytes(&network).unwrap();
+    assert_ne!(params, net::vin::init());
     // The rerun trains nothing: the same table, the cell read back.
     let again = mqmt(&args);
     assert!(again.status.success());

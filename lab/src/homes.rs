@@ -8,8 +8,9 @@
 //!   period of 100 steps on it.
 //!
 //! Each (layout pool, seed) is a cell written to
-//! `OUT/cells/<pool>/seed-<s>/cell.json`; a cell whose settings match is
-//! read back, not trained again. Every cell carries the untrained
+//! `OUT/cells/<pool>/seed-<s>/cell.json`, its trained network beside it
+//! (`network.safetensors`, [`net::vin::to_bytes`]); a cell whose settings
+//! match is read back, not trained again. Every cell carries the untrained
 //! network's scores, the floor.
 
 use std::path::{Path, PathBuf};
@@ -210,14 +211,15 @@ fn cell_path(out: &Path, l: Layouts, seed: u64) -> PathBuf {
         .join("cell.json")
 }
 
-/// Trains and tests one cell.
+/// Trains and tests one cell: its record, and the trained network's
+/// parameters.
 fn run_cell(
     cfg: &HomesConfig,
     t: &Tests,
     train: &(Arena, TaskSet),
     l: Layouts,
     seed: u64,
-) -> Result<Cell> {
+) -> Result<(Cell, Vec<f32>)> {
     let gamma = cfg.plan.gamma;
     let plan = PlanConfig {
         layouts: l,
@@ -275,7 +277,7 @@ fn run_cell(
         )],
         gamma,
     );
-    Ok(Cell {
+    let cell = Cell {
         settings: settings_of(cfg, l, seed),
         layouts: l,
         seed,
@@ -285,7 +287,8 @@ fn run_cell(
         updates: trained.progress.last().map_or(0, |p| p.updates),
         seconds: trained.seconds,
         progress: trained.progress,
-    })
+    };
+    Ok((cell, trained.params))
 }
 
 /// Runs (or reads back) every cell and writes the report.
@@ -326,8 +329,14 @@ pub fn run(cfg: &HomesConfig) -> Result<Vec<Cell>> {
                 cells.push(cell);
                 continue;
             }
-            let cell = run_cell(cfg, &t, &train, l, seed)?;
-            std::fs::create_dir_all(path.parent().expect("a cell's folder"))?;
+            let (cell, params) = run_cell(cfg, &t, &train, l, seed)?;
+            let folder = path.parent().expect("a cell's folder");
+            std::fs::create_dir_all(folder)?;
+            // The trained network first: a cell.json always has its network.
+            let meta = [("settings".to_string(), cell.settings.clone())].into();
+            let network = folder.join("network.safetensors");
+            std::fs::write(&network, net::vin::to_bytes(&params, meta)?)
+                .with_context(|| format!("writing {}", network.display()))?;
             std::fs::write(&path, serde_json::to_string_pretty(&cell)?)
                 .with_context(|| format!("writing {}", path.display()))?;
             cells.push(cell);

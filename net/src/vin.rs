@@ -466,6 +466,36 @@ fn model_backward(plan: &Plan, layout: &Layout, dp: &[f32], grads: &mut [f32]) {
     }
 }
 
+/// The name of the parameters' tensor in a saved network.
+pub const TENSOR: &str = "vin";
+
+/// The parameters as the bytes of a safetensors file (one tensor,
+/// [`TENSOR`]), with `metadata`.
+pub fn to_bytes(
+    params: &[f32],
+    metadata: std::collections::HashMap<String, String>,
+) -> candle_core::Result<Vec<u8>> {
+    let extra = [(TENSOR.to_string(), vec![params.len()], params.to_vec())];
+    crate::tensors::vars_bytes(&candle_nn::VarMap::new(), &extra, metadata)
+}
+
+/// The parameters in a safetensors file's bytes, checked before use: one
+/// tensor [`TENSOR`] of [`PARAMS`] finite values.
+pub fn from_bytes(bytes: &[u8]) -> candle_core::Result<Vec<f32>> {
+    let (tensors, _) = crate::tensors::load_bytes(bytes)?;
+    let Some(t) = tensors.get(TENSOR) else {
+        candle_core::bail!("no '{TENSOR}' tensor: not a value-iteration network");
+    };
+    let params = t.flatten_all()?.to_vec1::<f32>()?;
+    if params.len() != PARAMS || t.dims().len() != 1 {
+        candle_core::bail!("'{TENSOR}' holds {:?}, not {PARAMS} parameters", t.dims());
+    }
+    if params.iter().any(|p| !p.is_finite()) {
+        candle_core::bail!("'{TENSOR}' holds a value that is not finite");
+    }
+    Ok(params)
+}
+
 /// Adam over a flat parameter vector.
 #[derive(Clone, Debug)]
 pub struct FlatAdam {
@@ -531,6 +561,19 @@ mod tests {
         let mut p = init();
         set_exact(&mut p, gamma);
         p
+    }
+
+    #[test]
+    fn a_saved_network_reads_back_and_bad_files_are_refused() {
+        let mut p = init();
+        set_exact(&mut p, 0.9);
+        let bytes = to_bytes(&p, Default::default()).unwrap();
+        assert_eq!(from_bytes(&bytes).unwrap(), p);
+        assert!(from_bytes(&to_bytes(&p[..10], Default::default()).unwrap()).is_err());
+        let mut nan = p.clone();
+        nan[3] = f32::NAN;
+        assert!(from_bytes(&to_bytes(&nan, Default::default()).unwrap()).is_err());
+        assert!(from_bytes(b"not a safetensors file").is_err());
     }
 
     #[test]
