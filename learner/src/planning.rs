@@ -76,6 +76,8 @@ pub struct PlanConfig {
     pub warmup: u64,
     /// Seeds everything random.
     pub seed: u64,
+    /// Threads an update plans its homes on (the result is the same).
+    pub threads: usize,
 }
 
 impl Default for PlanConfig {
@@ -97,6 +99,7 @@ impl Default for PlanConfig {
             replay: 100_000,
             warmup: 8_000,
             seed: 0,
+            threads: 1,
         }
     }
 }
@@ -310,6 +313,37 @@ struct Homes<'a> {
 }
 
 impl Homes<'_> {
+    /// Builds the homes of `seeds` (and drops none of them).
+    fn keep(&mut self, seeds: &[u64]) -> Result<()> {
+        if self.fixed.is_some() {
+            return Ok(());
+        }
+        if self.built.len() + seeds.len() > self.limit {
+            let drop: Vec<u64> = self
+                .built
+                .keys()
+                .copied()
+                .filter(|k| !seeds.contains(k))
+                .take(self.limit / 2)
+                .collect();
+            for k in drop {
+                self.built.remove(&k);
+            }
+        }
+        for &seed in seeds {
+            if !self.built.contains_key(&seed) {
+                let home = Home::generated(seed, self.arena, self.tasks)?;
+                self.built.insert(seed, home);
+            }
+        }
+        Ok(())
+    }
+
+    /// A home [`Homes::keep`] built.
+    fn peek(&self, seed: u64) -> &Home {
+        self.fixed.as_ref().unwrap_or_else(|| &self.built[&seed])
+    }
+
     fn get(&mut self, seed: u64) -> Result<&Home> {
         if let Some(home) = &self.fixed {
             return Ok(home);
@@ -567,7 +601,10 @@ fn start(home: &Home, seed: u64, tasks: usize, draw: &mut Draw) -> Episode {
 }
 
 /// One simultaneous sub-task double-DQN update from a batch drawn from
-/// `homes_per_update` homes; returns the mean squared TD error.
+/// `homes_per_update` homes; returns the mean squared TD error. With
+/// `threads` > 1 the homes are planned on that many threads; their
+/// gradients are added in the homes' order, so the result does not depend
+/// on the threads.
 fn update(
     params: &mut [f32],
     target: &[f32],
@@ -577,45 +614,97 @@ fn update(
     cfg: &PlanConfig,
     draw: &mut Draw,
 ) -> Result<f64> {
-    let mut grads = vec![0.0f32; params.len()];
     let per_home = (cfg.batch / cfg.homes_per_update).max(1);
-    let (mut loss, mut count) = (0.0f64, 0usize);
-    let gamma = cfg.gamma as f32;
-    let mut rows: Vec<(usize, f32, f32)> = Vec::new();
+    // The draws first, in one order: each home, then its transitions.
+    let mut batch: Vec<(u64, Vec<Step>)> = Vec::with_capacity(cfg.homes_per_update);
     for _ in 0..cfg.homes_per_update {
         let seed = replay.ring[draw.below(replay.ring.len())].home;
         let slots = &replay.by_home[&seed];
-        let home = homes.get(seed)?;
-        let (online, fixed) = (plan(params, home), plan(target, home));
-        let n = home.layout.cells;
-        let w = &home.world;
-        rows.clear();
-        for _ in 0..per_home {
-            let s = replay.ring[slots[draw.below(slots.len())] as usize];
-            for psi in 2..w.subtasks().num_classes() as u32 {
-                let psi = SubtaskId(psi);
-                let after = w.subtasks().step(psi, w.label(s.next));
-                let mut y = Shaping::base_reward(psi, after) as f32;
-                if !after.is_terminal() {
-                    let a = greedy(&online, home, s.next, after);
-                    y += gamma * fixed.q[(after.index() * n + s.next as usize) * NUM_ACTIONS + a];
-                }
-                let at = (psi.index() * n + s.cell as usize) * NUM_ACTIONS + s.action as usize;
-                rows.push((at, online.q[at], y));
-            }
+        let steps = (0..per_home)
+            .map(|_| replay.ring[slots[draw.below(slots.len())] as usize])
+            .collect();
+        batch.push((seed, steps));
+    }
+    let seeds: Vec<u64> = batch.iter().map(|b| b.0).collect();
+    homes.keep(&seeds)?;
+    let weight = 1.0 / cfg.homes_per_update as f32;
+    let work = |(seed, steps): &(u64, Vec<Step>)| {
+        home_gradient(
+            params,
+            target,
+            homes.peek(*seed),
+            steps,
+            cfg.gamma as f32,
+            weight,
+        )
+    };
+    let threads = cfg.threads.clamp(1, batch.len());
+    let parts: Vec<(Vec<f32>, f64, usize)> = if threads == 1 {
+        batch.iter().map(work).collect()
+    } else {
+        let chunk = batch.len().div_ceil(threads);
+        std::thread::scope(|scope| {
+            let handles: Vec<_> = batch
+                .chunks(chunk)
+                .map(|part| scope.spawn(|| part.iter().map(work).collect::<Vec<_>>()))
+                .collect();
+            handles
+                .into_iter()
+                .flat_map(|h| h.join().expect("a planning thread"))
+                .collect()
+        })
+    };
+    let mut grads = vec![0.0f32; params.len()];
+    let (mut loss, mut count) = (0.0f64, 0usize);
+    for (g, l, c) in parts {
+        for (a, b) in grads.iter_mut().zip(&g) {
+            *a += b;
         }
-        let mut gq = vec![0.0f32; online.q.len()];
-        let scale = 1.0 / (rows.len() * cfg.homes_per_update) as f32;
-        for &(at, q, y) in &rows {
-            let e = q - y;
-            loss += (e * e) as f64;
-            gq[at] += 2.0 * e * scale;
-        }
-        count += rows.len();
-        vin::backward(params, &home.layout, &online, &gq, &mut grads);
+        loss += l;
+        count += c;
     }
     adam.step(params, &grads);
     Ok(loss / count.max(1) as f64)
+}
+
+/// One home's part of an update: the gradient of its rows' squared TD
+/// errors (each row weighed `weight` / rows), their sum, and their count.
+fn home_gradient(
+    params: &[f32],
+    target: &[f32],
+    home: &Home,
+    steps: &[Step],
+    gamma: f32,
+    weight: f32,
+) -> (Vec<f32>, f64, usize) {
+    let (online, fixed) = (plan(params, home), plan(target, home));
+    let n = home.layout.cells;
+    let w = &home.world;
+    let mut rows: Vec<(usize, f32, f32)> = Vec::new();
+    for s in steps {
+        for psi in 2..w.subtasks().num_classes() as u32 {
+            let psi = SubtaskId(psi);
+            let after = w.subtasks().step(psi, w.label(s.next));
+            let mut y = Shaping::base_reward(psi, after) as f32;
+            if !after.is_terminal() {
+                let a = greedy(&online, home, s.next, after);
+                y += gamma * fixed.q[(after.index() * n + s.next as usize) * NUM_ACTIONS + a];
+            }
+            let at = (psi.index() * n + s.cell as usize) * NUM_ACTIONS + s.action as usize;
+            rows.push((at, online.q[at], y));
+        }
+    }
+    let mut gq = vec![0.0f32; online.q.len()];
+    let scale = weight / rows.len().max(1) as f32;
+    let mut loss = 0.0f64;
+    for &(at, q, y) in &rows {
+        let e = q - y;
+        loss += (e * e) as f64;
+        gq[at] += 2.0 * e * scale;
+    }
+    let mut grads = vec![0.0f32; params.len()];
+    vin::backward(params, &home.layout, &online, &gq, &mut grads);
+    (grads, loss, rows.len())
 }
 
 #[cfg(test)]

@@ -41,7 +41,7 @@ fn a_short_run_on_ten_homes_carries_to_held_out_homes() {
 }
 
 #[test]
-fn the_same_seed_trains_the_same_network() {
+fn the_same_seed_trains_the_same_network_on_any_number_of_threads() {
     let mut arena = ltl::Arena::new();
     let tasks = ltl::TaskSet::parse(&mut arena, "t.ltl", "a: F(Kitchen & F Bedroom)\n").unwrap();
     let cfg = PlanConfig {
@@ -50,9 +50,10 @@ fn the_same_seed_trains_the_same_network() {
         warmup: 500,
         ..PlanConfig::default()
     };
-    let run = |seed| {
+    let run_on = |seed, threads| {
         let cfg = PlanConfig {
             seed,
+            threads,
             ..cfg.clone()
         };
         let start = Start {
@@ -63,8 +64,10 @@ fn the_same_seed_trains_the_same_network() {
             .unwrap()
             .params
     };
+    let run = |seed| run_on(seed, 1);
     let (a, b) = (run(4), run(4));
     assert_eq!(a, b);
+    assert_eq!(a, run_on(4, 2), "threads do not change the result");
     assert_ne!(a, run(5));
     assert_ne!(a, net::vin::init(), "it learned something");
 }

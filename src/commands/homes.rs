@@ -30,6 +30,10 @@ pub struct Args {
     /// Adam's step size.
     #[arg(long, default_value_t = 0.02)]
     lr: f32,
+    /// Threads an update plans its two homes on (the result is the same;
+    /// 1, as every mqmt process computes, unless asked).
+    #[arg(long, default_value_t = 1)]
+    threads: usize,
     /// Held-out generated homes tested on.
     #[arg(long, default_value_t = 200)]
     test_homes: u64,
@@ -70,9 +74,9 @@ pub fn run(args: &Args) -> CliResult {
             "--seeds, --envs, --steps and --test-homes must be positive".into(),
         ));
     }
-    if args.test_homes > 10_000 || args.envs > 1_024 {
+    if args.test_homes > 10_000 || args.envs > 1_024 || !(1..=64).contains(&args.threads) {
         return Err(CliError::Input(
-            "--test-homes is at most 10,000 and --envs at most 1,024".into(),
+            "--test-homes is at most 10,000, --envs at most 1,024 and --threads 1 to 64".into(),
         ));
     }
     if !(args.lr > 0.0 && args.lr.is_finite()) {
@@ -84,6 +88,7 @@ pub fn run(args: &Args) -> CliResult {
             steps: args.steps,
             envs: args.envs,
             lr: args.lr,
+            threads: args.threads,
             warmup: (args.steps / 10).min(8_000),
             epsilon: (1.0, 0.1, args.steps / 2),
             ..PlanConfig::default()
