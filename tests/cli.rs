@@ -1208,6 +1208,39 @@ fn homes_writes_its_cells_and_reads_them_back() {
     let network = std::fs::read(dir.join("cells/pool-2/seed-0/network.safetensors")).unwrap();
     let params = net::vin::from_bytes(&network).unwrap();
     assert_ne!(params, net::vin::init());
+    // `mqmt render` draws its path on a map, and refuses a file that is
+    // not a network.
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let (map, tasks) = (
+        root.join("maps/home-25.map"),
+        root.join("tasks/home-sequential-unseen.ltl"),
+    );
+    let png = dir.join("path.png");
+    let cell_net = dir.join("cells/pool-2/seed-0/network.safetensors");
+    let render = |net: &Path| {
+        mqmt(&[
+            "render",
+            "--map",
+            map.to_str().unwrap(),
+            "--tasks",
+            tasks.to_str().unwrap(),
+            "--task",
+            "trash",
+            "--network",
+            net.to_str().unwrap(),
+            "--out",
+            png.to_str().unwrap(),
+        ])
+    };
+    let drawn = render(&cell_net);
+    assert!(
+        drawn.status.success(),
+        "{}",
+        String::from_utf8_lossy(&drawn.stderr)
+    );
+    let bad = render(&root.join("README.md"));
+    assert_eq!(bad.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("not a safetensors file"));
     // The rerun trains nothing: the same table, the cell read back.
     let again = mqmt(&args);
     assert!(again.status.success());

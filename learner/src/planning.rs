@@ -196,6 +196,23 @@ impl Test {
     }
 }
 
+/// The cells the greedy policy of `plan` visits on task `task` from `A`,
+/// up to `max_steps` moves, and whether it finished the task.
+pub fn greedy_path(plan: &Plan, home: &Home, task: usize, max_steps: usize) -> (Vec<u32>, bool) {
+    let w = &home.world;
+    let (mut c, mut s) = (w.start(), w.initial_subtask(task, w.start()));
+    let mut cells = vec![c];
+    for _ in 0..max_steps {
+        if s.is_terminal() {
+            break;
+        }
+        c = w.next_cell(c, greedy(plan, home, c, s));
+        s = w.subtasks().step(s, w.label(c));
+        cells.push(c);
+    }
+    (cells, s == SubtaskId::TRUE)
+}
+
 /// Greedy tests of every task on `home` from `A`, capped at
 /// `max_steps` moves.
 pub fn test(params: &[f32], home: &Home, max_steps: usize) -> Vec<Test> {
@@ -204,21 +221,9 @@ pub fn test(params: &[f32], home: &Home, max_steps: usize) -> Vec<Test> {
     (0..w.roots().len())
         .filter_map(|task| {
             let best = optimum(w, task, w.start())?;
-            let (mut c, mut s) = (w.start(), w.initial_subtask(task, w.start()));
-            let mut steps = None;
-            for k in 1..=max_steps {
-                if s.is_terminal() {
-                    break;
-                }
-                c = w.next_cell(c, greedy(&plan, home, c, s));
-                s = w.subtasks().step(s, w.label(c));
-                if s == SubtaskId::TRUE {
-                    steps = Some(k);
-                    break;
-                }
-            }
+            let (cells, done) = greedy_path(&plan, home, task, max_steps);
             Some(Test {
-                steps,
+                steps: done.then(|| cells.len() - 1),
                 optimal: best.steps,
             })
         })

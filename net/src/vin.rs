@@ -480,18 +480,27 @@ pub fn to_bytes(
 }
 
 /// The parameters in a safetensors file's bytes, checked before use: one
-/// tensor [`TENSOR`] of [`PARAMS`] finite values.
-pub fn from_bytes(bytes: &[u8]) -> candle_core::Result<Vec<f32>> {
-    let (tensors, _) = crate::tensors::load_bytes(bytes)?;
-    let Some(t) = tensors.get(TENSOR) else {
-        candle_core::bail!("no '{TENSOR}' tensor: not a value-iteration network");
-    };
-    let params = t.flatten_all()?.to_vec1::<f32>()?;
-    if params.len() != PARAMS || t.dims().len() != 1 {
-        candle_core::bail!("'{TENSOR}' holds {:?}, not {PARAMS} parameters", t.dims());
+/// tensor [`TENSOR`] of [`PARAMS`] finite f32 values; `Err` says why not.
+pub fn from_bytes(bytes: &[u8]) -> Result<Vec<f32>, String> {
+    let st = safetensors::SafeTensors::deserialize(bytes)
+        .map_err(|e| format!("not a safetensors file ({e})"))?;
+    let t = st
+        .tensor(TENSOR)
+        .map_err(|_| format!("no '{TENSOR}' tensor: not a value-iteration network"))?;
+    if t.dtype() != safetensors::Dtype::F32 || t.shape() != [PARAMS] {
+        return Err(format!(
+            "'{TENSOR}' is {:?} {:?}, not {PARAMS} f32 parameters",
+            t.dtype(),
+            t.shape()
+        ));
     }
+    let params: Vec<f32> = t
+        .data()
+        .chunks_exact(4)
+        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+        .collect();
     if params.iter().any(|p| !p.is_finite()) {
-        candle_core::bail!("'{TENSOR}' holds a value that is not finite");
+        return Err(format!("'{TENSOR}' holds a value that is not finite"));
     }
     Ok(params)
 }

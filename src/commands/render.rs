@@ -23,8 +23,12 @@ pub struct Args {
     task: Option<String>,
     /// Draw the path this trained model takes (greedy, from A) instead of
     /// the optimal one.
-    #[arg(long, requires = "task")]
+    #[arg(long, requires = "task", conflicts_with = "network")]
     checkpoint: Option<String>,
+    /// Draw the path this value-iteration network takes (greedy, from A;
+    /// a `network.safetensors` that `mqmt homes` wrote) instead.
+    #[arg(long, requires = "task")]
+    network: Option<String>,
     /// The most moves of a policy's path.
     #[arg(long, default_value_t = 100)]
     max_steps: u32,
@@ -55,6 +59,15 @@ pub fn run(args: &Args) -> CliResult {
                 )));
             };
             let formula = ltl::print(&arena, set.tasks[index].formula);
+            if let Some(file) = &args.network {
+                let overlay = network_path(file, &map, &arena, &set, index, args.max_steps)?;
+                return draw(
+                    &map,
+                    &format!("{map_name} — {name}: {formula}"),
+                    Some(&overlay),
+                    &args.out,
+                );
+            }
             if let Some(ck) = &args.checkpoint {
                 let (setup, ck) = super::eval::setup_for_checkpoint(ck, &args.map, tasks)?;
                 let (cells, success) = greedy_path(&setup, &ck.learner, index, args.max_steps)?;
@@ -89,6 +102,35 @@ pub fn run(args: &Args) -> CliResult {
         _ => (load_map(&args.map)?, map_name, None),
     };
     draw(&map, &title, overlay.as_ref(), &args.out)
+}
+
+/// The greedy path of the value-iteration network in `file` on task
+/// `index` of `set`, from `A`.
+fn network_path(
+    file: &str,
+    map: &world::GridMap,
+    arena: &ltl::Arena,
+    set: &ltl::TaskSet,
+    index: usize,
+    max_steps: u32,
+) -> Result<Overlay, CliError> {
+    let bytes =
+        std::fs::read(file).map_err(|e| CliError::Input(format!("{file}: cannot read: {e}")))?;
+    let params =
+        net::vin::from_bytes(&bytes).map_err(|e| CliError::Input(format!("{file}: {e}")))?;
+    let home = learner::planning::Home::new(map, arena, set)
+        .map_err(|e| CliError::Input(format!("{file} on this map: {e}")))?;
+    let plan = learner::planning::plan(&params, &home);
+    let (cells, done) = learner::planning::greedy_path(&plan, &home, index, max_steps as usize);
+    let outcome = if done { "done" } else { "not done" };
+    Ok(Overlay {
+        caption: format!(
+            "{}: {} steps, {outcome} (value-iteration network)",
+            set.tasks[index].name,
+            cells.len() - 1
+        ),
+        cells: cells.iter().map(|&c| home.world.row_col(c)).collect(),
+    })
 }
 
 fn draw(map: &world::GridMap, title: &str, overlay: Option<&Overlay>, out: &str) -> CliResult {
