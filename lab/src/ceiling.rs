@@ -20,13 +20,14 @@
 
 use std::time::Instant;
 
+use actor::argmax;
 use candle_core::{D, DType, Device, Tensor};
 use candle_nn::{Optimizer, VarBuilder, VarMap};
 use job::{Setup, TrainConfig};
 use ltl::{Arena, SubtaskId, TaskSet};
 use net::{QNet, vin};
 use serde::{Deserialize, Serialize};
-use world::{NUM_ACTIONS, World, WorldConfig, generate, optimum};
+use world::{NUM_ACTIONS, SplitMix64, World, WorldConfig, generate, optimum};
 
 /// Which network a ceiling test trains.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
@@ -100,19 +101,6 @@ struct Home {
     setup: Setup,
     /// (cell, sub-task, mask of optimal actions), where actions differ.
     states: Vec<(u32, SubtaskId, u8)>,
-}
-
-/// SplitMix64 for batches and start cells (the run's own stream).
-struct Draw(u64);
-
-impl Draw {
-    fn below(&mut self, n: usize) -> usize {
-        self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-        ((z ^ (z >> 31)) % n as u64) as usize
-    }
 }
 
 /// Builds a generated home's world and its exact optimal actions.
@@ -193,10 +181,6 @@ fn logits(
     q.q(&t, None, None)
 }
 
-fn argmax(row: &[f32]) -> usize {
-    (0..row.len()).fold(0, |b, a| if row[a] > row[b] { a } else { b })
-}
-
 /// The share of `homes`' states (at most `cap` a home) whose greedy
 /// action is optimal.
 fn accuracy(q: &QNet, homes: &[Home], cap: usize) -> candle_core::Result<f64> {
@@ -224,7 +208,7 @@ fn rollouts<E>(
     homes: &[Home],
     starts: usize,
     gamma: f64,
-    draw: &mut Draw,
+    draw: &mut SplitMix64,
     mut act: impl FnMut(usize, &[(u32, SubtaskId)]) -> Result<Vec<usize>, E>,
 ) -> Result<(f64, f64), E> {
     let (mut score, mut finished, mut count) = (0.0, 0usize, 0usize);
@@ -286,7 +270,7 @@ fn imitate(
     vars: &VarMap,
     train_homes: &[Home],
     cfg: &CeilingConfig,
-    draw: &mut Draw,
+    draw: &mut SplitMix64,
 ) -> anyhow::Result<f64> {
     let mut opt = candle_nn::AdamW::new(
         vars.all_vars(),
@@ -366,7 +350,7 @@ pub fn run(arena: &Arena, tasks: &TaskSet, cfg: &CeilingConfig) -> anyhow::Resul
     )?;
     net::vars::seed(&vars, train.learner.model.context_dim, cfg.seed)?;
     let parameters = vars.all_vars().iter().map(|v| v.elem_count()).sum();
-    let mut draw = Draw(cfg.seed ^ 0xce11);
+    let mut draw = SplitMix64(cfg.seed ^ 0xce11);
     let ms_per_update = imitate(&q, &vars, &train_homes, cfg, &mut draw)?;
     let gamma = train.metric_gamma;
     let (normalized_train, _) = rollouts(
@@ -452,7 +436,7 @@ fn run_vin(arena: &Arena, tasks: &TaskSet, cfg: &CeilingConfig) -> anyhow::Resul
         test_homes.len(),
         started.elapsed().as_secs_f64()
     );
-    let mut draw = Draw(cfg.seed ^ 0xce11);
+    let mut draw = SplitMix64(cfg.seed ^ 0xce11);
     let (params, ms_per_update) = imitate_vin(&train_homes, &train_layouts, cfg, &mut draw);
     let gamma = cfg.train.metric_gamma;
     let train_scores = vin_scores(
@@ -499,7 +483,7 @@ fn imitate_vin(
     train_homes: &[Home],
     train_layouts: &[vin::Layout],
     cfg: &CeilingConfig,
-    draw: &mut Draw,
+    draw: &mut SplitMix64,
 ) -> (Vec<f32>, f64) {
     let mut params = vin::init();
     let mut adam = vin::FlatAdam::new(params.len(), cfg.lr as f32);
@@ -554,7 +538,7 @@ fn vin_scores(
     layouts: &[vin::Layout],
     starts: usize,
     gamma: f64,
-    draw: &mut Draw,
+    draw: &mut SplitMix64,
 ) -> (f64, f64, f64) {
     let plans: Vec<vin::Plan> = layouts
         .iter()
@@ -622,12 +606,12 @@ mod tests {
                 })
                 .collect())
         };
-        let (score, done) = rollouts(&homes, 3, 0.9, &mut Draw(1), oracle).unwrap();
+        let (score, done) = rollouts(&homes, 3, 0.9, &mut SplitMix64(1), oracle).unwrap();
         assert!((score - 1.0).abs() < 1e-9 && done == 1.0, "{score} {done}");
         let up = |_: usize, rows: &[(u32, SubtaskId)]| -> Result<Vec<usize>, ()> {
             Ok(vec![0; rows.len()])
         };
-        let (score, _) = rollouts(&homes, 3, 0.9, &mut Draw(1), up).unwrap();
+        let (score, _) = rollouts(&homes, 3, 0.9, &mut SplitMix64(1), up).unwrap();
         assert!(score < 0.1, "{score}");
     }
 }

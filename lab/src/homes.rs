@@ -347,9 +347,7 @@ pub fn run(cfg: &HomesConfig) -> Result<Vec<Cell>> {
 }
 
 fn mean_sd(v: &[f64]) -> String {
-    let n = v.len().max(1) as f64;
-    let m = v.iter().sum::<f64>() / n;
-    let sd = (v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / n).sqrt();
+    let (m, sd) = crate::experiment::mean_sd(v);
     format!("{m:.3} ± {sd:.3}")
 }
 
@@ -495,8 +493,7 @@ fn draw_lines(
             if v.is_empty() {
                 continue;
             }
-            let m = v.iter().sum::<f64>() / v.len() as f64;
-            let sd = (v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / v.len() as f64).sqrt();
+            let (m, sd) = crate::experiment::mean_sd(&v);
             let x = i as f64 + (k as f64 - 1.5) * 0.04;
             chart
                 .draw_series(std::iter::once(PathElement::new(

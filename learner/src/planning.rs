@@ -22,7 +22,7 @@ use std::time::Instant;
 use ltl::{Arena, Shaping, SubtaskId, TaskSet};
 use net::vin::{self, FlatAdam, Layout, Plan};
 use serde::{Deserialize, Serialize};
-use world::{GridMap, NUM_ACTIONS, World, WorldConfig, optimum};
+use world::{GridMap, NUM_ACTIONS, SplitMix64, World, WorldConfig, optimum};
 
 use crate::error::{Error, Result};
 
@@ -174,8 +174,7 @@ pub fn plan(params: &[f32], home: &Home) -> Plan {
 /// The greedy action of `plan` at cell `c` under sub-task `s`.
 pub fn greedy(plan: &Plan, home: &Home, c: u32, s: SubtaskId) -> usize {
     let at = (s.index() * home.layout.cells + c as usize) * NUM_ACTIONS;
-    let q = &plan.q[at..at + NUM_ACTIONS];
-    (0..NUM_ACTIONS).fold(0, |b, a| if q[a] > q[b] { a } else { b })
+    actor::argmax(&plan.q[at..at + NUM_ACTIONS])
 }
 
 /// One task's greedy test from the home's `A`: the moves it took, when it
@@ -282,27 +281,6 @@ impl Replay {
         let list = self.by_home.entry(s.home).or_default();
         self.place[slot] = list.len() as u32;
         list.push(slot as u32);
-    }
-}
-
-/// SplitMix64: the run's own stream.
-struct Draw(u64);
-
-impl Draw {
-    fn next(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-        z ^ (z >> 31)
-    }
-
-    fn below(&mut self, n: usize) -> usize {
-        (self.next() % n as u64) as usize
-    }
-
-    fn unit(&mut self) -> f64 {
-        (self.next() >> 11) as f64 / (1u64 << 53) as f64
     }
 }
 
@@ -429,9 +407,9 @@ pub fn train(
         limit: 256.max(2 * cfg.envs + 2 * cfg.homes_per_update),
         fixed: from.map.map(|m| Home::new(m, arena, tasks)).transpose()?,
     };
-    let mut draw = Draw(cfg.seed ^ 0x706c_616e);
+    let mut draw = SplitMix64(cfg.seed ^ 0x706c_616e);
     let mut fresh = cfg.first_seed;
-    let mut pick_home = |draw: &mut Draw| pick(cfg, &mut fresh, draw);
+    let mut pick_home = |draw: &mut SplitMix64| pick(cfg, &mut fresh, draw);
     let mut params = from.params.map_or_else(vin::init, <[f32]>::to_vec);
     let mut target = params.clone();
     let mut adam = FlatAdam::new(params.len(), cfg.lr);
@@ -500,9 +478,9 @@ pub fn train(
 
 /// The next training home: from the pool at random, or the next fresh
 /// seed.
-fn pick(cfg: &PlanConfig, fresh: &mut u64, draw: &mut Draw) -> u64 {
+fn pick(cfg: &PlanConfig, fresh: &mut u64, draw: &mut SplitMix64) -> u64 {
     match cfg.layouts {
-        Layouts::Pool(n) => cfg.first_seed + (draw.next() % n.max(1)),
+        Layouts::Pool(n) => cfg.first_seed + (draw.next_u64() % n.max(1)),
         Layouts::Fresh => {
             *fresh += 1;
             *fresh - 1
@@ -565,7 +543,7 @@ fn act(
     plan: &Plan,
     eps: f64,
     episode_steps: u32,
-    draw: &mut Draw,
+    draw: &mut SplitMix64,
 ) -> (Step, bool) {
     let action = if draw.unit() < eps {
         draw.below(NUM_ACTIONS)
@@ -588,7 +566,7 @@ fn act(
 
 /// A new episode on home `seed`: a random task, from a random cell where
 /// it is not already decided.
-fn start(home: &Home, seed: u64, tasks: usize, draw: &mut Draw) -> Episode {
+fn start(home: &Home, seed: u64, tasks: usize, draw: &mut SplitMix64) -> Episode {
     let w = &home.world;
     loop {
         let task = draw.below(tasks);
@@ -617,7 +595,7 @@ fn update(
     replay: &Replay,
     homes: &mut Homes<'_>,
     cfg: &PlanConfig,
-    draw: &mut Draw,
+    draw: &mut SplitMix64,
 ) -> Result<f64> {
     let per_home = (cfg.batch / cfg.homes_per_update).max(1);
     // The draws first, in one order: each home, then its transitions.
@@ -720,7 +698,7 @@ mod tests {
     #[test]
     fn the_replay_indexes_each_homes_slots_through_overwrites() {
         let mut r = Replay::new(7);
-        let mut draw = Draw(3);
+        let mut draw = SplitMix64(3);
         for i in 0..100u32 {
             let home = draw.below(4) as u64;
             r.push(

@@ -630,24 +630,24 @@ mod tests {
         assert!((q(4, 3, 3) - 0.9).abs() < 1e-4);
     }
 
-    #[test]
-    fn the_gradient_matches_finite_differences_across_groups() {
-        let layout = two_goals();
+    /// Checks `backward` against central differences of a fixed
+    /// weighting of the last Q, at perturbed parameters and 12 iterations.
+    fn check_gradient(layout: &Layout, classes: usize, indices: &[usize]) {
         let mut params = init();
         for (i, p) in params.iter_mut().enumerate() {
             *p += ((i * 7919 % 13) as f32 - 6.0) * 0.05;
         }
-        let w: Vec<f32> = (0..5 * 6 * ACTIONS)
+        let w: Vec<f32> = (0..classes * layout.cells * ACTIONS)
             .map(|i| ((i * 31 % 7) as f32 - 3.0) * 0.1)
             .collect();
         let loss = |p: &[f32]| -> f64 {
-            let plan = forward(p, &layout, 12, 0.0);
+            let plan = forward(p, layout, 12, 0.0);
             plan.q.iter().zip(&w).map(|(&q, &w)| (q * w) as f64).sum()
         };
-        let plan = forward(&params, &layout, 12, 0.0);
+        let plan = forward(&params, layout, 12, 0.0);
         let mut grads = vec![0.0; PARAMS];
-        backward(&params, &layout, &plan, &w, &mut grads);
-        for i in [0, 5, 13, 30, PHI + 3, PHI + 40, PHI + 200, PHI + 300, GAMMA] {
+        backward(&params, layout, &plan, &w, &mut grads);
+        for &i in indices {
             let h = 1e-2;
             let (mut up, mut down) = (params.clone(), params.clone());
             up[i] += h;
@@ -662,34 +662,20 @@ mod tests {
     }
 
     #[test]
+    fn the_gradient_matches_finite_differences_across_groups() {
+        check_gradient(
+            &two_goals(),
+            5,
+            &[0, 5, 13, 30, PHI + 3, PHI + 40, PHI + 200, PHI + 300, GAMMA],
+        );
+    }
+
+    #[test]
     fn the_gradient_matches_finite_differences() {
-        let layout = corridor(5);
-        let mut params = init();
-        for (i, p) in params.iter_mut().enumerate() {
-            *p += ((i * 7919 % 13) as f32 - 6.0) * 0.05;
-        }
-        // Loss: a fixed weighting of the last Q.
-        let w: Vec<f32> = (0..3 * 5 * ACTIONS)
-            .map(|i| ((i * 31 % 7) as f32 - 3.0) * 0.1)
-            .collect();
-        let loss = |p: &[f32]| -> f64 {
-            let plan = forward(p, &layout, 12, 0.0);
-            plan.q.iter().zip(&w).map(|(&q, &w)| (q * w) as f64).sum()
-        };
-        let plan = forward(&params, &layout, 12, 0.0);
-        let mut grads = vec![0.0; PARAMS];
-        backward(&params, &layout, &plan, &w, &mut grads);
-        for i in [0, 5, 13, PHI + 3, PHI + 40, PHI + 200, GAMMA] {
-            let h = 1e-2;
-            let (mut up, mut down) = (params.clone(), params.clone());
-            up[i] += h;
-            down[i] -= h;
-            let fd = (loss(&up) - loss(&down)) / (2.0 * h as f64);
-            assert!(
-                (fd - grads[i] as f64).abs() < 2e-3 + 0.02 * fd.abs(),
-                "parameter {i}: {fd} vs {}",
-                grads[i]
-            );
-        }
+        check_gradient(
+            &corridor(5),
+            3,
+            &[0, 5, 13, PHI + 3, PHI + 40, PHI + 200, GAMMA],
+        );
     }
 }

@@ -72,11 +72,15 @@ pub struct Home {
     pub map: GridMap,
 }
 
-/// SplitMix64 (Steele et al., 2014): small, fast, and fixed forever.
-struct Rng(u64);
+/// SplitMix64 (Steele et al., 2014): small, fast, and fixed forever. The
+/// generator draws from it, and so do the runs that must give the same
+/// draws on every machine and with any version of the dependencies.
+#[derive(Clone, Debug)]
+pub struct SplitMix64(pub u64);
 
-impl Rng {
-    fn next(&mut self) -> u64 {
+impl SplitMix64 {
+    /// The next 64 bits.
+    pub fn next_u64(&mut self) -> u64 {
         self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
         let mut z = self.0;
         z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
@@ -84,17 +88,29 @@ impl Rng {
         z ^ (z >> 31)
     }
 
+    /// Uniform in `0..n` (`n` > 0).
+    pub fn below(&mut self, n: usize) -> usize {
+        (self.next_u64() % n as u64) as usize
+    }
+
     /// Uniform in `lo..=hi`.
-    fn range(&mut self, lo: usize, hi: usize) -> usize {
+    pub fn range(&mut self, lo: usize, hi: usize) -> usize {
         debug_assert!(lo <= hi);
-        lo + (self.next() % (hi - lo + 1) as u64) as usize
+        lo + self.below(hi - lo + 1)
     }
 
-    fn chance(&mut self, p: f64) -> bool {
-        (self.next() >> 11) as f64 / (1u64 << 53) as f64 <= p
+    /// Uniform in [0, 1).
+    pub fn unit(&mut self) -> f64 {
+        (self.next_u64() >> 11) as f64 / (1u64 << 53) as f64
     }
 
-    fn shuffle<T>(&mut self, v: &mut [T]) {
+    /// True with probability `p`.
+    pub fn chance(&mut self, p: f64) -> bool {
+        self.unit() <= p
+    }
+
+    /// Fisher–Yates.
+    pub fn shuffle<T>(&mut self, v: &mut [T]) {
         for i in (1..v.len()).rev() {
             v.swap(i, self.range(0, i));
         }
@@ -169,7 +185,7 @@ impl Draft {
 
     /// A door of one or (sometimes) two cells in the wall between `a` and
     /// `b`, which must share a wall line; `false` when they do not.
-    fn door(&mut self, rng: &mut Rng, a: Rect, b: Rect) -> bool {
+    fn door(&mut self, rng: &mut SplitMix64, a: Rect, b: Rect) -> bool {
         let (r0, r1) = (a.r0.max(b.r0), a.r1.min(b.r1));
         let (c0, c1) = (a.c0.max(b.c0), a.c1.min(b.c1));
         let cells: Vec<(usize, usize)> = if a.r1 + 1 == b.r0 || b.r1 + 1 == a.r0 {
@@ -196,7 +212,13 @@ impl Draft {
 
 /// Cuts `lo..hi` into spans of `min..=max` cells with one wall cell
 /// between neighbours; returns the spans as `(start, end)`.
-fn split(rng: &mut Rng, lo: usize, hi: usize, min: usize, max: usize) -> Vec<(usize, usize)> {
+fn split(
+    rng: &mut SplitMix64,
+    lo: usize,
+    hi: usize,
+    min: usize,
+    max: usize,
+) -> Vec<(usize, usize)> {
     let mut spans = Vec::new();
     let mut at = lo;
     while at < hi {
@@ -217,7 +239,7 @@ fn split(rng: &mut Rng, lo: usize, hi: usize, min: usize, max: usize) -> Vec<(us
 
 /// Rooms around a corridor (or two crossing ones), drawn horizontally; the
 /// caller may transpose the result.
-fn corridor_plan(rng: &mut Rng, size: usize) -> Draft {
+fn corridor_plan(rng: &mut SplitMix64, size: usize) -> Draft {
     let mut d = Draft::new(size);
     let inner = size - 2;
     let width = rng.range(1, 3);
@@ -308,7 +330,7 @@ fn corridor_plan(rng: &mut Rng, size: usize) -> Draft {
 
 /// A grid of rooms joined by a random spanning tree of doors, and a few
 /// more.
-fn rooms_plan(rng: &mut Rng, size: usize) -> Draft {
+fn rooms_plan(rng: &mut SplitMix64, size: usize) -> Draft {
     let mut d = Draft::new(size);
     let rows = split(rng, 1, size - 1, 3, 9);
     let cols = split(rng, 1, size - 1, 3, 9);
@@ -376,7 +398,7 @@ fn open(d: &Draft, area: Rect) -> bool {
 
 /// Puts the eight places into the plan's rooms and corridors; `false`
 /// when one found no space (the draft is then drawn again).
-fn place(rng: &mut Rng, d: &mut Draft) -> bool {
+fn place(rng: &mut SplitMix64, d: &mut Draft) -> bool {
     let mut order: Vec<u8> = (0..HOME_PLACES.len() as u8).collect();
     rng.shuffle(&mut order);
     let mut rooms = d.rooms.clone();
@@ -476,7 +498,7 @@ pub fn generate(seed: u64, size: Option<usize>) -> Result<Home, GenerateError> {
     {
         return Err(GenerateError::Size(s));
     }
-    let mut rng = Rng(seed ^ 0x6d71_6d74_686f_6d65);
+    let mut rng = SplitMix64(seed ^ 0x6d71_6d74_686f_6d65);
     let size = size.unwrap_or_else(|| rng.range(MIN_SIZE, MAX_SIZE));
     // A draft that fails its checks is drawn again from the same stream,
     // so the result still depends on the seed alone.

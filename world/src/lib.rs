@@ -26,7 +26,7 @@ pub mod world;
 
 pub use encoding::{Chain, ChainValues, Encoding, chains, encoding_dim, prop_labels};
 pub use env::{EnvConfig, Envs, Steps};
-pub use generate::{GenerateError, HOME_PLACES, Home, Plan, generate};
+pub use generate::{GenerateError, HOME_PLACES, Home, Plan, SplitMix64, generate};
 pub use map::{Cell, GridMap, MapError};
 pub use optimal::{Optimum, optimum, q_star};
 pub use tree::{TreeShape, tree_row};

@@ -15,6 +15,7 @@
 mod algorithm;
 mod cell;
 mod report;
+pub(crate) use report::mean_sd;
 mod run;
 
 use std::collections::BTreeMap;

@@ -11,7 +11,7 @@ use super::{Algorithm, Cell, Study};
 use crate::report::{Series, step_chart_marked};
 
 /// Mean and (population) standard deviation.
-fn mean_sd(values: &[f64]) -> (f64, f64) {
+pub(crate) fn mean_sd(values: &[f64]) -> (f64, f64) {
     if values.is_empty() {
         return (f64::NAN, f64::NAN);
     }
